@@ -1,0 +1,1 @@
+"""YAML configurations shipped with the package (default.yaml holds the paper\x27s settings)."""

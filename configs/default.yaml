@@ -1,0 +1,40 @@
+# OnlinePG defaults: the paper's settings (CVPR 2026, §4.1 and supplement).
+# Every key is documented in src/onlinepg_ti/config.py. Other YAML files override these.
+input:
+  format: auto          # auto | scannet | replica | redwood | tum
+  stride: 1
+  max_frames: 0         # 0 = all frames
+  priors: null          # folder of 2D priors; null = <scene>/priors
+  intrinsics: null      # [fx, fy, cx, cy]; TUM only (else its fr1/fr2/fr3 defaults)
+  bad_priors: error     # error | skip: what a keyframe with broken priors does
+runtime:
+  arch: cpu             # cpu | cuda | vulkan | auto
+  seed: 0
+mapping:
+  keyframe_every: 20    # a keyframe every 20 frames
+  alpha: 0.9            # eq. 2: L = alpha * L1(colour) + (1 - alpha) * L1(depth)
+  iterations: 20        # optimisation iterations per new keyframe
+  history_keyframes: 5  # random past keyframes per iteration
+  lr_position: 0.00015
+  lr_opacity: 0.05
+  lr_scale: 0.001
+  lr_color: 0.001
+  lr_rotation: 0.01
+window:
+  size: 12              # keyframes in the sliding window
+  step: 7               # keyframes between two window moves
+clustering:
+  enabled: true
+  cues: [O, X, V]
+  lambda1: 1.5          # eq. 6: (O + X) > lambda1
+  lambda2: 0.8          # eq. 6: V > lambda2
+grid:
+  voxel_size: 0.03      # 3 cm voxels for the spatial attribute grids
+  max_depth: 6.0        # metres; farther depth pixels are not fused
+  pixel_stride: 1       # fuse every n-th pixel of a keyframe
+fusion:
+  method: reference     # reference (numpy baseline); later stages add onlinepg
+  min_instance_voxels: 20   # reference: smaller connected components get no instance
+eval:
+  radius: 0.05          # GT point -> nearest voxel centre within this radius (m)
+  exclude_classes: []   # classes left out of the means (ScanNet: otherfurniture)

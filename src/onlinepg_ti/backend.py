@@ -1,0 +1,85 @@
+"""Taichi backend selection: ``ti.init`` once per process, never a silent fallback.
+
+Taichi itself falls back to the CPU with only a log line when CUDA or Vulkan is missing; here a requested
+arch that does not come up is a :class:`BackendError`. ``auto`` tries cuda, then vulkan, then cpu.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+from .errors import BackendError
+
+ARCHS = ("cpu", "cuda", "vulkan")
+_current: Optional[str] = None
+
+
+def _ti():
+    import taichi as ti
+
+    return ti
+
+
+def _arch_name(arch) -> str:
+    name = getattr(arch, "name", str(arch))
+    return {"x64": "cpu", "arm64": "cpu"}.get(name, name)
+
+
+def _try_init(name: str) -> bool:
+    ti = _ti()
+    target = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[name]
+    ti.reset()
+    ti.init(arch=target, offline_cache=True, log_level=os.environ.get("ONLINEPG_TI_LOG", "warn"),
+            default_fp=ti.f32, random_seed=0)
+    got = _arch_name(ti.lang.impl.current_cfg().arch)
+    return got == name
+
+
+def init(arch: str = "cpu") -> str:
+    """Initialise Taichi on ``arch`` (cpu|cuda|vulkan|auto) and return the arch actually running.
+
+    Re-initialising with the arch already running is free; another arch resets Taichi (fields are lost,
+    kernels recompile). Kernels here take ndarrays, so nothing else needs rebuilding.
+    """
+    global _current
+    if arch not in ARCHS + ("auto",):
+        raise BackendError(f"unknown arch {arch!r}; choose one of cpu, cuda, vulkan, auto")
+    if arch != "auto" and _current == arch:
+        return arch
+    if arch == "auto":
+        if _current is not None:
+            return _current
+        for name in ("cuda", "vulkan", "cpu"):
+            if _try_init(name):
+                _current = name
+                return name
+        raise BackendError("no Taichi arch could be initialised")
+    if not _try_init(arch):
+        _current = None
+        hint = {
+            "cuda": "no CUDA device or driver was found",
+            "vulkan": "no Vulkan device was found (on Debian/Ubuntu: apt-get install mesa-vulkan-drivers)",
+        }.get(arch, "")
+        raise BackendError(f"--arch {arch} is not available on this machine: {hint}")
+    _current = arch
+    return arch
+
+
+def current() -> Optional[str]:
+    return _current
+
+
+def available() -> list:
+    """The archs that initialise here (probes each; resets Taichi, then restores the previous arch)."""
+    previous = _current
+    found = []
+    for name in ARCHS:
+        try:
+            if _try_init(name):
+                found.append(name)
+        except Exception:  # a broken driver is "not available", whatever it raises
+            pass
+    globals()["_current"] = None
+    if previous is not None:
+        init(previous)
+    return found

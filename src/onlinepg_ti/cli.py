@@ -1,0 +1,274 @@
+"""``onlinepg-ti``: argument parsing only; every subcommand calls into the library.
+
+Every subcommand takes ``--config FILE`` (repeatable; packaged names like ``scannet.yaml`` work too) and
+``--set section.key=value`` (repeatable), and writes the resolved config it used: ``run`` and ``eval`` into
+their output folder, ``synth`` into the scene folder, any of them to ``--dump-config PATH``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+from . import __version__
+from .config import Config, dump_config, load_config
+from .errors import BackendError, DataError, OnlinePGError
+
+log = logging.getLogger("onlinepg_ti")
+
+
+def _common(p: argparse.ArgumentParser, arch: bool = True) -> None:
+    g = p.add_argument_group("configuration")
+    g.add_argument("--config", action="append", default=[], metavar="YAML",
+                   help="YAML config over the packaged default.yaml (repeatable; later files win)")
+    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override one setting, e.g. --set grid.voxel_size=0.05 (repeatable)")
+    g.add_argument("--dump-config", metavar="PATH", help="also write the resolved config here")
+    if arch:
+        g.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "auto"], default=None,
+                       help="Taichi backend (default: runtime.arch, cpu). An unavailable arch is an error; "
+                            "auto picks cuda, then vulkan, then cpu")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _input_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("input")
+    g.add_argument("--format", choices=["auto", "scannet", "replica", "redwood", "tum"], help="force a layout")
+    g.add_argument("--stride", type=int, help="use every N-th frame")
+    g.add_argument("--max-frames", type=int, help="stop after N frames (after the stride)")
+    g.add_argument("--priors", metavar="DIR", help="priors folder (default: <dataset>/priors)")
+    g.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                   help="camera intrinsics (TUM; other layouts carry their own)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="onlinepg-ti", description=(
+        "OnlinePG with Taichi: online open-vocabulary panoptic mapping from posed RGB-D + 2D priors."))
+    ap.add_argument("--version", action="version", version=f"onlinepg-ti {__version__}")
+    sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="render a labelled synthetic scene (ScanNet layout + priors + GT)",
+                       description="Render a procedural indoor scene as a posed RGB-D stream in the ScanNet "
+                                   "layout, with noisy 2D priors and ground truth (DATA.md).")
+    p.add_argument("out", help="output scene folder")
+    p.add_argument("--scene", choices=["small", "room", "apartment"], default="room",
+                   help="small (~60 frames, tests), room (300, benchmark), apartment (1200, scale)")
+    p.add_argument("--noise", choices=["clean", "realistic", "harsh"], default="realistic",
+                   help="prior noise preset; clean is the oracle")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=0, help="number of frames (default: the scene's)")
+    p.add_argument("--dim", type=int, default=512, help="language feature dimension D (CLIP ViT-B: 512)")
+    p.add_argument("--prior-every", type=int, default=20, help="write priors for every N-th frame")
+    p.add_argument("--gt-from", choices=["keyframes", "all"], default="keyframes",
+                   help="GT points from the frames with priors (default) or from every frame")
+    _common(p)
+
+    p = sub.add_parser("info", help="describe a dataset: format, frames, intrinsics, priors, ground truth")
+    p.add_argument("dataset")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    _input_flags(p)
+    _common(p, arch=False)
+
+    p = sub.add_parser("run", help="map a dataset and write the panoptic map (DATA.md §4)",
+                       description="Map a posed RGB-D dataset with its priors. The fusion is currently the "
+                                   "numpy reference (fusion.method=reference).")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--gt", metavar="SCENE", help="evaluate against this scene's GT (default: <dataset>/gt if any)")
+    p.add_argument("--no-eval", action="store_true", help="do not evaluate even if GT is found")
+    _input_flags(p)
+    _common(p)
+
+    p = sub.add_parser("eval", help="mIoU, mAcc, PRQ(T), PRQ(S) of run folders against GT (DATA.md §5)")
+    p.add_argument("runs", nargs="+", help="run folder(s)")
+    p.add_argument("--gt", nargs="+", required=True, metavar="SCENE", help="scene folder(s), one per run")
+    p.add_argument("--radius", type=float, help="eval radius in metres (default: eval.radius, 0.05)")
+    p.add_argument("--text", metavar="NPZ", help="text embeddings (default: <run>/text_embeddings.npz)")
+    p.add_argument("--out", metavar="JSON", help="write the metrics here (default: <run>/metrics.json for one run)")
+    p.add_argument("--per-class", action="store_true", help="print the per-class table too")
+    _common(p, arch=False)
+    return ap
+
+
+def _overrides(args) -> List[str]:
+    ov = list(args.overrides)
+    for flag, key in (("format", "input.format"), ("stride", "input.stride"), ("max_frames", "input.max_frames"),
+                      ("priors", "input.priors"), ("arch", "runtime.arch"), ("radius", "eval.radius")):
+        val = getattr(args, flag, None)
+        if val is not None:
+            ov.append(f"{key}={json.dumps(val)}")
+    if getattr(args, "intrinsics", None):
+        ov.append(f"input.intrinsics={json.dumps(args.intrinsics)}")
+    return ov
+
+
+def _progress(desc: str):
+    """A rich progress bar on stderr; returns (context manager, update(done, total, info))."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    prog = Progress(TextColumn(f"[bold]{desc}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("{task.fields[info]}"), transient=False,
+                    console=__import__("rich.console", fromlist=["Console"]).Console(stderr=True))
+    task = prog.add_task(desc, total=None, info="")
+
+    def update(done: int, total: int, info: Optional[dict] = None):
+        text = "  ".join(f"{k} {v}" for k, v in (info or {}).items())
+        prog.update(task, completed=done, total=total, info=text)
+
+    return prog, update
+
+
+def cmd_synth(args, cfg: Config) -> int:
+    from . import backend
+    from .synth import SynthOptions, synthesize
+
+    arch = backend.init(cfg.runtime.arch)
+    opts = SynthOptions(scene=args.scene, noise=args.noise, seed=args.seed, frames=args.frames, dim=args.dim,
+                        prior_every=args.prior_every, gt_from=args.gt_from)
+    prog, update = _progress("synth")
+    with prog:
+        summary = synthesize(args.out, opts, progress=lambda d, t: update(d, t))
+    dump_config(cfg, Path(args.out) / "synth_config.yaml", extra={"synth": summary["options"], "arch": arch})
+    print(f"wrote {args.out}: {summary['frames']} frames ({summary['prior_frames']} with priors), "
+          f"{summary['things']} objects, {summary['gt_points']} GT points, {summary['seconds']} s on {arch}")
+    return 0
+
+
+def cmd_info(args, cfg: Config) -> int:
+    from .io.detect import open_sequence
+    from .io.groundtruth import find_ground_truth, read_ground_truth
+    from .io.priors import PriorsReader, read_text_embeddings
+
+    seq = open_sequence(args.dataset, cfg.input.format, cfg.input.stride, cfg.input.max_frames,
+                        cfg.input.intrinsics)
+    K = seq.intrinsics
+    info = {"dataset": str(args.dataset), "format": seq.format, "frames": len(seq),
+            "frames_with_valid_pose": seq.valid_pose_count(),
+            "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height},
+            "depth_scale": seq.depth_scale}
+    pdir = Path(cfg.input.priors) if cfg.input.priors else Path(args.dataset) / "priors"
+    pr = PriorsReader(pdir)
+    pinfo = {"folder": str(pdir), "found": pr.exists}
+    if pr.exists:
+        stems = set(seq.stems)
+        have = pr.available_stems() & stems
+        kf = set(seq.stems[::cfg.mapping.keyframe_every])
+        pinfo.update(frames_with_priors=len(have), keyframes_with_priors=len(have & kf), keyframes=len(kf))
+        if have:
+            first = sorted(have, key=lambda s: seq.stems.index(s))[0]
+            p = pr.read(first, K.height, K.width)
+            pinfo["feature_dim"] = p.dim if p else None
+            pinfo["feature_style"] = "dense" if p and p.features is not None else "per-mask"
+            pinfo["feature_resolution"] = list(p.features.shape[:2]) if p and p.features is not None else None
+            pinfo["confidence"] = p.confidence is not None if p else False
+        tpath = pdir / "text_embeddings.npz"
+        if tpath.exists():
+            t = read_text_embeddings(tpath)
+            pinfo["vocabulary"] = len(t.names)
+    info["priors"] = pinfo
+    g = find_ground_truth(args.dataset)
+    info["ground_truth"] = None
+    if g:
+        gt = read_ground_truth(args.dataset)
+        info["ground_truth"] = {"kind": g, "points": int(len(gt.points)), "classes": len(gt.labels),
+                                "instances": int(len(set(gt.instance[gt.instance >= 0].tolist())))}
+    if args.dump_config:
+        dump_config(cfg, args.dump_config)
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"dataset      {info['dataset']}")
+    print(f"format       {info['format']}")
+    print(f"frames       {info['frames']} ({info['frames_with_valid_pose']} with a valid pose)")
+    print(f"intrinsics   fx {K.fx:.2f} fy {K.fy:.2f} cx {K.cx:.2f} cy {K.cy:.2f} at {K.width}x{K.height}, "
+          f"depth / {seq.depth_scale:g}")
+    if pinfo["found"]:
+        print(f"priors       {pinfo['folder']}: {pinfo.get('frames_with_priors', 0)} frames, "
+              f"{pinfo.get('keyframes_with_priors', 0)}/{pinfo.get('keyframes', 0)} keyframes, "
+              f"D = {pinfo.get('feature_dim')}, {pinfo.get('feature_style')}, vocabulary {pinfo.get('vocabulary')}")
+    else:
+        print(f"priors       none (geometry only): {pinfo['folder']} not found")
+    gi = info["ground_truth"]
+    print(f"ground truth {gi['kind']}: {gi['points']} points, {gi['classes']} classes, {gi['instances']} instances"
+          if gi else "ground truth none")
+    return 0
+
+
+def cmd_run(args, cfg: Config) -> int:
+    from . import backend
+    from .eval.evaluate import format_table
+    from .pipeline import run
+
+    arch = backend.init(cfg.runtime.arch)
+    prog, update = _progress("keyframes")
+    with prog:
+        res = run(args.dataset, args.out, cfg, gt=args.gt, evaluate=not args.no_eval,
+                  progress=lambda d, t, info: update(d, t, info), command=sys.argv)
+    t = res.timings
+    print(f"{res.frames} frames, {res.keyframes} keyframes ({res.keyframes_with_priors} with priors), "
+          f"{res.voxels} voxels, {res.instances} instances in {t['wall_s']:.1f} s ({t['fps']:.1f} FPS, arch {arch})")
+    print(f"wrote {res.out}/: config.yaml grid.npz panoptic.ply instances.json timings.json"
+          + (" metrics.json" if res.metrics else ""))
+    if res.metrics:
+        print(format_table(res.metrics))
+    if args.dump_config:
+        dump_config(cfg, args.dump_config)
+    return 0
+
+
+def cmd_eval(args, cfg: Config) -> int:
+    from .eval.evaluate import evaluate_run, format_per_class, format_table, mean_over_scenes
+    from .io.outputs import write_json
+
+    if len(args.runs) != len(args.gt):
+        raise OnlinePGError(f"{len(args.runs)} run folder(s) but {len(args.gt)} --gt scene(s): give one scene per run")
+    scenes = {}
+    for run_dir, gt_dir in zip(args.runs, args.gt):
+        name = Path(gt_dir).resolve().name
+        if name in scenes:
+            name = f"{name}@{Path(run_dir).name}"
+        scenes[name] = evaluate_run(run_dir, gt_dir, cfg.eval.radius, cfg.eval.exclude_classes, args.text)
+    metrics = {"scenes": scenes, "mean": mean_over_scenes(scenes)}
+    out = args.out or (str(Path(args.runs[0]) / "metrics.json") if len(args.runs) == 1 else None)
+    if out:
+        write_json(out, metrics)
+        dump_config(cfg, Path(out).with_name("eval_config.yaml"))
+    if args.dump_config:
+        dump_config(cfg, args.dump_config)
+    print(format_table(metrics))
+    if args.per_class:
+        for name, m in scenes.items():
+            print(f"\n{name}\n{format_per_class(m)}")
+    return 0
+
+
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.cmd:
+        parser.print_help()
+        return 2
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s: %(message)s", stream=sys.stderr)
+    try:
+        cfg = load_config(args.config, _overrides(args))
+        return COMMANDS[args.cmd](args, cfg)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (BackendError, OnlinePGError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""Typed configuration: dataclasses, YAML files and ``--set key=value`` overrides, resolved dump.
+
+Resolution order: the packaged ``default.yaml`` (the paper's settings), then each ``--config`` YAML in turn,
+then each ``--set`` override. Unknown keys are an error, so a typo never silently falls back to a default.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+import yaml
+
+from .errors import ConfigError
+
+
+@dataclass
+class InputConfig:
+    format: str = "auto"  # auto | scannet | replica | redwood | tum
+    stride: int = 1
+    max_frames: int = 0  # 0 = all
+    priors: Optional[str] = None  # folder of priors; None = <scene>/priors
+    intrinsics: Optional[list] = None  # [fx, fy, cx, cy] for TUM
+    bad_priors: str = "error"  # error | skip
+
+
+@dataclass
+class RuntimeConfig:
+    arch: str = "cpu"  # cpu | cuda | vulkan | auto
+    seed: int = 0
+
+
+@dataclass
+class MappingConfig:
+    """3DGS mapping schedule (paper §4.1 and supplement); consumed by the mapping stage."""
+
+    keyframe_every: int = 20
+    alpha: float = 0.9
+    iterations: int = 20
+    history_keyframes: int = 5
+    lr_position: float = 0.00015
+    lr_opacity: float = 0.05
+    lr_scale: float = 0.001
+    lr_color: float = 0.001
+    lr_rotation: float = 0.01
+
+
+@dataclass
+class WindowConfig:
+    """Sliding window over keyframes (paper §3.2: size 12, step 7)."""
+
+    size: int = 12
+    step: int = 7
+
+
+@dataclass
+class ClusteringConfig:
+    """Segment clustering graph (paper eq. 4-7)."""
+
+    enabled: bool = True
+    cues: list = field(default_factory=lambda: ["O", "X", "V"])
+    lambda1: float = 1.5
+    lambda2: float = 0.8
+
+
+@dataclass
+class GridConfig:
+    voxel_size: float = 0.03
+    max_depth: float = 6.0
+    pixel_stride: int = 1
+
+
+@dataclass
+class FusionConfig:
+    method: str = "reference"
+    min_instance_voxels: int = 20
+
+
+@dataclass
+class EvalConfig:
+    radius: float = 0.05
+    exclude_classes: list = field(default_factory=list)
+
+
+@dataclass
+class Config:
+    input: InputConfig = field(default_factory=InputConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_CHOICES = {
+    ("input", "format"): {"auto", "scannet", "replica", "redwood", "tum"},
+    ("input", "bad_priors"): {"error", "skip"},
+    ("runtime", "arch"): {"cpu", "cuda", "vulkan", "auto"},
+    ("fusion", "method"): {"reference"},
+}
+
+
+def packaged_config(name: str) -> Path:
+    """Path of a YAML file shipped in ``onlinepg_ti.configs`` (e.g. ``default.yaml``)."""
+    return Path(str(resources.files("onlinepg_ti.configs") / name))
+
+
+def _coerce(section: str, key: str, value: Any, template: Any, source: str) -> Any:
+    if template is None or value is None:
+        return value
+    if isinstance(template, bool):
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{source}: {section}.{key} must be true or false, got {value!r}")
+    if isinstance(template, int) and not isinstance(template, bool):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{source}: {section}.{key} must be an integer, got {value!r}")
+    if isinstance(template, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{source}: {section}.{key} must be a number, got {value!r}")
+    if isinstance(template, list):
+        if isinstance(value, (list, tuple)):
+            return list(value)
+        raise ConfigError(f"{source}: {section}.{key} must be a list, got {value!r}")
+    if isinstance(template, str):
+        return str(value)
+    return value
+
+
+def _apply(cfg: Config, data: dict, source: str) -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of sections, got {type(data).__name__}")
+    for section, values in data.items():
+        if not hasattr(cfg, section) or section.startswith("_"):
+            valid = ", ".join(f.name for f in dataclasses.fields(cfg))
+            raise ConfigError(f"{source}: unknown section {section!r} (valid: {valid})")
+        sub = getattr(cfg, section)
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: section {section!r} must be a mapping")
+        names = {f.name for f in dataclasses.fields(sub)}
+        for key, value in values.items():
+            if key not in names:
+                raise ConfigError(f"{source}: unknown key {section}.{key} (valid: {', '.join(sorted(names))})")
+            template = getattr(type(sub)(), key)
+            value = _coerce(section, key, value, template, source)
+            allowed = _CHOICES.get((section, key))
+            if allowed is not None and value not in allowed:
+                raise ConfigError(f"{source}: {section}.{key} must be one of {sorted(allowed)}, got {value!r}")
+            setattr(sub, key, value)
+
+
+def parse_override(text: str) -> dict:
+    """``"grid.voxel_size=0.05"`` -> ``{"grid": {"voxel_size": 0.05}}`` (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value, e.g. grid.voxel_size=0.05")
+    key, raw = text.split("=", 1)
+    parts = key.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: key must be section.name, e.g. mapping.keyframe_every")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML ({exc})") from None
+    return {parts[0]: {parts[1]: value}}
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        with open(path, "r", encoding="utf-8") as fh:
+            data = yaml.safe_load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    return data or {}
+
+
+def load_config(paths: Iterable[str] = (), overrides: Iterable[str] = ()) -> Config:
+    """Resolve the packaged defaults, the YAML files in ``paths`` and the ``key=value`` overrides."""
+    cfg = Config()
+    default = packaged_config("default.yaml")
+    _apply(cfg, _read_yaml(default), str(default))
+    for p in paths:
+        path = Path(p)
+        if not path.exists() and not path.is_absolute() and path.parent == Path("."):
+            # `--config scannet.yaml` also finds the packaged file of that name.
+            packaged = packaged_config(path.name)
+            if packaged.exists():
+                path = packaged
+        _apply(cfg, _read_yaml(path), str(path))
+    for text in overrides:
+        _apply(cfg, parse_override(text), f"--set {text}")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Range checks that a type check cannot express."""
+    checks = [
+        (cfg.input.stride >= 1, "input.stride must be >= 1"),
+        (cfg.input.max_frames >= 0, "input.max_frames must be >= 0"),
+        (cfg.mapping.keyframe_every >= 1, "mapping.keyframe_every must be >= 1"),
+        (0.0 <= cfg.mapping.alpha <= 1.0, "mapping.alpha must be in [0, 1]"),
+        (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
+        (cfg.grid.voxel_size > 0, "grid.voxel_size must be > 0"),
+        (cfg.grid.pixel_stride >= 1, "grid.pixel_stride must be >= 1"),
+        (cfg.eval.radius > 0, "eval.radius must be > 0"),
+        (set(cfg.clustering.cues) <= {"O", "X", "V"}, "clustering.cues must be a subset of [O, X, V]"),
+    ]
+    if cfg.input.intrinsics is not None:
+        checks.append((len(cfg.input.intrinsics) == 4, "input.intrinsics must be [fx, fy, cx, cy]"))
+    for ok, msg in checks:
+        if not ok:
+            raise ConfigError(msg)
+
+
+def dump_config(cfg: Config, path: os.PathLike | str, extra: Optional[dict] = None) -> None:
+    """Write the resolved config (plus ``extra`` sections, e.g. the command line) atomically."""
+    from .io.atomic import atomic_write_text
+
+    data = cfg.to_dict()
+    if extra:
+        data.update(extra)
+    atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))

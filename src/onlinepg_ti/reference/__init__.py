@@ -1,0 +1,1 @@
+"""Small numpy oracles: the reference voxel fusion (baseline and test oracle for the grid kernels)."""

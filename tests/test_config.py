@@ -1,0 +1,65 @@
+import pytest
+import yaml
+
+from onlinepg_ti.config import load_config, parse_override
+from onlinepg_ti.errors import ConfigError
+
+
+def test_defaults_are_the_papers_settings():
+    cfg = load_config()
+    assert cfg.mapping.keyframe_every == 20
+    assert cfg.window.size == 12 and cfg.window.step == 7
+    assert cfg.grid.voxel_size == pytest.approx(0.03)
+    assert cfg.mapping.alpha == pytest.approx(0.9)
+    assert cfg.clustering.lambda1 == pytest.approx(1.5) and cfg.clustering.lambda2 == pytest.approx(0.8)
+    m = cfg.mapping
+    assert (m.lr_position, m.lr_opacity, m.lr_scale, m.lr_color, m.lr_rotation) == (0.00015, 0.05, 0.001, 0.001, 0.01)
+    assert m.iterations == 20 and m.history_keyframes == 5
+    assert cfg.runtime.arch == "cpu"
+
+
+def test_yaml_then_overrides(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("grid:\n  voxel_size: 0.05\ninput:\n  stride: 3\n")
+    cfg = load_config([str(f)], ["input.stride=4", "clustering.cues=[O, X]"])
+    assert cfg.grid.voxel_size == 0.05 and cfg.input.stride == 4 and cfg.clustering.cues == ["O", "X"]
+
+
+def test_packaged_configs_resolve_by_name():
+    assert load_config(["scannet.yaml"]).eval.exclude_classes == ["otherfurniture"]
+    assert load_config(["replica.yaml"]).input.format == "replica"
+    assert load_config(["fast.yaml"]).input.stride == 2
+
+
+@pytest.mark.parametrize("bad, words", [
+    ("grid.voxelsize=0.1", "unknown key grid.voxelsize"),
+    ("nosuch.key=1", "unknown section"),
+    ("input.stride=abc", "must be an integer"),
+    ("runtime.arch=tpu", "must be one of"),
+    ("grid.voxel_size=-1", "voxel_size must be > 0"),
+    ("novalue", "expected key=value"),
+])
+def test_bad_overrides_are_clear(bad, words):
+    with pytest.raises(ConfigError, match=words):
+        load_config([], [bad])
+
+
+def test_missing_config_file_named(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config([str(tmp_path / "nope.yaml")])
+
+
+def test_parse_override_types():
+    assert parse_override("a.b=0.5") == {"a": {"b": 0.5}}
+    assert parse_override("a.b=true") == {"a": {"b": True}}
+    assert parse_override("a.b=[1, 2]") == {"a": {"b": [1, 2]}}
+
+
+def test_dump_roundtrip(tmp_path):
+    from onlinepg_ti.config import dump_config
+
+    cfg = load_config([], ["grid.voxel_size=0.04"])
+    dump_config(cfg, tmp_path / "cfg.yaml")
+    again = load_config([str(tmp_path / "cfg.yaml")])
+    assert again == cfg
+    assert yaml.safe_load((tmp_path / "cfg.yaml").read_text())["grid"]["voxel_size"] == 0.04

@@ -1,0 +1,79 @@
+"""kernels.raycast against the float64 numpy reference, on fresh random scenes, on every arch present."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.io.frame import Intrinsics
+from onlinepg_ti.synth.render import BOX, CYLINDER, NO_HIT, PLANE, raycast, raycast_reference
+from onlinepg_ti.synth.trajectory import look_at
+
+
+def random_scene(rng, n=12):
+    ptype = np.array([PLANE] + list(rng.choice([BOX, CYLINDER], n - 1)), np.int32)
+    center = np.zeros((n, 3), np.float32)
+    half = np.zeros((n, 3), np.float32)
+    rot = np.zeros((n, 2), np.float32)
+    center[0] = (0, 0, 0)
+    half[0] = (0, 0, 1)  # floor plane z = 0
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    rot[:, 0], rot[:, 1] = np.cos(yaw), np.sin(yaw)
+    for i in range(1, n):
+        center[i] = (rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(0.2, 1.2))
+        if ptype[i] == BOX:
+            half[i] = rng.uniform(0.05, 0.5, 3)
+        else:
+            r = rng.uniform(0.05, 0.4)
+            half[i] = (r, r, rng.uniform(0.05, 0.6))
+    return dict(ptype=ptype, center=center, half=half, rot=rot)
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_raycast_matches_reference(arch, trial):
+    rng = np.random.default_rng()  # fresh inputs every run
+    prims = random_scene(rng)
+    K = Intrinsics(80.0, 82.0, 47.5, 35.5, 96, 72)
+    eye = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(1.5, 2.5)])
+    eye[:2] *= 5 / max(np.linalg.norm(eye[:2]), 1e-6)  # outside the object cloud
+    pose = look_at(eye, np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.4]))
+    d_ref, p_ref, n_ref = raycast_reference(pose, K, prims)
+    d, p, n = raycast(pose, K, prims)
+    # A pixel whose two nearest hits are within float32 noise may pick either primitive: exclude those.
+    agree = p == p_ref
+    assert agree.mean() > 0.995, f"{(~agree).sum()} pixels hit a different primitive on {arch}"
+    hit = agree & (p_ref >= 0)
+    assert hit.sum() > 0.3 * p.size
+    # float32 against float64: rays tangent to a cylinder are ill-conditioned (sqrt of a tiny discriminant),
+    # so a handful of pixels may differ by ~1e-3; every other pixel agrees to float32 precision.
+    rel = np.abs(d[hit] - d_ref[hit]) / d_ref[hit]
+    assert np.quantile(rel, 0.999) < 1e-4 and rel.max() < 2e-3, (np.quantile(rel, 0.999), rel.max())
+    nerr = np.abs(n[hit] - n_ref[hit]).max(1)
+    assert np.quantile(nerr, 0.999) < 2e-3 and nerr.max() < 5e-2
+    assert np.all(d[p < 0] >= NO_HIT * 0.99)
+
+
+def test_raycast_outputs_are_overwritten(arch):
+    """Outputs come from the kernel, not from whatever memory held before (poisoned buffers)."""
+    from onlinepg_ti.kernels.raycast import raycast_kernel
+
+    rng = np.random.default_rng()
+    prims = random_scene(rng, 6)
+    K = Intrinsics(40.0, 40.0, 15.5, 11.5, 32, 24)
+    pose = look_at(np.array([5.0, 0.0, 2.0]), np.array([0.0, 0.0, 0.3]))
+    d_ref, p_ref, _ = raycast_reference(pose, K, prims)
+    depth = np.full((24, 32), np.nan, np.float32)
+    prim = np.full((24, 32), -7, np.int32)
+    normal = np.full((24, 32, 3), np.nan, np.float32)
+    raycast_kernel(pose.astype(np.float32), K.fx, K.fy, K.cx, K.cy, prims["ptype"], prims["center"],
+                   prims["half"], prims["rot"], depth, prim, normal)
+    assert not np.isnan(depth).any() and not np.isnan(normal).any() and not (prim == -7).any()
+    assert (prim == p_ref).mean() > 0.99
+
+
+def test_box_depth_by_hand():
+    """A unit box 3 m in front of the camera: the centre pixel sees its face at z = 2.5."""
+    prims = dict(ptype=np.array([BOX], np.int32), center=np.array([[0, 0, 3]], np.float32),
+                 half=np.array([[0.5, 0.5, 0.5]], np.float32), rot=np.array([[1, 0]], np.float32))
+    K = Intrinsics(4.0, 4.0, 2.0, 2.0, 5, 5)
+    d, p, n = raycast_reference(np.eye(4), K, prims)
+    assert d[2, 2] == pytest.approx(2.5) and p[2, 2] == 0
+    np.testing.assert_allclose(n[2, 2], [0, 0, -1])
+    assert p[0, 0] == -1  # corner ray (-0.5, -0.5, 1) passes the box at x = -1.25 when z = 2.5
