@@ -255,7 +255,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(levelname)s: %(message)s", stream=sys.stderr)
+                        format="%(levelname)s: %(message)s", stream=sys.stderr, force=True)
     try:
         cfg = load_config(args.config, _overrides(args))
         return COMMANDS[args.cmd](args, cfg)

@@ -1,0 +1,92 @@
+"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+W, H = 8, 6
+
+
+def frame_images(i: int, w: int = W, h: int = H):
+    rgb = np.full((h, w, 3), 10 * i, np.uint8)
+    rgb[..., 1] = 100
+    rgb[..., 2] = 200  # distinguishes RGB from BGR
+    depth_m = np.full((h, w), 1.0 + 0.1 * i, np.float32)
+    depth_m[0, 0] = 0  # one invalid pixel
+    return rgb, depth_m
+
+
+def pose_of(i: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (0.1 * i, 0.0, 0.0)
+    return T
+
+
+def write_scannet(root: Path, n: int = 4, sub: str = "", color_size=(W, H), bad_pose: int = -1) -> Path:
+    base = root / sub if sub else root
+    for d in ("color", "depth", "pose", "intrinsic"):
+        (base / d).mkdir(parents=True, exist_ok=True)
+    K = np.eye(4)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 5.0, 5.0, 3.5, 2.5
+    np.savetxt(base / "intrinsic" / "intrinsic_depth.txt", K)
+    for i in range(n):
+        rgb, d = frame_images(i)
+        cv2.imwrite(str(base / "color" / f"{i}.jpg"), cv2.resize(rgb, color_size)[..., ::-1])
+        cv2.imwrite(str(base / "depth" / f"{i}.png"), np.round(d * 1000).astype(np.uint16))
+        P = pose_of(i)
+        if i == bad_pose:
+            P = np.full((4, 4), -np.inf)
+        np.savetxt(base / "pose" / f"{i}.txt", P)
+    return root
+
+
+def write_replica(root: Path, n: int = 3, cam_in_parent: bool = False, scale: float = 6553.5) -> Path:
+    (root / "results").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(n):
+        rgb, d = frame_images(i)
+        cv2.imwrite(str(root / "results" / f"frame{i:06d}.jpg"), rgb[..., ::-1])
+        cv2.imwrite(str(root / "results" / f"depth{i:06d}.png"), np.round(d * scale).astype(np.uint16))
+        rows.append(pose_of(i).reshape(-1))
+    np.savetxt(root / "traj.txt", np.array(rows))
+    cam = {"camera": {"w": W, "h": H, "fx": 6.0, "fy": 6.0, "cx": 3.5, "cy": 2.5, "scale": scale}}
+    (root.parent if cam_in_parent else root).joinpath("cam_params.json").write_text(json.dumps(cam))
+    return root
+
+
+def write_redwood(root: Path, n: int = 3, color_dir: str = "image") -> Path:
+    (root / color_dir).mkdir(parents=True, exist_ok=True)
+    (root / "depth").mkdir(parents=True, exist_ok=True)
+    lines = []
+    for i in range(n):
+        rgb, d = frame_images(i)
+        cv2.imwrite(str(root / color_dir / f"{i:05d}.jpg"), rgb[..., ::-1])
+        cv2.imwrite(str(root / "depth" / f"{i:05d}.png"), np.round(d * 1000).astype(np.uint16))
+        lines.append(f"{i} {i} {i + 1}")
+        lines += [" ".join(f"{v:.8f}" for v in row) for row in pose_of(i)]
+    (root / "trajectory.log").write_text("\n".join(lines) + "\n")
+    intr = {"width": W, "height": H, "intrinsic_matrix": [7.0, 0, 0, 0, 8.0, 0, 3.5, 2.5, 1]}
+    (root / "camera_intrinsic.json").write_text(json.dumps(intr))
+    return root
+
+
+def write_tum(root: Path, n: int = 4) -> Path:
+    (root / "rgb").mkdir(parents=True, exist_ok=True)
+    (root / "depth").mkdir(parents=True, exist_ok=True)
+    rgb_lines, depth_lines, gt_lines = ["# rgb"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+    for i in range(n):
+        t = 100.0 + i * 0.1
+        rgb, d = frame_images(i)
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), rgb[..., ::-1])
+        cv2.imwrite(str(root / "depth" / f"{t + 0.005:.6f}.png"), np.round(d * 5000).astype(np.uint16))
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
+        depth_lines.append(f"{t + 0.005:.6f} depth/{t + 0.005:.6f}.png")
+        # 90 degrees about z: q = (0, 0, sin 45, cos 45)
+        gt_lines.append(f"{t + 0.003:.6f} {0.1 * i} 0 0 0 0 0.7071068 0.7071068")
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+    return root

@@ -1,0 +1,151 @@
+"""The CLI end to end: synth -> run -> eval, the real frames, bad input, arch errors, --help everywhere."""
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import ARCHS, shared_scene
+from onlinepg_ti.cli import main
+
+
+def run_cli(args, capsys):
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("cmd", ["synth", "info", "run", "eval"])
+def test_every_subcommand_has_help(cmd, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "--config" in text and "--set" in text
+
+
+def test_console_script_installed():
+    from pathlib import Path
+
+    beside = Path(sys.executable).parent / "onlinepg-ti"  # the venv's bin, even when it is not on PATH
+    exe = str(beside) if beside.exists() else shutil.which("onlinepg-ti")
+    assert exe, "the onlinepg-ti console script is not on PATH"
+    r = subprocess.run([exe, "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and "onlinepg-ti" in r.stdout
+
+
+def test_clean_oracle_agrees(clean_small, tmp_path, capsys):
+    """Exact priors + the reference fusion + the evaluator: near-perfect semantics and stuff (benchmark,
+    readers and evaluator agree)."""
+    out = tmp_path / "run"
+    code, text, err = run_cli(["run", clean_small, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    assert code == 0, err
+    m = json.loads((out / "metrics.json").read_text())["mean"]
+    assert m["mIoU"] >= 93 and m["PRQ_S"] >= 90, m
+    for f in ("config.yaml", "grid.npz", "panoptic.ply", "instances.json", "timings.json", "text_embeddings.npz"):
+        assert (out / f).exists(), f
+    t = json.loads((out / "timings.json").read_text())
+    assert t["frames"] == 40 and t["keyframes"] == 8 and set(t["stages_s"]) == {"preprocess", "optimize", "cluster", "fuse"}
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["mapping"]["keyframe_every"] == 5 and cfg["grid"]["voxel_size"] == 0.03
+    g = np.load(out / "grid.npz")
+    assert g["F"].dtype == np.float16 and g["coords"].dtype == np.int32 and g["T"].dtype == np.int32
+    inst = json.loads((out / "instances.json").read_text())["instances"]
+    assert inst and {"id", "class_name", "score", "voxels", "box"} <= set(inst[0])
+    assert "mIoU" in text  # the table is printed
+
+
+def test_realistic_scores_lower_than_clean(clean_small, realistic_small, tmp_path, capsys):
+    res = {}
+    for name, scene in (("clean", clean_small), ("realistic", realistic_small)):
+        out = tmp_path / name
+        code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+        assert code == 0, err
+        res[name] = json.loads((out / "metrics.json").read_text())["mean"]
+    assert res["realistic"]["mIoU"] < res["clean"]["mIoU"]
+    assert res["realistic"]["PRQ_T"] < res["clean"]["PRQ_T"]
+    # eval of two runs prints both scenes and their mean
+    code, text, err = run_cli(["eval", tmp_path / "clean", tmp_path / "realistic", "--gt", clean_small,
+                               realistic_small, "--out", tmp_path / "m.json"], capsys)
+    assert code == 0, err
+    assert "mean" in text and json.loads((tmp_path / "m.json").read_text())["mean"]["mIoU"] is not None
+
+
+def test_info(clean_small, capsys):
+    code, text, _ = run_cli(["info", clean_small], capsys)
+    assert code == 0
+    assert "scannet" in text and "40 (40 with a valid pose)" in text and "D = 24" in text
+    code, text, _ = run_cli(["info", clean_small, "--json"], capsys)
+    info = json.loads(text)
+    assert info["priors"]["frames_with_priors"] == 8 and info["ground_truth"]["classes"] == 21
+
+
+@pytest.mark.parametrize("name, n", [("redwood-livingroom1-micro", 211), ("redwood-rgbd-5", 5)])
+def test_real_data_info_and_run(name, n, tmp_path, capsys):
+    root = shared_scene(name)
+    code, text, _ = run_cli(["info", root], capsys)
+    assert code == 0 and "redwood" in text and f"{n} ({n} with a valid pose)" in text and "geometry only" in text
+    code, text, err = run_cli(["run", root, "--out", tmp_path / "r", "--max-frames", 60], capsys)
+    assert code == 0, err
+    g = np.load(tmp_path / "r" / "grid.npz")
+    assert len(g["coords"]) > 1000 and g["F"].shape[1] == 0 and not (tmp_path / "r" / "metrics.json").exists()
+
+
+def test_bad_features_error_names_file_and_keeps_work(clean_small, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    bad = scene / "priors" / "features" / "20.npy"
+    f = np.load(bad)
+    f[3, 3, 0] = np.nan
+    np.save(bad, f)
+    out = tmp_path / "run"
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    assert code == 2 and "20.npy" in err and "NaN" in err and "Traceback" not in err
+    partial = json.loads((out / "PARTIAL.json").read_text())
+    assert partial["keyframes_fused"] == 4 and (out / "grid.npz").exists()  # keyframes 0, 5, 10, 15 kept
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5",
+                            "--set", "input.bad_priors=skip"], capsys)
+    assert code == 0 and "20.npy" in err and not (out / "PARTIAL.json").exists()
+
+
+def test_feature_dimension_change_is_an_error(clean_small, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    np.save(scene / "priors" / "features" / "10.npy", np.zeros((120, 160, 7), np.float16))
+    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--set", "mapping.keyframe_every=5"], capsys)
+    assert code == 2 and "10.npy" in err and "dimension 7 differs" in err
+
+
+def test_missing_dataset_and_bad_set(tmp_path, capsys):
+    code, _, err = run_cli(["run", tmp_path / "nope", "--out", tmp_path / "o"], capsys)
+    assert code == 2 and "not a folder" in err
+    code, _, err = run_cli(["info", tmp_path, "--set", "grid.size=3"], capsys)
+    assert code == 2 and "unknown key grid.size" in err
+
+
+@pytest.mark.skipif("cuda" in ARCHS, reason="a CUDA device is present")
+def test_unavailable_arch_is_an_error(clean_small, tmp_path, capsys):
+    code, _, err = run_cli(["run", clean_small, "--out", tmp_path / "o", "--arch", "cuda"], capsys)
+    assert code == 2 and "cuda is not available" in err
+    assert not (tmp_path / "o" / "grid.npz").exists()
+
+
+def test_synth_cli_vulkan_matches_cpu(tmp_path, capsys):
+    """The same scene rendered on vulkan and on cpu: the same depth (mm) and masks."""
+    if "vulkan" not in ARCHS:
+        pytest.skip("Taichi arch vulkan is not available on this machine")
+    outs = {}
+    for arch in ("cpu", "vulkan"):
+        out = tmp_path / arch
+        code, _, err = run_cli(["synth", out, "--scene", "small", "--frames", 2, "--dim", 4, "--arch", arch,
+                                "--noise", "clean"], capsys)
+        assert code == 0, err
+        outs[arch] = out
+        assert (out / "synth_config.yaml").exists()
+    import cv2
+    a = cv2.imread(str(outs["cpu"] / "depth" / "1.png"), -1).astype(int)
+    b = cv2.imread(str(outs["vulkan"] / "depth" / "1.png"), -1).astype(int)
+    assert np.mean(np.abs(a - b) <= 1) > 0.999
