@@ -137,16 +137,32 @@ def raycast_kernel(
             sn = rot[i, 1]
             t = NO_HIT
             n = ti.Vector([0.0, 0.0, 0.0])
-            if ptype[i] == PLANE:
-                t, n = _hit_plane(o, d, c, h)
-            else:
-                pl, ql = _to_local(o, d, c, cs, sn)
-                nl = ti.Vector([0.0, 0.0, 0.0])
-                if ptype[i] == BOX:
-                    t, nl = _hit_box(pl, ql, h)
+            # Bounding-sphere rejection: most primitives are nowhere near most rays, and this test is
+            # a few multiply-adds against the slab or quadratic test it skips.
+            skip = False
+            if ptype[i] != PLANE:
+                rad2 = h.dot(h)
+                if ptype[i] == CYLINDER:
+                    rad2 = h[0] * h[0] + h[2] * h[2]
+                oc = c - o
+                dd = d.dot(d)
+                tc = oc.dot(d) / dd
+                miss2 = oc.dot(oc) - tc * tc * dd  # squared distance from the centre to the ray's line
+                if miss2 > rad2:
+                    skip = True
+                elif (tc - ti.sqrt(rad2 / dd)) > best:
+                    skip = True  # the whole sphere is behind the nearest hit so far
+            if not skip:
+                if ptype[i] == PLANE:
+                    t, n = _hit_plane(o, d, c, h)
                 else:
-                    t, nl = _hit_cylinder(pl, ql, h[0], h[2])
-                n = _from_local(nl, cs, sn)
+                    pl, ql = _to_local(o, d, c, cs, sn)
+                    nl = ti.Vector([0.0, 0.0, 0.0])
+                    if ptype[i] == BOX:
+                        t, nl = _hit_box(pl, ql, h)
+                    else:
+                        t, nl = _hit_cylinder(pl, ql, h[0], h[2])
+                    n = _from_local(nl, cs, sn)
             if t < best:
                 best = t
                 best_i = i

@@ -99,18 +99,40 @@ def raycast(pose: np.ndarray, K: Intrinsics, prims: dict):
     return depth, prim, normal
 
 
+def shade_points(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, pattern: np.ndarray) -> np.ndarray:
+    """Taichi shading on the current arch; same output as :func:`shade` (float32)."""
+    from onlinepg_ti.kernels.shade import shade_kernel
+
+    n = len(points)
+    rgb = np.empty((n, 3), np.float32)
+    if n:
+        shade_kernel(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(normals, np.float32),
+                     np.ascontiguousarray(albedo, np.float32), np.ascontiguousarray(pattern, np.int32), rgb)
+    return rgb
+
+
 # -- shading ------------------------------------------------------------------------------------------
+# Constants shared with kernels/shade.py; every multiplier < 2^31 so the uint32 hash is the same in numpy,
+# on the CPU and on Vulkan (no 64-bit integers needed).
+HASH_X, HASH_Y, HASH_Z, HASH_SEED = 73856093, 19349663, 83492791, 1640531527
+HASH_MUL1, HASH_ADD, HASH_MUL2 = 1103515245, 12345, 1274126177
+
+
 def _hash3(ix, iy, iz, seed: int) -> np.ndarray:
-    """Deterministic lattice hash -> [0, 1)."""
-    h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (iz.astype(np.int64) * 83492791)
-    h = (h ^ (seed * 2654435761)) & 0xFFFFFFFF
-    h = (h * 1103515245 + 12345) & 0x7FFFFFFF
-    h = (h ^ (h >> 13)) * 1274126177 & 0x7FFFFFFF
-    return (h & 0xFFFF).astype(np.float64) / 65536.0
+    """Deterministic lattice hash of int32 coordinates -> [0, 1), in wrapping uint32 arithmetic."""
+    u = lambda a: np.asarray(a).astype(np.int64).astype(np.uint32)
+    with np.errstate(over="ignore"):
+        h = (u(ix) * np.uint32(HASH_X)) ^ (u(iy) * np.uint32(HASH_Y)) ^ (u(iz) * np.uint32(HASH_Z)) \
+            ^ np.uint32((seed * HASH_SEED) & 0xFFFFFFFF)
+        h = h * np.uint32(HASH_MUL1) + np.uint32(HASH_ADD)
+        h ^= h >> np.uint32(13)
+        h = h * np.uint32(HASH_MUL2)
+        h ^= h >> np.uint32(16)
+    return (h & np.uint32(0xFFFF)).astype(np.float64) / 65536.0
 
 
 def value_noise(p: np.ndarray, freq: float, seed: int) -> np.ndarray:
-    """Trilinear value noise in [0, 1) at world points ``p`` (N, 3)."""
+    """Trilinear value noise in [0, 1) at world points ``p`` (N, 3), smoothstep-interpolated."""
     q = p * freq
     i = np.floor(q).astype(np.int64)
     f = q - i
@@ -127,29 +149,29 @@ def value_noise(p: np.ndarray, freq: float, seed: int) -> np.ndarray:
 LIGHT_DIR = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
 
 
-def shade(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, pattern: np.ndarray,
-          scale: np.ndarray) -> np.ndarray:
-    """View-independent colour (N, 3) in [0, 1]: textured albedo x (ambient + Lambert).
+def shade(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, pattern: np.ndarray) -> np.ndarray:
+    """View-independent colour (N, 3) in [0, 1]: textured albedo x (ambient + Lambert). The numpy oracle of
+    ``kernels.shade``.
 
     ``pattern`` per point: 0 paint (soft noise), 1 wood grain, 2 tiles/checker, 3 fabric (fine noise).
     View independence matters: the 3DGS map stores one colour per Gaussian, no view-dependent terms.
     """
     n = len(points)
-    tex = np.ones(n)
     if n == 0:
         return np.zeros((0, 3))
-    base_noise = value_noise(points, 9.0, 11)
+    tex = np.ones(n)
+    base = value_noise(points, 9.0, 11)
     for pat in np.unique(pattern):
         m = pattern == pat
-        p = points[m] * scale[m, None]
+        p = points[m]
         if pat == 0:
-            tex[m] = 0.88 + 0.12 * base_noise[m]
+            tex[m] = 0.88 + 0.12 * base[m]
         elif pat == 1:
             g = np.sin(p[:, 0] * 9.0 + p[:, 1] * 3.0 + 6.0 * value_noise(p, 2.0, 21)) * 0.5 + 0.5
             tex[m] = 0.72 + 0.28 * g
         elif pat == 2:
             chk = (np.floor(p[:, 0] * 2.0) + np.floor(p[:, 1] * 2.0)) % 2
-            tex[m] = 0.75 + 0.2 * chk + 0.05 * base_noise[m]
+            tex[m] = 0.75 + 0.2 * chk + 0.05 * base[m]
         else:
             tex[m] = 0.8 + 0.2 * value_noise(p, 40.0, 31)
     lam = np.clip(np.abs(normals @ LIGHT_DIR), 0, 1)

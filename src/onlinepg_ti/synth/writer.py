@@ -22,7 +22,7 @@ from ..io.groundtruth import write_points_gt
 from ..labels import STUFF_CLASSES
 from .noise import FEATURE_DOWNSAMPLE, NOISE_PRESETS, modality_offset, noisy_features, noisy_masks, \
     text_prototypes, vocabulary, _random_unit
-from .render import NO_HIT, raycast, shade
+from .render import NO_HIT, raycast, shade_points
 from .scene import CLASSES, DEFAULT_FRAMES, build_scene
 from .trajectory import make_trajectory
 
@@ -130,7 +130,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
         world = cam @ pose[:3, :3].T + pose[:3, 3]
         ids = inst_map[vv, uu]
         nrm = normal[vv, uu].astype(np.float64)
-        col = shade(world, nrm, albedo_lut[ids], pattern_lut[ids], np.ones(len(ids)))
+        col = shade_points(world, nrm, albedo_lut[ids], pattern_lut[ids]).astype(np.float64)
         rgb = np.zeros((K.height, K.width, 3), np.float64)
         rgb[vv, uu] = col
         rgb8 = np.clip(rgb * 255 + rng.normal(0, 1.5, rgb.shape), 0, 255).astype(np.uint8)

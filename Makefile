@@ -1,0 +1,32 @@
+# The two commands of the README: `make demo` and `make test`. Both build .venv from scratch if needed.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+SCENE  ?= data/demo_room
+RUN    ?= runs/demo_room
+
+.PHONY: demo test install clean results
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# A regular (non-editable) install, as users and CI get it.
+install: $(BIN)/python
+	$(BIN)/pip install -q '.[test]'
+
+# Synthesise the default benchmark room, map it with the reference fusion, evaluate, print the metric table.
+demo: install
+	$(BIN)/onlinepg-ti synth $(SCENE) --scene room --noise realistic --seed 0
+	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN)
+	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
+
+test: install
+	$(BIN)/python -m pytest
+
+# Regenerate docs/RESULTS.md (about 15 minutes on 2 cores).
+results: install
+	$(BIN)/python tools/make_results.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info data/demo_room runs/demo_room
