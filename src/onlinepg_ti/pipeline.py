@@ -117,7 +117,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     write_json(out_dir / "instances.json", {"vocabulary": names, "instances": instances})
     stages["fuse"] += time.perf_counter() - t2
     wall = time.perf_counter() - t_start
-    frames_done = len(seq) if error is None else (kf_idx[min(step, len(kf_idx) - 1)] if kf_idx else 0)
+    frames_done = len(seq) if error is None else kf_idx[step]  # a failed run reached keyframe `step`
     timings = {
         "frames": int(frames_done), "keyframes": n_kf, "wall_s": round(wall, 3),
         "fps": round(frames_done / wall, 3) if wall > 0 else None, "peak_rss_mb": round(peak_rss_mb(), 1),

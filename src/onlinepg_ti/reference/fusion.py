@@ -172,24 +172,15 @@ class ReferenceFusion:
         keep = conf > 0
         if not np.any(keep):
             return len(world)
-        # Pool pixels that share (voxel, feature cell) first: D-wide work only once per pair.
-        pair = inv[keep].astype(np.int64) * (int(cell.max()) + 1) + cell[keep]
-        upair, pinv = np.unique(pair, return_inverse=True)
-        pconf = np.bincount(pinv, weights=conf[keep], minlength=len(upair)).astype(np.float32)
-        pvox = upair // (int(cell.max()) + 1)
-        pcell = upair % (int(cell.max()) + 1)
-        order = np.argsort(pvox, kind="stable")
-        pvox, pcell, pconf = pvox[order], pcell[order], pconf[order]
-        starts = np.concatenate([[0], np.nonzero(np.diff(pvox))[0] + 1])
-        target = rows[pvox[starts]]
-        CHUNK = 1 << 15  # bound the (pairs, D) temporary
-        for a in range(0, len(starts), CHUNK):
-            s0 = starts[a]
-            s1 = starts[a + CHUNK] if a + CHUNK < len(starts) else len(pvox)
-            contrib = table[pcell[s0:s1]] * pconf[s0:s1, None]
-            sums = np.add.reduceat(contrib, starts[a:a + CHUNK] - s0, axis=0)
-            self._F[target[a:a + CHUNK]] += sums
-        self._C[target] += np.add.reduceat(pconf, starts)
+        # W[voxel, cell] = summed confidence of the pixels of this voxel that read that feature cell, so the
+        # D-wide work is one sparse-dense product per keyframe instead of one row per pixel.
+        from scipy.sparse import coo_matrix
+
+        W = coo_matrix((conf[keep], (inv[keep], cell[keep])), shape=(len(ukeys), len(table))).tocsr()
+        CHUNK = 1 << 14  # bound the (voxels, D) temporary
+        for a in range(0, len(ukeys), CHUNK):
+            self._F[rows[a:a + CHUNK]] += W[a:a + CHUNK] @ table
+        self._C[rows] += np.asarray(W.sum(axis=1), dtype=np.float32).ravel()
         return len(world)
 
     def grid(self, text: Optional[TextEmbeddings], min_instance_voxels: int = 20) -> Grid:
