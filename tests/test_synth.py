@@ -138,11 +138,31 @@ def test_features_clean_exact_and_realistic_noisy():
     np.testing.assert_allclose(f[5, 5].astype(np.float32), E[cls[1]], atol=2e-3)
     assert conf is None
     hits = []
-    for _ in range(10):
+    for _ in range(60):  # 120 (view, instance) draws: P(no confusion at all) = 0.92^120 < 1e-4
         f, conf = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["realistic"], rng)
         pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1).reshape(30, 40)
         hits.append(np.mean(pred[:, 2:18] == cls[1]))
         cos_own = f[5, 5].astype(np.float32) @ E[cls[1]]
         assert cos_own < 0.95  # the modality gap and noise are there
         assert conf.min() < 1 and conf.max() == 1
-    assert 0.6 < np.mean(hits) < 1.0  # mostly right, sometimes confused
+    assert 0.6 < np.mean(hits) < 0.995  # mostly right, sometimes confused
+    # A drifted instance is wrong in (nearly) every view: fusing views cannot fix it.
+    desk = CLASSES.index("desk")
+    wrong = []
+    for _ in range(10):
+        f, _ = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["realistic"], rng, {1: (desk, 0.6)})
+        pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1).reshape(30, 40)
+        wrong.append(np.mean(pred[:, 2:18] == desk))
+    assert np.mean(wrong) > 0.7
+
+
+def test_drifts_are_per_instance_and_deterministic():
+    from onlinepg_ti.synth.noise import instance_drifts
+
+    E = text_prototypes(32)
+    cls = {i: i % 10 for i in range(1, 200)}
+    a = instance_drifts(cls, E, NOISE_PRESETS["realistic"], np.random.default_rng(1))
+    b = instance_drifts(cls, E, NOISE_PRESETS["realistic"], np.random.default_rng(1))
+    assert a == b and 0.15 < len(a) / len(cls) < 0.35
+    assert all(c2 != cls[m] and 0.35 <= w <= 0.65 for m, (c2, w) in a.items())
+    assert instance_drifts(cls, E, NOISE_PRESETS["clean"], np.random.default_rng(1)) == {}

@@ -10,7 +10,7 @@ random per frame) and the exact prototype.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -31,6 +31,7 @@ class NoiseModel:
     feat_pixel: float = 0.0  # per pixel
     modality: float = 0.0  # norm of the image-text offset
     confusion: float = 0.0  # P(a (view, instance) takes a similar class's prototype)
+    drift: float = 0.0  # P(an instance is seen, in every view, as partly a similar class: LSeg's systematic errors)
     blur: int = 0  # box-blur radius of the feature map, in feature cells
     confidence: bool = False  # write confidence maps
 
@@ -39,10 +40,10 @@ NOISE_PRESETS: Dict[str, NoiseModel] = {
     "clean": NoiseModel(),
     "realistic": NoiseModel(boundary_px=2.5, split_big=0.35, split_stuff=0.6, merge_touching=0.3,
                             drop_small=0.4, drop_any=0.03, spurious=1.0, feat_instance=0.35, feat_view=0.25,
-                            feat_pixel=0.35, modality=0.6, confusion=0.08, blur=1, confidence=True),
+                            feat_pixel=0.35, modality=0.6, confusion=0.08, drift=0.25, blur=1, confidence=True),
     "harsh": NoiseModel(boundary_px=5.0, split_big=0.6, split_stuff=0.85, merge_touching=0.55, drop_small=0.7,
                         drop_any=0.08, spurious=3.0, feat_instance=0.5, feat_view=0.4, feat_pixel=0.5,
-                        modality=0.8, confusion=0.2, blur=2, confidence=True),
+                        modality=0.8, confusion=0.2, drift=0.45, blur=2, confidence=True),
 }
 BIG_FRACTION = 0.06  # masks above this fraction of the image are "big"
 SMALL_FRACTION = 0.004
@@ -90,6 +91,28 @@ def modality_offset(dim: int) -> np.ndarray:
     rng = np.random.default_rng(VOCAB_SEED + 1)
     v = rng.standard_normal(dim)
     return (v / np.linalg.norm(v)).astype(np.float32)
+
+
+def similar_class(protos: np.ndarray, c: int, rng: np.random.Generator) -> int:
+    """One of the three classes of the scene most similar to ``c`` (60/25/15 %)."""
+    sims = protos @ protos[c]
+    sims[c] = -np.inf
+    sims[len(CLASSES):] = -np.inf  # confusions stay within the scene's classes
+    top = np.argsort(sims)[::-1][:3]
+    return int(top[rng.choice(3, p=[0.6, 0.25, 0.15])])
+
+
+def instance_drifts(class_of: Dict[int, int], protos: np.ndarray, model: NoiseModel,
+                    rng: np.random.Generator) -> Dict[int, Tuple[int, float]]:
+    """Per instance, with probability ``model.drift``: (similar class, mixing weight in [0.35, 0.65]).
+
+    The drift is fixed for the whole sequence, so fusing more views cannot average it away.
+    """
+    out = {}
+    for m, c in sorted(class_of.items()):
+        if model.drift > 0 and rng.random() < model.drift:
+            out[m] = (similar_class(protos, c, rng), float(rng.uniform(0.35, 0.65)))
+    return out
 
 
 def _random_unit(rng, shape, dim) -> np.ndarray:
@@ -166,7 +189,8 @@ def noisy_masks(inst_map: np.ndarray, stuff_of: Dict[int, bool], touches: Dict[i
 
 
 def noisy_features(inst_small: np.ndarray, class_of: Dict[int, int], protos: np.ndarray, offset: np.ndarray,
-                   instance_noise: Dict[int, np.ndarray], model: NoiseModel, rng: np.random.Generator):
+                   instance_noise: Dict[int, np.ndarray], model: NoiseModel, rng: np.random.Generator,
+                   drifts: Optional[Dict[int, Tuple[int, float]]] = None):
     """Dense features (h, w, D) float16 and confidence (h, w) float32 or None, from a 1/4-res instance map."""
     import cv2
 
@@ -179,12 +203,12 @@ def noisy_features(inst_small: np.ndarray, class_of: Dict[int, int], protos: np.
             continue
         c = class_of[m]
         if model.confusion > 0 and rng.random() < model.confusion:
-            sims = protos @ protos[c]
-            sims[c] = -np.inf
-            sims[len(CLASSES):] = -np.inf  # confusions stay within the scene's classes
-            top = np.argsort(sims)[::-1][:3]
-            c = int(top[rng.choice(3, p=[0.6, 0.25, 0.15])])
-        f = protos[c].copy()
+            f = protos[similar_class(protos, c, rng)].copy()
+        elif drifts and m in drifts:
+            c2, mix = drifts[m]
+            f = (1 - mix) * protos[c] + mix * protos[c2]
+        else:
+            f = protos[c].copy()
         if model.modality:
             f += model.modality * offset
         if model.feat_instance:

@@ -20,8 +20,8 @@ from ..io.atomic import atomic_path, atomic_write_text
 from ..io.frame import Intrinsics
 from ..io.groundtruth import write_points_gt
 from ..labels import STUFF_CLASSES
-from .noise import FEATURE_DOWNSAMPLE, NOISE_PRESETS, modality_offset, noisy_features, noisy_masks, \
-    text_prototypes, vocabulary, _random_unit
+from .noise import FEATURE_DOWNSAMPLE, NOISE_PRESETS, _random_unit, instance_drifts, modality_offset, \
+    noisy_features, noisy_masks, text_prototypes, vocabulary
 from .render import NO_HIT, raycast, shade_points
 from .scene import CLASSES, DEFAULT_FRAMES, build_scene
 from .trajectory import make_trajectory
@@ -105,6 +105,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
     offset = modality_offset(opts.dim)
     rng_inst = np.random.default_rng([opts.seed, 101])
     inst_noise = {i.id: _random_unit(rng_inst, (), opts.dim) for i in scene.instances}
+    drifts = instance_drifts(class_of, protos, model, rng_inst)
 
     intr = np.eye(4)
     intr[0, 0], intr[1, 1], intr[0, 2], intr[1, 2] = K.fx, K.fy, K.cx, K.cy
@@ -164,7 +165,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
             cv2.imwrite(str(out / "priors" / "masks" / f"{stem}.png"), masks)
             s = FEATURE_DOWNSAMPLE
             small = inst_map[s // 2::s, s // 2::s]
-            feat, conf = noisy_features(small, class_of, protos, offset, inst_noise, model, rng)
+            feat, conf = noisy_features(small, class_of, protos, offset, inst_noise, model, rng, drifts)
             np.save(out / "priors" / "features" / f"{stem}.npy", feat)
             if conf is not None:
                 np.save(out / "priors" / "confidence" / f"{stem}.npy", conf)
@@ -179,6 +180,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
     write_points_gt(out / "gt", pts, np.concatenate(gt_col)[first], np.concatenate(gt_sem)[first],
                     np.concatenate(gt_ins)[first], labels)
     summary = dict(options=asdict(opts), frames=n_frames, prior_frames=n_prior, gt_points=int(len(pts)),
+                   drifted_instances={str(k): CLASSES[c] for k, (c, _) in drifts.items()},
                    instances=len(scene.instances),
                    things=sum(1 for i in scene.instances if not i.stuff), seconds=round(time.time() - t0, 2))
     atomic_write_text(out / "scene.json", json.dumps(dict(summary=summary, scene=scene.to_json()), indent=1))

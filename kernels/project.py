@@ -1,0 +1,89 @@
+"""Stage 1 of the rasterizer: EWA projection of 3D Gaussians to screen space, one thread per Gaussian.
+
+Sigma' = J W Sigma W^T J^T + eps2d I, conic = Sigma'^-1, radius = ceil(3 sqrt(lambda_max)), and the rectangle
+of 16x16 tiles the footprint touches. Culled Gaussians (z < near, degenerate, off-screen) get radius 0 and
+an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` (the float64 oracle).
+"""
+import taichi as ti
+
+from onlinepg_ti.reference.raster import EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
+
+
+@ti.func
+def quat_to_rotmat(w, x, y, z):
+    """Unit quaternion (w, x, y, z) -> 3x3 rotation."""
+    return ti.Matrix([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@ti.kernel
+def project_kernel(
+    means: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
+    log_scales: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
+    quats: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 4) w x y z
+    w2c: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (3, 4) world -> camera [R | t]
+    fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, width: ti.i32, height: ti.i32, near: ti.f32,
+    n: ti.i32,
+    mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 2)
+    conic: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 3) a b c
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),  # out (N,)
+    radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # out (N,)
+    rect: ti.types.ndarray(dtype=ti.i32, ndim=2),  # out (N, 4) tile x0 y0 x1 y1 (exclusive)
+):
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    lim_x = FOV_CLAMP * 0.5 * width / fx
+    lim_y = FOV_CLAMP * 0.5 * height / fy
+    for i in range(n):
+        W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
+        t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
+        p = W @ ti.Vector([means[i, 0], means[i, 1], means[i, 2]]) + t
+        z = p[2]
+        radius[i] = 0
+        for k in ti.static(range(4)):
+            rect[i, k] = 0
+        mean2d[i, 0] = 0.0
+        mean2d[i, 1] = 0.0
+        depth[i] = z
+        for k in ti.static(range(3)):
+            conic[i, k] = 0.0
+        if z > near:
+            tx = ti.min(ti.max(p[0] / z, -lim_x), lim_x) * z
+            ty = ti.min(ti.max(p[1] / z, -lim_y), lim_y) * z
+            J = ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
+            qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+            qn = ti.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            R = quat_to_rotmat(qw / qn, qx / qn, qy / qn, qz / qn)
+            S = ti.Vector([ti.exp(log_scales[i, 0]), ti.exp(log_scales[i, 1]), ti.exp(log_scales[i, 2])])
+            M = R @ ti.Matrix([[S[0], 0.0, 0.0], [0.0, S[1], 0.0], [0.0, 0.0, S[2]]])
+            T = J @ W
+            TM = T @ M
+            cov = TM @ TM.transpose()
+            a = cov[0, 0] + EPS2D
+            b = cov[0, 1]
+            c = cov[1, 1] + EPS2D
+            det = a * c - b * b
+            if det > 0:
+                mid = 0.5 * (a + c)
+                lam = mid + ti.sqrt(ti.max(LAMBDA_FLOOR, mid * mid - det))
+                r = ti.ceil(3.0 * ti.sqrt(lam))
+                mx = fx * p[0] / z + cx
+                my = fy * p[1] / z + cy
+                x0 = ti.min(ti.max(ti.floor((mx - r) / TILE), 0.0), tiles_x)
+                y0 = ti.min(ti.max(ti.floor((my - r) / TILE), 0.0), tiles_y)
+                x1 = ti.min(ti.max(ti.floor((mx + r) / TILE) + 1.0, 0.0), tiles_x)
+                y1 = ti.min(ti.max(ti.floor((my + r) / TILE) + 1.0, 0.0), tiles_y)
+                if x1 > x0 and y1 > y0:
+                    radius[i] = ti.cast(r, ti.i32)
+                    rect[i, 0] = ti.cast(x0, ti.i32)
+                    rect[i, 1] = ti.cast(y0, ti.i32)
+                    rect[i, 2] = ti.cast(x1, ti.i32)
+                    rect[i, 3] = ti.cast(y1, ti.i32)
+                    mean2d[i, 0] = mx
+                    mean2d[i, 1] = my
+                    conic[i, 0] = c / det
+                    conic[i, 1] = -b / det
+                    conic[i, 2] = a / det

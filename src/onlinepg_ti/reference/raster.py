@@ -1,0 +1,166 @@
+"""Float64 numpy reference of the Gaussian splat rasterizer: the oracle for the Taichi kernels.
+
+Brute force: every visible Gaussian is tested at every pixel of every tile its footprint touches (the same
+tile rule as the kernels, so the two agree exactly, not only within 3 sigma), front to back in depth order.
+Constants are the published ones (graphdeco / gsplat): eps2d 0.3, alpha in [1/255, 0.99], stop when the
+transmittance would drop below 1e-4, radius ceil(3 sqrt(lambda_max)), 16x16 tiles, x/z and y/z clamped to
+1.3 tan(fov/2) inside the Jacobian. Pixel (u, v) sits at image coordinates (u, v): the OpenCV convention of
+our intrinsics (cx = (W - 1) / 2 for a centred camera).
+
+Parameters are stored raw: ``means`` (N, 3) world, ``log_scales`` (N, 3), ``quats`` (N, 4) as (w, x, y, z)
+(normalised on use), ``opacity_logits`` (N,) (sigma = sigmoid), ``colors`` (N, 3) linear RGB.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+EPS2D = 0.3
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1e-4
+TILE = 16
+FOV_CLAMP = 1.3
+LAMBDA_FLOOR = 0.1
+
+
+@dataclass
+class Camera:
+    """A pinhole camera: camera-to-world ``pose`` (OpenCV axes), intrinsics, image size, near plane."""
+
+    pose: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    near: float = 0.01
+
+    def world_to_camera(self):
+        R = self.pose[:3, :3].T
+        return R, -R @ self.pose[:3, 3]
+
+
+def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions (w, x, y, z), any norm -> (N, 3, 3) rotation matrices."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)
+
+
+def project_reference(means, log_scales, quats, cam: Camera) -> dict:
+    """EWA projection: 2D means, conics (a, b, c), depths, radii, tile rectangles, visibility."""
+    means = np.asarray(means, np.float64)
+    R, t = cam.world_to_camera()
+    p = means @ R.T + t
+    x, y, z = p.T
+    zs = np.where(z > 0, z, 1.0)
+    lim_x = FOV_CLAMP * 0.5 * cam.width / cam.fx
+    lim_y = FOV_CLAMP * 0.5 * cam.height / cam.fy
+    tx = np.clip(x / zs, -lim_x, lim_x) * zs
+    ty = np.clip(y / zs, -lim_y, lim_y) * zs
+    N = len(means)
+    J = np.zeros((N, 2, 3))
+    J[:, 0, 0] = cam.fx / zs
+    J[:, 0, 2] = -cam.fx * tx / zs ** 2
+    J[:, 1, 1] = cam.fy / zs
+    J[:, 1, 2] = -cam.fy * ty / zs ** 2
+    Rq = quat_to_rotmat(np.asarray(quats, np.float64))
+    S = np.exp(np.asarray(log_scales, np.float64))
+    M = Rq * S[:, None, :]
+    cov3 = M @ M.transpose(0, 2, 1)
+    T = J @ R
+    cov2 = T @ cov3 @ T.transpose(0, 2, 1)
+    a = cov2[:, 0, 0] + EPS2D
+    b = cov2[:, 0, 1]
+    c = cov2[:, 1, 1] + EPS2D
+    det = a * c - b * b
+    dets = np.where(det > 0, det, 1.0)
+    conic = np.stack([c / dets, -b / dets, a / dets], 1)
+    mid = 0.5 * (a + c)
+    lam = mid + np.sqrt(np.maximum(LAMBDA_FLOOR, mid * mid - det))
+    radius = np.ceil(3.0 * np.sqrt(lam))
+    mean2d = np.stack([cam.fx * x / zs + cam.cx, cam.fy * y / zs + cam.cy], 1)
+    tiles_x = (cam.width + TILE - 1) // TILE
+    tiles_y = (cam.height + TILE - 1) // TILE
+    rect = np.stack([
+        np.clip(np.floor((mean2d[:, 0] - radius) / TILE), 0, tiles_x),
+        np.clip(np.floor((mean2d[:, 1] - radius) / TILE), 0, tiles_y),
+        np.clip(np.floor((mean2d[:, 0] + radius) / TILE) + 1, 0, tiles_x),
+        np.clip(np.floor((mean2d[:, 1] + radius) / TILE) + 1, 0, tiles_y),
+    ], 1).astype(np.int64)
+    visible = (z > cam.near) & (det > 0) & (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
+    radius = np.where(visible, radius, 0)
+    return dict(mean2d=mean2d, conic=conic, depth=z, radius=radius.astype(np.int64), rect=rect, visible=visible)
+
+
+def sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Camera,
+                     features: Optional[np.ndarray] = None, background: Optional[np.ndarray] = None) -> dict:
+    """Brute-force front-to-back compositing. Returns ``color`` (H, W, 3), ``depth`` (H, W) = sum w_i z_i,
+    ``alpha`` (H, W), ``T`` (final transmittance), ``n_contrib`` (H, W), and ``features`` (H, W, F) if given."""
+    pr = project_reference(means, log_scales, quats, cam)
+    H, W = cam.height, cam.width
+    vv, uu = np.mgrid[0:H, 0:W]
+    tile_x, tile_y = uu // TILE, vv // TILE
+    op = sigmoid(np.asarray(opacity_logits, np.float64))
+    vals = [np.asarray(colors, np.float64), pr["depth"][:, None]]
+    if features is not None:
+        vals.append(np.asarray(features, np.float64))
+    vals = np.concatenate(vals, 1)
+    K = vals.shape[1]
+    out = np.zeros((H, W, K))
+    T = np.ones((H, W))
+    done = np.zeros((H, W), bool)
+    n_contrib = np.zeros((H, W), np.int64)
+    order = np.nonzero(pr["visible"])[0]
+    order = order[np.argsort(pr["depth"][order], kind="stable")]
+    for g in order:
+        x0, y0, x1, y1 = pr["rect"][g]
+        m = (tile_x >= x0) & (tile_x < x1) & (tile_y >= y0) & (tile_y < y1) & ~done
+        if not m.any():
+            continue
+        a, b, c = pr["conic"][g]
+        dx = uu[m] - pr["mean2d"][g, 0]
+        dy = vv[m] - pr["mean2d"][g, 1]
+        power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+        alpha = np.minimum(ALPHA_MAX, op[g] * np.exp(power))
+        ok = (power <= 0) & (alpha >= ALPHA_MIN)
+        Tm = T[m]
+        test_T = Tm * (1 - alpha)
+        stop = ok & (test_T < T_MIN)
+        add = ok & ~stop
+        idx = np.nonzero(m)
+        d = done[idx]
+        d[stop] = True
+        done[idx] = d
+        w = np.where(add, alpha * Tm, 0.0)
+        out[idx] += w[:, None] * vals[g]
+        T[idx] = np.where(add, test_T, Tm)
+        n_contrib[idx] += add
+    color = out[..., :3]
+    if background is not None:
+        color = color + T[..., None] * np.asarray(background, np.float64)
+    res = dict(color=color, depth=out[..., 3], alpha=1 - T, T=T, n_contrib=n_contrib)
+    if features is not None:
+        res["features"] = out[..., 4:]
+    return res
+
+
+def loss_reference(render: dict, target_rgb: np.ndarray, target_depth: np.ndarray, alpha: float = 0.9) -> float:
+    """Eq. 2: alpha * L1(colour) + (1 - alpha) * L1(depth). Colour: mean over H x W x 3; depth: mean over the
+    pixels with valid (> 0) target depth."""
+    lc = np.abs(render["color"] - target_rgb).mean()
+    valid = target_depth > 0
+    ld = np.abs(render["depth"] - target_depth)[valid].sum() / max(int(valid.sum()), 1)
+    return float(alpha * lc + (1 - alpha) * ld)
