@@ -1,55 +1,75 @@
 """Stage 2 of the rasterizer: bin (tile, Gaussian) pairs and order each tile's list by depth.
 
 Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort library):
-  1. ``count_kernel``: one thread per Gaussian adds 1 to the counter of every tile its rectangle covers
-     (integer atomics, which every backend has).
-  2. The host takes an exclusive prefix sum of the per-tile counts. There are only a few hundred to a few
-     thousand tiles, so this costs one tiny copy, whatever the number of Gaussians.
-  3. ``fill_kernel``: each Gaussian claims a slot in each of its tiles with an atomic increment and writes its
-     index and depth there (the order inside a tile is whatever the atomics gave).
-  4. ``sort_tiles_kernel``: one thread per tile heap-sorts its own segment by (depth, index): O(n log n), in
-     place, no scratch memory, and deterministic because ties break on the Gaussian index.
-Cost: O(pairs) atomics plus sum over tiles of n_t log n_t comparisons; parallelism is one thread per tile in
-the sort, enough for CPUs and fine for GPUs at these tile counts.
+  1. ``pair_count_kernel``: per Gaussian, the number of tiles its rectangle covers (no atomics).
+  2. Host: exclusive prefix sum over Gaussians -> each Gaussian's first pair slot; P = total pairs.
+  3. ``pair_tiles_kernel``: one thread per pair finds its Gaussian by binary search in the prefix sums,
+     computes its tile, and counts it into the tile (an integer atomic in a flat loop).
+  4. Host: exclusive prefix sum over tiles (a few hundred to a few thousand numbers) -> tile_start.
+  5. ``fill_kernel``: one thread per pair claims a slot in its tile (atomic increment) and writes the
+     Gaussian index and depth there, in whatever order the atomics gave.
+  6. ``sort_tiles_kernel``: one thread per tile heap-sorts its own segment by (depth, index): O(n log n),
+     in place, no scratch memory, deterministic because ties break on the Gaussian index.
+Every integer atomic sits in a flat loop over pairs: on Vulkan (lavapipe, Taichi 1.7.4) integer atomics
+inside a loop with data-dependent bounds lose increments (tests/test_raster.py::test_binning_vs_numpy).
+Cost: two host prefix sums (N and tiles numbers), O(P log N) binary-search steps, O(P) atomics, and
+sum over tiles of n_t log n_t comparisons.
 """
 import taichi as ti
 
 
 @ti.kernel
-def count_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32, tiles_x: ti.i32,
-                 tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-    for t in tile_count:
-        tile_count[t] = 0
+def pair_count_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32,
+                      count: ti.types.ndarray(dtype=ti.i32, ndim=1)):
     for i in range(n):
-        for ty in range(rect[i, 1], rect[i, 3]):
-            for tx in range(rect[i, 0], rect[i, 2]):
-                ti.atomic_add(tile_count[ty * tiles_x + tx], 1)
+        count[i] = (rect[i, 2] - rect[i, 0]) * (rect[i, 3] - rect[i, 1])
 
 
 @ti.kernel
-def fill_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                n: ti.i32, tiles_x: ti.i32, tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                tile_fill: ti.types.ndarray(dtype=ti.i32, ndim=1),
+def pair_tiles_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32, n_pairs: ti.i32, tiles_x: ti.i32,
+                      offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),  # inclusive prefix sum of counts
+                      pair_gauss: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                      pair_tile: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                      tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1)):  # arrives zeroed
+    for p in range(n_pairs):
+        lo = 0
+        hi = n - 1
+        while lo < hi:  # first i with offset_end[i] > p
+            mid = (lo + hi) // 2
+            if offset_end[mid] > p:
+                hi = mid
+            else:
+                lo = mid + 1
+        i = lo
+        local = p - (offset_end[i] - (rect[i, 2] - rect[i, 0]) * (rect[i, 3] - rect[i, 1]))
+        w = rect[i, 2] - rect[i, 0]
+        t = (rect[i, 1] + local // w) * tiles_x + rect[i, 0] + local % w
+        pair_gauss[p] = i
+        pair_tile[p] = t
+        ti.atomic_add(tile_count[t], 1)
+
+
+@ti.kernel
+def fill_kernel(n_pairs: ti.i32, pair_gauss: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                pair_tile: ti.types.ndarray(dtype=ti.i32, ndim=1), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                tile_fill: ti.types.ndarray(dtype=ti.i32, ndim=1),  # arrives zeroed
                 gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
                 keys: ti.types.ndarray(dtype=ti.f32, ndim=1)):
-    for t in tile_fill:
-        tile_fill[t] = 0
-    for i in range(n):
-        for ty in range(rect[i, 1], rect[i, 3]):
-            for tx in range(rect[i, 0], rect[i, 2]):
-                t = ty * tiles_x + tx
-                slot = tile_start[t] + ti.atomic_add(tile_fill[t], 1)
-                gauss_ids[slot] = i
-                keys[slot] = depth[i]
+    for p in range(n_pairs):
+        t = pair_tile[p]
+        slot = tile_start[t] + ti.atomic_add(tile_fill[t], 1)
+        gauss_ids[slot] = pair_gauss[p]
+        keys[slot] = depth[pair_gauss[p]]
 
 
 @ti.func
-def _less(keys, ids, a, b):
+def _less(keys: ti.template(), ids: ti.template(), a, b):
     return (keys[a] < keys[b]) or (keys[a] == keys[b] and ids[a] < ids[b])
 
 
 @ti.func
-def _swap(keys, ids, a, b):
+def _swap(keys: ti.template(), ids: ti.template(), a, b):
     k = keys[a]
     keys[a] = keys[b]
     keys[b] = k
@@ -59,7 +79,7 @@ def _swap(keys, ids, a, b):
 
 
 @ti.func
-def _sift_down(keys, ids, base, start, end):
+def _sift_down(keys: ti.template(), ids: ti.template(), base, start, end):
     root = start
     while 2 * root + 1 < end:
         child = 2 * root + 1

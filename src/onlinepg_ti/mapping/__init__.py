@@ -1,0 +1,1 @@
+"""3D Gaussian mapping: the rasterizer wrapper (render / backward), Gaussian storage, Adam."""

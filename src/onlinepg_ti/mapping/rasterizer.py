@@ -1,0 +1,191 @@
+"""The thin Python side of the Gaussian splat rasterizer: owns the scratch buffers, calls the kernels.
+
+    out = rasterizer.render(gaussians, camera)                 # colour, depth, alpha (+ features)
+    loss, g_color, g_depth = l1_rgbd_loss(out, rgb, depth, 0.9) # eq. 2 and its image gradients
+    grads = rasterizer.backward(out, g_color, g_depth)           # per-parameter gradients
+
+Stages, one kernel module each (``onlinepg_ti.kernels``): project -> binning (count, prefix sum on the host,
+fill, per-tile depth sort) -> raster_forward; backward: raster_backward -> project_backward. The float64
+oracle of every stage is ``onlinepg_ti.reference.raster``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import numpy as np
+
+from ..reference.raster import TILE, Camera
+
+__all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss"]
+
+
+@dataclass
+class RasterConfig:
+    """Rasterizer settings; the published constants (alpha limits, eps2d, tiles) are fixed in reference.raster."""
+
+    near: float = 0.01
+    background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class GaussianParams:
+    """Raw Gaussian parameters (float32): activations are applied inside the kernels."""
+
+    means: np.ndarray  # (N, 3) world
+    log_scales: np.ndarray  # (N, 3)
+    quats: np.ndarray  # (N, 4) w x y z, any norm
+    opacity_logits: np.ndarray  # (N,)
+    colors: np.ndarray  # (N, 3) linear RGB
+
+    def __len__(self) -> int:
+        return len(self.means)
+
+    @staticmethod
+    def cast(means, log_scales, quats, opacity_logits, colors) -> "GaussianParams":
+        f = lambda a: np.ascontiguousarray(a, dtype=np.float32)
+        return GaussianParams(f(means), f(log_scales), f(quats), f(opacity_logits), f(colors))
+
+
+@dataclass
+class RenderOutput:
+    color: np.ndarray  # (H, W, 3)
+    depth: np.ndarray  # (H, W) expected depth sum w_i z_i
+    alpha: np.ndarray  # (H, W) 1 - final T
+    features: Optional[np.ndarray] = None  # (H, W, F)
+    # saved for backward
+    ctx: dict = field(default_factory=dict, repr=False)
+
+
+@dataclass
+class Gradients:
+    means: np.ndarray
+    log_scales: np.ndarray
+    quats: np.ndarray
+    opacity_logits: np.ndarray
+    colors: np.ndarray
+    mean2d: np.ndarray  # screen-space, for densification heuristics
+
+
+def _w2c(cam: Camera) -> np.ndarray:
+    R, t = cam.world_to_camera()
+    return np.ascontiguousarray(np.concatenate([R, t[:, None]], 1), dtype=np.float32)
+
+
+def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int):
+    """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
+
+    Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists) and the pair count.
+    """
+    from onlinepg_ti.kernels.binning import fill_kernel, pair_count_kernel, pair_tiles_kernel, sort_tiles_kernel
+
+    n_tiles = tiles_x * tiles_y
+    tile_count = np.zeros(n_tiles, np.int32)
+    tile_start = np.zeros(n_tiles, np.int32)
+    if n == 0:
+        return tile_start, tile_count, np.zeros(1, np.int32), 0
+    per_gauss = np.empty(n, np.int32)
+    pair_count_kernel(rect, n, per_gauss)
+    offset_end = np.cumsum(per_gauss, dtype=np.int64)
+    pairs = int(offset_end[-1])
+    if pairs == 0:
+        return tile_start, tile_count, np.zeros(1, np.int32), 0
+    if pairs >= 2**31:
+        raise OverflowError(f"{pairs} tile-Gaussian pairs exceed int32 indexing")
+    pair_gauss = np.empty(pairs, np.int32)
+    pair_tile = np.empty(pairs, np.int32)
+    pair_tiles_kernel(rect, n, pairs, tiles_x, offset_end.astype(np.int32), pair_gauss, pair_tile, tile_count)
+    tile_start[1:] = np.cumsum(tile_count)[:-1]
+    gauss_ids = np.empty(pairs, np.int32)
+    keys = np.empty(pairs, np.float32)
+    fill_kernel(pairs, pair_gauss, pair_tile, depth, tile_start, np.zeros(n_tiles, np.int32), gauss_ids, keys)
+    sort_tiles_kernel(tile_start, tile_count, gauss_ids, keys)
+    return tile_start, tile_count, gauss_ids, pairs
+
+
+class Rasterizer:
+    """Renders and differentiates on the Taichi arch chosen by ``onlinepg_ti.backend.init``."""
+
+    def __init__(self, config: Optional[RasterConfig] = None):
+        self.config = config or RasterConfig()
+
+    def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
+        from onlinepg_ti.kernels.project import project_kernel
+        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel
+
+        n = len(g)
+        H, W = cam.height, cam.width
+        tiles_x, tiles_y = (W + TILE - 1) // TILE, (H + TILE - 1) // TILE
+        nb = max(n, 1)
+        mean2d = np.zeros((nb, 2), np.float32)
+        conic = np.zeros((nb, 3), np.float32)
+        depth = np.zeros(nb, np.float32)
+        radius = np.zeros(nb, np.int32)
+        rect = np.zeros((nb, 4), np.int32)
+        w2c = _w2c(cam)
+        if n:
+            project_kernel(g.means, g.log_scales, g.quats, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
+                           self.config.near, n, mean2d, conic, depth, radius, rect)
+        tile_start, tile_count, gauss_ids, pairs = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+        nf = 0 if features is None else features.shape[1]
+        feats = np.ascontiguousarray(features, np.float32) if nf else np.zeros((1, 1), np.float32)
+        color = np.empty((H, W, 3), np.float32)
+        dimg = np.empty((H, W), np.float32)
+        T = np.empty((H, W), np.float32)
+        last = np.empty((H, W), np.int32)
+        fimg = np.empty((H, W, max(nf, 1)), np.float32)
+        ops = g.opacity_logits if n else np.zeros(1, np.float32)
+        cols = g.colors if n else np.zeros((1, 3), np.float32)
+        bg = self.config.background
+        raster_forward_kernel(mean2d, conic, depth, ops, cols, feats, nf, tile_start, tile_count, gauss_ids,
+                              tiles_x, bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
+        ctx = dict(g=g, cam=cam, w2c=w2c, mean2d=mean2d, conic=conic, depth=depth, radius=radius,
+                   tile_start=tile_start, gauss_ids=gauss_ids, tiles_x=tiles_x, T=T, last=last, pairs=pairs)
+        return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, ctx)
+
+    def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
+        """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
+        from onlinepg_ti.kernels.project_backward import project_backward_kernel
+        from onlinepg_ti.kernels.raster_backward import raster_backward_kernel
+
+        c = out.ctx
+        g: GaussianParams = c["g"]
+        cam: Camera = c["cam"]
+        n = len(g)
+        nb = max(n, 1)
+        g_mean2d = np.zeros((nb, 2), np.float32)
+        g_conic = np.zeros((nb, 3), np.float32)
+        g_op = np.zeros(nb, np.float32)
+        g_col = np.zeros((nb, 3), np.float32)
+        g_z = np.zeros(nb, np.float32)
+        bg = self.config.background
+        if n:
+            raster_backward_kernel(c["mean2d"], c["conic"], c["depth"], g.opacity_logits, g.colors,
+                                   c["tile_start"], c["gauss_ids"], c["tiles_x"], bg[0], bg[1], bg[2], c["T"],
+                                   c["last"], np.ascontiguousarray(grad_color, np.float32),
+                                   np.ascontiguousarray(grad_depth, np.float32), g_mean2d, g_conic, g_op, g_col, g_z)
+        g_means = np.zeros((nb, 3), np.float32)
+        g_ls = np.zeros((nb, 3), np.float32)
+        g_q = np.zeros((nb, 4), np.float32)
+        if n:
+            project_backward_kernel(g.means, g.log_scales, g.quats, c["w2c"], cam.fx, cam.fy, cam.width,
+                                    cam.height, n, c["radius"], c["conic"], g_mean2d, g_conic, g_z,
+                                    g_means, g_ls, g_q)
+        return Gradients(g_means[:n], g_ls[:n], g_q[:n], g_op[:n], g_col[:n], g_mean2d[:n])
+
+
+def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: float = 0.9):
+    """Eq. 2, L = alpha * L1(colour) + (1 - alpha) * L1(depth), and its gradients w.r.t. the rendered images.
+
+    Colour L1 is the mean over H x W x 3; depth L1 the mean over pixels whose observed depth is valid (> 0),
+    so invalid depth never pulls the geometry. The L1 subgradient at 0 is taken as 0.
+    """
+    H, W = out.depth.shape
+    dc = out.color - rgb
+    valid = depth > 0
+    nv = max(int(valid.sum()), 1)
+    dd = np.where(valid, out.depth - depth, 0.0)
+    loss = alpha * float(np.abs(dc).mean()) + (1 - alpha) * float(np.abs(dd).sum() / nv)
+    g_color = (alpha / dc.size) * np.sign(dc)
+    g_depth = ((1 - alpha) / nv) * np.sign(dd)
+    return loss, g_color.astype(np.float32), g_depth.astype(np.float32)

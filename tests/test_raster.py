@@ -1,0 +1,129 @@
+"""The Taichi rasterizer against the float64 numpy reference: forward on every arch present, gradients
+against central finite differences of the reference, and an optimisation that must converge."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Rasterizer, l1_rgbd_loss
+from onlinepg_ti.reference.raster import loss_reference, project_reference, render_reference
+from onlinepg_ti.synth.trajectory import look_at
+
+
+def random_gaussians(rng, n, spread=1.0, center=(0, 0, 3)):
+    means = np.asarray(center) + rng.uniform(-spread, spread, (n, 3)) * [1, 0.75, 0.5]
+    log_scales = np.log(rng.uniform(0.03, 0.25, (n, 3)))
+    quats = rng.standard_normal((n, 4))
+    op = rng.uniform(-1.5, 2.5, n)
+    colors = rng.uniform(0, 1, (n, 3))
+    return GaussianParams.cast(means, log_scales, quats, op, colors)
+
+
+def small_camera(W=64, H=48, pose=None):
+    return Camera(np.eye(4) if pose is None else pose, fx=50.0, fy=52.0, cx=(W - 1) / 2 + 0.7, cy=(H - 1) / 2 - 0.4,
+                  width=W, height=H)
+
+
+def as64(g):
+    return [np.asarray(a, np.float64) for a in (g.means, g.log_scales, g.quats, g.opacity_logits, g.colors)]
+
+
+@pytest.mark.parametrize("trial", range(2))
+def test_forward_matches_reference(arch, trial):
+    rng = np.random.default_rng()
+    g = random_gaussians(rng, 150)
+    pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
+    # look_at gives z up; this scene is laid out along +z: any rigid pose is a fair test
+    cam = small_camera(pose=pose)
+    ref = render_reference(*as64(g), cam)
+    out = Rasterizer().render(g, cam)
+    assert ref["alpha"].max() > 0.5  # the view really sees the Gaussians
+    np.testing.assert_allclose(out.color, ref["color"], atol=2e-4)
+    np.testing.assert_allclose(out.depth, ref["depth"], atol=2e-4 * 4)
+    np.testing.assert_allclose(out.alpha, ref["alpha"], atol=2e-4)
+
+
+def test_projection_matches_reference(arch):
+    from onlinepg_ti.kernels.project import project_kernel
+    from onlinepg_ti.mapping.rasterizer import _w2c
+
+    rng = np.random.default_rng()
+    g = random_gaussians(rng, 300, spread=4.0, center=(0, 0, 1.5))  # some behind the camera, some off-screen
+    cam = small_camera()
+    ref = project_reference(g.means, g.log_scales, g.quats, cam)
+    n = len(g)
+    outs = [np.full((n, 2), np.nan, np.float32), np.full((n, 3), np.nan, np.float32), np.full(n, np.nan, np.float32),
+            np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32)]
+    project_kernel(g.means, g.log_scales, g.quats, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                   cam.near, n, *outs)
+    mean2d, conic, depth, radius, rect = outs
+    vis = ref["visible"]
+    assert 20 < vis.sum() < n
+    assert np.array_equal(radius > 0, vis)
+    assert np.mean(radius[vis] == ref["radius"][vis]) > 0.98  # ceil() may flip on a float32 ulp
+    np.testing.assert_allclose(mean2d[vis], ref["mean2d"][vis], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(conic[vis], ref["conic"][vis], rtol=2e-3, atol=1e-5)
+    np.testing.assert_allclose(depth, ref["depth"], rtol=1e-5, atol=1e-5)
+
+
+def test_binning_vs_numpy(arch):
+    """Per-tile lists equal a numpy bucketing sorted by (depth, index), on every arch (integer atomics)."""
+    from onlinepg_ti.mapping.rasterizer import bin_gaussians
+
+    rng = np.random.default_rng()
+    n, tiles_x, tiles_y = 3000, 12, 9
+    x0 = rng.integers(0, tiles_x, n)
+    y0 = rng.integers(0, tiles_y, n)
+    rect = np.stack([x0, y0, np.minimum(x0 + rng.integers(0, 5, n), tiles_x),
+                     np.minimum(y0 + rng.integers(0, 4, n), tiles_y)], 1).astype(np.int32)
+    depth = rng.choice(np.linspace(0.5, 5, 200), n).astype(np.float32)  # many ties: index breaks them
+    start, count, ids, pairs = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+    area = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
+    assert pairs == area.sum() and count.sum() == pairs
+    for t in range(tiles_x * tiles_y):
+        tx, ty = t % tiles_x, t // tiles_x
+        inside = np.nonzero((rect[:, 0] <= tx) & (tx < rect[:, 2]) & (rect[:, 1] <= ty) & (ty < rect[:, 3]))[0]
+        want = inside[np.lexsort((inside, depth[inside]))]
+        assert np.array_equal(ids[start[t]:start[t] + count[t]], want), t
+
+
+def linear_functional(rng, H, W):
+    """L = sum(Wc * color) + sum(Wd * depth): smooth, so finite differences are exact up to O(eps^2)."""
+    return rng.standard_normal((H, W, 3)), rng.standard_normal((H, W)) * 0.3
+
+
+def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
+    def L(p):
+        r = render_reference(*p, cam)
+        return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum())
+
+    out = []
+    for k, arr in enumerate(params64):
+        g = np.zeros_like(arr)
+        for idx in np.ndindex(arr.shape):
+            plus = [a.copy() for a in params64]
+            minus = [a.copy() for a in params64]
+            plus[k][idx] += eps
+            minus[k][idx] -= eps
+            g[idx] = (L(plus) - L(minus)) / (2 * eps)
+        out.append(g)
+    return out
+
+
+@pytest.mark.parametrize("trial", range(2))
+def test_gradients_match_finite_differences(arch, trial):
+    rng = np.random.default_rng()
+    n = 10
+    means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
+    g = GaussianParams.cast(means, np.log(rng.uniform(0.05, 0.2, (n, 3))), rng.standard_normal((n, 4)),
+                            rng.uniform(-1.5, 1.5, n), rng.uniform(0, 1, (n, 3)))
+    cam = small_camera(W=32, H=24)
+    cam.fx = cam.fy = 30.0
+    Wc, Wd = linear_functional(rng, cam.height, cam.width)
+    out = Rasterizer().render(g, cam)
+    grads = Rasterizer().backward(out, Wc.astype(np.float32), Wd.astype(np.float32))
+    p64 = as64(g)
+    fd = fd_grads(p64, cam, Wc, Wd)
+    names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
+    for name, want in zip(names, fd):
+        got = getattr(grads, name).astype(np.float64)
+        rel = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-8)
+        assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch}"
