@@ -1,0 +1,129 @@
+"""Growable Gaussian storage and its Adam optimiser.
+
+``GaussianStore`` keeps every parameter group (and its Adam moments) in arrays of a capacity that doubles
+when full, so appending a keyframe's Gaussians is amortised O(new) and no kernel is recompiled for a new
+size (kernels take ndarrays of any length). ``prune`` compacts in place. Each Gaussian also remembers the
+keyframe and the 2D mask id it came from (the 3D segments of the local map).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Optional
+
+import numpy as np
+
+from .rasterizer import GaussianParams, Gradients
+
+GROUPS = {"means": 3, "log_scales": 3, "quats": 4, "opacity_logits": 1, "colors": 3}
+TAGS = {"keyframe": np.int32, "mask_id": np.int32}
+
+
+@dataclass
+class AdamConfig:
+    """The paper's learning rates (supplement): position, opacity, scale, colour, rotation."""
+
+    lr_means: float = 0.00015
+    lr_opacity_logits: float = 0.05
+    lr_log_scales: float = 0.001
+    lr_colors: float = 0.001
+    lr_quats: float = 0.01
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-15  # as 3DGS' optimiser
+
+    def lr(self, group: str) -> float:
+        return getattr(self, f"lr_{group}")
+
+
+class GaussianStore:
+    """Parameters, Adam state and tags of a growing set of Gaussians."""
+
+    def __init__(self, capacity: int = 1024):
+        self.n = 0
+        self.step_count = 0
+        self._cap = 0
+        self._p: Dict[str, np.ndarray] = {}
+        self._m: Dict[str, np.ndarray] = {}
+        self._v: Dict[str, np.ndarray] = {}
+        self._tags: Dict[str, np.ndarray] = {}
+        self._reserve(capacity)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def capacity(self) -> int:
+        return self._cap
+
+    def _reserve(self, need: int) -> None:
+        if need <= self._cap:
+            return
+        cap = max(need, 2 * self._cap, 16)
+        for name, d in GROUPS.items():
+            for store in (self._p, self._m, self._v):
+                new = np.zeros((cap, d) if d > 1 else cap, np.float32)
+                if name in store:
+                    new[:self.n] = store[name][:self.n]
+                store[name] = new
+        for name, dt in TAGS.items():
+            new = np.full(cap, -1, dt)
+            if name in self._tags:
+                new[:self.n] = self._tags[name][:self.n]
+            self._tags[name] = new
+        self._cap = cap
+
+    def append(self, params: GaussianParams, keyframe: int = -1, mask_id: Optional[np.ndarray] = None) -> slice:
+        """Add Gaussians (Adam moments start at zero); returns their slice."""
+        k = len(params)
+        self._reserve(self.n + k)
+        s = slice(self.n, self.n + k)
+        for name in GROUPS:
+            self._p[name][s] = getattr(params, name)
+        for store in (self._m, self._v):
+            for name in GROUPS:
+                store[name][s] = 0
+        self._tags["keyframe"][s] = keyframe
+        self._tags["mask_id"][s] = -1 if mask_id is None else mask_id
+        self.n += k
+        return s
+
+    def prune(self, keep: np.ndarray) -> int:
+        """Keep the Gaussians where ``keep`` (bool, length n) is true; returns how many were removed."""
+        keep = np.asarray(keep, bool)
+        if keep.shape != (self.n,):
+            raise ValueError(f"keep must have shape ({self.n},)")
+        idx = np.nonzero(keep)[0]
+        m = len(idx)
+        for store in (self._p, self._m, self._v, self._tags):
+            for name, arr in store.items():
+                arr[:m] = arr[idx]
+        removed = self.n - m
+        self.n = m
+        return removed
+
+    def params(self) -> GaussianParams:
+        """Views (no copies) of the live parameters."""
+        return GaussianParams(*(self._p[name][:self.n] for name in GROUPS))
+
+    def tag(self, name: str) -> np.ndarray:
+        return self._tags[name][:self.n]
+
+    def step(self, grads: Gradients, config: AdamConfig) -> None:
+        """One Adam step of every group with its own learning rate (bias-corrected)."""
+        from onlinepg_ti.kernels.adam import adam_kernel
+
+        self.step_count += 1
+        t = self.step_count
+        b1, b2 = 1 - config.beta1 ** t, 1 - config.beta2 ** t
+        for name, d in GROUPS.items():
+            n = self.n * d
+            if n == 0:
+                continue
+            g = np.ascontiguousarray(getattr(grads, name), np.float32).reshape(-1)
+            p = self._p[name][:self.n].reshape(-1)
+            m = self._m[name][:self.n].reshape(-1)
+            v = self._v[name][:self.n].reshape(-1)
+            adam_kernel(p, g, m, v, n, config.lr(name), config.beta1, config.beta2, config.eps, b1, b2)
+
+    def finite(self) -> bool:
+        return all(np.isfinite(self._p[name][:self.n]).all() for name in GROUPS)

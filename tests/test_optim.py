@@ -1,0 +1,103 @@
+"""Adam kernel against numpy, the growable store, and an optimisation that must converge."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.mapping.gaussians import AdamConfig, GaussianStore
+from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Gradients, Rasterizer, l1_rgbd_loss
+
+
+def test_adam_kernel_matches_numpy(arch):
+    from onlinepg_ti.kernels.adam import adam_kernel
+
+    rng = np.random.default_rng()
+    n = 1000
+    p = rng.standard_normal(n).astype(np.float32)
+    m = np.zeros(n, np.float32)
+    v = np.zeros(n, np.float32)
+    pr, mr, vr = p.astype(np.float64), np.zeros(n), np.zeros(n)
+    b1, b2, eps, lr = 0.9, 0.999, 1e-8, 0.01
+    for t in range(1, 6):
+        g = rng.standard_normal(n).astype(np.float32)
+        adam_kernel(p, g, m, v, n, lr, b1, b2, eps, 1 - b1 ** t, 1 - b2 ** t)
+        mr = b1 * mr + (1 - b1) * g
+        vr = b2 * vr + (1 - b2) * g.astype(np.float64) ** 2
+        pr -= lr * (mr / (1 - b1 ** t)) / (np.sqrt(vr / (1 - b2 ** t)) + eps)
+    np.testing.assert_allclose(p, pr, atol=1e-5)
+    np.testing.assert_allclose(v, vr, rtol=1e-4)
+
+
+def test_paper_learning_rates():
+    c = AdamConfig()
+    assert (c.lr_means, c.lr_opacity_logits, c.lr_log_scales, c.lr_colors, c.lr_quats) == (0.00015, 0.05, 0.001, 0.001, 0.01)
+
+
+def make(n, rng, base=0.0):
+    return GaussianParams.cast(rng.standard_normal((n, 3)) + base, np.zeros((n, 3)), np.tile([1, 0, 0, 0], (n, 1)),
+                               np.zeros(n), rng.uniform(0, 1, (n, 3)))
+
+
+def test_store_grows_and_prunes():
+    rng = np.random.default_rng()
+    s = GaussianStore(capacity=16)
+    a, b = make(10, rng), make(30, rng, base=5)
+    s.append(a, keyframe=0, mask_id=np.arange(10))
+    s.append(b, keyframe=1)
+    assert len(s) == 40 and s.capacity >= 40
+    np.testing.assert_array_equal(s.params().means[10:], b.means)
+    assert s.tag("keyframe").tolist() == [0] * 10 + [1] * 30 and s.tag("mask_id")[:10].tolist() == list(range(10))
+    keep = np.zeros(40, bool)
+    keep[::3] = True
+    s.step(Gradients(*(np.ones_like(x) for x in (s.params().means, s.params().log_scales, s.params().quats,
+                                                   s.params().opacity_logits, s.params().colors)),
+                     mean2d=np.zeros((40, 2))), AdamConfig())
+    moved = s.params().means.copy()
+    assert s.prune(keep) == 40 - keep.sum()
+    np.testing.assert_array_equal(s.params().means, moved[keep])
+    assert s.tag("keyframe").tolist() == [k for k, kp in zip([0] * 10 + [1] * 30, keep) if kp]
+    s.append(make(100, rng))
+    assert len(s) == keep.sum() + 100 and s.capacity >= len(s)
+
+
+def test_optimisation_converges(arch):
+    """Fit perturbed Gaussians to a target rendered from the true ones: loss falls >= 10x in 300 steps."""
+    rng = np.random.default_rng(7)
+    n = 60
+    cam = Camera(np.eye(4), 60.0, 60.0, 31.5, 23.5, 64, 48)
+    means = np.array([0, 0, 3.0]) + rng.uniform(-1, 1, (n, 3)) * [1.2, 0.9, 0.3]
+    true = GaussianParams.cast(means, np.log(rng.uniform(0.08, 0.2, (n, 3))), rng.standard_normal((n, 4)),
+                               rng.uniform(0.5, 2.5, n), rng.uniform(0, 1, (n, 3)))
+    r = Rasterizer()
+    target = r.render(true, cam)
+    init = GaussianParams.cast(true.means + rng.normal(0, 0.05, (n, 3)), true.log_scales + np.log(1.4),
+                               true.quats + rng.normal(0, 0.3, (n, 4)), np.zeros(n), rng.uniform(0, 1, (n, 3)))
+    store = GaussianStore()
+    store.append(init)
+    cfg = AdamConfig(lr_means=0.002, lr_colors=0.01, lr_log_scales=0.01, lr_opacity_logits=0.05, lr_quats=0.01)
+    losses = []
+    for _ in range(300):
+        out = r.render(store.params(), cam)
+        loss, gc, gd = l1_rgbd_loss(out, target.color, target.depth, alpha=0.9)
+        losses.append(loss)
+        store.step(r.backward(out, gc, gd), cfg)
+    assert store.finite()
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+
+
+def test_l1_loss_gradient():
+    rng = np.random.default_rng()
+    from onlinepg_ti.mapping.rasterizer import RenderOutput
+
+    H, W = 5, 6
+    out = RenderOutput(rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W)), np.ones((H, W)))
+    rgb, depth = rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W))
+    depth[0, :] = 0  # invalid depth: no gradient there
+    loss, gc, gd = l1_rgbd_loss(out, rgb, depth, 0.9)
+    eps = 1e-6
+    k = (2, 3, 1)
+    out.color[k] += eps
+    l2, _, _ = l1_rgbd_loss(out, rgb, depth, 0.9)
+    assert (l2 - loss) / eps == pytest.approx(gc[k], rel=1e-4)
+    assert np.all(gd[0] == 0) and np.all(gd[1:] != 0)
+    valid = depth > 0
+    want = 0.9 * np.abs(out.color - rgb).mean() + 0.1 * np.abs(out.depth - depth)[valid].mean()
+    assert l2 == pytest.approx(want, rel=1e-6)
