@@ -8,8 +8,10 @@ Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort lib
   4. Host: exclusive prefix sum over tiles (a few hundred to a few thousand numbers) -> tile_start.
   5. ``fill_kernel``: one thread per pair claims a slot in its tile (atomic increment) and writes the
      Gaussian index and depth there, in whatever order the atomics gave.
-  6. ``sort_tiles_kernel``: one thread per tile heap-sorts its own segment by (depth, index): O(n log n),
-     in place, no scratch memory, deterministic because ties break on the Gaussian index.
+  6. ``sort_tiles_kernel``: one thread per tile heap-sorts its own segment by (depth, pair index): O(n log n),
+     in place, no scratch memory, deterministic because pair indices enumerate Gaussians in order.
+  7. ``finish_kernel``: slots get their Gaussian; pairs learn their slot (for the atomic-free reduction of
+     per-slot gradients in the backward).
 Every integer atomic sits in a flat loop over pairs: on Vulkan (lavapipe, Taichi 1.7.4) integer atomics
 inside a loop with data-dependent bounds lose increments (tests/test_raster.py::test_binning_vs_numpy).
 Cost: two host prefix sums (N and tiles numbers), O(P log N) binary-search steps, O(P) atomics, and
@@ -59,12 +61,25 @@ def fill_kernel(n_pairs: ti.i32, pair_gauss: ti.types.ndarray(dtype=ti.i32, ndim
     for p in range(n_pairs):
         t = pair_tile[p]
         slot = tile_start[t] + ti.atomic_add(tile_fill[t], 1)
-        gauss_ids[slot] = pair_gauss[p]
+        gauss_ids[slot] = p  # the pair, for now: sort_tiles_kernel keeps pairs, pair_gauss maps them back
         keys[slot] = depth[pair_gauss[p]]
+
+
+@ti.kernel
+def finish_kernel(n_pairs: ti.i32, pair_gauss: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  slot_pair: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """After the sort: ``slot_pair`` (the sorted pair per slot) becomes the Gaussian per slot, and each pair
+    learns its slot (``pair_slot``), so per-slot gradients can be summed per Gaussian without atomics."""
+    for s in range(n_pairs):
+        p = slot_pair[s]
+        pair_slot[p] = s
+        slot_pair[s] = pair_gauss[p]
 
 
 @ti.func
 def _less(keys: ti.template(), ids: ti.template(), a, b):
+    # ids hold pair indices, which enumerate Gaussians in order: ties break on the Gaussian index
     return (keys[a] < keys[b]) or (keys[a] == keys[b] and ids[a] < ids[b])
 
 

@@ -8,73 +8,167 @@ composited behind Gaussian i, including T_final * background:
     dL/dalpha_i = sum_k dL/dC_k (T_i c_ik - S_k / (1 - alpha_i))  (+ the same with z_i and S_D for depth)
 
 and alpha = sigma exp(power) (when not clamped at 0.99) carries dL/dalpha to the opacity logit (through the
-sigmoid), the 2D mean and the conic. Per-Gaussian sums use float atomics.
+sigmoid), the 2D mean and the conic. Gradients go to one row per list *slot* (``grad_slot``, 10 numbers:
+mean2d x y, conic a b c, logit, colour r g b, z); ``reduce_kernel`` then sums each Gaussian's slots, so no
+gradient is added with a global per-Gaussian atomic. Two schedules fill ``grad_slot``:
+  - ``backward_tiles_kernel`` (CPU): one thread per tile walks the list once, back to front, over the tile's
+    256 pixels, keeping each pixel's replay state (T, S, S_D) in a scratch image; no atomics at all, so the
+    result is deterministic.
+  - ``backward_pixels_kernel`` (GPU): one thread per pixel, float atomics into the slot rows (contention only
+    among the pixels of one tile).
 """
 import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, TILE
 
+from .raster_forward import TILE_PIXELS, tile_pixel
+
+NGRAD = 10
+
+
+@ti.func
+def _slot_terms(packed: ti.template(), j, u, v, T, S, SD, gC, gD):
+    """Replay slot j at pixel (u, v): returns (hit, T before j, S, SD, grads[10]) with S, SD updated."""
+    g = ti.Vector.zero(ti.f32, NGRAD)
+    hit = False
+    dx = u - packed[j, 0]
+    dy = v - packed[j, 1]
+    a, b, c = packed[j, 2], packed[j, 3], packed[j, 4]
+    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+    if power <= 0.0 and power >= packed[j, 10]:
+        op = packed[j, 5]
+        G = ti.exp(power)
+        alpha = ti.min(ALPHA_MAX, op * G)
+        if alpha >= ALPHA_MIN:
+            hit = True
+            T = T / (1.0 - alpha)  # transmittance in front of this Gaussian
+            w = alpha * T
+            col = ti.Vector([packed[j, 6], packed[j, 7], packed[j, 8]])
+            z = packed[j, 9]
+            inv = 1.0 / (1.0 - alpha)
+            d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv)
+            S += w * col
+            SD += w * z
+            g[6] = w * gC[0]
+            g[7] = w * gC[1]
+            g[8] = w * gC[2]
+            g[9] = w * gD
+            if op * G < ALPHA_MAX:
+                d_power = d_alpha * alpha
+                g[5] = d_alpha * G * op * (1.0 - op)
+                g[0] = d_power * (a * dx + b * dy)
+                g[1] = d_power * (c * dy + b * dx)
+                g[2] = -0.5 * d_power * dx * dx
+                g[3] = -d_power * dx * dy
+                g[4] = -0.5 * d_power * dy * dy
+    return hit, T, S, SD, g
+
 
 @ti.kernel
-def raster_backward_kernel(
-    mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    colors: ti.types.ndarray(dtype=ti.f32, ndim=2),
+def backward_tiles_kernel(
+    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
     tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32,
+    tiles_x: ti.i32, tiles_y: ti.i32,
     bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
     final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=ti.f32, ndim=3),  # dL/dC (H, W, 3)
-    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),  # dL/dD (H, W)
-    g_mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out, accumulated (zero it first)
-    g_conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    g_opacity: ti.types.ndarray(dtype=ti.f32, ndim=1),  # w.r.t. the logit
-    g_colors: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    g_depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    grad_color_img: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    state: ti.types.ndarray(dtype=ti.f32, ndim=3),  # scratch (H, W, 5): T, S r g b, S_D
+    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10); every slot it covers is written
 ):
     H, W = final_T.shape[0], final_T.shape[1]
-    for v, u in ti.ndrange(H, W):
-        t = (v // TILE) * tiles_x + u // TILE
+    for t in range(tiles_x * tiles_y):
         start = tile_start[t]
-        n = last[v, u]
-        T = final_T[v, u]
-        gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
-        gD = grad_depth_img[v, u]
-        S = T * ti.Vector([bg_r, bg_g, bg_b])
-        SD = 0.0
-        j = start + n - 1
-        while j >= start:
-            g = gauss_ids[j]
-            dx = u - mean2d[g, 0]
-            dy = v - mean2d[g, 1]
-            a, b, c = conic[g, 0], conic[g, 1], conic[g, 2]
-            power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-            if power <= 0.0:
-                op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
-                G = ti.exp(power)
-                alpha = ti.min(ALPHA_MAX, op * G)
-                if alpha >= ALPHA_MIN:
-                    T = T / (1.0 - alpha)  # transmittance in front of g
-                    w = alpha * T
-                    col = ti.Vector([colors[g, 0], colors[g, 1], colors[g, 2]])
-                    z = depth[g]
-                    for k in ti.static(range(3)):
-                        ti.atomic_add(g_colors[g, k], w * gC[k])
-                    ti.atomic_add(g_depth[g], w * gD)
-                    inv = 1.0 / (1.0 - alpha)
-                    d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv)
-                    S += w * col
-                    SD += w * z
-                    if op * G < ALPHA_MAX:
-                        d_power = d_alpha * alpha
-                        ti.atomic_add(g_opacity[g], d_alpha * G * op * (1.0 - op))
-                        ti.atomic_add(g_mean2d[g, 0], d_power * (a * dx + b * dy))
-                        ti.atomic_add(g_mean2d[g, 1], d_power * (c * dy + b * dx))
-                        ti.atomic_add(g_conic[g, 0], -0.5 * d_power * dx * dx)
-                        ti.atomic_add(g_conic[g, 1], -d_power * dx * dy)
-                        ti.atomic_add(g_conic[g, 2], -0.5 * d_power * dy * dy)
-            j -= 1
+        x0 = (t % tiles_x) * TILE
+        y0 = (t // tiles_x) * TILE
+        max_last = 0
+        for l in range(TILE_PIXELS):
+            u = x0 + l % TILE
+            v = y0 + l // TILE
+            if u < W and v < H:
+                T = final_T[v, u]
+                state[v, u, 0] = T
+                state[v, u, 1] = T * bg_r
+                state[v, u, 2] = T * bg_g
+                state[v, u, 3] = T * bg_b
+                state[v, u, 4] = 0.0
+                max_last = ti.max(max_last, last[v, u])
+        jj = max_last - 1
+        while jj >= 0:
+            j = start + jj
+            acc = ti.Vector.zero(ti.f32, NGRAD)
+            for l in range(TILE_PIXELS):
+                u = x0 + l % TILE
+                v = y0 + l // TILE
+                if u < W and v < H and jj < last[v, u]:
+                    S = ti.Vector([state[v, u, 1], state[v, u, 2], state[v, u, 3]])
+                    gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
+                    hit, T, S, SD, g = _slot_terms(packed, j, u, v, state[v, u, 0], S, state[v, u, 4], gC,
+                                                   grad_depth_img[v, u])
+                    if hit:
+                        acc += g
+                        state[v, u, 0] = T
+                        state[v, u, 1] = S[0]
+                        state[v, u, 2] = S[1]
+                        state[v, u, 3] = S[2]
+                        state[v, u, 4] = SD
+            for q in ti.static(range(NGRAD)):
+                grad_slot[j, q] = acc[q]
+            jj -= 1
+
+
+@ti.kernel
+def backward_pixels_kernel(
+    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    tiles_x: ti.i32, tiles_y: ti.i32,
+    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
+    final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    last: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    grad_color_img: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10), zeroed by the caller
+):
+    H, W = final_T.shape[0], final_T.shape[1]
+    for k in range(tiles_x * tiles_y * TILE_PIXELS):
+        t, u, v = tile_pixel(k, tiles_x)
+        if u < W and v < H:
+            start = tile_start[t]
+            T = final_T[v, u]
+            S = T * ti.Vector([bg_r, bg_g, bg_b])
+            SD = 0.0
+            gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
+            gD = grad_depth_img[v, u]
+            j = start + last[v, u] - 1
+            while j >= start:
+                hit, T, S, SD, g = _slot_terms(packed, j, u, v, T, S, SD, gC, gD)
+                if hit:
+                    for q in ti.static(range(NGRAD)):
+                        ti.atomic_add(grad_slot[j, q], g[q])
+                j -= 1
+
+
+@ti.kernel
+def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1), grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  g_mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2), g_conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  g_opacity: ti.types.ndarray(dtype=ti.f32, ndim=1), g_colors: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  g_depth: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+    """Sum each Gaussian's slot rows (its pairs are contiguous: offset_end[i-1] .. offset_end[i])."""
+    for i in range(n):
+        begin = 0
+        if i > 0:
+            begin = offset_end[i - 1]
+        acc = ti.Vector.zero(ti.f32, NGRAD)
+        for p in range(begin, offset_end[i]):
+            s = pair_slot[p]
+            for q in ti.static(range(NGRAD)):
+                acc[q] += grad_slot[s, q]
+        g_mean2d[i, 0] = acc[0]
+        g_mean2d[i, 1] = acc[1]
+        for q in ti.static(range(3)):
+            g_conic[i, q] = acc[2 + q]
+            g_colors[i, q] = acc[6 + q]
+        g_opacity[i] = acc[5]
+        g_depth[i] = acc[9]

@@ -4,26 +4,55 @@ alpha = min(0.99, sigma exp(power)); a Gaussian with power > 0 or alpha < 1/255 
 (without adding the Gaussian) once T (1 - alpha) would fall below 1e-4. Outputs colour (+ T * background),
 expected depth D = sum w_i z_i, the final transmittance T (alpha image = 1 - T), the number of list entries
 up to and including the last contributor (where the backward replay starts), and optionally an F-channel
-feature image. One thread per pixel: no shared memory or block sync, so every backend runs it.
+feature image. One thread per pixel, no shared memory or block sync, so every backend runs it.
+
+Speed on a CPU comes from layout, not from intrinsics: ``pack_kernel`` copies what compositing reads into
+one row per list slot (in tile order, so the 256 pixels of a tile stream the same rows), pixels are visited
+tile by tile, and ``power`` is compared with log(1 / (255 sigma)) before any exp.
 """
 import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
 
+PACK = 11  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma))
+TILE_PIXELS = TILE * TILE
+
+
+@ti.kernel
+def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2), conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                depth: ti.types.ndarray(dtype=ti.f32, ndim=1), opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                colors: ti.types.ndarray(dtype=ti.f32, ndim=2), packed: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    for s in range(n_slots):
+        g = gauss_ids[s]
+        op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
+        packed[s, 0] = mean2d[g, 0]
+        packed[s, 1] = mean2d[g, 1]
+        for k in ti.static(range(3)):
+            packed[s, 2 + k] = conic[g, k]
+            packed[s, 6 + k] = colors[g, k]
+        packed[s, 5] = op
+        packed[s, 9] = depth[g]
+        packed[s, 10] = ti.log(ALPHA_MIN / op)  # alpha < 1/255 whenever power < this
+
+
+@ti.func
+def tile_pixel(k, tiles_x):
+    """k-th pixel in tile-major order -> (tile, u, v)."""
+    t = k // TILE_PIXELS
+    l = k % TILE_PIXELS
+    return t, (t % tiles_x) * TILE + l % TILE, (t // tiles_x) * TILE + l // TILE
+
 
 @ti.kernel
 def raster_forward_kernel(
-    mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    colors: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
+    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
     features: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, F); F = 0 renders none
     n_feat: ti.i32,
     tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
     tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32,
+    tiles_x: ti.i32, tiles_y: ti.i32,
     bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
     out_color: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, 3)
     out_depth: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
@@ -32,40 +61,41 @@ def raster_forward_kernel(
     out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
 ):
     H, W = out_depth.shape[0], out_depth.shape[1]
-    for v, u in ti.ndrange(H, W):
-        t = (v // TILE) * tiles_x + u // TILE
-        start = tile_start[t]
-        end = start + tile_count[t]
-        T = 1.0
-        C = ti.Vector([0.0, 0.0, 0.0])
-        D = 0.0
-        last = 0
-        for f in range(n_feat):
-            out_feat[v, u, f] = 0.0
-        j = start
-        while j < end:
-            g = gauss_ids[j]
-            dx = u - mean2d[g, 0]
-            dy = v - mean2d[g, 1]
-            power = -0.5 * (conic[g, 0] * dx * dx + conic[g, 2] * dy * dy) - conic[g, 1] * dx * dy
-            if power <= 0.0:
-                op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
-                alpha = ti.min(ALPHA_MAX, op * ti.exp(power))
-                if alpha >= ALPHA_MIN:
-                    test_T = T * (1.0 - alpha)
-                    if test_T < T_MIN:
-                        break
-                    w = alpha * T
-                    C += w * ti.Vector([colors[g, 0], colors[g, 1], colors[g, 2]])
-                    D += w * depth[g]
-                    for f in range(n_feat):
-                        out_feat[v, u, f] += w * features[g, f]
-                    T = test_T
-                    last = j - start + 1
-            j += 1
-        out_color[v, u, 0] = C[0] + T * bg_r
-        out_color[v, u, 1] = C[1] + T * bg_g
-        out_color[v, u, 2] = C[2] + T * bg_b
-        out_depth[v, u] = D
-        out_T[v, u] = T
-        out_last[v, u] = last
+    for k in range(tiles_x * tiles_y * TILE_PIXELS):
+        t, u, v = tile_pixel(k, tiles_x)
+        if u < W and v < H:
+            start = tile_start[t]
+            end = start + tile_count[t]
+            T = 1.0
+            C = ti.Vector([0.0, 0.0, 0.0])
+            D = 0.0
+            last = 0
+            for f in range(n_feat):
+                out_feat[v, u, f] = 0.0
+            j = start
+            while j < end:
+                dx = u - packed[j, 0]
+                dy = v - packed[j, 1]
+                power = -0.5 * (packed[j, 2] * dx * dx + packed[j, 4] * dy * dy) - packed[j, 3] * dx * dy
+                if power <= 0.0 and power >= packed[j, 10]:
+                    alpha = ti.min(ALPHA_MAX, packed[j, 5] * ti.exp(power))
+                    if alpha >= ALPHA_MIN:
+                        test_T = T * (1.0 - alpha)
+                        if test_T < T_MIN:
+                            break
+                        w = alpha * T
+                        C += w * ti.Vector([packed[j, 6], packed[j, 7], packed[j, 8]])
+                        D += w * packed[j, 9]
+                        if n_feat > 0:
+                            g = gauss_ids[j]
+                            for f in range(n_feat):
+                                out_feat[v, u, f] += w * features[g, f]
+                        T = test_T
+                        last = j - start + 1
+                j += 1
+            out_color[v, u, 0] = C[0] + T * bg_r
+            out_color[v, u, 1] = C[1] + T * bg_g
+            out_color[v, u, 2] = C[2] + T * bg_b
+            out_depth[v, u] = D
+            out_T[v, u] = T
+            out_last[v, u] = last

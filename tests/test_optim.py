@@ -23,7 +23,7 @@ def test_adam_kernel_matches_numpy(arch):
         vr = b2 * vr + (1 - b2) * g.astype(np.float64) ** 2
         pr -= lr * (mr / (1 - b1 ** t)) / (np.sqrt(vr / (1 - b2 ** t)) + eps)
     np.testing.assert_allclose(p, pr, atol=1e-5)
-    np.testing.assert_allclose(v, vr, rtol=1e-4)
+    np.testing.assert_allclose(v, vr, rtol=1e-3, atol=1e-9)  # float32 moments
 
 
 def test_paper_learning_rates():

@@ -75,7 +75,7 @@ def test_binning_vs_numpy(arch):
     rect = np.stack([x0, y0, np.minimum(x0 + rng.integers(0, 5, n), tiles_x),
                      np.minimum(y0 + rng.integers(0, 4, n), tiles_y)], 1).astype(np.int32)
     depth = rng.choice(np.linspace(0.5, 5, 200), n).astype(np.float32)  # many ties: index breaks them
-    start, count, ids, pairs = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+    start, count, ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
     area = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
     assert pairs == area.sum() and count.sum() == pairs
     for t in range(tiles_x * tiles_y):
@@ -83,6 +83,9 @@ def test_binning_vs_numpy(arch):
         inside = np.nonzero((rect[:, 0] <= tx) & (tx < rect[:, 2]) & (rect[:, 1] <= ty) & (ty < rect[:, 3]))[0]
         want = inside[np.lexsort((inside, depth[inside]))]
         assert np.array_equal(ids[start[t]:start[t] + count[t]], want), t
+    # every pair knows its slot, and the slots of Gaussian i's pairs hold i
+    owner = np.repeat(np.arange(n), area)
+    assert np.array_equal(ids[pair_slot], owner) and np.array_equal(offset_end, np.cumsum(area))
 
 
 def linear_functional(rng, H, W):

@@ -26,6 +26,9 @@ class RasterConfig:
 
     near: float = 0.01
     background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # backward schedule: "tiles" (one thread per tile, no atomics, deterministic: best on CPUs), "pixels"
+    # (one thread per pixel with float atomics: GPUs), or "auto" (tiles on cpu, pixels elsewhere)
+    backward: str = "auto"
 
 
 @dataclass
@@ -75,21 +78,25 @@ def _w2c(cam: Camera) -> np.ndarray:
 def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
 
-    Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists) and the pair count.
+    Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one slot per pair),
+    the pair count, and for the backward ``pair_slot`` (slot of each pair; pairs are grouped by Gaussian)
+    and ``offset_end`` (inclusive prefix sum of pairs per Gaussian).
     """
-    from onlinepg_ti.kernels.binning import fill_kernel, pair_count_kernel, pair_tiles_kernel, sort_tiles_kernel
+    from onlinepg_ti.kernels.binning import (fill_kernel, finish_kernel, pair_count_kernel, pair_tiles_kernel,
+                                             sort_tiles_kernel)
 
     n_tiles = tiles_x * tiles_y
     tile_count = np.zeros(n_tiles, np.int32)
     tile_start = np.zeros(n_tiles, np.int32)
+    empty = (tile_start, tile_count, np.zeros(1, np.int32), 0, np.zeros(1, np.int32), np.zeros(max(n, 1), np.int32))
     if n == 0:
-        return tile_start, tile_count, np.zeros(1, np.int32), 0
+        return empty
     per_gauss = np.empty(n, np.int32)
     pair_count_kernel(rect, n, per_gauss)
     offset_end = np.cumsum(per_gauss, dtype=np.int64)
     pairs = int(offset_end[-1])
     if pairs == 0:
-        return tile_start, tile_count, np.zeros(1, np.int32), 0
+        return empty
     if pairs >= 2**31:
         raise OverflowError(f"{pairs} tile-Gaussian pairs exceed int32 indexing")
     pair_gauss = np.empty(pairs, np.int32)
@@ -100,7 +107,9 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     keys = np.empty(pairs, np.float32)
     fill_kernel(pairs, pair_gauss, pair_tile, depth, tile_start, np.zeros(n_tiles, np.int32), gauss_ids, keys)
     sort_tiles_kernel(tile_start, tile_count, gauss_ids, keys)
-    return tile_start, tile_count, gauss_ids, pairs
+    pair_slot = np.empty(pairs, np.int32)
+    finish_kernel(pairs, pair_gauss, gauss_ids, pair_slot)
+    return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end.astype(np.int32)
 
 
 class Rasterizer:
@@ -126,7 +135,12 @@ class Rasterizer:
         if n:
             project_kernel(g.means, g.log_scales, g.quats, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
                            self.config.near, n, mean2d, conic, depth, radius, rect)
-        tile_start, tile_count, gauss_ids, pairs = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+        tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+        from onlinepg_ti.kernels.raster_forward import PACK, pack_kernel
+
+        packed = np.zeros((max(pairs, 1), PACK), np.float32)
+        if pairs:
+            pack_kernel(pairs, gauss_ids, mean2d, conic, depth, g.opacity_logits, g.colors, packed)
         nf = 0 if features is None else features.shape[1]
         feats = np.ascontiguousarray(features, np.float32) if nf else np.zeros((1, 1), np.float32)
         color = np.empty((H, W, 3), np.float32)
@@ -134,19 +148,20 @@ class Rasterizer:
         T = np.empty((H, W), np.float32)
         last = np.empty((H, W), np.int32)
         fimg = np.empty((H, W, max(nf, 1)), np.float32)
-        ops = g.opacity_logits if n else np.zeros(1, np.float32)
-        cols = g.colors if n else np.zeros((1, 3), np.float32)
         bg = self.config.background
-        raster_forward_kernel(mean2d, conic, depth, ops, cols, feats, nf, tile_start, tile_count, gauss_ids,
-                              tiles_x, bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
-        ctx = dict(g=g, cam=cam, w2c=w2c, mean2d=mean2d, conic=conic, depth=depth, radius=radius,
-                   tile_start=tile_start, gauss_ids=gauss_ids, tiles_x=tiles_x, T=T, last=last, pairs=pairs)
+        raster_forward_kernel(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
+                              bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
+        ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
+                   tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last, pairs=pairs, pair_slot=pair_slot,
+                   offset_end=offset_end)
         return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, ctx)
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
+        from onlinepg_ti import backend
         from onlinepg_ti.kernels.project_backward import project_backward_kernel
-        from onlinepg_ti.kernels.raster_backward import raster_backward_kernel
+        from onlinepg_ti.kernels.raster_backward import (NGRAD, backward_pixels_kernel, backward_tiles_kernel,
+                                                         reduce_kernel)
 
         c = out.ctx
         g: GaussianParams = c["g"]
@@ -159,11 +174,23 @@ class Rasterizer:
         g_col = np.zeros((nb, 3), np.float32)
         g_z = np.zeros(nb, np.float32)
         bg = self.config.background
-        if n:
-            raster_backward_kernel(c["mean2d"], c["conic"], c["depth"], g.opacity_logits, g.colors,
-                                   c["tile_start"], c["gauss_ids"], c["tiles_x"], bg[0], bg[1], bg[2], c["T"],
-                                   c["last"], np.ascontiguousarray(grad_color, np.float32),
-                                   np.ascontiguousarray(grad_depth, np.float32), g_mean2d, g_conic, g_op, g_col, g_z)
+        schedule = self.config.backward
+        if schedule == "auto":
+            schedule = "tiles" if backend.current() in (None, "cpu") else "pixels"
+        if c["pairs"]:
+            H, W = cam.height, cam.width
+            grad_slot = np.zeros((c["pairs"], NGRAD), np.float32)
+            gc = np.ascontiguousarray(grad_color, np.float32)
+            gd = np.ascontiguousarray(grad_depth, np.float32)
+            args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], bg[0], bg[1], bg[2], c["T"], c["last"],
+                    gc, gd)
+            if schedule == "tiles":
+                backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
+            elif schedule == "pixels":
+                backward_pixels_kernel(*args, grad_slot)
+            else:
+                raise ValueError(f"RasterConfig.backward must be auto, tiles or pixels, got {schedule!r}")
+            reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_mean2d, g_conic, g_op, g_col, g_z)
         g_means = np.zeros((nb, 3), np.float32)
         g_ls = np.zeros((nb, 3), np.float32)
         g_q = np.zeros((nb, 4), np.float32)
