@@ -149,3 +149,12 @@ def test_synth_cli_vulkan_matches_cpu(tmp_path, capsys):
     a = cv2.imread(str(outs["cpu"] / "depth" / "1.png"), -1).astype(int)
     b = cv2.imread(str(outs["vulkan"] / "depth" / "1.png"), -1).astype(int)
     assert np.mean(np.abs(a - b) <= 1) > 0.999
+
+
+def test_bench_raster_prints_side_by_side(tmp_path, capsys):
+    code, text, err = run_cli(["bench", "raster", "--archs", "cpu", "--sizes", "64x48", "--gaussians", 500,
+                               "--repeat", 1, "--json", tmp_path / "b.json"], capsys)
+    assert code == 0, err
+    assert "numpy fwd" in text and "x f+b" in text
+    rows = json.loads((tmp_path / "b.json").read_text())
+    assert rows[0]["arch"] == "cpu" and rows[0]["speedup_fwdbwd"] > 0 and rows[0]["pairs"] > 0

@@ -130,3 +130,25 @@ def test_gradients_match_finite_differences(arch, trial):
         got = getattr(grads, name).astype(np.float64)
         rel = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-8)
         assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch}"
+
+
+def test_numpy_tile_rasterizer_agrees():
+    """The benchmark's numpy baseline does the same work: same images, same gradients (float32)."""
+    from onlinepg_ti import backend
+    from onlinepg_ti.bench_scene import room_gaussians
+    from onlinepg_ti.reference.raster_tiles import NumpyTileRasterizer
+
+    backend.init("cpu")
+    g, cam = room_gaussians(3000, 96, 72, seed=1)
+    rng = np.random.default_rng()
+    gc = rng.standard_normal((72, 96, 3)).astype(np.float32)
+    gd = rng.standard_normal((72, 96)).astype(np.float32)
+    ti_r, np_r = Rasterizer(), NumpyTileRasterizer()
+    a, b = ti_r.render(g, cam), np_r.render(g, cam)
+    assert a.alpha.mean() > 0.3
+    np.testing.assert_allclose(a.color, b["color"], atol=2e-4)
+    np.testing.assert_allclose(a.depth, b["depth"], atol=1e-3)
+    ga, gb = ti_r.backward(a, gc, gd), np_r.backward(b, gc, gd)
+    for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
+        x, y = getattr(ga, name), gb[name]
+        assert np.linalg.norm(x - y) <= 2e-3 * np.linalg.norm(y) + 1e-6, name

@@ -90,6 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="JSON", help="write the metrics here (default: <run>/metrics.json for one run)")
     p.add_argument("--per-class", action="store_true", help="print the per-class table too")
     _common(p, arch=False)
+    p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
+                       description="Time Taichi kernels and their numpy references side by side in one run.")
+    p.add_argument("what", choices=["raster"], help="raster: Gaussian splat forward and forward+backward")
+    p.add_argument("--archs", nargs="+", default=None, help="archs to time (default: every one available here)")
+    p.add_argument("--sizes", nargs="+", default=["640x480", "320x240"], help="image sizes WxH")
+    p.add_argument("--gaussians", nargs="+", type=int, default=[10000, 100000, 300000])
+    p.add_argument("--repeat", type=int, default=5, help="timed runs per case (median reported)")
+    p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference (it is slow)")
+    p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
+    _common(p, arch=False)
     return ap
 
 
@@ -245,7 +255,28 @@ def cmd_eval(args, cfg: Config) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval}
+def cmd_bench(args, cfg: Config) -> int:
+    from . import backend
+    from .bench import RASTER_HEADER, bench_raster
+    from .io.outputs import write_json
+
+    archs = args.archs or backend.available()
+    for a in archs:
+        backend.init(a)  # an unavailable arch is an error here too
+    try:
+        sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
+    except ValueError:
+        raise OnlinePGError(f"--sizes takes WxH, e.g. 640x480; got {args.sizes}") from None
+    print(RASTER_HEADER)
+    rows = bench_raster(archs, sizes, args.gaussians, repeat=args.repeat, with_numpy=not args.no_numpy)
+    if args.json:
+        write_json(args.json, rows)
+    if args.dump_config:
+        dump_config(cfg, args.dump_config)
+    return 0
+
+
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval, "bench": cmd_bench}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -1,0 +1,74 @@
+"""``onlinepg-ti bench``: kernel microbenchmarks, each against its numpy reference in the same run.
+
+Times are medians of ``repeat`` runs after one warm-up (which also compiles the kernels); a render's
+timing includes its host-side buffers and prefix sums, as a caller would pay them.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, List, Sequence
+
+import numpy as np
+
+
+def _median_ms(fn: Callable[[], object], repeat: int) -> float:
+    fn()  # warm-up / compile
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1000.0 * float(np.median(ts))
+
+
+def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[int], repeat: int = 5,
+                 numpy_repeat: int = 1, with_numpy: bool = True, log: Callable[[str], None] = print) -> List[dict]:
+    """Forward and forward+backward milliseconds per (arch, size, count), and the numpy tile rasterizer's."""
+    from . import backend
+    from .bench_scene import room_gaussians
+    from .mapping.rasterizer import Rasterizer
+    from .reference.raster_tiles import NumpyTileRasterizer
+
+    rows = []
+    scenes = {}
+    for (w, h) in sizes:
+        for n in counts:
+            scenes[(w, h, n)] = room_gaussians(n, w, h)
+    rng = np.random.default_rng(0)
+    for (w, h) in sizes:
+        gc = (rng.standard_normal((h, w, 3)) * 1e-3).astype(np.float32)
+        gd = (rng.standard_normal((h, w)) * 1e-3).astype(np.float32)
+        for n in counts:
+            g, cam = scenes[(w, h, n)]
+            row = dict(width=w, height=h, gaussians=n)
+            if with_numpy:
+                npr = NumpyTileRasterizer()
+                row["numpy_fwd_ms"] = _median_ms(lambda: npr.render(g, cam), numpy_repeat)
+                row["numpy_fwdbwd_ms"] = _median_ms(lambda: npr.backward(npr.render(g, cam), gc, gd), numpy_repeat)
+            for arch in archs:
+                backend.init(arch)
+                r = Rasterizer()
+                out = r.render(g, cam)
+                r2 = dict(row, arch=arch, pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()))
+                r2["fwd_ms"] = _median_ms(lambda: r.render(g, cam), repeat)
+                r2["fwdbwd_ms"] = _median_ms(lambda: r.backward(r.render(g, cam), gc, gd), repeat)
+                if with_numpy:
+                    r2["speedup_fwd"] = r2["numpy_fwd_ms"] / r2["fwd_ms"]
+                    r2["speedup_fwdbwd"] = r2["numpy_fwdbwd_ms"] / r2["fwdbwd_ms"]
+                rows.append(r2)
+                log(format_raster_row(r2))
+    backend.init("cpu")
+    return rows
+
+
+RASTER_HEADER = (f"{'arch':<7}{'image':>9}{'gaussians':>10}{'pairs':>9}{'fwd ms':>9}{'fwd+bwd':>9}"
+                 f"{'numpy fwd':>11}{'numpy f+b':>11}{'x fwd':>7}{'x f+b':>7}")
+
+
+def format_raster_row(r: dict) -> str:
+    img = f"{r['width']}x{r['height']}"
+    s = f"{r['arch']:<7}{img:>9}{r['gaussians']:>10}{r['pairs']:>9}{r['fwd_ms']:>9.1f}{r['fwdbwd_ms']:>9.1f}"
+    if "numpy_fwd_ms" in r:
+        s += (f"{r['numpy_fwd_ms']:>11.0f}{r['numpy_fwdbwd_ms']:>11.0f}{r['speedup_fwd']:>7.1f}"
+              f"{r['speedup_fwdbwd']:>7.1f}")
+    return s
