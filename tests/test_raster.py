@@ -3,7 +3,7 @@ against central finite differences of the reference, and an optimisation that mu
 import numpy as np
 import pytest
 
-from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Rasterizer, l1_rgbd_loss
+from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer, l1_rgbd_loss
 from onlinepg_ti.reference.raster import loss_reference, project_reference, render_reference
 from onlinepg_ti.synth.trajectory import look_at
 
@@ -111,8 +111,11 @@ def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
     return out
 
 
+@pytest.mark.parametrize("schedule", ["tiles", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_gradients_match_finite_differences(arch, trial):
+def test_gradients_match_finite_differences(arch, trial, schedule):
+    if schedule == "tiles" and arch != "cpu":
+        pytest.skip("the tiles backward schedule is CPU-only (wrong gradients on Vulkan; see RasterConfig)")
     rng = np.random.default_rng()
     n = 10
     means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
@@ -121,8 +124,9 @@ def test_gradients_match_finite_differences(arch, trial):
     cam = small_camera(W=32, H=24)
     cam.fx = cam.fy = 30.0
     Wc, Wd = linear_functional(rng, cam.height, cam.width)
-    out = Rasterizer().render(g, cam)
-    grads = Rasterizer().backward(out, Wc.astype(np.float32), Wd.astype(np.float32))
+    r = Rasterizer(RasterConfig(schedule=schedule))
+    out = r.render(g, cam)
+    grads = r.backward(out, Wc.astype(np.float32), Wd.astype(np.float32))
     p64 = as64(g)
     fd = fd_grads(p64, cam, Wc, Wd)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
@@ -152,3 +156,36 @@ def test_numpy_tile_rasterizer_agrees():
     for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
         x, y = getattr(ga, name), gb[name]
         assert np.linalg.norm(x - y) <= 2e-3 * np.linalg.norm(y) + 1e-6, name
+
+
+def test_schedules_agree_on_a_room():
+    """tiles and pixels backward schedules: the same gradients on a realistic view (CPU, where both run)."""
+    from onlinepg_ti import backend
+    from onlinepg_ti.bench_scene import room_gaussians
+
+    backend.init("cpu")
+    g, cam = room_gaussians(5000, 128, 96, seed=2)
+    rng = np.random.default_rng()
+    gc = rng.standard_normal((96, 128, 3)).astype(np.float32)
+    gd = rng.standard_normal((96, 128)).astype(np.float32)
+    outs, grads = [], []
+    for sch in ("tiles", "pixels"):
+        r = Rasterizer(RasterConfig(schedule=sch))
+        o = r.render(g, cam)
+        outs.append(o)
+        grads.append(r.backward(o, gc, gd))
+    np.testing.assert_allclose(outs[0].color, outs[1].color, atol=1e-5)
+    np.testing.assert_array_equal(outs[0].ctx["last"], outs[1].ctx["last"])
+    for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
+        x, y = getattr(grads[0], name), getattr(grads[1], name)
+        assert np.linalg.norm(x - y) <= 1e-3 * np.linalg.norm(y) + 1e-7, name  # summation order differs
+
+
+def test_tiles_schedule_refused_off_cpu(arch):
+    if arch == "cpu":
+        assert RasterConfig(schedule="tiles").resolved_schedule() == "tiles"
+        assert RasterConfig().resolved_schedule() == "tiles"
+    else:
+        assert RasterConfig().resolved_schedule() == "pixels"
+        with pytest.raises(ValueError, match="CPU-only"):
+            RasterConfig(schedule="tiles").resolved_schedule()

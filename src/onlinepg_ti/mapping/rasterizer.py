@@ -27,8 +27,23 @@ class RasterConfig:
     near: float = 0.01
     background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     # backward schedule: "tiles" (one thread per tile, no atomics, deterministic: best on CPUs), "pixels"
-    # (one thread per pixel with float atomics: GPUs), or "auto" (tiles on cpu, pixels elsewhere)
-    backward: str = "auto"
+    # (one thread per pixel, float atomics: GPUs), or "auto" (tiles on cpu, pixels elsewhere).
+    schedule: str = "auto"
+
+    def resolved_schedule(self) -> str:
+        from onlinepg_ti import backend
+
+        arch = backend.current() or "cpu"
+        if self.schedule == "auto":
+            return "tiles" if arch == "cpu" else "pixels"
+        if self.schedule not in ("tiles", "pixels"):
+            raise ValueError(f"RasterConfig.schedule must be auto, tiles or pixels, got {self.schedule!r}")
+        if self.schedule == "tiles" and arch != "cpu":
+            # Observed: on Vulkan (lavapipe, Taichi 1.7.4) the per-tile backward returns wrong gradients,
+            # like the lost integer atomics of kernels/binning.py. Not root-caused; GPUs want pixels anyway.
+            raise ValueError(f"the 'tiles' backward schedule is CPU-only (gives wrong gradients on {arch}); "
+                             "use 'pixels' or 'auto'")
+        return self.schedule
 
 
 @dataclass
@@ -158,7 +173,6 @@ class Rasterizer:
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
-        from onlinepg_ti import backend
         from onlinepg_ti.kernels.project_backward import project_backward_kernel
         from onlinepg_ti.kernels.raster_backward import (NGRAD, backward_pixels_kernel, backward_tiles_kernel,
                                                          reduce_kernel)
@@ -174,9 +188,7 @@ class Rasterizer:
         g_col = np.zeros((nb, 3), np.float32)
         g_z = np.zeros(nb, np.float32)
         bg = self.config.background
-        schedule = self.config.backward
-        if schedule == "auto":
-            schedule = "tiles" if backend.current() in (None, "cpu") else "pixels"
+        schedule = self.config.resolved_schedule()
         if c["pairs"]:
             H, W = cam.height, cam.width
             grad_slot = np.zeros((c["pairs"], NGRAD), np.float32)
@@ -186,10 +198,8 @@ class Rasterizer:
                     gc, gd)
             if schedule == "tiles":
                 backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
-            elif schedule == "pixels":
-                backward_pixels_kernel(*args, grad_slot)
             else:
-                raise ValueError(f"RasterConfig.backward must be auto, tiles or pixels, got {schedule!r}")
+                backward_pixels_kernel(*args, grad_slot)
             reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_mean2d, g_conic, g_op, g_col, g_z)
         g_means = np.zeros((nb, 3), np.float32)
         g_ls = np.zeros((nb, 3), np.float32)
