@@ -6,7 +6,11 @@ an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` 
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
+import math
+
+from onlinepg_ti.reference.raster import ALPHA_MIN, BIN, EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
+
+SUB = TILE // BIN
 
 
 @ti.func
@@ -24,6 +28,7 @@ def project_kernel(
     means: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
     log_scales: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
     quats: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 4) w x y z
+    opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
     w2c: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (3, 4) world -> camera [R | t]
     fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, width: ti.i32, height: ti.i32, near: ti.f32,
     n: ti.i32,
@@ -31,7 +36,7 @@ def project_kernel(
     conic: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 3) a b c
     depth: ti.types.ndarray(dtype=ti.f32, ndim=1),  # out (N,)
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # out (N,)
-    rect: ti.types.ndarray(dtype=ti.i32, ndim=2),  # out (N, 4) tile x0 y0 x1 y1 (exclusive)
+    rect: ti.types.ndarray(dtype=ti.i32, ndim=2),  # out (N, 4) bin x0 y0 x1 y1 (exclusive): the list bins
 ):
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
@@ -76,12 +81,26 @@ def project_kernel(
                 y0 = ti.min(ti.max(ti.floor((my - r) / TILE), 0.0), tiles_y)
                 x1 = ti.min(ti.max(ti.floor((mx + r) / TILE) + 1.0, 0.0), tiles_x)
                 y1 = ti.min(ti.max(ti.floor((my + r) / TILE) + 1.0, 0.0), tiles_y)
-                if x1 > x0 and y1 > y0:
+                if x1 > x0 and y1 > y0:  # visible: its 16x16-tile rectangle is on screen
                     radius[i] = ti.cast(r, ti.i32)
-                    rect[i, 0] = ti.cast(x0, ti.i32)
-                    rect[i, 1] = ti.cast(y0, ti.i32)
-                    rect[i, 2] = ti.cast(x1, ti.i32)
-                    rect[i, 3] = ti.cast(y1, ti.i32)
+                    # bins: where alpha can reach 1/255 (power >= log(1/(255 sigma)), an exact ellipse box,
+                    # +1 px for rounding) inside the tile rectangle that defines which pixels see it
+                    op = 1.0 / (1.0 + ti.exp(-opacity_logits[i]))
+                    thr = ti.log(ALPHA_MIN / op)
+                    if thr < 0:
+                        ex = ti.sqrt(-2.0 * thr * a) + 1.0
+                        ey = ti.sqrt(-2.0 * thr * c) + 1.0
+                        bx0 = ti.max(ti.floor((mx - ex) / BIN), x0 * SUB)
+                        by0 = ti.max(ti.floor((my - ey) / BIN), y0 * SUB)
+                        bx1 = ti.min(ti.floor((mx + ex) / BIN) + 1.0, x1 * SUB)
+                        by1 = ti.min(ti.floor((my + ey) / BIN) + 1.0, y1 * SUB)
+                        bx1 = ti.min(bx1, ti.cast((width + BIN - 1) // BIN, ti.f32))
+                        by1 = ti.min(by1, ti.cast((height + BIN - 1) // BIN, ti.f32))
+                        if bx1 > bx0 and by1 > by0:
+                            rect[i, 0] = ti.cast(bx0, ti.i32)
+                            rect[i, 1] = ti.cast(by0, ti.i32)
+                            rect[i, 2] = ti.cast(bx1, ti.i32)
+                            rect[i, 3] = ti.cast(by1, ti.i32)
                     mean2d[i, 0] = mx
                     mean2d[i, 1] = my
                     conic[i, 0] = c / det

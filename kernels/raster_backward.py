@@ -19,7 +19,7 @@ gradient is added with a global per-Gaussian atomic. Two schedules fill ``grad_s
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, TILE
+from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
 
 from .raster_forward import TILE_PIXELS, tile_pixel
 
@@ -80,12 +80,12 @@ def backward_tiles_kernel(
     H, W = final_T.shape[0], final_T.shape[1]
     for t in range(tiles_x * tiles_y):
         start = tile_start[t]
-        x0 = (t % tiles_x) * TILE
-        y0 = (t // tiles_x) * TILE
+        x0 = (t % tiles_x) * BIN
+        y0 = (t // tiles_x) * BIN
         max_last = 0
         for l in range(TILE_PIXELS):
-            u = x0 + l % TILE
-            v = y0 + l // TILE
+            u = x0 + l % BIN
+            v = y0 + l // BIN
             if u < W and v < H:
                 T = final_T[v, u]
                 state[v, u, 0] = T
@@ -99,8 +99,8 @@ def backward_tiles_kernel(
             j = start + jj
             acc = ti.Vector.zero(ti.f32, NGRAD)
             for l in range(TILE_PIXELS):
-                u = x0 + l % TILE
-                v = y0 + l // TILE
+                u = x0 + l % BIN
+                v = y0 + l // BIN
                 if u < W and v < H and jj < last[v, u]:
                     S = ti.Vector([state[v, u, 1], state[v, u, 2], state[v, u, 3]])
                     gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])

@@ -12,10 +12,10 @@ tile by tile, and ``power`` is compared with log(1 / (255 sigma)) before any exp
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
+from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, T_MIN
 
 PACK = 11  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma))
-TILE_PIXELS = TILE * TILE
+TILE_PIXELS = BIN * BIN  # pixels of one list bin
 
 
 @ti.kernel
@@ -41,7 +41,7 @@ def tile_pixel(k, tiles_x):
     """k-th pixel in tile-major order -> (tile, u, v)."""
     t = k // TILE_PIXELS
     l = k % TILE_PIXELS
-    return t, (t % tiles_x) * TILE + l % TILE, (t // tiles_x) * TILE + l // TILE
+    return t, (t % tiles_x) * BIN + l % BIN, (t // tiles_x) * BIN + l // BIN
 
 
 @ti.kernel

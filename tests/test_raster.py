@@ -52,7 +52,7 @@ def test_projection_matches_reference(arch):
     n = len(g)
     outs = [np.full((n, 2), np.nan, np.float32), np.full((n, 3), np.nan, np.float32), np.full(n, np.nan, np.float32),
             np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32)]
-    project_kernel(g.means, g.log_scales, g.quats, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+    project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                    cam.near, n, *outs)
     mean2d, conic, depth, radius, rect = outs
     vis = ref["visible"]
@@ -62,6 +62,14 @@ def test_projection_matches_reference(arch):
     np.testing.assert_allclose(mean2d[vis], ref["mean2d"][vis], rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(conic[vis], ref["conic"][vis], rtol=2e-3, atol=1e-5)
     np.testing.assert_allclose(depth, ref["depth"], rtol=1e-5, atol=1e-5)
+    # list bins (8x8) lie inside the 16x16 tile rectangle that decides which pixels see a Gaussian
+    sub = 2
+    r16 = ref["rect"][vis]
+    rb = rect[vis]
+    has = (rb[:, 2] > rb[:, 0]) & (rb[:, 3] > rb[:, 1])
+    assert has.mean() > 0.5
+    assert np.all(rb[has, :2] >= r16[has, :2] * sub) and np.all(rb[has, 2:] <= r16[has, 2:] * sub)
+    assert np.all(rect[~vis] == 0)
 
 
 def test_binning_vs_numpy(arch):
@@ -145,6 +153,9 @@ def test_numpy_tile_rasterizer_agrees():
     backend.init("cpu")
     g, cam = room_gaussians(3000, 96, 72, seed=1)
     rng = np.random.default_rng()
+    # anisotropic and rotated, so that every gradient group is exercised (isotropic ones have none for quats)
+    g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
+    g.quats[:] = rng.standard_normal(g.quats.shape)
     gc = rng.standard_normal((72, 96, 3)).astype(np.float32)
     gd = rng.standard_normal((72, 96)).astype(np.float32)
     ti_r, np_r = Rasterizer(), NumpyTileRasterizer()

@@ -9,8 +9,13 @@ from .mapping.rasterizer import Camera, GaussianParams
 
 
 def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -> Tuple[GaussianParams, Camera]:
-    """``n`` Gaussians sampled on the room's visible surfaces (flat discs, scene colours) and the camera."""
-    from .io.frame import Intrinsics
+    """``n`` Gaussians as an online mapper would have inserted them in the benchmark room, and a camera.
+
+    Candidates are the depth pixels of the 15 keyframes (every 20th of 300 frames, at 320x240), lifted to 3D
+    with their rendered colour, as SplaTAM-style insertion does; ``n`` of them are kept, each isotropic with the
+    pixel footprint depth / f scaled up so that ``n`` Gaussians still cover the surfaces. The camera is frame 30
+    of the trajectory, looking across the room.
+    """
     from .synth.render import raycast, shade_points
     from .synth.scene import build_scene
     from .synth.trajectory import make_trajectory
@@ -20,10 +25,10 @@ def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -
     sc = build_scene("room", seed)
     prims = sc.arrays()
     poses = make_trajectory(sc, 300, seed)
-    K = SCANNET_K.scaled(160, 120)
-    pts, nrm, alb, pat = [], [], [], []
+    K = SCANNET_K.scaled(320, 240)
     insts = {i.id: i for i in sc.instances}
-    for pose in poses[::10]:  # the surfaces seen along the whole trajectory
+    pts, nrm, alb, pat, foot = [], [], [], [], []
+    for pose in poses[::20]:
         d, p, nr = raycast(pose, K, prims)
         vv, uu = np.nonzero(p >= 0)
         z = d[vv, uu]
@@ -33,23 +38,14 @@ def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -
         ids = prims["instance"][p[vv, uu]]
         alb.append(np.array([insts[i].albedo for i in ids]))
         pat.append(np.array([insts[i].pattern for i in ids]))
-    pts, nrm, alb, pat = (np.concatenate(a) for a in (pts, nrm, alb, pat))
+        foot.append(z / K.fx)
+    pts, nrm, alb, pat, foot = (np.concatenate(a) for a in (pts, nrm, alb, pat, foot))
     pick = rng.choice(len(pts), n, replace=len(pts) < n)
-    means = pts[pick] + rng.normal(0, 0.003, (n, 3))
-    normals = nrm[pick]
-    colors = shade_points(means, normals, alb[pick], pat[pick])
-    # flat discs: the smallest axis along the surface normal
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, normals)
-    s = np.linalg.norm(axis, axis=1, keepdims=True)
-    c = normals @ z
-    ang = np.arctan2(s[:, 0], c)
-    axis = np.where(s > 1e-6, axis / np.maximum(s, 1e-9), [1.0, 0.0, 0.0])
-    quats = np.concatenate([np.cos(ang / 2)[:, None], axis * np.sin(ang / 2)[:, None]], 1)
-    area = 110.0  # m^2 of surface, roughly, for the room: disc radius so that n discs cover it about twice
-    r = np.sqrt(2 * area / (np.pi * n))
-    log_scales = np.log(np.stack([np.full(n, r), np.full(n, r), np.full(n, r * 0.1)], 1) * rng.uniform(0.7, 1.3, (n, 1)))
-    g = GaussianParams.cast(means, log_scales, quats, np.full(n, 2.0), colors)
-    pose = poses[37]
+    means = pts[pick]
+    colors = shade_points(means, nrm[pick], alb[pick], pat[pick])
+    scale = foot[pick] * np.sqrt(len(pts) / n) * 0.8
+    log_scales = np.log(np.repeat(scale[:, None], 3, 1))
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    g = GaussianParams.cast(means, log_scales, quats, np.full(n, 3.0), colors)  # sigma = 0.95
     Kc = SCANNET_K.scaled(width, height)
-    return g, Camera(pose, Kc.fx, Kc.fy, Kc.cx, Kc.cy, width, height)
+    return g, Camera(poses[30], Kc.fx, Kc.fy, Kc.cx, Kc.cy, width, height)

@@ -15,7 +15,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..reference.raster import TILE, Camera
+from ..reference.raster import BIN, Camera
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss"]
 
@@ -139,7 +139,7 @@ class Rasterizer:
 
         n = len(g)
         H, W = cam.height, cam.width
-        tiles_x, tiles_y = (W + TILE - 1) // TILE, (H + TILE - 1) // TILE
+        tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN  # list bins
         nb = max(n, 1)
         mean2d = np.zeros((nb, 2), np.float32)
         conic = np.zeros((nb, 3), np.float32)
@@ -148,7 +148,7 @@ class Rasterizer:
         rect = np.zeros((nb, 4), np.int32)
         w2c = _w2c(cam)
         if n:
-            project_kernel(g.means, g.log_scales, g.quats, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
+            project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
                            self.config.near, n, mean2d, conic, depth, radius, rect)
         tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
         from onlinepg_ti.kernels.raster_forward import PACK, pack_kernel

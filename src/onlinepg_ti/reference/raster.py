@@ -22,6 +22,10 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
 TILE = 16
+# The kernels keep their per-tile lists at BIN x BIN pixels (a sub-tile of TILE), holding a Gaussian only
+# where its exact alpha >= 1/255 box meets the bin: the same pixels composite the same Gaussians as with
+# 16x16 lists, but each pixel walks a shorter list.
+BIN = 8
 FOV_CLAMP = 1.3
 LAMBDA_FLOOR = 0.1
 
