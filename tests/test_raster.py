@@ -177,6 +177,8 @@ def test_schedules_agree_on_a_room():
     backend.init("cpu")
     g, cam = room_gaussians(5000, 128, 96, seed=2)
     rng = np.random.default_rng()
+    g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
+    g.quats[:] = rng.standard_normal(g.quats.shape)
     gc = rng.standard_normal((96, 128, 3)).astype(np.float32)
     gd = rng.standard_normal((96, 128)).astype(np.float32)
     outs, grads = [], []

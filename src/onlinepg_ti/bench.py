@@ -49,7 +49,8 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
                 backend.init(arch)
                 r = Rasterizer()
                 out = r.render(g, cam)
-                r2 = dict(row, arch=arch, pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()))
+                r2 = dict(row, arch=arch, pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()),
+                          mean_last=float(out.ctx["last"].mean()))
                 r2["fwd_ms"] = _median_ms(lambda: r.render(g, cam), repeat)
                 r2["fwdbwd_ms"] = _median_ms(lambda: r.backward(r.render(g, cam), gc, gd), repeat)
                 if with_numpy:
