@@ -202,3 +202,33 @@ def test_tiles_schedule_refused_off_cpu(arch):
         assert RasterConfig().resolved_schedule() == "pixels"
         with pytest.raises(ValueError, match="CPU-only"):
             RasterConfig(schedule="tiles").resolved_schedule()
+
+
+def test_cpu_and_other_archs_give_the_same_images():
+    """cpu against every other arch present (vulkan here, cuda where it exists): images within 1e-4."""
+    from conftest import ARCHS
+    from onlinepg_ti import backend
+    from onlinepg_ti.bench_scene import room_gaussians
+    from onlinepg_ti.mapping.rasterizer import loss_and_backward
+
+    others = [a for a in ARCHS if a != "cpu"]
+    if not others:
+        pytest.skip("no arch besides cpu here")
+    g, cam = room_gaussians(4000, 96, 72, seed=3)
+    rng = np.random.default_rng()
+    rgb, depth = rng.uniform(0, 1, (72, 96, 3)).astype(np.float32), rng.uniform(0, 4, (72, 96)).astype(np.float32)
+    res = {}
+    for a in ["cpu"] + others:
+        backend.init(a)
+        r = Rasterizer(RasterConfig(schedule="pixels"))
+        out = r.render(g, cam)
+        res[a] = (out, loss_and_backward(r, out, rgb, depth))
+    backend.init("cpu")
+    for a in others:
+        for k in ("color", "depth", "alpha"):
+            np.testing.assert_allclose(getattr(res[a][0], k), getattr(res["cpu"][0], k), atol=1e-4, err_msg=f"{k} {a}")
+        assert res[a][1][0] == pytest.approx(res["cpu"][1][0], rel=1e-5)
+        ga, gc = res[a][1][1], res["cpu"][1][1]
+        for name in ("means", "colors", "opacity_logits"):
+            x, y = getattr(ga, name), getattr(gc, name)
+            assert np.linalg.norm(x - y) <= 1e-3 * np.linalg.norm(y) + 1e-7, (a, name)

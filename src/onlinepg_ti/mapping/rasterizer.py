@@ -17,7 +17,8 @@ import numpy as np
 
 from ..reference.raster import BIN, Camera
 
-__all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss"]
+__all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
+           "loss_and_backward"]
 
 
 @dataclass
@@ -209,6 +210,13 @@ class Rasterizer:
                                     cam.height, n, c["radius"], c["conic"], g_mean2d, g_conic, g_z,
                                     g_means, g_ls, g_q)
         return Gradients(g_means[:n], g_ls[:n], g_q[:n], g_op[:n], g_col[:n], g_mean2d[:n])
+
+
+def loss_and_backward(rasterizer: "Rasterizer", out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
+                      alpha: float = 0.9) -> Tuple[float, Gradients]:
+    """Eq. 2 on a rendered view and the gradients of every parameter group: (loss, gradients)."""
+    loss, g_color, g_depth = l1_rgbd_loss(out, rgb, depth, alpha)
+    return loss, rasterizer.backward(out, g_color, g_depth)
 
 
 def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: float = 0.9):
