@@ -55,7 +55,8 @@ def test_matches_brute_force():
     assert len(g.coords) == len(C_ref)
     for row, key in enumerate(map(tuple, g.coords)):
         assert g.C[row] == pytest.approx(C_ref[key], rel=1e-5)
-        np.testing.assert_allclose(g.F[row], F_ref[key] / C_ref[key], rtol=1e-4, atol=1e-5)
+        # F is stored as float16 (grid.npz's type): 11 significant bits
+        np.testing.assert_allclose(g.F[row].astype(np.float64), F_ref[key] / C_ref[key], rtol=2e-3, atol=1e-3)
 
 
 def test_confidence_weighted_average_by_hand():
@@ -70,7 +71,7 @@ def test_confidence_weighted_average_by_hand():
     fus.integrate(fr, b)
     g = fus.grid(None)
     # every voxel saw feature a with c = 1 and b with c = 0.75 the same number of times
-    np.testing.assert_allclose(g.F, np.tile([1 / 1.75, 0.75 / 1.75], (len(g.F), 1)), rtol=1e-6)
+    np.testing.assert_allclose(g.F.astype(np.float64), np.tile([1 / 1.75, 0.75 / 1.75], (len(g.F), 1)), rtol=1e-3)  # float16
 
 
 def test_geometry_only_frames():

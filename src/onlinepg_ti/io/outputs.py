@@ -28,7 +28,7 @@ def write_json(path: os.PathLike | str, data) -> None:
 
 def write_grid(path: os.PathLike | str, grid) -> None:
     write_npz(path, voxel_size=np.float64(grid.voxel_size), coords=grid.coords.astype(np.int32),
-              F=grid.F.astype(np.float16), C=grid.C.astype(np.float32), T=grid.T.astype(np.int32),
+              F=grid.F.astype(np.float16, copy=False), C=grid.C.astype(np.float32), T=grid.T.astype(np.int32),
               K=grid.K.astype(np.float32))
 
 

@@ -19,6 +19,7 @@ from ..io.priors import Priors, TextEmbeddings
 KEY_BITS = 21
 KEY_OFFSET = 1 << (KEY_BITS - 1)  # voxel indices in [-2^20, 2^20): +-31 km at 3 cm
 KEY_MASK = (1 << KEY_BITS) - 1
+CHUNK_ROWS = 1 << 16  # rows per chunk when normalising/classifying the grid
 
 
 def pack_keys(ijk: np.ndarray) -> np.ndarray:
@@ -50,7 +51,7 @@ class Grid:
 
     voxel_size: float
     coords: np.ndarray  # int32 (M, 3)
-    F: np.ndarray  # float32 (M, D)
+    F: np.ndarray  # float16 (M, D), the confidence-weighted mean
     C: np.ndarray  # float32 (M,)
     T: np.ndarray  # int32 (M,), -1 none
     K: np.ndarray  # float32 (M,)
@@ -68,8 +69,11 @@ def classify_voxels(F: np.ndarray, C: np.ndarray, text: Optional[TextEmbeddings]
         return sem
     if text.embeddings.shape[1] != F.shape[1]:
         raise ValueError(f"feature dimension {F.shape[1]} != text embedding dimension {text.embeddings.shape[1]}")
-    has = C > 0
-    sem[has] = np.argmax(F[has] @ text.embeddings.T, axis=1).astype(np.int32)
+    E = text.embeddings.T.astype(np.float32)
+    for a in range(0, len(F), CHUNK_ROWS):  # chunks: F may be float16 and large
+        f = F[a:a + CHUNK_ROWS].astype(np.float32)
+        c = C[a:a + CHUNK_ROWS] > 0
+        sem[a:a + CHUNK_ROWS] = np.where(c, np.argmax(f @ E, axis=1), -1)
     return sem
 
 
@@ -188,9 +192,15 @@ class ReferenceFusion:
         order = self._sorted_rows
         keys = self._sorted_keys
         C = self._C[order]
-        F = self._F[order] if self.dim else np.zeros((len(order), 0), np.float32)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            F = np.where(C[:, None] > 0, F / np.maximum(C[:, None], 1e-12), 0).astype(np.float32)
+        # Normalise in chunks straight into float16 (the grid's storage type): no full-size float32 copies.
+        F = np.zeros((len(order), self.dim or 0), np.float16)
+        if self.dim:
+            for a in range(0, len(order), CHUNK_ROWS):
+                c = C[a:a + CHUNK_ROWS]
+                f = self._F[order[a:a + CHUNK_ROWS]]
+                f /= np.maximum(c, 1e-12)[:, None]
+                f[c <= 0] = 0
+                F[a:a + CHUNK_ROWS] = f
         sem = classify_voxels(F, C, text)
         T = np.full(len(keys), -1, np.int32)
         K = np.zeros(len(keys), np.float32)
