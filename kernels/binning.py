@@ -3,8 +3,8 @@
 Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort library):
   1. ``pair_count_kernel``: per Gaussian, the number of tiles its rectangle covers (no atomics).
   2. Host: exclusive prefix sum over Gaussians -> each Gaussian's first pair slot; P = total pairs.
-  3. ``pair_tiles_kernel``: one thread per pair finds its Gaussian by binary search in the prefix sums,
-     computes its tile, and counts it into the tile (an integer atomic in a flat loop).
+  3. ``pair_tiles_kernel``: one thread per Gaussian writes its (Gaussian, tile) pairs at its offset;
+     ``tile_count_kernel``: one thread per pair counts it into its tile (an integer atomic in a flat loop).
   4. Host: exclusive prefix sum over tiles (a few hundred to a few thousand numbers) -> tile_start.
   5. ``fill_kernel``: one thread per pair claims a slot in its tile (atomic increment) and writes the
      Gaussian index and depth there, in whatever order the atomics gave.
@@ -14,7 +14,7 @@ Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort lib
      per-slot gradients in the backward).
 Every integer atomic sits in a flat loop over pairs: on Vulkan (lavapipe, Taichi 1.7.4) integer atomics
 inside a loop with data-dependent bounds lose increments (tests/test_raster.py::test_binning_vs_numpy).
-Cost: two host prefix sums (N and tiles numbers), O(P log N) binary-search steps, O(P) atomics, and
+Cost: two host prefix sums (N and tiles numbers), O(P) stores, O(P) atomics, and
 sum over tiles of n_t log n_t comparisons.
 """
 import taichi as ti
@@ -28,27 +28,25 @@ def pair_count_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32,
 
 
 @ti.kernel
-def pair_tiles_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32, n_pairs: ti.i32, tiles_x: ti.i32,
+def pair_tiles_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32, tiles_x: ti.i32,
                       offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),  # inclusive prefix sum of counts
                       pair_gauss: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                      pair_tile: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                      tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1)):  # arrives zeroed
-    for p in range(n_pairs):
-        lo = 0
-        hi = n - 1
-        while lo < hi:  # first i with offset_end[i] > p
-            mid = (lo + hi) // 2
-            if offset_end[mid] > p:
-                hi = mid
-            else:
-                lo = mid + 1
-        i = lo
-        local = p - (offset_end[i] - (rect[i, 2] - rect[i, 0]) * (rect[i, 3] - rect[i, 1]))
+                      pair_tile: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """One thread per Gaussian writes its pairs (plain stores; no atomics here)."""
+    for i in range(n):
         w = rect[i, 2] - rect[i, 0]
-        t = (rect[i, 1] + local // w) * tiles_x + rect[i, 0] + local % w
-        pair_gauss[p] = i
-        pair_tile[p] = t
-        ti.atomic_add(tile_count[t], 1)
+        cnt = w * (rect[i, 3] - rect[i, 1])
+        begin = offset_end[i] - cnt
+        for k in range(cnt):
+            pair_gauss[begin + k] = i
+            pair_tile[begin + k] = (rect[i, 1] + k // w) * tiles_x + rect[i, 0] + k % w
+
+
+@ti.kernel
+def tile_count_kernel(n_pairs: ti.i32, pair_tile: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                      tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1)):  # arrives zeroed
+    for p in range(n_pairs):  # a flat loop: see the module docstring
+        ti.atomic_add(tile_count[pair_tile[p]], 1)
 
 
 @ti.kernel

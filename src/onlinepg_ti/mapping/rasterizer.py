@@ -99,7 +99,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     and ``offset_end`` (inclusive prefix sum of pairs per Gaussian).
     """
     from onlinepg_ti.kernels.binning import (fill_kernel, finish_kernel, pair_count_kernel, pair_tiles_kernel,
-                                             sort_tiles_kernel)
+                                             sort_tiles_kernel, tile_count_kernel)
 
     n_tiles = tiles_x * tiles_y
     tile_count = np.zeros(n_tiles, np.int32)
@@ -117,7 +117,9 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
         raise OverflowError(f"{pairs} tile-Gaussian pairs exceed int32 indexing")
     pair_gauss = np.empty(pairs, np.int32)
     pair_tile = np.empty(pairs, np.int32)
-    pair_tiles_kernel(rect, n, pairs, tiles_x, offset_end.astype(np.int32), pair_gauss, pair_tile, tile_count)
+    offset_end = offset_end.astype(np.int32)
+    pair_tiles_kernel(rect, n, tiles_x, offset_end, pair_gauss, pair_tile)
+    tile_count_kernel(pairs, pair_tile, tile_count)
     tile_start[1:] = np.cumsum(tile_count)[:-1]
     gauss_ids = np.empty(pairs, np.int32)
     keys = np.empty(pairs, np.float32)
@@ -125,7 +127,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     sort_tiles_kernel(tile_start, tile_count, gauss_ids, keys)
     pair_slot = np.empty(pairs, np.int32)
     finish_kernel(pairs, pair_gauss, gauss_ids, pair_slot)
-    return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end.astype(np.int32)
+    return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end
 
 
 class Rasterizer:
