@@ -46,24 +46,22 @@ def shared_scene(name: str) -> Path:
     return path
 
 
-@pytest.fixture(scope="session")
-def clean_small(tmp_path_factory):
-    """A small clean scene (40 frames, priors every 5th, D = 24), rendered once per session."""
+def _small_scene(tmp_path_factory, noise: str):
+    """A small scene (40 frames, priors every 5th, D = 24), rendered once per session."""
     from onlinepg_ti import backend
     from onlinepg_ti.synth import SynthOptions, synthesize
 
     backend.init("cpu")
-    out = tmp_path_factory.mktemp("clean_small")
-    synthesize(out, SynthOptions(scene="small", noise="clean", seed=3, frames=40, dim=24, prior_every=5))
+    out = tmp_path_factory.mktemp(f"{noise}_small")
+    synthesize(out, SynthOptions(scene="small", noise=noise, seed=3, frames=40, dim=24, prior_every=5))
     return out
+
+
+@pytest.fixture(scope="session")
+def clean_small(tmp_path_factory):
+    return _small_scene(tmp_path_factory, "clean")
 
 
 @pytest.fixture(scope="session")
 def realistic_small(tmp_path_factory):
-    from onlinepg_ti import backend
-    from onlinepg_ti.synth import SynthOptions, synthesize
-
-    backend.init("cpu")
-    out = tmp_path_factory.mktemp("realistic_small")
-    synthesize(out, SynthOptions(scene="small", noise="realistic", seed=3, frames=40, dim=24, prior_every=5))
-    return out
+    return _small_scene(tmp_path_factory, "realistic")

@@ -12,27 +12,36 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from ..config import MappingConfig
 from .rasterizer import GaussianParams, Gradients
 
 GROUPS = {"means": 3, "log_scales": 3, "quats": 4, "opacity_logits": 1, "colors": 3}
 TAGS = {"keyframe": np.int32, "mask_id": np.int32}
 
 
+_PAPER = MappingConfig()  # the learning rates are named once, in the config
+
+
 @dataclass
 class AdamConfig:
-    """The paper's learning rates (supplement): position, opacity, scale, colour, rotation."""
+    """Adam per parameter group; defaults are the paper's rates (``mapping.lr_*`` in configs/default.yaml)."""
 
-    lr_means: float = 0.00015
-    lr_opacity_logits: float = 0.05
-    lr_log_scales: float = 0.001
-    lr_colors: float = 0.001
-    lr_quats: float = 0.01
+    lr_means: float = _PAPER.lr_position
+    lr_opacity_logits: float = _PAPER.lr_opacity
+    lr_log_scales: float = _PAPER.lr_scale
+    lr_colors: float = _PAPER.lr_color
+    lr_quats: float = _PAPER.lr_rotation
     beta1: float = 0.9
     beta2: float = 0.999
     eps: float = 1e-15  # as 3DGS' optimiser
 
     def lr(self, group: str) -> float:
         return getattr(self, f"lr_{group}")
+
+    @staticmethod
+    def from_mapping(m: MappingConfig) -> "AdamConfig":
+        """The rates of a resolved config (so ``--set mapping.lr_position=...`` reaches the optimiser)."""
+        return AdamConfig(m.lr_position, m.lr_opacity, m.lr_scale, m.lr_color, m.lr_rotation)
 
 
 class GaussianStore:
