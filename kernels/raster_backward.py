@@ -11,9 +11,9 @@ and alpha = sigma exp(power) (when not clamped at 0.99) carries dL/dalpha to the
 sigmoid), the 2D mean and the conic. Gradients go to one row per list *slot* (``grad_slot``, 10 numbers:
 mean2d x y, conic a b c, logit, colour r g b, z); ``reduce_kernel`` then sums each Gaussian's slots, so no
 gradient is added with a global per-Gaussian atomic. Two schedules fill ``grad_slot``:
-  - ``backward_tiles_kernel`` (CPU): one thread per tile walks the list once, back to front, over the tile's
-    256 pixels, keeping each pixel's replay state (T, S, S_D) in a scratch image; no atomics at all, so the
-    result is deterministic.
+  - ``backward_tiles_kernel`` (CPU only, see RasterConfig): one thread per bin walks the list once, back to
+    front, over the pixels of each Gaussian's alpha >= 1/255 box, keeping each pixel's replay state (T, S, S_D)
+    in a scratch image; no atomics at all, so the result is deterministic.
   - ``backward_pixels_kernel`` (GPU): one thread per pixel, float atomics into the slot rows (contention only
     among the pixels of one tile).
 """
@@ -94,25 +94,33 @@ def backward_tiles_kernel(
                 state[v, u, 3] = T * bg_b
                 state[v, u, 4] = 0.0
                 max_last = ti.max(max_last, last[v, u])
+        x1 = ti.min(x0 + BIN, W)
+        y1 = ti.min(y0 + BIN, H)
         jj = max_last - 1
         while jj >= 0:
             j = start + jj
             acc = ti.Vector.zero(ti.f32, NGRAD)
-            for l in range(TILE_PIXELS):
-                u = x0 + l % BIN
-                v = y0 + l // BIN
-                if u < W and v < H and jj < last[v, u]:
-                    S = ti.Vector([state[v, u, 1], state[v, u, 2], state[v, u, 3]])
-                    gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
-                    hit, T, S, SD, g = _slot_terms(packed, j, u, v, state[v, u, 0], S, state[v, u, 4], gC,
-                                                   grad_depth_img[v, u])
-                    if hit:
-                        acc += g
-                        state[v, u, 0] = T
-                        state[v, u, 1] = S[0]
-                        state[v, u, 2] = S[1]
-                        state[v, u, 3] = S[2]
-                        state[v, u, 4] = SD
+            mx, my, ex, ey = packed[j, 0], packed[j, 1], packed[j, 11], packed[j, 12]
+            if ex > 0:  # only the pixels of the box where alpha can reach 1/255 (see raster_forward.pack)
+                # clamp in float before the cast: a Gaussian near the camera plane has a huge 2D mean
+                bu0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
+                bu1 = ti.cast(ti.min(ti.max(ti.floor(mx + ex) + 1.0, x0), x1), ti.i32)
+                bv0 = ti.cast(ti.min(ti.max(ti.ceil(my - ey), y0), y1), ti.i32)
+                bv1 = ti.cast(ti.min(ti.max(ti.floor(my + ey) + 1.0, y0), y1), ti.i32)
+                for v in range(bv0, bv1):
+                    for u in range(bu0, bu1):
+                        if jj < last[v, u]:
+                            S = ti.Vector([state[v, u, 1], state[v, u, 2], state[v, u, 3]])
+                            gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
+                            hit, T, S, SD, g = _slot_terms(packed, j, u, v, state[v, u, 0], S, state[v, u, 4], gC,
+                                                           grad_depth_img[v, u])
+                            if hit:
+                                acc += g
+                                state[v, u, 0] = T
+                                state[v, u, 1] = S[0]
+                                state[v, u, 2] = S[1]
+                                state[v, u, 3] = S[2]
+                                state[v, u, 4] = SD
             for q in ti.static(range(NGRAD)):
                 grad_slot[j, q] = acc[q]
             jj -= 1

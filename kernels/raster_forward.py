@@ -14,7 +14,7 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, T_MIN
 
-PACK = 11  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma))
+PACK = 13  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255
 TILE_PIXELS = BIN * BIN  # pixels of one list bin
 
 
@@ -33,7 +33,19 @@ def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=
             packed[s, 6 + k] = colors[g, k]
         packed[s, 5] = op
         packed[s, 9] = depth[g]
-        packed[s, 10] = ti.log(ALPHA_MIN / op)  # alpha < 1/255 whenever power < this
+        thr = ti.log(ALPHA_MIN / op)  # alpha < 1/255 whenever power < thr
+        packed[s, 10] = thr
+        # Bounding box of the ellipse power >= thr (d^T Q d <= -2 thr): |dx| <= sqrt(-2 thr Sigma'_xx), +1 px
+        # for rounding. Every pixel outside it has alpha < 1/255; the per-bin backward visits only the box.
+        a, b, c = conic[g, 0], conic[g, 1], conic[g, 2]
+        det = a * c - b * b
+        ex = -1.0
+        ey = -1.0
+        if thr < 0 and det > 0:
+            ex = ti.sqrt(-2.0 * thr * c / det) + 1.0
+            ey = ti.sqrt(-2.0 * thr * a / det) + 1.0
+        packed[s, 11] = ex
+        packed[s, 12] = ey
 
 
 @ti.func
