@@ -127,7 +127,7 @@ def test_text_prototypes_have_designed_similarities():
 def test_features_clean_exact_and_realistic_noisy():
     from onlinepg_ti.synth.noise import _random_unit, modality_offset
 
-    D = 64
+    D = 128
     E = text_prototypes(D)
     m = np.zeros((30, 40), np.int32)
     m[:, :20], m[:, 20:] = 1, 2
@@ -137,23 +137,26 @@ def test_features_clean_exact_and_realistic_noisy():
     f, conf = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["clean"], rng)
     np.testing.assert_allclose(f[5, 5].astype(np.float32), E[cls[1]], atol=2e-3)
     assert conf is None
-    hits = []
-    for _ in range(60):  # 120 (view, instance) draws: P(no confusion at all) = 0.92^120 < 1e-4
-        f, conf = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["realistic"], rng)
-        pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1).reshape(30, 40)
-        hits.append(np.mean(pred[:, 2:18] == cls[1]))
-        cos_own = f[5, 5].astype(np.float32) @ E[cls[1]]
-        assert cos_own < 0.95  # the modality gap and noise are there
-        assert conf.min() < 1 and conf.max() == 1
-    assert 0.6 < np.mean(hits) < 0.995  # mostly right, sometimes confused
-    # A drifted instance is wrong in (nearly) every view: fusing views cannot fix it.
+
+    def as_class(drifts, c, scenes=12, views=15):
+        """Fraction of the table's pixels classified as class c, over scenes (instance noise) and views."""
+        out = []
+        for _ in range(scenes):
+            inst = {k: _random_unit(rng, (), D) for k in (1, 2)}
+            for _ in range(views):
+                f, conf = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["realistic"], rng, drifts)
+                assert conf.min() < 1 and conf.max() == 1
+                assert f[5, 5].astype(np.float32) @ E[cls[1]] < 0.95  # the modality gap and noise are there
+                pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1).reshape(30, 40)
+                out.append(np.mean(pred[:, 2:18] == c))
+        return float(np.mean(out))
+
+    right = as_class(None, cls[1])
+    assert 0.6 < right < 0.99  # mostly right, sometimes confused (seen: ~0.92 at D = 64)
+    # A drifted instance is seen as the other class far more often, and in every view alike, so fusing views
+    # cannot average it away (table and desk are 0.8 similar: a 0.6 mix flips about half the pixels).
     desk = CLASSES.index("desk")
-    wrong = []
-    for _ in range(10):
-        f, _ = noisy_features(m, cls, E, modality_offset(D), inst, NOISE_PRESETS["realistic"], rng, {1: (desk, 0.6)})
-        pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1).reshape(30, 40)
-        wrong.append(np.mean(pred[:, 2:18] == desk))
-    assert np.mean(wrong) > 0.7
+    assert as_class({1: (desk, 0.6)}, desk) > as_class(None, desk) + 0.2
 
 
 def test_drifts_are_per_instance_and_deterministic():
