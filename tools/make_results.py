@@ -10,6 +10,7 @@ minutes on 2 CPU cores with the defaults.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import os
@@ -24,22 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def machine() -> str:
     cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    with contextlib.suppress(OSError):  # not Linux: no /proc
+        cpu = next(l for l in open("/proc/cpuinfo") if l.startswith("model name")).split(":", 1)[1].strip()
     import numpy
     import taichi
 
     mem = ""
-    try:
+    with contextlib.suppress(OSError, StopIteration):
         kb = int(next(l for l in open("/proc/meminfo") if l.startswith("MemTotal")).split()[1])
         mem = f", {kb / 2**20:.0f} GiB RAM"
-    except (OSError, StopIteration):
-        pass
     tv = ".".join(map(str, taichi.__version__)) if isinstance(taichi.__version__, tuple) else taichi.__version__
     return (f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; Python "
             f"{platform.python_version()}, numpy {numpy.__version__}, Taichi {tv}")

@@ -5,6 +5,7 @@ arch that does not come up is a :class:`BackendError`. ``auto`` tries cuda, then
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Optional
 
@@ -74,11 +75,9 @@ def available() -> list:
     previous = _current
     found = []
     for name in ARCHS:
-        try:
+        with contextlib.suppress(Exception):  # a broken driver is "not available", whatever it raises
             if _try_init(name):
                 found.append(name)
-        except Exception:  # a broken driver is "not available", whatever it raises
-            pass
     globals()["_current"] = None
     if previous is not None:
         init(previous)

@@ -47,5 +47,4 @@ def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -
     log_scales = np.log(np.repeat(scale[:, None], 3, 1))
     quats = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
     g = GaussianParams.cast(means, log_scales, quats, np.full(n, 3.0), colors)  # sigma = 0.95
-    Kc = SCANNET_K.scaled(width, height)
-    return g, Camera(poses[30], Kc.fx, Kc.fy, Kc.cx, Kc.cy, width, height)
+    return g, Camera.from_intrinsics(poses[30], SCANNET_K.scaled(width, height))

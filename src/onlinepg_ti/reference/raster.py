@@ -43,6 +43,11 @@ class Camera:
     height: int
     near: float = 0.01
 
+    @classmethod
+    def from_intrinsics(cls, pose: np.ndarray, K, near: float = 0.01) -> "Camera":
+        """A camera from a reader's ``Intrinsics`` (``onlinepg_ti.io.frame``) and a camera-to-world pose."""
+        return cls(np.asarray(pose, np.float64), K.fx, K.fy, K.cx, K.cy, K.width, K.height, near)
+
     def world_to_camera(self):
         R = self.pose[:3, :3].T
         return R, -R @ self.pose[:3, 3]
