@@ -158,3 +158,30 @@ def test_bench_raster_prints_side_by_side(tmp_path, capsys):
     assert "numpy fwd" in text and "x f+b" in text
     rows = json.loads((tmp_path / "b.json").read_text())
     assert rows[0]["arch"] == "cpu" and rows[0]["speedup_fwdbwd"] > 0 and rows[0]["pairs"] > 0
+
+
+def test_run_keeps_the_map_when_gt_does_not_fit(clean_small, tmp_path, capsys):
+    """A GT label missing from the vocabulary: `run` still succeeds (the map is fine), `eval` is the strict one."""
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    labels = json.loads((scene / "gt" / "labels.json").read_text())
+    labels[0]["name"] = "no such thing"
+    (scene / "gt" / "labels.json").write_text(json.dumps(labels))
+    out = tmp_path / "run"
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    assert code == 0 and "evaluation skipped" in err and "no such thing" in err
+    assert (out / "grid.npz").exists() and not (out / "metrics.json").exists()
+    code, _, err = run_cli(["eval", out, "--gt", scene], capsys)
+    assert code == 2 and "no such thing" in err
+
+
+def test_priors_with_foreign_stems_are_reported(clean_small, tmp_path, capsys):
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    for sub in ("masks", "features", "confidence"):
+        d = scene / "priors" / sub
+        if d.is_dir():
+            for f in d.iterdir():
+                f.rename(d / f"{int(f.stem):06d}{f.suffix}")  # 0.png -> 000000.png: no longer the colour stems
+    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--no-eval"], capsys)
+    assert code == 0 and "none for the keyframes" in err and "000000" in err

@@ -107,6 +107,13 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         if progress:
             progress(step + 1, len(kf_idx), {"voxels": fusion.n})
 
+    if priors.exists and n_kf and not n_kf_priors and error is None:
+        have = sorted(priors.available_stems())[:3]
+        want = [seq.refs[i].stem for i in kf_idx[:3]]
+        msg = (f"{priors_dir} has priors, but none for the keyframes: keyframe stems look like {want}, "
+               f"prior files like {have}; everything was mapped for geometry only")
+        log.warning(msg)
+        warnings.append(msg)
     t2 = time.perf_counter()
     grid = fusion.grid(text, cfg.fusion.min_instance_voxels)
     names = text.names if text else None
@@ -135,7 +142,13 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         from .eval.evaluate import evaluate_run
 
         name = Path(gt_dir).resolve().name
-        m = evaluate_run(out_dir, gt_dir, cfg.eval.radius, cfg.eval.exclude_classes)
+        try:
+            m = evaluate_run(out_dir, gt_dir, cfg.eval.radius, cfg.eval.exclude_classes)
+        except DataError as exc:
+            # The map is written and valid; a GT that does not fit the vocabulary is for `eval` to report.
+            log.warning("mapping done, evaluation skipped: %s", exc)
+            result.warnings.append(f"evaluation skipped: {exc}")
+            return result
         result.metrics = {"scenes": {name: m}, "mean": {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}}
         write_json(out_dir / "metrics.json", result.metrics)
     return result
