@@ -6,7 +6,6 @@ an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` 
 """
 import taichi as ti
 
-import math
 
 from onlinepg_ti.reference.raster import ALPHA_MIN, BIN, EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
 

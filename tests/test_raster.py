@@ -3,8 +3,8 @@ against central finite differences of the reference, and an optimisation that mu
 import numpy as np
 import pytest
 
-from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer, l1_rgbd_loss
-from onlinepg_ti.reference.raster import loss_reference, project_reference, render_reference
+from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer
+from onlinepg_ti.reference.raster import project_reference, render_reference
 from onlinepg_ti.synth.trajectory import look_at
 
 
@@ -30,6 +30,17 @@ def assert_images_close(got, want, atol, scale=1.0):
     err = err.reshape(err.shape[0], err.shape[1], -1).max(-1)
     assert np.mean(err <= atol) >= 0.999, f"{np.mean(err > atol):.4%} of pixels differ by more than {atol}"
     assert err.max() <= 5e-3 * scale, f"max error {err.max():.2e}"
+
+
+def anisotropic_room(n, width, height, seed, rng):
+    """The benchmark room's Gaussians, made anisotropic and rotated so every gradient group is exercised
+    (isotropic Gaussians have no quaternion gradient)."""
+    from onlinepg_ti.bench_scene import room_gaussians
+
+    g, cam = room_gaussians(n, width, height, seed=seed)
+    g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
+    g.quats[:] = rng.standard_normal(g.quats.shape)
+    return g, cam
 
 
 def as64(g):
@@ -157,15 +168,11 @@ def test_gradients_match_finite_differences(arch, trial, schedule):
 def test_numpy_tile_rasterizer_agrees():
     """The benchmark's numpy baseline does the same work: same images, same gradients (float32)."""
     from onlinepg_ti import backend
-    from onlinepg_ti.bench_scene import room_gaussians
     from onlinepg_ti.reference.raster_tiles import NumpyTileRasterizer
 
     backend.init("cpu")
-    g, cam = room_gaussians(3000, 96, 72, seed=1)
     rng = np.random.default_rng()
-    # anisotropic and rotated, so that every gradient group is exercised (isotropic ones have none for quats)
-    g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
-    g.quats[:] = rng.standard_normal(g.quats.shape)
+    g, cam = anisotropic_room(3000, 96, 72, 1, rng)
     gc = rng.standard_normal((72, 96, 3)).astype(np.float32)
     gd = rng.standard_normal((72, 96)).astype(np.float32)
     ti_r, np_r = Rasterizer(), NumpyTileRasterizer()
@@ -182,13 +189,10 @@ def test_numpy_tile_rasterizer_agrees():
 def test_schedules_agree_on_a_room():
     """tiles and pixels backward schedules: the same gradients on a realistic view (CPU, where both run)."""
     from onlinepg_ti import backend
-    from onlinepg_ti.bench_scene import room_gaussians
 
     backend.init("cpu")
-    g, cam = room_gaussians(5000, 128, 96, seed=2)
     rng = np.random.default_rng()
-    g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
-    g.quats[:] = rng.standard_normal(g.quats.shape)
+    g, cam = anisotropic_room(5000, 128, 96, 2, rng)
     gc = rng.standard_normal((96, 128, 3)).astype(np.float32)
     gd = rng.standard_normal((96, 128)).astype(np.float32)
     outs, grads = [], []

@@ -1,7 +1,6 @@
 """Every layout of DATA.md §1 on tiny generated fixtures, and on the real frames in ../shared/data."""
 import logging
 
-import cv2
 import numpy as np
 import pytest
 

@@ -72,13 +72,14 @@ def current() -> Optional[str]:
 
 def available() -> list:
     """The archs that initialise here (probes each; resets Taichi, then restores the previous arch)."""
+    global _current
     previous = _current
     found = []
     for name in ARCHS:
         with contextlib.suppress(Exception):  # a broken driver is "not available", whatever it raises
             if _try_init(name):
                 found.append(name)
-    globals()["_current"] = None
+    _current = None
     if previous is not None:
         init(previous)
     return found

@@ -8,7 +8,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import List
 
-import numpy as np
 
 from ..errors import DataError
 from .frame import FrameRef, Intrinsics, SequenceReader, numeric_stem_key, read_matrix

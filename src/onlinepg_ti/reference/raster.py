@@ -164,12 +164,3 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
     if features is not None:
         res["features"] = out[..., 4:]
     return res
-
-
-def loss_reference(render: dict, target_rgb: np.ndarray, target_depth: np.ndarray, alpha: float = 0.9) -> float:
-    """Eq. 2: alpha * L1(colour) + (1 - alpha) * L1(depth). Colour: mean over H x W x 3; depth: mean over the
-    pixels with valid (> 0) target depth."""
-    lc = np.abs(render["color"] - target_rgb).mean()
-    valid = target_depth > 0
-    ld = np.abs(render["depth"] - target_depth)[valid].sum() / max(int(valid.sum()), 1)
-    return float(alpha * lc + (1 - alpha) * ld)

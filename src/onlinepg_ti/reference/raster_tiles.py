@@ -7,11 +7,10 @@ float32 like the kernels, so the benchmark compares like with like.
 """
 from __future__ import annotations
 
-from typing import Optional
 
 import numpy as np
 
-from .raster import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_MIN, TILE, Camera, project_reference, quat_to_rotmat
+from .raster import ALPHA_MAX, ALPHA_MIN, FOV_CLAMP, T_MIN, TILE, Camera, project_reference, quat_to_rotmat
 
 F = np.float32
 

@@ -7,7 +7,7 @@ under-segmentation noise of the 2D priors). World frame: z up, metres, floor at 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
