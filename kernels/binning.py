@@ -12,7 +12,13 @@ Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort lib
      in place, no scratch memory, deterministic because pair indices enumerate Gaussians in order.
   7. ``finish_kernel``: slots get their Gaussian; pairs learn their slot (for the atomic-free reduction of
      per-slot gradients in the backward).
-Every integer atomic sits in a flat loop over pairs: on Vulkan (lavapipe, Taichi 1.7.4) integer atomics
+On the CPU a cheaper scheme replaces steps 3-7 (``RasterConfig.sort = ordered``, the CPU default):
+  3'. ``bin_count_kernel``: per Gaussian, add 1 to each bin of its rectangle (integer atomics).
+  4'. Host: prefix sum over bins -> tile_start; a stable argsort of the visible Gaussians by depth.
+  5'. ``fill_ordered_kernel``: one serial pass over the Gaussians in depth order appends each to its bins'
+      lists, so every list comes out sorted by (depth, Gaussian index) with no sort at all, and each pair
+      learns its slot. The same lists and slots as steps 3-7, bit for bit; serial, so only for CPUs.
+Every integer atomic of the portable scheme sits in a flat loop over pairs: on Vulkan (lavapipe, Taichi 1.7.4) integer atomics
 inside a loop with data-dependent bounds lose increments (tests/test_raster.py::test_binning_vs_numpy).
 Cost: two host prefix sums (N and tiles numbers), O(P) stores, O(P) atomics, and
 sum over tiles of n_t log n_t comparisons.
@@ -122,3 +128,36 @@ def sort_tiles_kernel(tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
             _swap(keys, gauss_ids, base, base + end)
             _sift_down(keys, gauss_ids, base, 0, end)
             end -= 1
+
+
+@ti.kernel
+def bin_count_kernel(rect: ti.types.ndarray(dtype=ti.i32, ndim=2), n: ti.i32, tiles_x: ti.i32,
+                     tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1)):  # arrives zeroed
+    """CPU scheme, step 3': pairs per bin (atomics inside a data-dependent loop: fine on CPUs only)."""
+    for i in range(n):
+        for y in range(rect[i, 1], rect[i, 3]):
+            for x in range(rect[i, 0], rect[i, 2]):
+                ti.atomic_add(tile_count[y * tiles_x + x], 1)
+
+
+@ti.kernel
+def fill_ordered_kernel(order: ti.types.ndarray(dtype=ti.i32, ndim=1), n_order: ti.i32,
+                        rect: ti.types.ndarray(dtype=ti.i32, ndim=2), tiles_x: ti.i32,
+                        offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                        cursor: ti.types.ndarray(dtype=ti.i32, ndim=1),  # arrives = tile_start
+                        gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                        pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """CPU scheme, step 5': append the Gaussians in depth order to their bins (one serial pass)."""
+    ti.loop_config(serialize=True)
+    for j in range(n_order):
+        i = order[j]
+        w = rect[i, 2] - rect[i, 0]
+        p = offset_end[i] - w * (rect[i, 3] - rect[i, 1])
+        for y in range(rect[i, 1], rect[i, 3]):  # the pair order of pair_tiles_kernel: row-major
+            for x in range(rect[i, 0], rect[i, 2]):
+                t = y * tiles_x + x
+                s = cursor[t]
+                cursor[t] = s + 1
+                gauss_ids[s] = i
+                pair_slot[p] = s
+                p += 1

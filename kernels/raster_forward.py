@@ -19,22 +19,22 @@ TILE_PIXELS = BIN * BIN  # pixels of one list bin
 
 
 @ti.kernel
-def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2), conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                depth: ti.types.ndarray(dtype=ti.f32, ndim=1), opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                colors: ti.types.ndarray(dtype=ti.f32, ndim=2), packed: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-    for s in range(n_slots):
-        g = gauss_ids[s]
+def pack_gauss_kernel(n: ti.i32, mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                      conic: ti.types.ndarray(dtype=ti.f32, ndim=2), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                      opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                      colors: ti.types.ndarray(dtype=ti.f32, ndim=2), rows: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    """One row of PACK numbers per Gaussian (the exp, log and sqrt once per Gaussian, not once per slot)."""
+    for g in range(n):
         op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
-        packed[s, 0] = mean2d[g, 0]
-        packed[s, 1] = mean2d[g, 1]
+        rows[g, 0] = mean2d[g, 0]
+        rows[g, 1] = mean2d[g, 1]
         for k in ti.static(range(3)):
-            packed[s, 2 + k] = conic[g, k]
-            packed[s, 6 + k] = colors[g, k]
-        packed[s, 5] = op
-        packed[s, 9] = depth[g]
+            rows[g, 2 + k] = conic[g, k]
+            rows[g, 6 + k] = colors[g, k]
+        rows[g, 5] = op
+        rows[g, 9] = depth[g]
         thr = ti.log(ALPHA_MIN / op)  # alpha < 1/255 whenever power < thr
-        packed[s, 10] = thr
+        rows[g, 10] = thr
         # Bounding box of the ellipse power >= thr (d^T Q d <= -2 thr): |dx| <= sqrt(-2 thr Sigma'_xx), +1 px
         # for rounding. Every pixel outside it has alpha < 1/255; the per-bin backward visits only the box.
         a, b, c = conic[g, 0], conic[g, 1], conic[g, 2]
@@ -44,8 +44,18 @@ def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=
         if thr < 0 and det > 0:
             ex = ti.sqrt(-2.0 * thr * c / det) + 1.0
             ey = ti.sqrt(-2.0 * thr * a / det) + 1.0
-        packed[s, 11] = ex
-        packed[s, 12] = ey
+        rows[g, 11] = ex
+        rows[g, 12] = ey
+
+
+@ti.kernel
+def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                rows: ti.types.ndarray(dtype=ti.f32, ndim=2), packed: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    """Slot s gets its Gaussian's row, so compositing streams the rows of a bin in list order."""
+    for s in range(n_slots):
+        g = gauss_ids[s]
+        for k in ti.static(range(PACK)):
+            packed[s, k] = rows[g, k]
 
 
 @ti.func

@@ -93,9 +93,14 @@ def test_projection_matches_reference(arch):
     assert np.all(rect[~vis] == 0)
 
 
-def test_binning_vs_numpy(arch):
-    """Per-tile lists equal a numpy bucketing sorted by (depth, index), on every arch (integer atomics)."""
+@pytest.mark.parametrize("sort", ["heap", "ordered"])
+def test_binning_vs_numpy(arch, sort):
+    """Per-tile lists equal a numpy bucketing sorted by (depth, index), on every arch (integer atomics);
+    the CPU-only ordered scheme on the CPU."""
     from onlinepg_ti.mapping.rasterizer import bin_gaussians
+
+    if sort == "ordered" and arch != "cpu":
+        pytest.skip("the ordered binning is a serial pass: CPU only")
 
     rng = np.random.default_rng()
     n, tiles_x, tiles_y = 3000, 12, 9
@@ -104,7 +109,7 @@ def test_binning_vs_numpy(arch):
     rect = np.stack([x0, y0, np.minimum(x0 + rng.integers(0, 5, n), tiles_x),
                      np.minimum(y0 + rng.integers(0, 4, n), tiles_y)], 1).astype(np.int32)
     depth = rng.choice(np.linspace(0.5, 5, 200), n).astype(np.float32)  # many ties: index breaks them
-    start, count, ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
+    start, count, ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y, sort)
     area = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
     assert pairs == area.sum() and count.sum() == pairs
     for t in range(tiles_x * tiles_y):

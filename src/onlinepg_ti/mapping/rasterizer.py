@@ -30,6 +30,18 @@ class RasterConfig:
     # backward schedule: "tiles" (one thread per tile, no atomics, deterministic: best on CPUs), "pixels"
     # (one thread per pixel, float atomics: GPUs), or "auto" (tiles on cpu, pixels elsewhere).
     schedule: str = "auto"
+    # binning: "ordered" (a stable depth argsort + one serial pass: CPUs), "heap" (parallel counting and a
+    # heap sort per bin: every backend), or "auto" (ordered on cpu, heap elsewhere). Identical lists.
+    sort: str = "auto"
+
+    def resolved_sort(self) -> str:
+        from onlinepg_ti import backend
+
+        if self.sort == "auto":
+            return "ordered" if (backend.current() or "cpu") == "cpu" else "heap"
+        if self.sort not in ("ordered", "heap"):
+            raise ValueError(f"RasterConfig.sort must be auto, ordered or heap, got {self.sort!r}")
+        return self.sort
 
     def resolved_schedule(self) -> str:
         from onlinepg_ti import backend
@@ -91,7 +103,7 @@ def _w2c(cam: Camera) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([R, t[:, None]], 1), dtype=np.float32)
 
 
-def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int):
+def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int, sort: str = "heap"):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
 
     Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one slot per pair),
@@ -115,9 +127,20 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
         return empty
     if pairs >= 2**31:
         raise OverflowError(f"{pairs} tile-Gaussian pairs exceed int32 indexing")
+    offset_end = offset_end.astype(np.int32)
+    if sort == "ordered":
+        from onlinepg_ti.kernels.binning import bin_count_kernel, fill_ordered_kernel
+
+        bin_count_kernel(rect, n, tiles_x, tile_count)
+        tile_start[1:] = np.cumsum(tile_count)[:-1]
+        vis = np.nonzero(per_gauss)[0]
+        order = vis[np.argsort(depth[vis], kind="stable")].astype(np.int32)
+        gauss_ids = np.empty(pairs, np.int32)
+        pair_slot = np.empty(pairs, np.int32)
+        fill_ordered_kernel(order, len(order), rect, tiles_x, offset_end, tile_start.copy(), gauss_ids, pair_slot)
+        return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end
     pair_gauss = np.empty(pairs, np.int32)
     pair_tile = np.empty(pairs, np.int32)
-    offset_end = offset_end.astype(np.int32)
     pair_tiles_kernel(rect, n, tiles_x, offset_end, pair_gauss, pair_tile)
     tile_count_kernel(pairs, pair_tile, tile_count)
     tile_start[1:] = np.cumsum(tile_count)[:-1]
@@ -153,12 +176,15 @@ class Rasterizer:
         if n:
             project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
                            self.config.near, n, mean2d, conic, depth, radius, rect)
-        tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(rect, depth, n, tiles_x, tiles_y)
-        from onlinepg_ti.kernels.raster_forward import PACK, pack_kernel
+        tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
+            rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort())
+        from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
 
         packed = np.zeros((max(pairs, 1), PACK), np.float32)
         if pairs:
-            pack_kernel(pairs, gauss_ids, mean2d, conic, depth, g.opacity_logits, g.colors, packed)
+            rows = np.empty((nb, PACK), np.float32)
+            pack_gauss_kernel(n, mean2d, conic, depth, g.opacity_logits, g.colors, rows)
+            pack_kernel(pairs, gauss_ids, rows, packed)
         nf = 0 if features is None else features.shape[1]
         feats = np.ascontiguousarray(features, np.float32) if nf else np.zeros((1, 1), np.float32)
         color = np.empty((H, W, 3), np.float32)
