@@ -15,16 +15,16 @@ $(BIN)/python:
 install: $(BIN)/python
 	$(BIN)/pip install -q '.[test]'
 
-# Synthesise the default benchmark room, map it with the reference fusion, evaluate, print the metric table.
+# Synthesise the default benchmark room, map it (3DGS at half resolution + reference fusion), evaluate, print the table.
 demo: install
 	$(BIN)/onlinepg-ti synth $(SCENE) --scene room --noise realistic --seed 0
-	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN)
+	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --set mapping.render_scale=0.5
 	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
 
 test: install
 	$(BIN)/python -m pytest
 
-# Regenerate docs/RESULTS.md (about 15 minutes on 2 cores).
+# Regenerate docs/RESULTS.md (about an hour on 2 cores).
 results: install
 	$(BIN)/python tools/make_results.py
 

@@ -11,10 +11,19 @@ runtime:
   arch: cpu             # cpu | cuda | vulkan | auto
   seed: 0
 mapping:
+  enabled: true         # false: no Gaussians; the grids are fused from the depth alone
   keyframe_every: 20    # a keyframe every 20 frames
   alpha: 0.9            # eq. 2: L = alpha * L1(colour) + (1 - alpha) * L1(depth)
   iterations: 20        # optimisation iterations per new keyframe
-  history_keyframes: 5  # random past keyframes per iteration
+  history_keyframes: 5  # past keyframes drawn at random once per new keyframe
+  batch: all            # all: each iteration = new + history keyframes, one Adam step; one: cycle through them
+  render_scale: 1.0     # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels)
+  insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
+  insert_silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
+  insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
+  prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
+  prune_scale: 0.5      # ... or larger than this (metres)
+  quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05
   lr_scale: 0.001

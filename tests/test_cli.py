@@ -11,6 +11,9 @@ import yaml
 from conftest import ARCHS, shared_scene
 from onlinepg_ti.cli import main
 
+# The fusion tests map no Gaussians (the grids do not depend on them yet); tests/test_mapping.py runs the mapper.
+FUSION_ONLY = ["--set", "mapping.enabled=false"]
+
 
 def run_cli(args, capsys):
     code = main([str(a) for a in args])
@@ -18,7 +21,7 @@ def run_cli(args, capsys):
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("cmd", ["synth", "info", "run", "eval"])
+@pytest.mark.parametrize("cmd", ["synth", "info", "run", "render", "eval", "bench"])
 def test_every_subcommand_has_help(cmd, capsys):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])
@@ -41,7 +44,7 @@ def test_clean_oracle_agrees(clean_small, tmp_path, capsys):
     """Exact priors + the reference fusion + the evaluator: near-perfect semantics and stuff (benchmark,
     readers and evaluator agree)."""
     out = tmp_path / "run"
-    code, text, err = run_cli(["run", clean_small, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    code, text, err = run_cli(["run", clean_small, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())["mean"]
     assert m["mIoU"] >= 93 and m["PRQ_S"] >= 90, m
@@ -62,7 +65,7 @@ def test_realistic_scores_lower_than_clean(clean_small, realistic_small, tmp_pat
     res = {}
     for name, scene in (("clean", clean_small), ("realistic", realistic_small)):
         out = tmp_path / name
-        code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+        code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
         assert code == 0, err
         res[name] = json.loads((out / "metrics.json").read_text())["mean"]
     assert res["realistic"]["mIoU"] < res["clean"]["mIoU"]
@@ -88,7 +91,7 @@ def test_real_data_info_and_run(name, n, tmp_path, capsys):
     root = shared_scene(name)
     code, text, _ = run_cli(["info", root], capsys)
     assert code == 0 and "redwood" in text and f"{n} ({n} with a valid pose)" in text and "geometry only" in text
-    code, text, err = run_cli(["run", root, "--out", tmp_path / "r", "--max-frames", 60], capsys)
+    code, text, err = run_cli(["run", root, "--out", tmp_path / "r", "--max-frames", 60, *FUSION_ONLY], capsys)
     assert code == 0, err
     g = np.load(tmp_path / "r" / "grid.npz")
     assert len(g["coords"]) > 1000 and g["F"].shape[1] == 0 and not (tmp_path / "r" / "metrics.json").exists()
@@ -102,11 +105,11 @@ def test_bad_features_error_names_file_and_keeps_work(clean_small, tmp_path, cap
     f[3, 3, 0] = np.nan
     np.save(bad, f)
     out = tmp_path / "run"
-    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
     assert code == 2 and "20.npy" in err and "NaN" in err and "Traceback" not in err
     partial = json.loads((out / "PARTIAL.json").read_text())
     assert partial["keyframes_fused"] == 4 and (out / "grid.npz").exists()  # keyframes 0, 5, 10, 15 kept
-    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5",
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY,
                             "--set", "input.bad_priors=skip"], capsys)
     assert code == 0 and "20.npy" in err and not (out / "PARTIAL.json").exists()
 
@@ -115,7 +118,7 @@ def test_feature_dimension_change_is_an_error(clean_small, tmp_path, capsys):
     scene = tmp_path / "scene"
     shutil.copytree(clean_small, scene)
     np.save(scene / "priors" / "features" / "10.npy", np.zeros((120, 160, 7), np.float16))
-    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--set", "mapping.keyframe_every=5"], capsys)
+    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
     assert code == 2 and "10.npy" in err and "dimension 7 differs" in err
 
 
@@ -128,7 +131,7 @@ def test_missing_dataset_and_bad_set(tmp_path, capsys):
 
 @pytest.mark.skipif("cuda" in ARCHS, reason="a CUDA device is present")
 def test_unavailable_arch_is_an_error(clean_small, tmp_path, capsys):
-    code, _, err = run_cli(["run", clean_small, "--out", tmp_path / "o", "--arch", "cuda"], capsys)
+    code, _, err = run_cli(["run", clean_small, "--out", tmp_path / "o", "--arch", "cuda", *FUSION_ONLY], capsys)
     assert code == 2 and "cuda is not available" in err
     assert not (tmp_path / "o" / "grid.npz").exists()
 
@@ -168,7 +171,7 @@ def test_run_keeps_the_map_when_gt_does_not_fit(clean_small, tmp_path, capsys):
     labels[0]["name"] = "no such thing"
     (scene / "gt" / "labels.json").write_text(json.dumps(labels))
     out = tmp_path / "run"
-    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5"], capsys)
+    code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
     assert code == 0 and "evaluation skipped" in err and "no such thing" in err
     assert (out / "grid.npz").exists() and not (out / "metrics.json").exists()
     code, _, err = run_cli(["eval", out, "--gt", scene], capsys)
@@ -183,5 +186,5 @@ def test_priors_with_foreign_stems_are_reported(clean_small, tmp_path, capsys):
         if d.is_dir():
             for f in d.iterdir():
                 f.rename(d / f"{int(f.stem):06d}{f.suffix}")  # 0.png -> 000000.png: no longer the colour stems
-    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--no-eval"], capsys)
+    code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--no-eval", *FUSION_ONLY], capsys)
     assert code == 0 and "none for the keyframes" in err and "000000" in err

@@ -4,8 +4,8 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 15
-minutes on 2 CPU cores with the defaults.
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About an hour
+on 2 CPU cores with the defaults (the mapping section alone about 35 minutes).
 """
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
         for seed in seeds:
             scene, synth_s = ensure_scene(work, "room", noise, seed, dim, fresh)
             run = work / "runs" / f"reference_{scene.name}"
-            cli("run", scene, "--out", run)
+            cli("run", scene, "--out", run, "--set", "mapping.enabled=false")  # the grids do not use the Gaussians
             m = json.loads((run / "metrics.json").read_text())
             t = json.loads((run / "timings.json").read_text())
             s = next(iter(m["scenes"].values()))
@@ -71,7 +71,8 @@ def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
                              fps=t["fps"], wall_s=t["wall_s"], keyframes=t["keyframes"], synth_s=synth_s,
                              rss=t["peak_rss_mb"]))
     lines = ["## Reference fusion on the synthetic benchmark (issue 2)", "",
-             "The numpy reference fusion (`fusion.method=reference`: confidence-weighted voxel features, class by "
+             "Runs with `mapping.enabled=false` (the reference grids are fused from the depth; the Gaussians of the "
+             "mapping section do not change them). The numpy reference fusion (`fusion.method=reference`: confidence-weighted voxel features, class by "
              "argmax cosine, instances = connected components of same-class voxels) on the `room` scene "
              f"(300 frames, 15 keyframes, D = {dim}), per prior-noise preset and seed. Metrics in percent on the "
              "GT points (DATA.md §5, 5 cm radius); coverage = GT points with a voxel within the radius.", "",
@@ -101,7 +102,7 @@ def real_data_section(work: Path) -> tuple:
             lines.append(f"- {name}: not present at {src}, skipped.")
             continue
         run = work / "runs" / f"reference_{name}"
-        cli("run", src, "--out", run)
+        cli("run", src, "--out", run, "--set", "mapping.enabled=false")
         t = json.loads((run / "timings.json").read_text())
         import numpy as np
 
@@ -138,7 +139,76 @@ def raster_section(work: Path) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster")
+MAPPING_SPEED = ["--set", "mapping.render_scale=0.5"]  # the issue's speed setting; the rest is the paper's
+
+
+def _mapping_run(src: Path, run: Path, *extra) -> dict:
+    cli("run", src, "--out", run, "--no-eval", *MAPPING_SPEED, *extra)
+    t = json.loads((run / "timings.json").read_text())
+    q = json.loads((run / "quality.json").read_text()) if (run / "quality.json").exists() else None
+    return {"timings": t, "quality": q}
+
+
+def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
+    rows = {}
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    rows["room"] = _mapping_run(room, work / "runs" / "mapping_room")
+    rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
+    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    if red.is_dir():
+        rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
+    apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
+    if fresh or not (apt / "scene.json").exists():
+        cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
+    rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment", "--set", "mapping.quality_views=0")
+
+    lines = ["## 3DGS mapping (issue 4)", "",
+             "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
+             "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
+             "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
+             "(320x240), insertion at every 4th depth pixel the map does not explain. Quality is measured "
+             "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
+             "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
+             "(silhouette >= 0.5); *PSNR covered* = PSNR over those pixels only (a diagnostic: the headline PSNR "
+             "is over all pixels).", "",
+             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | PSNR covered (dB) |", "|---|---|---|---|---|---|"]
+    names = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
+    for key in ("room", "redwood"):
+        if key not in rows:
+            continue
+        for view in ("keyframes", "non_keyframes"):
+            q = rows[key]["quality"][view]
+            lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
+                         f"{q['depth_l1_cm']:.2f} | {100 * q['coverage']:.1f}% | {q['psnr_covered']:.2f} |")
+    lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
+              "the paper's per-stage split:", "",
+              "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
+              "#2 optimise (s) | fuse (s) | s per keyframe (optimise) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
+              "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)"}
+    for key, label in labels.items():
+        if key not in rows:
+            continue
+        t = rows[key]["timings"]
+        st = t["stages_s"]
+        lines.append(f"| {label} | {t['frames']} | {t['keyframes']} | {t['gaussians']} | {t['wall_s']:.1f} | "
+                     f"{t['fps']:.2f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | {st['fuse']:.1f} | "
+                     f"{st['optimize'] / max(t['keyframes'], 1):.2f} |")
+    per = rows["apartment"]["timings"]["per_keyframe"]
+    lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
+              "10 keyframes):", "", "| keyframes | Gaussians at the end of the block | optimise s / keyframe | "
+              "insert s / keyframe |", "|---|---|---|---|"]
+    for a in range(0, len(per), 10):
+        blk = per[a:a + 10]
+        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | "
+                     f"{sum(r['optimize_s'] for r in blk) / len(blk):.2f} | "
+                     f"{sum(r['insert_s'] for r in blk) / len(blk):.3f} |")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
+SECTIONS = ("reference", "real", "raster", "mapping")
 
 
 def main() -> int:
@@ -160,6 +230,8 @@ def main() -> int:
             md, rows = reference_section(work, args.dim, args.seeds, args.fresh)
         elif name == "real":
             md, rows = real_data_section(work)
+        elif name == "mapping":
+            md, rows = mapping_section(work, args.dim, args.fresh)
         else:
             md, rows = raster_section(work)
         stamp = (f"_Generated by `python tools/make_results.py --sections {name}` on {dt.date.today().isoformat()} "

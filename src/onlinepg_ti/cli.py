@@ -79,7 +79,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--gt", metavar="SCENE", help="evaluate against this scene's GT (default: <dataset>/gt if any)")
     p.add_argument("--no-eval", action="store_true", help="do not evaluate even if GT is found")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="write the whole state to OUT/checkpoint.npz every N keyframes (atomically)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint.npz (same options); ends with the same map as an "
+                        "uninterrupted run")
     _input_flags(p)
+    _common(p)
+
+    p = sub.add_parser("render", help="render a run's Gaussian map at a frame of its sequence",
+                       description="Render map.ply of a run folder from the pose of frame i of the sequence "
+                                   "the run mapped (same stride/max-frames), writing RGB, depth and silhouette "
+                                   "PNGs, and print PSNR and depth L1 against that frame.")
+    p.add_argument("run", help="run folder (with config.yaml and map.ply)")
+    p.add_argument("--frame", type=int, nargs="+", required=True, help="frame index (or indices) in the sequence")
+    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
+    p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
     _common(p)
 
     p = sub.add_parser("eval", help="mIoU, mAcc, PRQ(T), PRQ(S) of run folders against GT (DATA.md §5)")
@@ -213,19 +228,44 @@ def cmd_run(args, cfg: Config) -> int:
     from .pipeline import run
 
     arch = backend.init(cfg.runtime.arch)
+    if args.checkpoint_every < 0:
+        raise OnlinePGError("--checkpoint-every must be >= 0")
     prog, update = _progress("keyframes")
     with prog:
         res = run(args.dataset, args.out, cfg, gt=args.gt, evaluate=not args.no_eval,
-                  progress=lambda d, t, info: update(d, t, info), command=sys.argv)
+                  progress=lambda d, t, info: update(d, t, info), command=sys.argv,
+                  checkpoint_every=args.checkpoint_every, resume=args.resume)
     t = res.timings
+    gauss = f", {t['gaussians']} Gaussians" if "gaussians" in t else ""
     print(f"{res.frames} frames, {res.keyframes} keyframes ({res.keyframes_with_priors} with priors), "
-          f"{res.voxels} voxels, {res.instances} instances in {t['wall_s']:.1f} s ({t['fps']:.1f} FPS, arch {arch})")
-    print(f"wrote {res.out}/: config.yaml grid.npz panoptic.ply instances.json timings.json"
-          + (" metrics.json" if res.metrics else ""))
+          f"{res.voxels} voxels, {res.instances} instances{gauss} in {t['wall_s']:.1f} s "
+          f"({t['fps']:.2f} FPS, arch {arch})")
+    if res.quality:
+        q = res.quality
+        for name in ("keyframes", "non_keyframes"):
+            if q[name].get("views"):
+                print(f"quality on {q[name]['views']} {name.replace('_', '-')}: PSNR {q[name]['psnr']:.2f} dB, "
+                      f"depth L1 {q[name]['depth_l1_cm']:.2f} cm")
+    files = "config.yaml grid.npz panoptic.ply instances.json timings.json"
+    files += " map.ply map_tags.npz" if "gaussians" in t else ""
+    files += " quality.json" if res.quality else ""
+    print(f"wrote {res.out}/: {files}" + (" metrics.json" if res.metrics else ""))
     if res.metrics:
         print(format_table(res.metrics))
     if args.dump_config:
         dump_config(cfg, args.dump_config)
+    return 0
+
+
+def cmd_render(args, cfg: Config) -> int:
+    from . import backend
+    from .render import render_frames
+
+    arch = backend.init(cfg.runtime.arch)
+    rows = render_frames(args.run, args.frame, dataset=args.dataset, out=args.out)
+    for r in rows:
+        print(f"frame {r['frame']} ({r['stem']}): PSNR {r['psnr']:.2f} dB, depth L1 {r['depth_l1_cm']:.2f} cm -> "
+              f"{r['files'][0]} ... (arch {arch})")
     return 0
 
 
@@ -276,7 +316,8 @@ def cmd_bench(args, cfg: Config) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval, "bench": cmd_bench}
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "eval": cmd_eval,
+            "bench": cmd_bench}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

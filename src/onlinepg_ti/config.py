@@ -37,10 +37,21 @@ class RuntimeConfig:
 class MappingConfig:
     """3DGS mapping schedule (paper §4.1 and supplement); consumed by the mapping stage."""
 
+    enabled: bool = True  # false: no Gaussians (the grids are fused from depth alone)
     keyframe_every: int = 20
     alpha: float = 0.9
     iterations: int = 20
     history_keyframes: int = 5
+    # "all": an iteration sums the loss of the new keyframe and its history keyframes (one Adam step);
+    # "one": an iteration optimises one of them, cycling new, h1, ..., h5, new, ...
+    batch: str = "all"
+    render_scale: float = 1.0  # optimise at this fraction of the input resolution
+    insert_stride: int = 4  # new Gaussians at every n-th depth pixel (full resolution) the map misses
+    insert_silhouette: float = 0.5
+    insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
+    prune_opacity: float = 0.005
+    prune_scale: float = 0.5  # metres: larger Gaussians are removed
+    quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05
     lr_scale: float = 0.001
@@ -105,6 +116,7 @@ _CHOICES = {
     ("input", "bad_priors"): {"error", "skip"},
     ("runtime", "arch"): {"cpu", "cuda", "vulkan", "auto"},
     ("fusion", "method"): {"reference"},
+    ("mapping", "batch"): {"all", "one"},
 }
 
 
@@ -213,6 +225,13 @@ def validate(cfg: Config) -> None:
         (cfg.input.max_frames >= 0, "input.max_frames must be >= 0"),
         (cfg.mapping.keyframe_every >= 1, "mapping.keyframe_every must be >= 1"),
         (0.0 <= cfg.mapping.alpha <= 1.0, "mapping.alpha must be in [0, 1]"),
+        (cfg.mapping.iterations >= 0 and cfg.mapping.history_keyframes >= 0,
+         "mapping.iterations and mapping.history_keyframes must be >= 0"),
+        (0.05 <= cfg.mapping.render_scale <= 1.0, "mapping.render_scale must be in [0.05, 1]"),
+        (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
+        (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
+        (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
+        (cfg.mapping.quality_views >= 0, "mapping.quality_views must be >= 0"),
         (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
         (cfg.grid.voxel_size > 0, "grid.voxel_size must be > 0"),
         (cfg.grid.pixel_stride >= 1, "grid.pixel_stride must be >= 1"),
@@ -224,6 +243,17 @@ def validate(cfg: Config) -> None:
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)
+
+
+def load_run_config(path: os.PathLike | str):
+    """The config a run wrote (``RUN/config.yaml``) and its extra ``run`` section (dataset, command)."""
+    path = Path(path)
+    data = _read_yaml(path)
+    extra = data.pop("run", None) or {}
+    cfg = Config()
+    _apply(cfg, data, str(path))
+    validate(cfg)
+    return cfg, extra
 
 
 def dump_config(cfg: Config, path: os.PathLike | str, extra: Optional[dict] = None) -> None:

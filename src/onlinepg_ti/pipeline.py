@@ -1,9 +1,13 @@
-"""``onlinepg-ti run``: stream -> keyframes -> fusion -> outputs (DATA.md §4), with per-stage timings.
+"""``onlinepg-ti run``: stream -> keyframes -> 3DGS mapping -> fusion -> outputs (DATA.md §4).
 
-For now the fusion is the numpy reference (``fusion.method = reference``); the 3DGS mapper, the window
-clustering and the bidirectional matching replace its insides later, behind the same interface.
-A keyframe is every ``mapping.keyframe_every``-th frame of the (strided) stream, as in the paper; only
-keyframes are read, so FPS counts all frames of the stream over the wall time (VLM time excluded).
+Per keyframe (every ``mapping.keyframe_every``-th frame of the strided stream, as in the paper): stage #1
+reads it and inserts Gaussians (``mapping.mapper``), stage #2 optimises the map, and the grids are fused
+(for now the numpy reference fusion; the window clustering and bidirectional matching replace it later).
+Only keyframes are read, so FPS counts all frames of the stream over the wall time (VLM time excluded).
+
+``checkpoint_every = N`` writes the whole state to ``checkpoint.npz`` (atomically) every N keyframes;
+``resume=True`` continues from it and ends with the same map as an uninterrupted run (the history draws are
+seeded per keyframe and the CPU kernels are deterministic). The checkpoint is removed when the run ends.
 """
 from __future__ import annotations
 
@@ -13,20 +17,23 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
+import yaml
 
 from .config import Config, dump_config
 from .errors import DataError
 from .io.detect import open_sequence
 from .io.groundtruth import find_ground_truth
-from .io.outputs import instance_table, write_grid, write_json, write_panoptic_ply
+from .io.gaussian_ply import write_gaussian_ply
+from .io.outputs import instance_table, write_grid, write_json, write_npz, write_panoptic_ply
 from .io.priors import PriorsReader, read_text_embeddings
 from .reference.fusion import ReferenceFusion
 
 log = logging.getLogger("onlinepg_ti")
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
+CHECKPOINT = "checkpoint.npz"
 
 
 @dataclass
@@ -41,20 +48,114 @@ class RunResult:
     metrics: Optional[dict] = None
     partial: bool = False
     warnings: list = field(default_factory=list)
+    quality: Optional[dict] = None
 
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+
+
+def _config_text(cfg: Config) -> str:
+    return yaml.safe_dump(cfg.to_dict(), sort_keys=True)
+
+
+@dataclass
+class _Loop:
+    """What the keyframe loop has accumulated besides the mapper and the fusion (checkpointed with them)."""
+
+    next_step: int = 0
+    n_kf: int = 0
+    n_kf_priors: int = 0
+    wall_before: float = 0.0  # wall time of earlier (interrupted) processes of this run
+    stages: Dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
+    warnings: List[str] = field(default_factory=list)
+    kf_times: List[List[float]] = field(default_factory=list)  # per keyframe: index, insert s, optimise s, Gaussians
+
+
+def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: ReferenceFusion, mapper) -> None:
+    """The whole state of a run after ``loop.next_step`` keyframes, written atomically."""
+    d = {f"fusion/{k}": v for k, v in fusion.state_dict().items()}
+    if mapper is not None:
+        d.update({f"mapper/{k}": v for k, v in mapper.state_dict().items()})
+    d["loop/ints"] = np.array([loop.next_step, loop.n_kf, loop.n_kf_priors], np.int64)
+    d["loop/stages"] = np.array([loop.stages[s] for s in STAGES], np.float64)
+    d["loop/wall"] = np.array(wall, np.float64)
+    d["loop/warnings"] = np.array(loop.warnings, dtype=str)
+    d["loop/kf_times"] = np.array(loop.kf_times, np.float64).reshape(-1, 4)
+    d["config"] = np.array(_config_text(cfg))
+    write_npz(path, **d)
+
+
+def load_checkpoint(path: Path, cfg: Config, seq, fusion: ReferenceFusion, mapper) -> _Loop:
+    """Restore a checkpoint into ``fusion`` and ``mapper``; the keyframe images are re-read from ``seq``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as exc:
+        raise DataError(path, f"checkpoint could not be read ({exc}); delete it to start again") from None
+    if str(d["config"]) != _config_text(cfg):
+        raise DataError(path, "checkpoint was written with another configuration; resume with the same "
+                              "--config/--set options, or delete it to start again")
+    fusion.load_state({k[7:]: v for k, v in d.items() if k.startswith("fusion/")})
+    if mapper is not None:
+        md = {k[7:]: v for k, v in d.items() if k.startswith("mapper/")}
+        views = []
+        for i, stem in zip(md["kf/index"], md["kf/stem"]):
+            f = seq.load(int(i))
+            views.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
+        mapper.load_state(md, views)
+    ints = d["loop/ints"]
+    loop = _Loop(int(ints[0]), int(ints[1]), int(ints[2]), float(d["loop/wall"]))
+    loop.stages = {s: float(v) for s, v in zip(STAGES, d["loop/stages"])}
+    loop.warnings = [str(w) for w in d["loop/warnings"]]
+    loop.kf_times = d["loop/kf_times"].tolist()
+    return loop
+
+
+def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
+    """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes."""
+    from .mapping.quality import summarize_views, view_quality
+    from .mapping.rasterizer import Camera
+
+    def pick(idx: List[int]) -> List[int]:
+        k = cfg.mapping.quality_views
+        if k <= 0 or not idx:
+            return []
+        return [idx[j] for j in sorted(set(np.linspace(0, len(idx) - 1, min(k, len(idx))).round().astype(int)))]
+
+    mapped = [k.index for k in mapper.keyframes]
+    half = max(cfg.mapping.keyframe_every // 2, 1)
+    kf_set = set(kf_idx)
+    between = [i + half for i in mapped if i + half < len(seq) and i + half not in kf_set]
+    result = {}
+    for name, idx in (("keyframes", pick(mapped)), ("non_keyframes", pick(between))):
+        rows = []
+        for i in idx:
+            try:
+                f = seq.load(i)
+            except DataError as exc:
+                log.warning("quality: skipping %s", exc)
+                continue
+            q = view_quality(mapper.render(Camera.from_intrinsics(f.pose, f.intrinsics)), f.rgb, f.depth)
+            rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
+        result[name] = {**summarize_views(rows), "frames": rows}
+    return result
+
+
 def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate: bool = True,
-        progress: Optional[Callable[[int, int, dict], None]] = None, command: Optional[list] = None) -> RunResult:
+        progress: Optional[Callable[[int, int, dict], None]] = None, command: Optional[list] = None,
+        checkpoint_every: int = 0, resume: bool = False) -> RunResult:
     """Map ``dataset`` into ``out``. Bad priors either stop the run (after saving what was mapped) or are
     skipped (``input.bad_priors = skip``); unreadable frames are always skipped with a warning."""
+    from .mapping.mapper import GaussianMapper
+
     t_start = time.perf_counter()
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "PARTIAL.json").unlink(missing_ok=True)
+    ck_path = out_dir / CHECKPOINT
     dump_config(cfg, out_dir / "config.yaml", extra={"run": {"dataset": str(Path(dataset).resolve()),
                                                             "command": command or []}})
     seq = open_sequence(dataset, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
@@ -69,43 +170,72 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         log.warning("%s not found: voxels get features but no class", tpath)
 
     fusion = ReferenceFusion(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride)
-    stages: Dict[str, float] = {s: 0.0 for s in STAGES}
+    mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
-    n_kf = n_kf_priors = 0
-    warnings: list = []
+    loop = _Loop()
+    if resume and ck_path.exists():
+        loop = load_checkpoint(ck_path, cfg, seq, fusion, mapper)
+        log.info("resuming after keyframe %d of %d from %s", loop.next_step, len(kf_idx), ck_path)
+    elif resume:
+        log.warning("--resume: no %s in %s, starting from the beginning", CHECKPOINT, out_dir)
+    stages, warnings = loop.stages, loop.warnings
     error: Optional[DataError] = None
-    step = 0
-    for step, i in enumerate(kf_idx):
+    step = loop.next_step
+    for step in range(loop.next_step, len(kf_idx)):
+        i = kf_idx[step]
         t0 = time.perf_counter()
+        frame = None
         try:
             frame = seq.load(i)
         except DataError as exc:
             log.warning("skipping keyframe %s: %s", seq.refs[i].stem, exc)
             warnings.append(str(exc))
-            continue
-        if not np.any(frame.depth > 0):
+        if frame is not None and not np.any(frame.depth > 0):
             log.warning("skipping keyframe %s: no valid depth", frame.stem)
             warnings.append(f"{seq.refs[i].depth}: no valid depth")
-            continue
-        H, W = frame.depth.shape
-        try:
-            pri = priors.read(frame.stem, H, W) if priors.exists else None
-        except DataError as exc:
-            if cfg.input.bad_priors == "skip":
-                log.warning("keyframe %s mapped for geometry only: %s", frame.stem, exc)
-                warnings.append(str(exc))
-                pri = None
-            else:
-                error = exc
-                break
-        t1 = time.perf_counter()
-        stages["preprocess"] += t1 - t0
-        fusion.integrate(frame, pri)
-        stages["fuse"] += time.perf_counter() - t1
-        n_kf += 1
-        n_kf_priors += pri is not None and pri.dim is not None
+            frame = None
+        if frame is not None:
+            H, W = frame.depth.shape
+            try:
+                pri = priors.read(frame.stem, H, W) if priors.exists else None
+            except DataError as exc:
+                if cfg.input.bad_priors == "skip":
+                    log.warning("keyframe %s mapped for geometry only: %s", frame.stem, exc)
+                    warnings.append(str(exc))
+                    pri = None
+                else:
+                    error = exc
+                    if checkpoint_every:  # resume retries this keyframe once the prior is fixed
+                        save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
+                                        fusion, mapper)
+                    break
+            t_ins = time.perf_counter()
+            if mapper is not None:
+                mapper.add_keyframe(frame.index, frame.stem, frame.rgb, frame.depth, frame.pose, frame.intrinsics,
+                                    pri.masks if pri is not None else None)
+            t1 = time.perf_counter()
+            stages["preprocess"] += t1 - t0
+            if mapper is not None:
+                mapper.optimize()
+            t2 = time.perf_counter()
+            stages["optimize"] += t2 - t1
+            fusion.integrate(frame, pri)
+            stages["fuse"] += time.perf_counter() - t2
+            if mapper is not None:
+                loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper))])
+            loop.n_kf += 1
+            loop.n_kf_priors += pri is not None and pri.dim is not None
+        loop.next_step = step + 1
+        elapsed = loop.wall_before + time.perf_counter() - t_start
+        if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
+            save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper)
         if progress:
-            progress(step + 1, len(kf_idx), {"voxels": fusion.n})
+            frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
+            info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
+            if mapper is not None:
+                info["Gaussians"] = len(mapper)
+            progress(step + 1, len(kf_idx), info)
+    n_kf, n_kf_priors = loop.n_kf, loop.n_kf_priors
 
     if priors.exists and n_kf and not n_kf_priors and error is None:
         have = sorted(priors.available_stems())[:3]
@@ -123,20 +253,36 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     write_panoptic_ply(out_dir / "panoptic.ply", grid.centers, grid.semantic, grid.T)
     write_json(out_dir / "instances.json", {"vocabulary": names, "instances": instances})
     stages["fuse"] += time.perf_counter() - t2
-    wall = time.perf_counter() - t_start
+    if mapper is not None:
+        write_gaussian_ply(out_dir / "map.ply", mapper.store.params())
+        write_npz(out_dir / "map_tags.npz", keyframe=mapper.store.tag("keyframe"), mask_id=mapper.store.tag("mask_id"),
+                  keyframe_frames=np.array([k.index for k in mapper.keyframes], np.int64))
+    wall = loop.wall_before + time.perf_counter() - t_start
     frames_done = len(seq) if error is None else kf_idx[step]  # a failed run reached keyframe `step`
     timings = {
         "frames": int(frames_done), "keyframes": n_kf, "wall_s": round(wall, 3),
         "fps": round(frames_done / wall, 3) if wall > 0 else None, "peak_rss_mb": round(peak_rss_mb(), 1),
         "stages_s": {k: round(v, 3) for k, v in stages.items()},
-        "stages_run": ["preprocess", "fuse"], "fusion": cfg.fusion.method, "partial": error is not None,
+        "stages_run": ["preprocess", "optimize", "fuse"] if mapper is not None else ["preprocess", "fuse"],
+        "fusion": cfg.fusion.method, "partial": error is not None,
     }
+    if mapper is not None:
+        timings["gaussians"] = len(mapper)
+        timings["rejected_steps"] = mapper.stats.rejected_steps
+        timings["per_keyframe"] = [{"frame": int(r[0]), "insert_s": round(r[1], 4), "optimize_s": round(r[2], 4),
+                                    "gaussians": int(r[3])} for r in loop.kf_times]
     write_json(out_dir / "timings.json", timings)
     result = RunResult(out_dir, int(frames_done), n_kf, n_kf_priors, len(grid.coords),
                        len(instances), timings, partial=error is not None, warnings=warnings)
     if error is not None:
         write_json(out_dir / "PARTIAL.json", {"error": str(error), "keyframes_fused": n_kf})
         raise error
+    ck_path.unlink(missing_ok=True)  # the outputs are complete; the checkpoint is large and now stale
+    if mapper is not None and cfg.mapping.quality_views:
+        tq = time.perf_counter()
+        result.quality = _quality(seq, mapper, kf_idx, cfg)
+        result.quality["seconds"] = round(time.perf_counter() - tq, 2)
+        write_json(out_dir / "quality.json", result.quality)
     gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
     if evaluate and gt_dir and text is not None:
         from .eval.evaluate import evaluate_run

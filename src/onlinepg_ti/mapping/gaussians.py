@@ -134,5 +134,36 @@ class GaussianStore:
             v = self._v[name][:self.n].reshape(-1)
             adam_kernel(p, g, m, v, n, config.lr(name), config.beta1, config.beta2, config.eps, b1, b2)
 
+    def state_dict(self) -> Dict[str, np.ndarray]:
+        """Everything needed to continue optimising exactly where this store stands (for checkpoints)."""
+        d = {"step_count": np.array(self.step_count, np.int64)}
+        for prefix, store in (("p", self._p), ("m", self._m), ("v", self._v), ("tag", self._tags)):
+            for name, arr in store.items():
+                d[f"{prefix}/{name}"] = arr[:self.n].copy()
+        return d
+
+    @staticmethod
+    def from_state(d: Dict[str, np.ndarray]) -> "GaussianStore":
+        n = len(d["p/means"])
+        s = GaussianStore(max(n, 1024))
+        for prefix, store in (("p", s._p), ("m", s._m), ("v", s._v), ("tag", s._tags)):
+            for name, arr in store.items():
+                arr[:n] = d[f"{prefix}/{name}"]
+        s.n = n
+        s.step_count = int(d["step_count"])
+        return s
+
+    def snapshot(self) -> Dict[str, np.ndarray]:
+        """A copy of the parameters and moments, to undo a step that went non-finite."""
+        return self.state_dict()
+
+    def restore(self, snap: Dict[str, np.ndarray]) -> None:
+        if len(snap["p/means"]) != self.n:
+            raise ValueError("snapshot of a store of another size")
+        for prefix, store in (("p", self._p), ("m", self._m), ("v", self._v), ("tag", self._tags)):
+            for name, arr in store.items():
+                arr[:self.n] = snap[f"{prefix}/{name}"]
+        self.step_count = int(snap["step_count"])
+
     def finite(self) -> bool:
         return all(np.isfinite(self._p[name][:self.n]).all() for name in GROUPS)

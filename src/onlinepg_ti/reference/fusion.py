@@ -117,6 +117,20 @@ class ReferenceFusion:
         self._sorted_keys = np.zeros(0, np.int64)
         self._sorted_rows = np.zeros(0, np.int64)
 
+    def state_dict(self) -> dict:
+        """The accumulated sums (row order kept), for checkpoints; ``load_state`` restores them exactly."""
+        n = self.n
+        return {"keys": self._keys[:n].copy(), "F": self._F[:n].copy(), "C": self._C[:n].copy(),
+                "N": self._N[:n].copy(), "dim": np.array(-1 if self.dim is None else self.dim, np.int64)}
+
+    def load_state(self, d: dict) -> None:
+        self.dim = None if int(d["dim"]) < 0 else int(d["dim"])
+        self.n = len(d["keys"])
+        self._keys, self._C, self._N = (np.array(d[k]) for k in ("keys", "C", "N"))
+        self._F = np.array(d["F"]) if self.dim else np.zeros((self.n, 0), np.float32)
+        order = np.argsort(self._keys, kind="stable")
+        self._sorted_keys, self._sorted_rows = self._keys[order], order
+
     def _rows_for(self, keys: np.ndarray) -> np.ndarray:
         """Row of each (unique) key, appending rows for keys not seen before."""
         n = self.n

@@ -1,0 +1,218 @@
+"""The online 3DGS mapper: keyframes in, an optimised Gaussian map out (paper §4.1 and supplement).
+
+Per new keyframe (stages #1 and #2 of the paper's timing):
+
+1. ``add_keyframe``: render the map at the keyframe's pose, insert Gaussians where it does not explain the
+   depth (``insertion.py``), and keep the keyframe's images at the optimisation resolution.
+2. ``optimize``: ``iterations`` (20) Adam steps on eq. 2 over the new keyframe and ``history_keyframes`` (5)
+   past keyframes. Our reading of the paper's "randomly select 5 historical keyframes and perform 20
+   optimization iterations": the 5 are drawn once per new keyframe, uniformly without replacement from all
+   earlier keyframes (fewer while fewer exist), from a generator seeded by (run seed, keyframe number) so a
+   resumed run draws the same ones; with ``batch = all`` every iteration renders all 6 views, averages their
+   losses and takes one Adam step (``batch = one`` cycles one view per iteration). Afterwards Gaussians more
+   transparent than ``prune_opacity`` or larger than ``prune_scale`` are removed.
+
+A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from ..config import MappingConfig
+from .gaussians import AdamConfig, GaussianStore
+from .insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
+from .rasterizer import Camera, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
+
+log = logging.getLogger("onlinepg_ti")
+
+
+def scaled_camera(cam: Camera, scale: float) -> Camera:
+    """The camera of an image resized by ``scale`` with area averaging (pixel centres move by (1 - s) / 2)."""
+    if scale == 1.0:
+        return cam
+    w, h = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
+    sx, sy = w / cam.width, h / cam.height
+    return Camera(cam.pose, cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5, w, h,
+                  cam.near)
+
+
+def resize_rgbd(rgb: np.ndarray, depth: np.ndarray, width: int, height: int):
+    """Area-resize colour (to float [0, 1]) and depth; a low-res depth pixel is valid only if all its inputs are."""
+    import cv2
+
+    col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    if (width, height) == (depth.shape[1], depth.shape[0]):
+        return col, depth.astype(np.float32)
+    col = cv2.resize(col, (width, height), interpolation=cv2.INTER_AREA)
+    valid = (depth > 0).astype(np.float32)
+    d = cv2.resize(depth.astype(np.float32) * valid, (width, height), interpolation=cv2.INTER_AREA)
+    frac = cv2.resize(valid, (width, height), interpolation=cv2.INTER_AREA)
+    d = np.where(frac > 0.999, d / np.maximum(frac, 1e-6), 0.0).astype(np.float32)
+    return col, d
+
+
+@dataclass
+class KeyframeView:
+    """A keyframe as the optimiser sees it: images at the optimisation resolution and their camera."""
+
+    index: int  # frame index in the (strided) sequence
+    stem: str
+    rgb: np.ndarray  # (h, w, 3) float32 in [0, 1]
+    depth: np.ndarray  # (h, w) float32 metres, 0 = invalid
+    camera: Camera
+
+
+@dataclass
+class MapperStats:
+    inserted: int = 0
+    pruned: int = 0
+    steps: int = 0
+    rejected_steps: int = 0
+    last_loss: float = float("nan")
+    history: List[int] = field(default_factory=list)
+
+
+def _accumulate(total: Optional[Gradients], g: Gradients, w: float) -> Gradients:
+    names = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
+    if total is None:
+        return Gradients(*(getattr(g, k) * w for k in names))
+    for k in names:
+        getattr(total, k).__iadd__(getattr(g, k) * w)
+    return total
+
+
+def _finite(g: Gradients) -> bool:
+    return all(np.isfinite(getattr(g, k)).all() for k in ("means", "log_scales", "quats", "opacity_logits", "colors"))
+
+
+class GaussianMapper:
+    """Owns the Gaussian store, the rasterizer and the keyframes seen so far."""
+
+    def __init__(self, cfg: MappingConfig, seed: int = 0, raster: Optional[RasterConfig] = None,
+                 max_depth: float = 6.0):
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.store = GaussianStore()
+        self.rasterizer = Rasterizer(raster or RasterConfig())
+        self.adam = AdamConfig.from_mapping(cfg)
+        self.insertion = InsertionConfig(cfg.insert_stride, cfg.insert_silhouette, cfg.insert_depth_error, max_depth)
+        self.keyframes: List[KeyframeView] = []
+        self.stats = MapperStats()
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    # -- stage 1 -------------------------------------------------------------------------------------------
+    def add_keyframe(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
+                     intrinsics, masks: Optional[np.ndarray] = None) -> int:
+        """Insert Gaussians for what the map misses in this keyframe and remember it; returns how many."""
+        import cv2
+
+        full = Camera.from_intrinsics(pose, intrinsics)
+        kv = self.view(index, stem, rgb, depth, pose, intrinsics)
+        cam = kv.camera
+        rendered = None
+        if len(self.store):
+            out = self.rasterizer.render(self.store.params(), cam)
+            if cam.width != full.width or cam.height != full.height:
+                size = (full.width, full.height)
+                up = lambda a: cv2.resize(a, size, interpolation=cv2.INTER_NEAREST)
+                out = RenderOutput(out.color, up(out.depth), up(out.alpha))
+            rendered = out
+        where = unexplained_pixels(depth, rendered, self.insertion)
+        params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
+                                               self.cfg.insert_stride, masks)
+        kf_number = len(self.keyframes)
+        self.store.append(params, keyframe=kf_number, mask_id=mask_id)
+        self.keyframes.append(kv)
+        self.stats.inserted += len(params)
+        return len(params)
+
+    # -- stage 2 -------------------------------------------------------------------------------------------
+    def history_for(self, kf_number: int) -> List[int]:
+        """The past keyframes optimised with keyframe ``kf_number`` (drawn once, reproducibly; see module)."""
+        k = min(self.cfg.history_keyframes, kf_number)
+        if k == 0:
+            return []
+        rng = np.random.default_rng([self.seed, kf_number])
+        return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
+
+    def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients]):
+        out = self.rasterizer.render(self.store.params(), view.camera)
+        loss, g_rgb, g_d = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha)
+        return loss, _accumulate(total, self.rasterizer.backward(out, g_rgb, g_d), weight)
+
+    def optimize(self) -> float:
+        """Optimise the newest keyframe with its history (eq. 2, Adam); returns the last iteration's loss."""
+        if not self.keyframes or not len(self.store):
+            return float("nan")
+        newest = len(self.keyframes) - 1
+        hist = self.history_for(newest)
+        self.stats.history = hist
+        views = [self.keyframes[newest]] + [self.keyframes[i] for i in hist]
+        loss = float("nan")
+        for it in range(self.cfg.iterations):
+            batch = views if self.cfg.batch == "all" else [views[it % len(views)]]
+            total, loss = None, 0.0
+            for v in batch:
+                lv, total = self.view_loss(v, 1.0 / len(batch), total)
+                loss += lv / len(batch)
+            self._safe_step(total, loss)
+        self.prune()
+        self.stats.last_loss = loss
+        return loss
+
+    def _safe_step(self, grads: Gradients, loss: float) -> bool:
+        if not (np.isfinite(loss) and _finite(grads)):
+            self.stats.rejected_steps += 1
+            log.warning("optimisation step rejected: non-finite loss or gradients (keyframe %d)",
+                        len(self.keyframes) - 1)
+            return False
+        snap = self.store.snapshot()
+        self.store.step(grads, self.adam)
+        if not self.store.finite():
+            self.store.restore(snap)
+            self.stats.rejected_steps += 1
+            log.warning("optimisation step undone: it made parameters non-finite (keyframe %d)",
+                        len(self.keyframes) - 1)
+            return False
+        self.stats.steps += 1
+        return True
+
+    def prune(self) -> int:
+        p = self.store.params()
+        opacity = 1.0 / (1.0 + np.exp(-p.opacity_logits.astype(np.float64)))
+        big = np.exp(p.log_scales.max(axis=1)) > self.cfg.prune_scale
+        keep = (opacity >= self.cfg.prune_opacity) & ~big
+        removed = self.store.prune(keep) if not keep.all() else 0
+        self.stats.pruned += removed
+        return removed
+
+    # -- use -----------------------------------------------------------------------------------------------
+    def render(self, cam: Camera) -> RenderOutput:
+        return self.rasterizer.render(self.store.params(), cam)
+
+    def state_dict(self) -> Dict[str, np.ndarray]:
+        d = {f"store/{k}": v for k, v in self.store.state_dict().items()}
+        d["kf/index"] = np.array([k.index for k in self.keyframes], np.int64)
+        d["kf/stem"] = np.array([k.stem for k in self.keyframes], dtype=str)
+        s = self.stats
+        d["stats"] = np.array([s.inserted, s.pruned, s.steps, s.rejected_steps], np.int64)
+        return d
+
+    def load_state(self, d: Dict[str, np.ndarray], keyframes: List[KeyframeView]) -> None:
+        """Restore a ``state_dict``; ``keyframes`` are the views re-read from the dataset, in order."""
+        self.store = GaussianStore.from_state({k[6:]: v for k, v in d.items() if k.startswith("store/")})
+        self.keyframes = list(keyframes)
+        self.stats.inserted, self.stats.pruned, self.stats.steps, self.stats.rejected_steps = (int(x) for x in d["stats"])
+
+    def view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
+             intrinsics) -> KeyframeView:
+        """A keyframe view as ``add_keyframe`` keeps it (used to rebuild the keyframes on resume)."""
+        cam = scaled_camera(Camera.from_intrinsics(pose, intrinsics), self.cfg.render_scale)
+        col, d = resize_rgbd(rgb, depth, cam.width, cam.height)
+        return KeyframeView(index, stem, col, d, cam)

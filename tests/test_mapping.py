@@ -1,0 +1,186 @@
+"""The online 3DGS mapper: insertion from depth, the history draw, the NaN guard, map.ply, checkpoints."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.config import MappingConfig
+from onlinepg_ti.io.frame import Intrinsics
+from onlinepg_ti.mapping.insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
+from onlinepg_ti.mapping.mapper import GaussianMapper, resize_rgbd, scaled_camera
+from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Gradients, RenderOutput
+from onlinepg_ti.synth.trajectory import look_at
+
+K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
+
+
+def wall_frame(rng, depth_value=2.0):
+    """A camera looking at a textured fronto-parallel wall ``depth_value`` metres away."""
+    pose = look_at(np.array([0.0, -depth_value, 1.0]), np.array([0.0, 0.0, 1.0]))
+    depth = np.full((K.height, K.width), depth_value, np.float32)
+    v, u = np.mgrid[:K.height, :K.width]
+    phase = rng.uniform(0, 6, 3)
+    rgb = np.stack([0.5 + 0.4 * np.sin(u / (5 + 2 * c) + v / 9 + phase[c]) for c in range(3)], -1)
+    return (rgb * 255).astype(np.uint8), depth, pose
+
+
+def test_insertion_backprojects_pixels():
+    rng = np.random.default_rng()
+    rgb, depth, pose = wall_frame(rng)
+    depth[:5] = 0  # invalid rows get nothing
+    where = unexplained_pixels(depth, None, InsertionConfig(max_depth=6.0))
+    masks = rng.integers(0, 4, depth.shape).astype(np.int32)
+    g, mask_id = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, masks)
+    v, u = np.mgrid[2:K.height:4, 2:K.width:4]
+    keep = depth[v, u] > 0
+    v, u = v[keep], u[keep]
+    assert len(g) == len(v)
+    # project the means back: they land on their pixels at their depth
+    R, t = pose[:3, :3].T, -pose[:3, :3].T @ pose[:3, 3]
+    cam = g.means.astype(np.float64) @ R.T + t
+    assert np.allclose(cam[:, 2], 2.0, atol=1e-5)
+    assert np.allclose(K.fx * cam[:, 0] / cam[:, 2] + K.cx, u, atol=1e-3)
+    assert np.allclose(K.fy * cam[:, 1] / cam[:, 2] + K.cy, v, atol=1e-3)
+    assert np.allclose(np.exp(g.log_scales), 4 * 2.0 / (0.5 * (K.fx + K.fy)), rtol=1e-5)
+    assert np.allclose(g.colors, rgb[v, u] / 255.0, atol=1e-6)
+    assert np.allclose(1 / (1 + np.exp(-g.opacity_logits)), 0.5)
+    assert np.array_equal(mask_id, masks[v, u])
+
+
+def test_unexplained_pixels_rule():
+    H, W = 10, 12
+    depth = np.full((H, W), 2.0, np.float32)
+    alpha = np.ones((H, W), np.float32)
+    rdepth = np.full((H, W), 2.0, np.float32) + np.random.default_rng().normal(0, 0.002, (H, W)).astype(np.float32)
+    alpha[0, :] = 0.2  # not covered
+    rdepth[1, 0] = 3.0  # the observed surface is far in front of the map: new geometry
+    rdepth[2, 0] = 1.0  # the map is in front of the observation: inserting behind it would be useless
+    depth[3, 0] = 0.0  # no depth
+    out = RenderOutput(np.zeros((H, W, 3), np.float32), rdepth * alpha, alpha)
+    m = unexplained_pixels(depth, out, InsertionConfig())
+    want = np.zeros((H, W), bool)
+    want[0, :] = True
+    want[1, 0] = True
+    assert np.array_equal(m, want)
+
+
+def test_scaled_camera_moves_pixel_centres():
+    cam = Camera(np.eye(4), 500.0, 510.0, 319.5, 239.5, 640, 480)
+    s = scaled_camera(cam, 0.5)
+    assert (s.width, s.height) == (320, 240)
+    X = np.array([0.3, -0.2, 2.0])
+    u, v = cam.fx * X[0] / X[2] + cam.cx, cam.fy * X[1] / X[2] + cam.cy
+    us, vs = s.fx * X[0] / X[2] + s.cx, s.fy * X[1] / X[2] + s.cy
+    # pixel u' of the half image averages full pixels 2u' and 2u' + 1, centred at 2u' + 0.5
+    assert np.isclose(2 * us + 0.5, u) and np.isclose(2 * vs + 0.5, v)
+
+
+def test_resize_rgbd_keeps_invalid_depth_out():
+    depth = np.full((8, 8), 2.0, np.float32)
+    depth[0, 0] = 0.0
+    rgb = np.full((8, 8, 3), 255, np.uint8)
+    col, d = resize_rgbd(rgb, depth, 4, 4)
+    assert d[0, 0] == 0.0 and np.allclose(d.ravel()[1:], 2.0) and np.allclose(col, 1.0)
+
+
+def test_history_draw_is_reproducible_and_valid():
+    m = GaussianMapper(MappingConfig(), seed=7)
+    for k in range(0, 30):
+        h = m.history_for(k)
+        assert len(h) == min(5, k) and len(set(h)) == len(h) and all(0 <= i < k for i in h)
+        assert h == GaussianMapper(MappingConfig(), seed=7).history_for(k)
+    draws = {tuple(m.history_for(20)) for m in (GaussianMapper(MappingConfig(), seed=s) for s in range(5))}
+    assert len(draws) > 1  # the seed matters
+
+
+def small_mapper(rng, **kw):
+    cfg = MappingConfig(iterations=kw.pop("iterations", 30), insert_stride=2, **kw)
+    m = GaussianMapper(cfg)
+    rgb, depth, pose = wall_frame(rng)
+    m.add_keyframe(0, "0", rgb, depth, pose, K)
+    return m, rgb, depth, pose
+
+
+def test_optimisation_improves_the_keyframe(arch):
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=0)
+    cam = Camera.from_intrinsics(pose, K)
+    err0 = np.abs(m.render(cam).color - rgb / 255.0).mean()
+    m.cfg.iterations = 60
+    m.optimize()
+    err1 = np.abs(m.render(cam).color - rgb / 255.0).mean()
+    assert err1 < 0.8 * err0, (err0, err1)
+    assert m.stats.steps == 60 and m.stats.rejected_steps == 0 and m.store.finite()
+
+
+def test_non_finite_step_is_rejected():
+    rng = np.random.default_rng()
+    m, *_ = small_mapper(rng, iterations=0)
+    before = m.store.params().means.copy()
+    n = len(m)
+    bad = Gradients(np.full((n, 3), np.nan, np.float32), *(np.zeros((n, d), np.float32) for d in (3, 4)),
+                    np.zeros(n, np.float32), np.zeros((n, 3), np.float32), np.zeros((n, 2), np.float32))
+    assert not m._safe_step(bad, 0.1)
+    huge = Gradients(*(np.zeros((n, d), np.float32) for d in (3, 3, 4)), np.zeros(n, np.float32),
+                     np.zeros((n, 3), np.float32), np.zeros((n, 2), np.float32))
+    m.adam.lr_means = np.inf  # a finite gradient, but the step itself overflows
+    huge.means[:] = 1.0
+    assert not m._safe_step(huge, 0.1)
+    assert m.stats.rejected_steps == 2 and np.array_equal(m.store.params().means, before) and m.store.finite()
+
+
+def test_insertion_skips_what_the_map_explains():
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=40)
+    m.optimize()
+    n = len(m)
+    # the same view again: the optimised map explains it, so (almost) nothing is added
+    added = m.add_keyframe(1, "1", rgb, depth, pose, K)
+    assert added < 0.05 * n, (added, n)
+
+
+def test_prune_removes_transparent_and_huge():
+    rng = np.random.default_rng()
+    m, *_ = small_mapper(rng, iterations=0)
+    p = m.store.params()
+    p.opacity_logits[:3] = -10.0
+    p.log_scales[3:5] = np.log(2.0)
+    n = len(m)
+    assert m.prune() == 5 and len(m) == n - 5
+
+
+def test_gaussian_ply_round_trip(tmp_path):
+    from plyfile import PlyData
+
+    from onlinepg_ti.io.gaussian_ply import COLUMNS, read_gaussian_ply, write_gaussian_ply
+
+    rng = np.random.default_rng()
+    n = 50
+    g = GaussianParams.cast(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.normal(size=(n, 4)),
+                            rng.normal(size=n), rng.random((n, 3)))
+    write_gaussian_ply(tmp_path / "map.ply", g)
+    names = PlyData.read(str(tmp_path / "map.ply"))["vertex"].data.dtype.names
+    assert list(names) == COLUMNS
+    h = read_gaussian_ply(tmp_path / "map.ply")
+    for k in ("means", "log_scales", "quats", "opacity_logits"):
+        assert np.array_equal(getattr(g, k), getattr(h, k)), k
+    assert np.allclose(g.colors, h.colors, atol=1e-6)
+
+
+def test_store_and_fusion_state_round_trip():
+    from onlinepg_ti.mapping.gaussians import GaussianStore
+    from onlinepg_ti.reference.fusion import ReferenceFusion
+
+    rng = np.random.default_rng()
+    m, *_ = small_mapper(rng, iterations=3)
+    m.optimize()
+    s = GaussianStore.from_state(m.store.state_dict())
+    for k in ("means", "colors", "opacity_logits"):
+        assert np.array_equal(getattr(s.params(), k), getattr(m.store.params(), k))
+    assert s.step_count == m.store.step_count and np.array_equal(s.tag("mask_id"), m.store.tag("mask_id"))
+    f = ReferenceFusion()
+    f._grow(10)
+    f.dim = 4
+    f._F = rng.random((len(f._keys), 4)).astype(np.float32)
+    f._rows_for(np.array([5, 1, 9], np.int64))
+    g = ReferenceFusion()
+    g.load_state(f.state_dict())
+    assert g.n == 3 and np.array_equal(g._sorted_keys, [1, 5, 9]) and np.array_equal(g._F[:3], f._F[:3])

@@ -1,0 +1,139 @@
+"""`onlinepg-ti run` with the 3DGS mapper: outputs, quality, `render`, and resume after a kill."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ARCHS, shared_scene
+from onlinepg_ti.cli import main
+
+# A schedule small enough for tests (not the paper's: that is the benchmark's business)
+FAST = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.25", "--set", "mapping.iterations=6",
+        "--set", "mapping.history_keyframes=2", "--set", "mapping.quality_views=3"]
+
+
+def run_cli(args, capsys):
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
+    from plyfile import PlyData
+
+    from onlinepg_ti.io.gaussian_ply import COLUMNS
+
+    out = tmp_path / "run"
+    code, text, err = run_cli(["run", clean_small, "--out", out, "--no-eval", *FAST], capsys)
+    assert code == 0, err
+    v = PlyData.read(str(out / "map.ply"))["vertex"].data
+    assert list(v.dtype.names) == COLUMNS and len(v) > 1000
+    assert np.isfinite(np.stack([v[c] for c in COLUMNS])).all()
+    t = json.loads((out / "timings.json").read_text())
+    assert t["stages_s"]["optimize"] > 0 and t["gaussians"] == len(v) and t["rejected_steps"] == 0
+    assert len(t["per_keyframe"]) == 8 and "optimize" in t["stages_run"]
+    q = json.loads((out / "quality.json").read_text())
+    assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
+    # even this short schedule at a quarter resolution reproduces the views it mapped
+    assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
+    assert "PSNR" in text and "map.ply" in text
+
+    code, text, err = run_cli(["render", out, "--frame", "2", "7"], capsys)
+    assert code == 0, err
+    import cv2
+
+    for stem in ("2", "7"):
+        rgb = cv2.imread(str(out / "renders" / f"{stem}_rgb.png"))
+        d = cv2.imread(str(out / "renders" / f"{stem}_depth.png"), cv2.IMREAD_UNCHANGED)
+        s = cv2.imread(str(out / "renders" / f"{stem}_silhouette.png"), cv2.IMREAD_UNCHANGED)
+        assert rgb.shape == (480, 640, 3) and d.dtype == np.uint16 and s.shape == (480, 640)
+        assert np.median(d[d > 0]) > 500  # millimetres: the room is metres away
+    assert "frame 7" in text and "PSNR" in text
+    code, _, err = run_cli(["render", out, "--frame", "400"], capsys)
+    assert code == 2 and "out of range" in err
+
+
+def test_render_needs_a_mapped_run(clean_small, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--set", "mapping.enabled=false",
+                            "--set", "mapping.keyframe_every=10"], capsys)
+    assert code == 0, err
+    code, _, err = run_cli(["render", out, "--frame", "0"], capsys)
+    assert code == 2 and "map.ply" in err
+
+
+def _cmd(scene, out, *extra):
+    return [sys.executable, "-m", "onlinepg_ti", "run", str(scene), "--out", str(out), "--no-eval",
+            "--checkpoint-every", "1", *FAST, *extra]
+
+
+def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path):
+    from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    ref = tmp_path / "ref"
+    subprocess.run(_cmd(clean_small, ref), check=True, capture_output=True, env=env)
+    assert not (ref / "checkpoint.npz").exists()  # removed once the outputs are complete
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cmd(clean_small, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    deadline = time.time() + 300
+    while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    with np.load(out / "checkpoint.npz") as z:
+        done = int(z["loop/ints"][0])
+    assert 1 <= done < 8 and not (out / "map.ply").exists()
+
+    r = subprocess.run(_cmd(clean_small, out, "--resume"), capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    assert f"resuming after keyframe {done} of 8" in r.stderr
+    a, b = read_gaussian_ply(ref / "map.ply"), read_gaussian_ply(out / "map.ply")
+    for k in ("means", "log_scales", "quats", "opacity_logits", "colors"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    ga, gb = np.load(ref / "grid.npz"), np.load(out / "grid.npz")
+    for k in ("coords", "F", "C", "T"):
+        assert np.array_equal(ga[k], gb[k]), k
+    ta = json.loads((ref / "timings.json").read_text())
+    tb = json.loads((out / "timings.json").read_text())
+    assert ta["keyframes"] == tb["keyframes"] == 8 and len(tb["per_keyframe"]) == 8
+
+
+def test_resume_refuses_another_config(clean_small, tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(_cmd(clean_small, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    while not (out / "checkpoint.npz").exists() and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if proc.returncode != -signal.SIGKILL:
+        pytest.fail("the run ended before it could be killed")
+    r = subprocess.run(_cmd(clean_small, out, "--resume", "--set", "mapping.iterations=3"), capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 2 and "checkpoint.npz" in r.stderr and "another configuration" in r.stderr
+
+
+@pytest.mark.skipif("vulkan" not in ARCHS, reason="Taichi arch vulkan is not available on this machine")
+def test_run_on_vulkan(clean_small, tmp_path, capsys):
+    out = tmp_path / "run"
+    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--arch", "vulkan", *FAST], capsys)
+    assert code == 0, err
+    q = json.loads((out / "quality.json").read_text())
+    assert q["keyframes"]["psnr"] > 18, q
+
+
+def test_run_on_real_frames(tmp_path, capsys):
+    root = shared_scene("redwood-livingroom1-micro")
+    out = tmp_path / "run"
+    code, text, err = run_cli(["run", root, "--out", out, "--max-frames", 60, *FAST], capsys)
+    assert code == 0, err
+    q = json.loads((out / "quality.json").read_text())
+    assert q["keyframes"]["psnr"] > 15 and q["keyframes"]["depth_l1_cm"] < 15, q
