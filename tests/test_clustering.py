@@ -1,0 +1,239 @@
+"""Window clustering: the overlap, visibility and grid-fusion kernels against numpy, and constructed windows."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.io.frame import Frame, Intrinsics
+from onlinepg_ti.io.priors import Priors
+from onlinepg_ti.panoptic.clustering import ClusterConfig, cluster_window, count_overlaps, segment_visibility
+from onlinepg_ti.panoptic.grids import build_local_grid
+from onlinepg_ti.panoptic.segments import Segment, SegmentConfig, observe_keyframe
+from onlinepg_ti.panoptic.window import SlidingWindow
+from onlinepg_ti.reference.clustering import overlap_reference, overlap_sparse, visibility_reference
+from onlinepg_ti.synth.trajectory import look_at
+
+
+def random_key_sets(rng, S=40, universe=3000):
+    sets = []
+    for _ in range(S):
+        n = int(rng.integers(0, 300))
+        base = int(rng.integers(0, universe))
+        keys = np.unique((base + rng.integers(-200, 200, n)) % universe).astype(np.int64) * 7919 - 12345
+        sets.append(keys)
+    return sets
+
+
+def seg(keys):
+    return Segment(0, 1, 1, keys, np.ones(len(keys), np.int32), len(keys), None)
+
+
+def test_overlap_kernel_vs_numpy(arch):
+    rng = np.random.default_rng()
+    sets = random_key_sets(rng)
+    got = count_overlaps([seg(k) for k in sets])
+    want = overlap_reference(sets)
+    assert want.sum() > 0 and np.array_equal(got, want)
+    assert np.array_equal(overlap_sparse(sets), want)
+
+
+def test_visibility_kernel_vs_numpy(arch):
+    rng = np.random.default_rng()
+    S, K, h, w, n_mask = 12, 4, 30, 40, 5
+    sets = [np.unique(rng.integers(0, 4000, int(rng.integers(1, 200)))).astype(np.int64) for _ in range(S)]
+    cfg = ClusterConfig(voxel_size=VOX)
+    from onlinepg_ti.panoptic.clustering import voxel_centers
+    from onlinepg_ti.reference.fusion import pack_keys
+
+    segs = []
+    for ks in sets:  # voxels in a 1 m cube 2 m in front of the cameras
+        ijk = np.stack([ks % 20 - 10, (ks // 20) % 20 - 10, ks // 400 + 40], 1)
+        segs.append(seg(np.unique(pack_keys(ijk))))
+    poses = [look_at(np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 0.0]), np.array([0.0, 0.0, 2.2]))
+             for _ in range(K)]
+
+    class Obs:  # the fields segment_visibility reads
+        def __init__(self, pose):
+            self.pose = pose
+            self.intrinsics = Intrinsics(80.0, 80.0, 79.5, 59.5, 160, 120)
+            self.vis_stride = 4
+            self.depth_small = rng.uniform(1.5, 3.0, (h, w)).astype(np.float32) * (rng.random((h, w)) > 0.1)
+            self.mask_small = rng.integers(0, n_mask, (h, w)).astype(np.int32)
+            self.segments = []
+
+    obs = [Obs(p) for p in poses]
+    vis, contain = segment_visibility(segs, obs, cfg)
+    centers = np.concatenate([voxel_centers(s.keys, cfg.voxel_size) for s in segs])
+    ent = np.repeat(np.arange(S), [len(s.keys) for s in segs])
+    w2c = np.stack([np.concatenate([p[:3, :3].T, (-p[:3, :3].T @ p[:3, 3])[:, None]], 1) for p in poses]).astype(np.float32)
+    intr = np.tile(np.array([20.0, 20.0, 79.5 / 4, 59.5 / 4], np.float32), (K, 1))
+    vref, href = visibility_reference(centers, ent, S, w2c, intr, np.stack([o.depth_small for o in obs]),
+                                      np.stack([o.mask_small for o in obs]), cfg.occlusion_abs, cfg.occlusion_rel,
+                                      int(max(o.mask_small.max() for o in obs)) + 1)
+    assert vref.sum() > 100
+    # float32 in both; a projection landing exactly on a pixel border may round differently: allow 0.5 %
+    assert np.abs(vis - vref).sum() <= 0.005 * vref.sum() + 1
+    best = href[:, :, 1:].argmax(2) + 1
+    ok = (vref > 0) & (np.take_along_axis(href, best[..., None], 2)[..., 0] >= 0.8 * vref)
+    agree = (contain == np.where(ok, best, -1)).mean()
+    assert agree > 0.95
+
+
+# -- constructed windows -------------------------------------------------------------------------------------
+VOX = 0.047  # not a divisor of the box coordinates: no face lies exactly on a voxel boundary
+K_SMALL = Intrinsics(120.0, 120.0, 79.5, 59.5, 160, 120)
+WALL, CHAIR_A, CHAIR_B, LAMP = 1, 2, 3, 4
+FEAT = {WALL: 0, CHAIR_A: 1, CHAIR_B: 1, LAMP: 2}  # chairs share a class feature
+
+
+def scene_prims():
+    from onlinepg_ti.synth.render import BOX
+
+    boxes = [  # (instance, centre, half extents)
+        (WALL, (0.0, 3.0, 1.25), (2.5, 0.05, 1.25)),
+        (CHAIR_A, (-0.3, 2.0, 0.45), (0.3, 0.3, 0.45)),  # the chairs touch at x = 0
+        (CHAIR_B, (0.3, 2.0, 0.45), (0.3, 0.3, 0.45)),
+        (LAMP, (-2.2, 1.5, 0.3), (0.15, 0.15, 0.3)),
+    ]
+    P = len(boxes)
+    prims = dict(ptype=np.full(P, BOX, np.int32), center=np.array([b[1] for b in boxes], np.float32),
+                 half=np.array([b[2] for b in boxes], np.float32), rot=np.tile([1.0, 0.0], (P, 1)).astype(np.float32),
+                 instance=np.array([b[0] for b in boxes], np.int32))
+    return prims
+
+
+def render_view(eye_x, target_x=0.0):
+    from onlinepg_ti.synth.render import raycast
+
+    prims = scene_prims()
+    pose = look_at(np.array([eye_x, -1.0, 1.0]), np.array([target_x, 3.0, 0.8]))
+    depth, prim, _ = raycast(pose, K_SMALL, prims)
+    hit = prim >= 0
+    inst = np.where(hit, prims["instance"][np.maximum(prim, 0)], 0)
+    depth = np.where(hit, depth, 0).astype(np.float32)
+    return pose, depth, inst
+
+
+def make_obs(kf, eye_x, relabel, target_x=0.0, dim=8):
+    """A keyframe observation whose mask ids come from ``relabel(inst, u) -> mask`` (0 = none)."""
+    pose, depth, inst = render_view(eye_x, target_x)
+    masks = relabel(inst, np.arange(K_SMALL.width)[None, :].repeat(K_SMALL.height, 0)).astype(np.int32)
+    feats = np.zeros((K_SMALL.height, K_SMALL.width, dim), np.float32)
+    for i, c in FEAT.items():
+        feats[inst == i, c] = 1.0
+    feats[..., dim - 1] = 0.2
+    pri = Priors(str(kf), masks, feats, None)
+    frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
+    return observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3, vis_stride=2))
+
+
+def whole(inst, u):
+    return inst.copy()
+
+
+def instance_of(result, kf, mask_id):
+    for s, lab in zip(result.segments, result.labels):
+        if s.keyframe == kf and s.mask_id == mask_id:
+            return int(lab)
+    raise KeyError((kf, mask_id))
+
+
+CFG = ClusterConfig(voxel_size=VOX)
+
+
+def test_wall_split_in_one_view_merges(arch):
+    def split_wall(inst, u):
+        m = inst.copy()
+        wall = inst == WALL
+        m[wall] = 10 + np.minimum(u[wall] * 3 // K_SMALL.width, 2)  # three vertical strips
+        return m
+
+    obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, split_wall)]
+    r = cluster_window(obs, CFG)
+    wall = instance_of(r, 0, WALL)
+    assert wall >= 0 and all(instance_of(r, 1, m) == wall for m in (10, 11, 12)), r.labels
+    assert r.observations[wall] == 4
+    # the chairs are not merged into the wall, and the same chair in both views is one instance
+    assert instance_of(r, 0, CHAIR_A) == instance_of(r, 1, CHAIR_A) != wall
+
+
+def test_touching_chairs_merged_in_one_view_stay_two(arch):
+    def merge_chairs(inst, u):
+        m = inst.copy()
+        m[(inst == CHAIR_A) | (inst == CHAIR_B)] = 7
+        return m
+
+    obs = [make_obs(0, 0.0, merge_chairs), make_obs(1, -0.5, whole), make_obs(2, 0.5, whole)]
+    r = cluster_window(obs, CFG)
+    a = {instance_of(r, k, CHAIR_A) for k in (1, 2)}
+    b = {instance_of(r, k, CHAIR_B) for k in (1, 2)}
+    assert len(a) == 1 and len(b) == 1 and a != b, r.labels
+    assert instance_of(r, 0, 7) not in a | b  # the merged mask is dropped (or kept apart), never a bridge
+    # without the view-consensus and geometry cues the two would only be kept apart by luck; check the
+    # cue that does it: the merged mask is split in both other views
+    seg_idx = next(i for i, s in enumerate(r.segments) if s.keyframe == 0 and s.mask_id == 7)
+    assert r.dropped[seg_idx]
+
+
+def test_segment_seen_once_is_kept(arch):
+    # only the first view turns left far enough to see the lamp
+    obs = [make_obs(0, -1.0, whole, target_x=-1.8), make_obs(1, 0.5, whole), make_obs(2, 0.8, whole)]
+    r = cluster_window(obs, CFG)
+    lamp = instance_of(r, 0, LAMP)
+    assert lamp >= 0 and r.observations[lamp] == 1
+
+
+def test_clustering_off_gives_one_instance_per_segment():
+    obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, whole)]
+    r = cluster_window(obs, ClusterConfig(enabled=False, voxel_size=VOX))
+    assert r.n_instances == len(r.segments) and (r.observations == 1).all() and not r.dropped.any()
+
+
+def test_cue_switches():
+    obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, whole)]
+    full = cluster_window(obs, CFG)
+    only_x = cluster_window(obs, ClusterConfig(voxel_size=VOX, cues=["X"]))
+    # X alone merges by class: the two chairs (one class feature) become one instance
+    assert instance_of(only_x, 0, CHAIR_A) == instance_of(only_x, 0, CHAIR_B)
+    assert instance_of(full, 0, CHAIR_A) != instance_of(full, 0, CHAIR_B)
+
+
+def test_local_grid_matches_reference_fusion(arch):
+    from onlinepg_ti.reference.fusion import ReferenceFusion
+
+    obs_frames = []
+    ref = ReferenceFusion(voxel_size=VOX)
+    obs = []
+    for kf, x in enumerate((-0.4, 0.0, 0.4)):
+        pose, depth, inst = render_view(x)
+        rng = np.random.default_rng()
+        feats = rng.random((30, 40, 6)).astype(np.float32)  # a quarter-resolution feature map
+        conf = rng.uniform(0.2, 1.0, (30, 40)).astype(np.float32)
+        pri = Priors(str(kf), inst.astype(np.int32), feats, conf)
+        frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
+        obs.append(observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3)))
+        ref.integrate(frame, pri)
+    inst = cluster_window(obs, CFG)
+    grid = build_local_grid(obs, inst, 0.05)
+    rg = ref.grid(None)
+    from onlinepg_ti.reference.fusion import pack_keys
+
+    rkeys = pack_keys(rg.coords)
+    assert np.array_equal(np.sort(rkeys), grid.keys)
+    order = np.argsort(rkeys)
+    assert np.allclose(grid.C, rg.C[order], rtol=1e-5)
+    assert np.allclose(grid.F.astype(np.float32), rg.F[order].astype(np.float32), atol=2e-3)
+    # every voxel of a kept segment is labelled with an instance, with its N_i
+    labelled = grid.T >= 0
+    assert labelled.mean() > 0.9 and (grid.K[labelled] == inst.observations[grid.T[labelled]]).all()
+
+
+def test_sliding_window_schedule():
+    w = SlidingWindow(size=12, step=7)
+    moves = []
+    for k in range(30):
+        out = w.push(k)
+        if out is not None:
+            moves.append((k, list(out)))
+    last = w.flush()
+    assert [m[0] for m in moves] == [6, 13, 20, 27]
+    assert moves[0][1] == list(range(7)) and moves[1][1] == list(range(2, 14)) and moves[3][1] == list(range(16, 28))
+    assert last == list(range(18, 30)) and w.flush() is None
