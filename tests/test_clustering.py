@@ -237,3 +237,24 @@ def test_sliding_window_schedule():
     assert [m[0] for m in moves] == [6, 13, 20, 27]
     assert moves[0][1] == list(range(7)) and moves[1][1] == list(range(2, 14)) and moves[3][1] == list(range(16, 28))
     assert last == list(range(18, 30)) and w.flush() is None
+
+
+@pytest.mark.parametrize("D", [16, 24])
+def test_pool_keyframe_kernel_vs_numpy(arch, D):
+    from onlinepg_ti.panoptic.segments import pool_keyframe_features
+
+    rng = np.random.default_rng()
+    n, n_cells = 5000, 300
+    keys = rng.integers(0, 800, n).astype(np.int64) * 1000003 - 7
+    cells = rng.integers(0, n_cells, n).astype(np.int64)
+    conf = rng.uniform(0.1, 1.0, n).astype(np.float32)
+    table = rng.standard_normal((n_cells, D)).astype(np.float32)
+    vk, vc, vm = pool_keyframe_features(keys, cells, conf, table)
+    uk, inv = np.unique(keys, return_inverse=True)
+    want_c = np.bincount(inv, weights=conf)
+    want_f = np.zeros((len(uk), D))
+    np.add.at(want_f, inv, conf[:, None] * table[cells])
+    want_f /= want_c[:, None]
+    assert np.array_equal(vk, uk) and np.allclose(vc, want_c, rtol=1e-5)
+    assert vm.dtype == np.float16 and vm.shape[1] % 16 == 0 and not vm[:, D:].any()
+    assert np.allclose(vm[:, :D].astype(np.float32), want_f, atol=3e-3, rtol=2e-3)

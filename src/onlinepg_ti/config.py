@@ -75,6 +75,14 @@ class ClusteringConfig:
     cues: list = field(default_factory=lambda: ["O", "X", "V"])
     lambda1: float = 1.5
     lambda2: float = 0.8
+    min_pixels: int = 100  # smaller masks make no segment
+    min_voxels: int = 5
+    visible_ratio: float = 0.3  # a segment is visible in a keyframe when this share of its voxels is
+    contained_ratio: float = 0.8  # ... and contained by a mask holding this share of its visible voxels
+    undersegment_ratio: float = 0.5  # drop a segment split by more than this share of the views that see it
+    occlusion_abs: float = 0.06  # metres; a voxel is occluded when behind the observed depth by more than
+    occlusion_rel: float = 0.02  # occlusion_abs + occlusion_rel * depth
+    vis_stride: int = 4  # visibility tests on every 4th depth pixel
 
 
 @dataclass
@@ -237,6 +245,9 @@ def validate(cfg: Config) -> None:
         (cfg.grid.pixel_stride >= 1, "grid.pixel_stride must be >= 1"),
         (cfg.eval.radius > 0, "eval.radius must be > 0"),
         (set(cfg.clustering.cues) <= {"O", "X", "V"}, "clustering.cues must be a subset of [O, X, V]"),
+        (cfg.clustering.vis_stride >= 1, "clustering.vis_stride must be >= 1"),
+        (0 < cfg.clustering.visible_ratio <= 1 and 0 < cfg.clustering.contained_ratio <= 1,
+         "clustering.visible_ratio and contained_ratio must be in (0, 1]"),
     ]
     if cfg.input.intrinsics is not None:
         checks.append((len(cfg.input.intrinsics) == 4, "input.intrinsics must be [fx, fy, cx, cy]"))

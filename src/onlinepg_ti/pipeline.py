@@ -11,6 +11,7 @@ seeded per keyframe and the CPU kernels are deterministic). The checkpoint is re
 """
 from __future__ import annotations
 
+import json
 import logging
 import resource
 import shutil
@@ -74,9 +75,12 @@ class _Loop:
     kf_times: List[List[float]] = field(default_factory=list)  # per keyframe: index, insert s, optimise s, Gaussians
 
 
-def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: ReferenceFusion, mapper) -> None:
+def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: ReferenceFusion, mapper,
+                    local=None) -> None:
     """The whole state of a run after ``loop.next_step`` keyframes, written atomically."""
     d = {f"fusion/{k}": v for k, v in fusion.state_dict().items()}
+    if local is not None:
+        d["local/state"] = np.array(json.dumps(local.state()))
     if mapper is not None:
         d.update({f"mapper/{k}": v for k, v in mapper.state_dict().items()})
     d["loop/ints"] = np.array([loop.next_step, loop.n_kf, loop.n_kf_priors], np.int64)
@@ -88,7 +92,8 @@ def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: R
     write_npz(path, **d)
 
 
-def load_checkpoint(path: Path, cfg: Config, seq, fusion: ReferenceFusion, mapper) -> _Loop:
+def load_checkpoint(path: Path, cfg: Config, seq, fusion: ReferenceFusion, mapper, local=None,
+                    priors: Optional[PriorsReader] = None) -> _Loop:
     """Restore a checkpoint into ``fusion`` and ``mapper``; the keyframe images are re-read from ``seq``."""
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -106,6 +111,14 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion: ReferenceFusion, mappe
             f = seq.load(int(i))
             views.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
         mapper.load_state(md, views)
+    if local is not None and "local/state" in d:
+        st = json.loads(str(d["local/state"]))
+        observations = []
+        for i, kf in zip(st["frames"], st["keyframes"]):
+            f = seq.load(int(i))
+            H, W = f.depth.shape
+            observations.append(local.observe(int(kf), f, priors.read(f.stem, H, W) if priors.exists else None))
+        local.restore(st, observations)
     ints = d["loop/ints"]
     loop = _Loop(int(ints[0]), int(ints[1]), int(ints[2]), float(d["loop/wall"]))
     loop.stages = {s: float(v) for s, v in zip(STAGES, d["loop/stages"])}
@@ -171,10 +184,26 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
 
     fusion = ReferenceFusion(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride)
     mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None
+    gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
+    local = None
+    if priors.exists:
+        from .panoptic.local_map import LocalMapStage
+
+        gt_vox = None
+        if gt_dir and evaluate:
+            from .eval.local import gt_voxel_instances
+            from .io.groundtruth import read_ground_truth
+
+            try:
+                g = read_ground_truth(gt_dir)
+                gt_vox = gt_voxel_instances(g.points, g.instance, cfg.grid.voxel_size)
+            except DataError as exc:  # reported again (and decided on) by the evaluation at the end
+                log.warning("window scores skipped: %s", exc)
+        local = LocalMapStage(cfg, gt_vox)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
     loop = _Loop()
     if resume and ck_path.exists():
-        loop = load_checkpoint(ck_path, cfg, seq, fusion, mapper)
+        loop = load_checkpoint(ck_path, cfg, seq, fusion, mapper, local, priors)
         log.info("resuming after keyframe %d of %d from %s", loop.next_step, len(kf_idx), ck_path)
     elif resume:
         log.warning("--resume: no %s in %s, starting from the beginning", CHECKPOINT, out_dir)
@@ -207,7 +236,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                     error = exc
                     if checkpoint_every:  # resume retries this keyframe once the prior is fixed
                         save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
-                                        fusion, mapper)
+                                        fusion, mapper, local)
                     break
             t_ins = time.perf_counter()
             if mapper is not None:
@@ -220,7 +249,12 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             t2 = time.perf_counter()
             stages["optimize"] += t2 - t1
             fusion.integrate(frame, pri)
-            stages["fuse"] += time.perf_counter() - t2
+            t3 = time.perf_counter()
+            stages["fuse"] += t3 - t2
+            if local is not None:
+                obs = local.observe(loop.n_kf, frame, pri)  # 3D segment initialisation: stage #1
+                stages["preprocess"] += time.perf_counter() - t3
+                stages["cluster"] += local.push(obs)
             if mapper is not None:
                 loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper))])
             loop.n_kf += 1
@@ -228,7 +262,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         loop.next_step = step + 1
         elapsed = loop.wall_before + time.perf_counter() - t_start
         if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
-            save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper)
+            save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local)
         if progress:
             frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
             info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
@@ -236,6 +270,9 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                 info["Gaussians"] = len(mapper)
             progress(step + 1, len(kf_idx), info)
     n_kf, n_kf_priors = loop.n_kf, loop.n_kf_priors
+    if local is not None and error is None:
+        stages["cluster"] += local.flush()
+        write_json(out_dir / "windows.json", local.windows)
 
     if priors.exists and n_kf and not n_kf_priors and error is None:
         have = sorted(priors.available_stems())[:3]
@@ -263,9 +300,14 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         "frames": int(frames_done), "keyframes": n_kf, "wall_s": round(wall, 3),
         "fps": round(frames_done / wall, 3) if wall > 0 else None, "peak_rss_mb": round(peak_rss_mb(), 1),
         "stages_s": {k: round(v, 3) for k, v in stages.items()},
-        "stages_run": ["preprocess", "optimize", "fuse"] if mapper is not None else ["preprocess", "fuse"],
+        "stages_run": [st for st, on in (("preprocess", True), ("optimize", mapper is not None),
+                                         ("cluster", local is not None), ("fuse", True)) if on],
         "fusion": cfg.fusion.method, "partial": error is not None,
     }
+    if local is not None and local.windows:
+        timings["windows"] = len(local.windows)
+        timings["cluster_s_per_window"] = round(float(np.mean([w["cluster_s"] for w in local.windows])), 4)
+        timings["local_grid_s_per_window"] = round(float(np.mean([w["local_grid_s"] for w in local.windows])), 4)
     if mapper is not None:
         timings["gaussians"] = len(mapper)
         timings["rejected_steps"] = mapper.stats.rejected_steps
@@ -283,7 +325,6 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         result.quality = _quality(seq, mapper, kf_idx, cfg)
         result.quality["seconds"] = round(time.perf_counter() - tq, 2)
         write_json(out_dir / "quality.json", result.quality)
-    gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
     if evaluate and gt_dir and text is not None:
         from .eval.evaluate import evaluate_run
 

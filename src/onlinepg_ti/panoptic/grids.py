@@ -1,11 +1,13 @@
 """Local spatial attribute grids of a window (paper eq. 8-9), stored as sorted voxel keys + dense rows.
 
 Sorted int64 keys with dense row arrays work on every backend (Taichi's sparse SNodes do not exist on
-Vulkan): lookups are ``searchsorted`` on the host, the D-wide sums run in ``kernels/grid_fuse.py``.
+Vulkan): lookups are ``searchsorted`` on the host, the D-wide sums run in ``kernels/grid_fuse.py``: each keyframe's per-voxel share once when it is observed,
+then one weighted row add per keyframe and window.
 
   - Voxels: every voxel a window pixel with depth fell in (with a feature), and every voxel of a segment.
   - F_l, C_l (eq. 9): F_l = sum c f / C_l, C_l = sum c over the window's pixels in the voxel, features read
-    at their own resolution per pixel (pooled per (voxel, feature cell) first). F_l is stored in float16.
+    at their own resolution per pixel. Summed per keyframe first (C_k, F_k), so F_l = sum C_k F_k / sum C_k;
+    the per-keyframe means are kept in float16, F_l is stored in float16.
   - T_l, K_l (eq. 8): the voxels of instance I_i get T_l = ID_i and K_l = N_i. Where segments of several
     instances share a voxel, the instance whose segments put the most pixels there wins (ties: lower id).
 """
@@ -33,27 +35,39 @@ class LocalGrid:
         return len(self.keys)
 
 
-def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray):
-    """sum c f and sum c per grid row over the window's pooled pixels (the grid-fusion kernel, eq. 9)."""
-    from onlinepg_ti.kernels.grid_fuse import fuse_features_kernel
+_SCRATCH = [np.zeros(0, np.float32)]
 
-    dims = {o.table.shape[1] for o in obs if o.table is not None}
+
+def _scratch(n: int) -> np.ndarray:
+    """A zeroed float32 buffer of n, reused across windows: a fresh one costs more in page faults (first
+    touch of ~300 MB at D = 512) than the kernels spend adding into it."""
+    if len(_SCRATCH[0]) < n:
+        _SCRATCH[0] = np.zeros(int(n * 1.25), np.float32)
+    buf = _SCRATCH[0][:n]
+    buf.fill(0.0)
+    return buf
+
+
+def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray):
+    """(sum c f, sum c) per grid row over the window's keyframes (eq. 9; ``kernels/grid_fuse.py``).
+
+    Returns F as a flat float32 array of rows x Dp (Dp = D padded to the kernels' block) and C.
+    """
+    from onlinepg_ti.kernels.grid_fuse import combine_kernel
+
+    dims = {o.vox_mean.shape[1] for o in obs if o.vox_mean is not None}
     if len(dims) > 1:
         raise ValueError(f"feature dimensions differ inside the window: {sorted(dims)}")
-    D = dims.pop() if dims else 0
-    F = np.zeros((len(keys), D), np.float32)
+    Dp = dims.pop() if dims else 0
+    F = _scratch(len(keys) * Dp)
     C = np.zeros(len(keys), np.float32)
     for o in obs:
-        if o.table is None or len(o.pair_keys) == 0:
+        if o.vox_mean is None or len(o.vox_keys) == 0:
             continue
-        rows = np.searchsorted(keys, o.pair_keys).astype(np.int32)
-        # pairs are sorted by (key, cell): each key's pairs are one run
-        starts = np.flatnonzero(np.concatenate([[True], o.pair_keys[1:] != o.pair_keys[:-1]]))
-        group_start = np.concatenate([starts, [len(rows)]]).astype(np.int32)
-        fuse_features_kernel(rows[starts], group_start, o.pair_cells.astype(np.int32), o.pair_conf,
-                             o.table.astype(np.float32), F)
-        np.add.at(C, rows, o.pair_conf)
-    return F, C
+        rows = np.searchsorted(keys, o.vox_keys).astype(np.int32)
+        combine_kernel(rows, o.vox_mean.reshape(-1), o.vox_conf, Dp, F)
+        C[rows] += o.vox_conf  # rows are unique within a keyframe
+    return F, C, Dp
 
 
 def label_voxels(keys: np.ndarray, inst: LocalInstances):
@@ -85,12 +99,17 @@ def label_voxels(keys: np.ndarray, inst: LocalInstances):
 
 def build_local_grid(obs: Sequence[KeyframeObservation], inst: LocalInstances, voxel_size: float) -> LocalGrid:
     """The window's local grids F_l, C_l, T_l, K_l (eq. 8-9)."""
-    parts = [o.pair_keys for o in obs] + [s.keys for s in inst.segments]
+    parts = [o.vox_keys for o in obs] + [s.keys for s in inst.segments]
     keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-    F, C = fuse_window_features(obs, keys)
-    Fn = np.zeros(F.shape, np.float16)
-    for a in range(0, len(keys), 1 << 15):  # normalise in chunks: no second full-size float32 array
-        c = C[a:a + (1 << 15), None]
-        Fn[a:a + (1 << 15)] = np.where(c > 0, F[a:a + (1 << 15)] / np.maximum(c, 1e-12), 0.0)
+    from onlinepg_ti.kernels.grid_fuse import normalize_kernel
+
+    F, C, Dp = fuse_window_features(obs, keys)
+    Fn = np.zeros(len(keys) * Dp, np.float16)
+    if Dp:
+        normalize_kernel(F, C, Dp, Fn)
+    D = next((o.dim for o in obs if o.dim), Dp)
+    Fn = Fn.reshape(len(keys), Dp)
+    if D != Dp:
+        Fn = np.ascontiguousarray(Fn[:, :D])
     T, K = label_voxels(keys, inst)
     return LocalGrid(voxel_size, keys, Fn, C, T, K)

@@ -8,9 +8,9 @@ pixel of the mask, depth or not, with equal weight; confidences do not enter z).
 The Gaussians of a segment are those the mapper tagged with the same (keyframe, mask id).
 
 ``observe_keyframe`` also keeps what the window needs later, so a keyframe is read once: the depth and a
-compact mask image at ``vis_stride`` (for visibility and containment tests), and the keyframe's pixels
-pooled per (voxel, feature cell) with their summed confidence, plus its feature table in float16 (for the
-local feature grid, eq. 9).
+compact mask image at ``vis_stride`` (for visibility and containment tests), and the keyframe's share of the
+local feature grid (eq. 9): per voxel the summed confidence and the mean feature (float16), computed once by
+``kernels/grid_fuse.py`` and reused by every window that holds the keyframe.
 """
 from __future__ import annotations
 
@@ -52,11 +52,11 @@ class KeyframeObservation:
     depth_small: np.ndarray  # float32 (H / s, W / s), nearest subsample
     mask_small: np.ndarray  # int32 compact mask ids (0 = none), same size
     segments: List[Segment] = field(default_factory=list)
-    # pooled pixels for the feature grid: per (voxel, cell) pair, the voxel key, the cell and the summed conf
-    pair_keys: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    pair_cells: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    pair_conf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-    table: Optional[np.ndarray] = None  # float16 (cells, D)
+    # the keyframe's share of eq. 9, per voxel: sum of c and the mean feature sum(c f) / sum(c)
+    vox_keys: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # sorted
+    vox_conf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    vox_mean: Optional[np.ndarray] = None  # float16 (voxels, Dp): D padded with zeros to the kernel block
+    dim: int = 0  # D, the feature dimension (0 = no features)
 
 
 @dataclass
@@ -67,6 +67,40 @@ class SegmentConfig:
     min_pixels: int = 100
     min_voxels: int = 5
     vis_stride: int = 4
+
+
+def pool_keyframe_features(keys: np.ndarray, cells: np.ndarray, conf: np.ndarray, table: np.ndarray):
+    """Eq. 9 for one keyframe: per voxel, C = sum c and F = sum c f / C over its pixels (Taichi kernel).
+
+    Pixels are pooled per (voxel, feature cell) first, so the D-wide work is per pair, not per pixel.
+    Returns (sorted voxel keys, C float32, F float16 (voxels, D)).
+    """
+    from onlinepg_ti.kernels.grid_fuse import BLOCK, pool_keyframe_kernel
+
+    if len(keys) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, table.shape[1]), np.float16)
+    n_cells = len(table)
+    order = np.lexsort((cells, keys))  # by voxel, then cell
+    ks, cs = keys[order], cells[order]
+    new = np.concatenate([[True], (ks[1:] != ks[:-1]) | (cs[1:] != cs[:-1])])
+    pid = np.cumsum(new) - 1
+    pconf = np.bincount(pid, weights=conf[order]).astype(np.float32)
+    pkeys, pcells = keys[order][new], cells[order][new].astype(np.int32)
+    vnew = np.concatenate([[True], pkeys[1:] != pkeys[:-1]])
+    group_start = np.concatenate([np.flatnonzero(vnew), [len(pkeys)]]).astype(np.int32)
+    vkeys = pkeys[vnew]
+    D = table.shape[1]
+    Dp = -(-D // BLOCK) * BLOCK
+    if Dp == D and table.dtype == np.float32 and table.flags.c_contiguous:
+        tab = table.reshape(-1)
+    else:
+        tab = np.zeros((n_cells, Dp), np.float32)
+        tab[:, :D] = table
+        tab = tab.reshape(-1)
+    mean = np.empty(len(vkeys) * Dp, np.float16)
+    pool_keyframe_kernel(group_start, pcells, pconf, tab, Dp, mean)
+    vconf = np.add.reduceat(pconf, group_start[:-1]).astype(np.float32)
+    return vkeys, vconf, mean.reshape(-1, Dp)  # D padded to a multiple of BLOCK with zeros (dropped later)
 
 
 def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg: SegmentConfig) -> KeyframeObservation:
@@ -92,11 +126,8 @@ def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg:
         table, conf, cell = priors.pixel_lookup(v, u, H, W)
         keep = conf > 0
         # pool equal (voxel, cell) pairs: the D-wide work later is per pair, not per pixel
-        pk = np.stack([keys[keep], cell[keep]], 1)
-        uniq, inv = np.unique(pk, axis=0, return_inverse=True)
-        obs.pair_keys, obs.pair_cells = uniq[:, 0].copy(), uniq[:, 1].copy()
-        obs.pair_conf = np.bincount(inv.ravel(), weights=conf[keep], minlength=len(uniq)).astype(np.float32)
-        obs.table = table.astype(np.float16)
+        obs.vox_keys, obs.vox_conf, obs.vox_mean = pool_keyframe_features(keys[keep], cell[keep], conf[keep], table)
+        obs.dim = int(table.shape[1])
     # segments: group the lifted pixels by compact mask id
     cid = compact[v, u]
     m = cid > 0

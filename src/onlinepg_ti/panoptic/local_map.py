@@ -1,0 +1,92 @@
+"""The local consistent map stage of a run: keyframes -> segments -> window clustering -> local grids.
+
+``observe`` (stage #1, with the keyframe's preprocessing) lifts a keyframe's masks to 3D segments and pools
+its pixels; when the sliding window moves, ``LocalMapStage`` clusters the window and builds its local grids
+(stage #3). Each window's figures go to ``windows`` (written as windows.json): segments, instances, dropped
+masks, seconds per step, voxels, and, when ground truth is given, the purity and coverage of the raw
+segments and of the clustered instances (``eval/local.py``). Until the local-to-global fusion lands, the
+local grids are measured, not yet fused into the run's global grid.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, List, Optional
+
+import numpy as np
+
+from ..config import Config
+from .clustering import ClusterConfig, LocalInstances, cluster_window
+from .grids import LocalGrid, build_local_grid
+from .segments import KeyframeObservation, SegmentConfig, observe_keyframe
+from .window import SlidingWindow
+
+
+def segment_config(cfg: Config) -> SegmentConfig:
+    c = cfg.clustering
+    return SegmentConfig(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride, c.min_pixels, c.min_voxels,
+                         c.vis_stride)
+
+
+def cluster_config(cfg: Config) -> ClusterConfig:
+    c = cfg.clustering
+    return ClusterConfig(c.enabled, tuple(c.cues), c.lambda1, c.lambda2, cfg.grid.voxel_size, c.visible_ratio,
+                         c.contained_ratio, c.undersegment_ratio, c.occlusion_abs, c.occlusion_rel)
+
+
+class LocalMapStage:
+    def __init__(self, cfg: Config, gt_voxels: Optional[tuple] = None,
+                 on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid], None]] = None):
+        self.seg_cfg = segment_config(cfg)
+        self.cl_cfg = cluster_config(cfg)
+        self.window = SlidingWindow(cfg.window.size, cfg.window.step)
+        self.gt_voxels = gt_voxels
+        self.on_local_map = on_local_map
+        self.windows: List[dict] = []
+
+    def observe(self, keyframe: int, frame, priors) -> KeyframeObservation:
+        return observe_keyframe(keyframe, frame, priors, self.seg_cfg)
+
+    def push(self, obs: KeyframeObservation) -> float:
+        """Add a keyframe's observation; clusters when the window moves. Returns the seconds spent clustering."""
+        win = self.window.push(obs)
+        return self._build(win) if win is not None else 0.0
+
+    def flush(self) -> float:
+        win = self.window.flush()
+        return self._build(win) if win is not None else 0.0
+
+    def _build(self, win: List[KeyframeObservation]) -> float:
+        t0 = time.perf_counter()
+        inst = cluster_window(win, self.cl_cfg)
+        t1 = time.perf_counter()
+        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size)
+        t2 = time.perf_counter()
+        row = {"window": len(self.windows), "keyframes": [o.frame_index for o in win],
+               "segments": len(inst.segments), "instances": inst.n_instances, "dropped": int(inst.dropped.sum()),
+               "voxels": len(grid), "cluster_s": round(t1 - t0, 4), "local_grid_s": round(t2 - t1, 4),
+               "steps_s": {k: round(v, 4) for k, v in inst.seconds.items()}}
+        if self.gt_voxels is not None:
+            from ..eval.local import local_map_scores
+
+            gk, gi = self.gt_voxels
+            row["raw_segments"] = local_map_scores([s.keys for s in inst.segments], gk, gi)
+            units = [np.unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
+                     for i in range(inst.n_instances)]
+            row["instances_score"] = local_map_scores(units, gk, gi)
+        self.windows.append(row)
+        if self.on_local_map is not None:
+            self.on_local_map(win, inst, grid)
+        return t2 - t0
+
+    # -- checkpoints: the window is rebuilt by re-observing its keyframes --------------------------------
+    def state(self) -> dict:
+        w = self.window
+        return {"frames": [o.frame_index for o in w.items], "keyframes": [o.keyframe for o in w.items],
+                "added": w.added, "since_move": w.since_move, "windows": self.windows}
+
+    def restore(self, state: dict, observations: List[KeyframeObservation]) -> None:
+        w = self.window
+        w.items.clear()
+        w.items.extend(observations)
+        w.added, w.since_move = int(state["added"]), int(state["since_move"])
+        self.windows = list(state["windows"])
