@@ -258,3 +258,31 @@ def test_pool_keyframe_kernel_vs_numpy(arch, D):
     assert np.array_equal(vk, uk) and np.allclose(vc, want_c, rtol=1e-5)
     assert vm.dtype == np.float16 and vm.shape[1] % 16 == 0 and not vm[:, D:].any()
     assert np.allclose(vm[:, :D].astype(np.float32), want_f, atol=3e-3, rtol=2e-3)
+
+
+def test_run_writes_windows_and_clustering_helps(realistic_small, tmp_path, capsys):
+    import json
+
+    from onlinepg_ti.cli import main
+
+    out = tmp_path / "run"
+    code = main([str(a) for a in ["run", realistic_small, "--out", out, "--set", "mapping.enabled=false",
+                                  "--set", "mapping.keyframe_every=5", "--set", "window.size=6",
+                                  "--set", "window.step=4"]])
+    assert code == 0, capsys.readouterr().err
+    w = json.loads((out / "windows.json").read_text())
+    assert [r["keyframes"] for r in w] == [[0, 5, 10, 15], [10, 15, 20, 25, 30, 35]]  # moves after 4 and 8
+    for r in w:
+        assert r["instances"] < r["segments"]
+        assert r["instances_score"]["coverage"] > r["raw_segments"]["coverage"]
+    t = json.loads((out / "timings.json").read_text())
+    assert t["windows"] == 2 and t["stages_s"]["cluster"] > 0 and "cluster" in t["stages_run"]
+
+
+def test_bench_cluster_prints_ratios(clean_small, capsys):
+    from onlinepg_ti.cli import main
+
+    assert main(["bench", "cluster", "--scene", str(clean_small), "--archs", "cpu", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "numpy pairwise" in out and "instances" in out
+    assert main(["bench", "cluster", "--archs", "cpu"]) == 2

@@ -73,3 +73,58 @@ def format_raster_row(r: dict) -> str:
         s += (f"{r['numpy_fwd_ms']:>11.0f}{r['numpy_fwdbwd_ms']:>11.0f}{r['speedup_fwd']:>7.1f}"
               f"{r['speedup_fwdbwd']:>7.1f}")
     return s
+
+
+def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callable[[str], None] = print) -> List[dict]:
+    """One window of the paper's size (the first ``window.size`` keyframes of ``scene``): clustering time by
+    step, local grid time, and the overlap kernel against the two numpy references on the same segments."""
+    from . import backend
+    from .config import load_config
+    from .io.detect import open_sequence
+    from .io.priors import PriorsReader
+    from .panoptic.clustering import cluster_window, count_overlaps
+    from .panoptic.grids import build_local_grid
+    from .panoptic.local_map import cluster_config, segment_config
+    from .panoptic.segments import observe_keyframe
+    from .reference.clustering import overlap_reference, overlap_sparse
+
+    cfg = load_config()
+    seq = open_sequence(scene, "auto", 1, 0, None)
+    pri = PriorsReader(f"{scene}/priors")
+    if not pri.exists:
+        from .errors import DataError
+
+        raise DataError(scene, "has no priors/ folder: the clustering benchmark needs masks and features")
+    idx = list(range(0, len(seq), cfg.mapping.keyframe_every))[:cfg.window.size]
+    rows = []
+    for arch in archs:
+        backend.init(arch)
+        obs = []
+        for n, i in enumerate(idx):
+            f = seq.load(i)
+            obs.append(observe_keyframe(n, f, pri.read(f.stem, *f.depth.shape), segment_config(cfg)))
+        segs = [s for o in obs for s in o.segments]
+        keysets = [s.keys for s in segs]
+        cc = cluster_config(cfg)
+        inst = cluster_window(obs, cc)
+        r = dict(arch=arch, keyframes=len(obs), segments=len(segs), entries=int(sum(len(k) for k in keysets)),
+                 instances=inst.n_instances)
+        steps = {k: [] for k in ("overlap", "visibility", "graph", "cluster")}
+        for _ in range(repeat):
+            s = cluster_window(obs, cc).seconds
+            for k in steps:
+                steps[k].append(s[k])
+        r.update({f"{k}_ms": 1000 * float(np.median(v)) for k, v in steps.items()})
+        r["local_grid_ms"] = _median_ms(lambda: build_local_grid(obs, inst, cfg.grid.voxel_size), max(1, repeat // 2))
+        r["overlap_kernel_ms"] = _median_ms(lambda: count_overlaps(segs), repeat)
+        r["overlap_numpy_pairwise_ms"] = _median_ms(lambda: overlap_reference(keysets), 1)
+        r["overlap_numpy_sparse_ms"] = _median_ms(lambda: overlap_sparse(keysets), repeat)
+        rows.append(r)
+        log(f"{arch:<7} {r['segments']:>4} segments {r['entries']:>7} voxel entries -> {r['instances']:>3} instances | "
+            f"cluster {r['cluster_ms']:7.1f} ms (overlap {r['overlap_ms']:.1f}, visibility {r['visibility_ms']:.1f}, "
+            f"graph {r['graph_ms']:.1f}) | local grids {r['local_grid_ms']:7.1f} ms | overlap kernel "
+            f"{r['overlap_kernel_ms']:.1f} ms vs numpy pairwise {r['overlap_numpy_pairwise_ms']:.0f} ms "
+            f"(x{r['overlap_numpy_pairwise_ms'] / r['overlap_kernel_ms']:.1f}), scipy sparse "
+            f"{r['overlap_numpy_sparse_ms']:.1f} ms (x{r['overlap_numpy_sparse_ms'] / r['overlap_kernel_ms']:.1f})")
+    backend.init("cpu")
+    return rows

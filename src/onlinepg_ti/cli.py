@@ -107,7 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, arch=False)
     p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
                        description="Time Taichi kernels and their numpy references side by side in one run.")
-    p.add_argument("what", choices=["raster"], help="raster: Gaussian splat forward and forward+backward")
+    p.add_argument("what", choices=["raster", "cluster"],
+                   help="raster: Gaussian splat forward and forward+backward; cluster: one window's clustering "
+                        "and local grids, and the overlap kernel against numpy (needs --scene)")
+    p.add_argument("--scene", help="cluster: a scene with priors (e.g. one made by `onlinepg-ti synth`)")
     p.add_argument("--archs", nargs="+", default=None, help="archs to time (default: every one available here)")
     p.add_argument("--sizes", nargs="+", default=["640x480", "320x240"], help="image sizes WxH")
     p.add_argument("--gaussians", nargs="+", type=int, default=[10000, 100000, 300000])
@@ -303,6 +306,15 @@ def cmd_bench(args, cfg: Config) -> int:
     archs = args.archs or backend.available()
     for a in archs:
         backend.init(a)  # an unavailable arch is an error here too
+    if args.what == "cluster":
+        from .bench import bench_cluster
+
+        if not args.scene:
+            raise OnlinePGError("bench cluster needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
+        rows = bench_cluster(args.scene, archs, repeat=args.repeat)
+        if args.json:
+            write_json(args.json, rows)
+        return 0
     try:
         sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     except ValueError:
