@@ -286,3 +286,15 @@ def test_bench_cluster_prints_ratios(clean_small, capsys):
     out = capsys.readouterr().out
     assert "numpy pairwise" in out and "instances" in out
     assert main(["bench", "cluster", "--archs", "cpu"]) == 2
+
+
+def test_attach_gaussians_by_keyframe_and_mask():
+    from onlinepg_ti.panoptic.local_map import attach_gaussians
+
+    kf = np.array([0, 0, 1, 1, 1, 0, 2], np.int32)
+    mid = np.array([3, 5, 3, 3, 0, 3, 7], np.int32)
+    segs = [Segment(0, 3, 1, np.zeros(0, np.int64), np.zeros(0, np.int32), 0, None),
+            Segment(1, 3, 1, np.zeros(0, np.int64), np.zeros(0, np.int32), 0, None),
+            Segment(2, 9, 1, np.zeros(0, np.int64), np.zeros(0, np.int32), 0, None)]
+    attach_gaussians(segs, kf, mid)
+    assert sorted(segs[0].gaussians) == [0, 5] and sorted(segs[1].gaussians) == [2, 3] and len(segs[2].gaussians) == 0

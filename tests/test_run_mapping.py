@@ -42,6 +42,9 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     # even this short schedule at a quarter resolution reproduces the views it mapped
     assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
     assert "PSNR" in text and "map.ply" in text
+    # the window's segments know the Gaussians inserted from their (keyframe, mask id)
+    w = json.loads((out / "windows.json").read_text())
+    assert w and all(r["gaussians"] > 0 for r in w)
 
     code, text, err = run_cli(["render", out, "--frame", "2", "7"], capsys)
     assert code == 0, err

@@ -199,7 +199,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                 gt_vox = gt_voxel_instances(g.points, g.instance, cfg.grid.voxel_size)
             except DataError as exc:  # reported again (and decided on) by the evaluation at the end
                 log.warning("window scores skipped: %s", exc)
-        local = LocalMapStage(cfg, gt_vox)
+        tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
+        local = LocalMapStage(cfg, gt_vox, gaussian_tags=tags)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
     loop = _Loop()
     if resume and ck_path.exists():

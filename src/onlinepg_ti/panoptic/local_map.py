@@ -33,14 +33,27 @@ def cluster_config(cfg: Config) -> ClusterConfig:
                          c.contained_ratio, c.undersegment_ratio, c.occlusion_abs, c.occlusion_rel)
 
 
+def attach_gaussians(segments: List, keyframe_tag: np.ndarray, mask_tag: np.ndarray) -> None:
+    """Give each segment the indices of the Gaussians the mapper inserted from its (keyframe, mask id)."""
+    code = (keyframe_tag.astype(np.int64) << 32) | (mask_tag.astype(np.int64) & 0xFFFFFFFF)
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    for s in segments:
+        c = (np.int64(s.keyframe) << 32) | np.int64(s.mask_id)
+        a, b = np.searchsorted(sorted_code, c), np.searchsorted(sorted_code, c, side="right")
+        s.gaussians = order[a:b]
+
+
 class LocalMapStage:
     def __init__(self, cfg: Config, gt_voxels: Optional[tuple] = None,
-                 on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid], None]] = None):
+                 on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid], None]] = None,
+                 gaussian_tags: Optional[Callable[[], tuple]] = None):
         self.seg_cfg = segment_config(cfg)
         self.cl_cfg = cluster_config(cfg)
         self.window = SlidingWindow(cfg.window.size, cfg.window.step)
         self.gt_voxels = gt_voxels
         self.on_local_map = on_local_map
+        self.gaussian_tags = gaussian_tags  # () -> (keyframe tag, mask id tag) of the live Gaussians
         self.windows: List[dict] = []
 
     def observe(self, keyframe: int, frame, priors) -> KeyframeObservation:
@@ -57,6 +70,8 @@ class LocalMapStage:
 
     def _build(self, win: List[KeyframeObservation]) -> float:
         t0 = time.perf_counter()
+        if self.gaussian_tags is not None:
+            attach_gaussians([s for o in win for s in o.segments], *self.gaussian_tags())
         inst = cluster_window(win, self.cl_cfg)
         t1 = time.perf_counter()
         grid = build_local_grid(win, inst, self.seg_cfg.voxel_size)
@@ -65,6 +80,8 @@ class LocalMapStage:
                "segments": len(inst.segments), "instances": inst.n_instances, "dropped": int(inst.dropped.sum()),
                "voxels": len(grid), "cluster_s": round(t1 - t0, 4), "local_grid_s": round(t2 - t1, 4),
                "steps_s": {k: round(v, 4) for k, v in inst.seconds.items()}}
+        if self.gaussian_tags is not None:
+            row["gaussians"] = int(sum(len(s.gaussians) for s in inst.segments))
         if self.gt_voxels is not None:
             from ..eval.local import local_map_scores
 

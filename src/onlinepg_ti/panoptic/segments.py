@@ -33,6 +33,7 @@ class Segment:
     counts: np.ndarray  # int32 pixels per voxel
     pixels: int  # pixels of the mask (all, with or without depth)
     feature: Optional[np.ndarray]  # float32 (D,) pooled language feature z, or None without features
+    gaussians: Optional[np.ndarray] = None  # int64 indices into the Gaussian store (set when the window is built)
 
     @property
     def voxels(self) -> int:
