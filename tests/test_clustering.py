@@ -298,3 +298,17 @@ def test_attach_gaussians_by_keyframe_and_mask():
             Segment(2, 9, 1, np.zeros(0, np.int64), np.zeros(0, np.int32), 0, None)]
     attach_gaussians(segs, kf, mid)
     assert sorted(segs[0].gaussians) == [0, 5] and sorted(segs[1].gaussians) == [2, 3] and len(segs[2].gaussians) == 0
+
+
+def test_window_without_masks_or_features():
+    """Priors with features but no masks, or no priors at all: no segments, an empty clustering, a grid."""
+    pose, depth, inst = render_view(0.0)
+    frame = Frame(0, "0", np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
+    feats = np.random.default_rng().random((30, 40, 8)).astype(np.float32)
+    cfg = SegmentConfig(voxel_size=VOX)
+    obs = [observe_keyframe(0, frame, Priors("0", None, feats, None), cfg), observe_keyframe(1, frame, None, cfg)]
+    assert not obs[0].segments and not obs[1].segments and len(obs[0].vox_keys) > 0
+    r = cluster_window(obs, CFG)
+    assert r.n_instances == 0 and len(r.labels) == 0
+    grid = build_local_grid(obs, r, VOX)
+    assert len(grid) == len(obs[0].vox_keys) and (grid.T == -1).all() and grid.F.shape == (len(grid), 8)
