@@ -24,7 +24,7 @@ demo: install
 test: install
 	$(BIN)/python -m pytest
 
-# Regenerate docs/RESULTS.md (about an hour on 2 cores).
+# Regenerate docs/RESULTS.md (about 45 minutes on 2 cores).
 results: install
 	$(BIN)/python tools/make_results.py
 

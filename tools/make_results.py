@@ -4,8 +4,8 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About an hour
-on 2 CPU cores with the defaults (the mapping section alone about 35 minutes).
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 45 minutes
+on 2 CPU cores with the defaults (the mapping section alone about 30, most of it the 1000-frame apartment).
 """
 from __future__ import annotations
 
