@@ -90,3 +90,13 @@ def write_tum(root: Path, n: int = 4) -> Path:
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
     return root
+
+
+def run_cli(args, capsys):
+    """Run ``onlinepg-ti ARGS`` in-process: (exit code, stdout, stderr)."""
+    from onlinepg_ti.cli import main
+
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+

@@ -9,16 +9,11 @@ import pytest
 import yaml
 
 from conftest import ARCHS, shared_scene
+from fixtures import run_cli
 from onlinepg_ti.cli import main
 
 # The fusion tests map no Gaussians (the grids do not depend on them yet); tests/test_mapping.py runs the mapper.
 FUSION_ONLY = ["--set", "mapping.enabled=false"]
-
-
-def run_cli(args, capsys):
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.mark.parametrize("cmd", ["synth", "info", "run", "render", "eval", "bench"])

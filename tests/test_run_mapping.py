@@ -10,17 +10,11 @@ import numpy as np
 import pytest
 
 from conftest import ARCHS, shared_scene
-from onlinepg_ti.cli import main
+from fixtures import run_cli
 
 # A schedule small enough for tests (not the paper's: that is the benchmark's business)
 FAST = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.25", "--set", "mapping.iterations=6",
         "--set", "mapping.history_keyframes=2", "--set", "mapping.quality_views=3"]
-
-
-def run_cli(args, capsys):
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):

@@ -24,10 +24,11 @@ def write_render_pngs(out_dir: Path, stem: str, color: np.ndarray, depth: np.nda
     }
     for kind, img in images.items():
         path = out_dir / f"{stem}_{kind}.png"
+        ok, buf = cv2.imencode(".png", img)
+        if not ok:
+            raise DataError(path, "could not be encoded as PNG")
         with atomic_path(path) as tmp:
-            if not cv2.imwrite(str(tmp.with_suffix(".png")), img):
-                raise DataError(path, "could not be written")
-            tmp.with_suffix(".png").replace(tmp)
+            tmp.write_bytes(buf.tobytes())
         files.append(str(path))
     return files
 

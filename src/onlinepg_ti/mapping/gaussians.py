@@ -134,10 +134,14 @@ class GaussianStore:
             v = self._v[name][:self.n].reshape(-1)
             adam_kernel(p, g, m, v, n, config.lr(name), config.beta1, config.beta2, config.eps, b1, b2)
 
-    def state_dict(self) -> Dict[str, np.ndarray]:
+    def _stores(self, with_tags: bool = True):
+        stores = [("p", self._p), ("m", self._m), ("v", self._v)]
+        return stores + [("tag", self._tags)] if with_tags else stores
+
+    def state_dict(self, with_tags: bool = True) -> Dict[str, np.ndarray]:
         """Everything needed to continue optimising exactly where this store stands (for checkpoints)."""
         d = {"step_count": np.array(self.step_count, np.int64)}
-        for prefix, store in (("p", self._p), ("m", self._m), ("v", self._v), ("tag", self._tags)):
+        for prefix, store in self._stores(with_tags):
             for name, arr in store.items():
                 d[f"{prefix}/{name}"] = arr[:self.n].copy()
         return d
@@ -146,21 +150,19 @@ class GaussianStore:
     def from_state(d: Dict[str, np.ndarray]) -> "GaussianStore":
         n = len(d["p/means"])
         s = GaussianStore(max(n, 1024))
-        for prefix, store in (("p", s._p), ("m", s._m), ("v", s._v), ("tag", s._tags)):
-            for name, arr in store.items():
-                arr[:n] = d[f"{prefix}/{name}"]
         s.n = n
-        s.step_count = int(d["step_count"])
+        s.restore(d)
         return s
 
     def snapshot(self) -> Dict[str, np.ndarray]:
-        """A copy of the parameters and moments, to undo a step that went non-finite."""
-        return self.state_dict()
+        """A copy of what a step changes (parameters, moments, step count), to undo a step that went non-finite."""
+        return self.state_dict(with_tags=False)
 
     def restore(self, snap: Dict[str, np.ndarray]) -> None:
+        """Put back a ``snapshot`` or ``state_dict`` of a store of the same size (tags only if it has them)."""
         if len(snap["p/means"]) != self.n:
             raise ValueError("snapshot of a store of another size")
-        for prefix, store in (("p", self._p), ("m", self._m), ("v", self._v), ("tag", self._tags)):
+        for prefix, store in self._stores(with_tags="tag/keyframe" in snap):
             for name, arr in store.items():
                 arr[:self.n] = snap[f"{prefix}/{name}"]
         self.step_count = int(snap["step_count"])
