@@ -49,9 +49,15 @@ grid:
   voxel_size: 0.03      # 3 cm voxels for the spatial attribute grids
   max_depth: 6.0        # metres; farther depth pixels are not fused
   pixel_stride: 1       # fuse every n-th pixel of a keyframe
+matching:
+  mode: bidirectional   # nn | forward | backward | bidirectional (paper Table 2; eq. 11 = bidirectional)
+  feature_samples: 2048 # an instance's feature z = mean over at most this many of its voxels (0 = all)
 fusion:
-  method: reference     # reference (numpy baseline); later stages add onlinepg
-  min_instance_voxels: 20   # reference: smaller connected components get no instance
+  method: onlinepg      # onlinepg: windows matched and fused into the global map; reference: numpy baseline
+  min_instance_voxels: 20   # instances with fewer voxels are left out of the outputs
+  feature_grid: true    # false: one language feature per instance instead of per voxel (paper Table 3 #2)
+  feature_voxels: all   # all | instances: the voxels whose features eq. 12 fuses
+  split_instances: class    # none | class: one class per instance, voxels of another class leave it
 eval:
   radius: 0.05          # GT point -> nearest voxel centre within this radius (m)
   exclude_classes: []   # classes left out of the means (ScanNet: otherfurniture)

@@ -73,8 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, arch=False)
 
     p = sub.add_parser("run", help="map a dataset and write the panoptic map (DATA.md §4)",
-                       description="Map a posed RGB-D dataset with its priors. The fusion is currently the "
-                                   "numpy reference (fusion.method=reference).")
+                       description="Map a posed RGB-D dataset with its priors: 3DGS mapping, window "
+                                   "clustering, bidirectional matching and fusion into the global grids "
+                                   "(fusion.method=onlinepg; reference = the numpy baseline).")
     p.add_argument("dataset")
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--gt", metavar="SCENE", help="evaluate against this scene's GT (default: <dataset>/gt if any)")
@@ -95,6 +96,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, nargs="+", required=True, help="frame index (or indices) in the sequence")
     p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
+    _common(p)
+
+    p = sub.add_parser("query", help="open-vocabulary query on a saved run: relevant voxels and instances",
+                       description="Score every voxel of a run's grid against a text (cosine, and softmax "
+                                   "against the run's vocabulary as negatives), rank the instances, write "
+                                   "RUN/query/<text>.json, a PLY with the top instances in yellow, and a render "
+                                   "of them from a frame of the sequence. Words outside the vocabulary "
+                                   "need --text-encoder.")
+    p.add_argument("run", help="run folder (grid.npz, text_embeddings.npz, instances.json)")
+    p.add_argument("text", help='what to look for, e.g. "chair"')
+    p.add_argument("--top", type=int, default=3, help="instances to report and highlight (default 3)")
+    p.add_argument("--frame", type=int, help="frame of the sequence to render from (default: the keyframe "
+                                             "that sees the most of the top instances)")
+    p.add_argument("--text-encoder", metavar="SPEC",
+                   help="open_clip:MODEL:WEIGHTS_PATH or MODULE:FACTORY, for text outside the vocabulary")
+    p.add_argument("--tau", type=float, default=0.01, help="softmax temperature (default 0.01 = CLIP's 100)")
+    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
+    p.add_argument("--out", help="folder for the outputs (default: RUN/query)")
+    p.add_argument("--no-render", action="store_true", help="skip the picture")
     _common(p)
 
     p = sub.add_parser("eval", help="mIoU, mAcc, PRQ(T), PRQ(S) of run folders against GT (DATA.md §5)")
@@ -272,6 +292,33 @@ def cmd_render(args, cfg: Config) -> int:
     return 0
 
 
+def cmd_query(args, cfg: Config) -> int:
+    from .query.command import run_query
+    from .query.text import load_text_encoder
+
+    if args.top < 1:
+        raise OnlinePGError("--top must be >= 1")
+    encoder = load_text_encoder(args.text_encoder) if args.text_encoder else None
+    if not args.no_render:
+        from . import backend
+
+        backend.init(cfg.runtime.arch)
+    res = run_query(args.run, args.text, args.top, args.frame, encoder, args.out, args.tau, args.dataset,
+                    render=not args.no_render)
+    src = "vocabulary" if res["in_vocabulary"] else "text encoder"
+    print(f"query {res['query']!r} ({src}): {res['voxels_relevant']} voxels with relevance > 0.5, "
+          f"{res['instances_ranked']} instances ranked")
+    print(f"{'rank':>4} {'id':>5} {'class':<16}{'relevance':>10}{'cosine':>8}{'voxels':>8}  box (m)")
+    for k, r in enumerate(res["top"], 1):
+        box = "" if not r["box"] else " ".join(f"{x:.2f}" for x in r["box"][0] + r["box"][1])
+        print(f"{k:>4} {r['id']:>5} {str(r['class_name'])[:15]:<16}{r['relevance']:>10.3f}{r['cosine']:>8.3f}"
+              f"{r['voxels']:>8}  {box}")
+    print("wrote " + " ".join(res["files"].values()))
+    if res.get("render_skipped"):
+        print(f"no render: {res['render_skipped']}")
+    return 0
+
+
 def cmd_eval(args, cfg: Config) -> int:
     from .eval.evaluate import evaluate_run, format_per_class, format_table, mean_over_scenes
     from .io.outputs import write_json
@@ -328,7 +375,8 @@ def cmd_bench(args, cfg: Config) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "eval": cmd_eval,
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "query": cmd_query,
+            "eval": cmd_eval,
             "bench": cmd_bench}
 
 

@@ -93,9 +93,22 @@ class GridConfig:
 
 
 @dataclass
+class MatchingConfig:
+    """Local-to-global instance matching (paper eq. 10-11, Table 2)."""
+
+    mode: str = "bidirectional"  # nn | forward | backward | bidirectional
+    feature_samples: int = 2048  # voxels per instance read for its feature z (evenly spaced; 0 = all)
+
+
+@dataclass
 class FusionConfig:
-    method: str = "reference"
+    """How the grids are built: ``onlinepg`` (windows matched and fused, paper §3.3) or ``reference``."""
+
+    method: str = "onlinepg"
     min_instance_voxels: int = 20
+    feature_grid: bool = True  # false: one feature per instance (paper Table 3 #2)
+    feature_voxels: str = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
+    split_instances: str = "class"  # onlinepg outputs: none | class (see GlobalMap.grid)
 
 
 @dataclass
@@ -112,6 +125,7 @@ class Config:
     window: WindowConfig = field(default_factory=WindowConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     grid: GridConfig = field(default_factory=GridConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
@@ -123,7 +137,10 @@ _CHOICES = {
     ("input", "format"): {"auto", "scannet", "replica", "redwood", "tum"},
     ("input", "bad_priors"): {"error", "skip"},
     ("runtime", "arch"): {"cpu", "cuda", "vulkan", "auto"},
-    ("fusion", "method"): {"reference"},
+    ("fusion", "method"): {"reference", "onlinepg"},
+    ("fusion", "feature_voxels"): {"all", "instances"},
+    ("fusion", "split_instances"): {"none", "class"},
+    ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
 }
 

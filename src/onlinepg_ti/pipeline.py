@@ -1,8 +1,11 @@
 """``onlinepg-ti run``: stream -> keyframes -> 3DGS mapping -> fusion -> outputs (DATA.md §4).
 
 Per keyframe (every ``mapping.keyframe_every``-th frame of the strided stream, as in the paper): stage #1
-reads it and inserts Gaussians (``mapping.mapper``), stage #2 optimises the map, and the grids are fused
-(for now the numpy reference fusion; the window clustering and bidirectional matching replace it later).
+reads it, inserts Gaussians (``mapping.mapper``) and lifts its masks to 3D segments, stage #2 optimises the
+map; each time the sliding window moves, stage #3 clusters it into a local map (``panoptic.local_map``) and
+stage #4 matches and fuses that into the global map (``panoptic.global_map``). ``fusion.method = reference``
+replaces #3-#4 by the numpy baseline (every keyframe fused per voxel, no masks); it is also what a run
+without priors uses, for the geometry.
 Only keyframes are read, so FPS counts all frames of the stream over the wall time (VLM time excluded).
 
 ``checkpoint_every = N`` writes the whole state to ``checkpoint.npz`` (atomically) every N keyframes;
@@ -75,9 +78,9 @@ class _Loop:
     kf_times: List[List[float]] = field(default_factory=list)  # per keyframe: index, insert s, optimise s, Gaussians
 
 
-def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: ReferenceFusion, mapper,
-                    local=None) -> None:
-    """The whole state of a run after ``loop.next_step`` keyframes, written atomically."""
+def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, mapper, local=None) -> None:
+    """The whole state of a run after ``loop.next_step`` keyframes, written atomically. ``fusion`` is the
+    ``ReferenceFusion`` or the ``GlobalMap``: both have ``state_dict``/``load_state``."""
     d = {f"fusion/{k}": v for k, v in fusion.state_dict().items()}
     if local is not None:
         d["local/state"] = np.array(json.dumps(local.state()))
@@ -92,7 +95,7 @@ def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion: R
     write_npz(path, **d)
 
 
-def load_checkpoint(path: Path, cfg: Config, seq, fusion: ReferenceFusion, mapper, local=None,
+def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
                     priors: Optional[PriorsReader] = None) -> _Loop:
     """Restore a checkpoint into ``fusion`` and ``mapper``; the keyframe images are re-read from ``seq``."""
     try:
@@ -182,7 +185,17 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     elif priors.exists:
         log.warning("%s not found: voxels get features but no class", tpath)
 
-    fusion = ReferenceFusion(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride)
+    method = cfg.fusion.method
+    if method == "onlinepg" and not priors.exists:
+        log.info("no priors in %s: the grid is fused from the depth alone (fusion.method = reference)", priors_dir)
+        method = "reference"
+    if method == "onlinepg":
+        from .panoptic.global_map import GlobalMap
+
+        fusion = GlobalMap(cfg.grid.voxel_size, cfg.matching.mode, cfg.fusion.feature_grid, cfg.fusion.feature_voxels,
+                           cfg.matching.feature_samples)
+    else:
+        fusion = ReferenceFusion(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride)
     mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None
     gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
     local = None
@@ -200,7 +213,13 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             except DataError as exc:  # reported again (and decided on) by the evaluation at the end
                 log.warning("window scores skipped: %s", exc)
         tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
-        local = LocalMapStage(cfg, gt_vox, gaussian_tags=tags)
+        on_local_map = None
+        if method == "onlinepg":
+            def on_local_map(win, inst, grid):  # stage #4, once per window
+                row = fusion.fuse(grid)
+                loop.stages["fuse"] += row["fuse_s"]
+                return row
+        local = LocalMapStage(cfg, gt_vox, on_local_map=on_local_map, gaussian_tags=tags)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
     loop = _Loop()
     if resume and ck_path.exists():
@@ -249,7 +268,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                 mapper.optimize()
             t2 = time.perf_counter()
             stages["optimize"] += t2 - t1
-            fusion.integrate(frame, pri)
+            if method == "reference":
+                fusion.integrate(frame, pri)
             t3 = time.perf_counter()
             stages["fuse"] += t3 - t2
             if local is not None:
@@ -266,13 +286,13 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local)
         if progress:
             frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
-            info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
+            info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": len(fusion) if method == "onlinepg" else fusion.n}
             if mapper is not None:
                 info["Gaussians"] = len(mapper)
             progress(step + 1, len(kf_idx), info)
     n_kf, n_kf_priors = loop.n_kf, loop.n_kf_priors
     if local is not None and error is None:
-        stages["cluster"] += local.flush()
+        stages["cluster"] += local.flush()  # the last window (its fusion is counted in #4 by the callback)
         write_json(out_dir / "windows.json", local.windows)
 
     if priors.exists and n_kf and not n_kf_priors and error is None:
@@ -283,10 +303,13 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         log.warning(msg)
         warnings.append(msg)
     t2 = time.perf_counter()
-    grid = fusion.grid(text, cfg.fusion.min_instance_voxels)
+    grid = (fusion.grid(text, cfg.fusion.min_instance_voxels, cfg.fusion.split_instances) if method == "onlinepg"
+            else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None
-    instances = instance_table(grid.centers, grid.voxel_size, grid.F, grid.T, grid.semantic, names,
-                               text.embeddings if text else None)
+    instances, inst_ids, inst_feat = instance_table(grid.centers, grid.voxel_size, grid.F, grid.C, grid.T, names,
+                                                    text.embeddings if text else None)
+    write_npz(out_dir / "instance_features.npz", ids=inst_ids.astype(np.int32), features=inst_feat,
+              class_id=np.array([r["class_id"] for r in instances], np.int32))
     write_grid(out_dir / "grid.npz", grid)
     write_panoptic_ply(out_dir / "panoptic.ply", grid.centers, grid.semantic, grid.T)
     write_json(out_dir / "instances.json", {"vocabulary": names, "instances": instances})
@@ -303,12 +326,14 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         "stages_s": {k: round(v, 3) for k, v in stages.items()},
         "stages_run": [st for st, on in (("preprocess", True), ("optimize", mapper is not None),
                                          ("cluster", local is not None), ("fuse", True)) if on],
-        "fusion": cfg.fusion.method, "partial": error is not None,
+        "fusion": method, "partial": error is not None,
     }
     if local is not None and local.windows:
         timings["windows"] = len(local.windows)
         timings["cluster_s_per_window"] = round(float(np.mean([w["cluster_s"] for w in local.windows])), 4)
         timings["local_grid_s_per_window"] = round(float(np.mean([w["local_grid_s"] for w in local.windows])), 4)
+        if method == "onlinepg":
+            timings["fuse_s_per_window"] = round(float(np.mean([w["fuse_s"] for w in local.windows])), 4)
     if mapper is not None:
         timings["gaussians"] = len(mapper)
         timings["rejected_steps"] = mapper.stats.rejected_steps

@@ -72,32 +72,31 @@ def write_panoptic_ply(path: os.PathLike | str, centers: np.ndarray, semantic: n
     ])
 
 
-def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, T: np.ndarray, semantic: np.ndarray,
-                   names: Optional[List[str]], embeddings: Optional[np.ndarray]) -> list:
-    """Per instance: id, class (majority of its voxels), score (mean cosine of its mean feature to the class
-    text embedding), voxel count and axis-aligned box [min xyz, max xyz] in metres."""
+def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.ndarray, T: np.ndarray,
+                   names: Optional[List[str]], embeddings: Optional[np.ndarray]):
+    """Per instance: id, class (argmax cosine of its feature with the text embeddings), score (that cosine),
+    voxel count and axis-aligned box [min xyz, max xyz] in metres. Also returns (ids, features): each
+    instance's feature, the confidence-weighted mean of F over its voxels, L2-normalised."""
+    from ..panoptic.matching import instance_features
+
+    ids = np.unique(T[T >= 0]) if len(T) else np.zeros(0, np.int64)
+    Z = instance_features(F, C, T, ids) if len(ids) and F.ndim == 2 and F.shape[1] else np.zeros((len(ids), 0))
     out = []
-    if not len(T):
-        return out
+    if not len(ids):
+        return out, ids, Z.astype(np.float32)
     order = np.argsort(T, kind="stable")
     Ts = T[order]
-    starts = np.concatenate([[0], np.nonzero(np.diff(Ts))[0] + 1, [len(Ts)]])
-    for a, b in zip(starts[:-1], starts[1:]):
-        tid = int(Ts[a])
-        if tid < 0:
-            continue
+    starts = np.searchsorted(Ts, ids)
+    ends = np.searchsorted(Ts, ids, side="right")
+    for k, (tid, a, b) in enumerate(zip(ids.tolist(), starts, ends)):
         rows = order[a:b]
-        sem = semantic[rows]
-        sem = sem[sem >= 0]
-        cls = int(np.bincount(sem).argmax()) if len(sem) else -1
-        score = None
-        if cls >= 0 and embeddings is not None and F.shape[1]:
-            f = F[rows].astype(np.float32).mean(0)
-            n = np.linalg.norm(f)
-            score = float(f @ embeddings[cls] / n) if n > 0 else 0.0
+        cls, score = -1, None
+        if embeddings is not None and Z.shape[1] and np.any(Z[k]):
+            cos = embeddings.astype(np.float64) @ Z[k]
+            cls, score = int(np.argmax(cos)), float(np.max(cos))
         lo = centers[rows].min(0) - voxel_size / 2
         hi = centers[rows].max(0) + voxel_size / 2
-        out.append(dict(id=tid, class_id=cls, class_name=names[cls] if (names and cls >= 0) else None,
+        out.append(dict(id=int(tid), class_id=cls, class_name=names[cls] if (names and cls >= 0) else None,
                         score=None if score is None else round(score, 4), voxels=int(b - a),
                         box=[[round(float(x), 4) for x in lo], [round(float(x), 4) for x in hi]]))
-    return out
+    return out, ids, Z.astype(np.float32)

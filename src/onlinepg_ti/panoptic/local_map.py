@@ -4,8 +4,8 @@
 its pixels; when the sliding window moves, ``LocalMapStage`` clusters the window and builds its local grids
 (stage #3). Each window's figures go to ``windows`` (written as windows.json): segments, instances, dropped
 masks, seconds per step, voxels, and, when ground truth is given, the purity and coverage of the raw
-segments and of the clustered instances (``eval/local.py``). Until the local-to-global fusion lands, the
-local grids are measured, not yet fused into the run's global grid.
+segments and of the clustered instances (``eval/local.py``). ``on_local_map`` receives each window's local
+grids: the run fuses them into the global map there (``global_map.py``).
 """
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ def attach_gaussians(segments: List, keyframe_tag: np.ndarray, mask_tag: np.ndar
 
 class LocalMapStage:
     def __init__(self, cfg: Config, gt_voxels: Optional[tuple] = None,
-                 on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid], None]] = None,
+                 on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid],
+                                                 Optional[dict]]] = None,
                  gaussian_tags: Optional[Callable[[], tuple]] = None):
         self.seg_cfg = segment_config(cfg)
         self.cl_cfg = cluster_config(cfg)
@@ -90,9 +91,9 @@ class LocalMapStage:
             units = [np.unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
                      for i in range(inst.n_instances)]
             row["instances_score"] = local_map_scores(units, gk, gi)
+        if self.on_local_map is not None:  # the local-to-global fusion; its figures join the window's row
+            row.update(self.on_local_map(win, inst, grid) or {})
         self.windows.append(row)
-        if self.on_local_map is not None:
-            self.on_local_map(win, inst, grid)
         return t2 - t0
 
     # -- checkpoints: the window is rebuilt by re-observing its keyframes --------------------------------

@@ -1,7 +1,7 @@
 """Bidirectional bipartite matching of local to global instances (paper eq. 10-11, supplement).
 
-Groundwork for the local-to-global fusion: the scores and the matching, on grids given as sorted voxel keys
-with instance labels ``T`` and features ``F`` (``grids.LocalGrid`` for both maps).
+The first half of the local-to-global fusion (``global_map.py`` applies the result): the scores and the
+matching, on grids given as sorted voxel keys with instance labels ``T`` and features ``F``.
 
     M_l->g[a, b] = cos(z_a, z_b) + |I_a n I_b| / Cont.(I_a, I_b)          (eq. 10)
     M_g->l[b, a] = cos(z_b, z_a) + |I_b n I_a| / Cont.(I_b, I_a)
@@ -17,11 +17,15 @@ Readings (where the paper is terse):
   - Only global instances with at least one voxel in the local region are candidates.
   - Matches scoring below 1 / N_ins are dropped (supplement), with N_ins the number of candidate pairs'
     larger side, max(n_l, n_g): our reading of "the number of candidate matches".
+  - ``mode`` (paper Table 2): ``bidirectional`` (eq. 11), ``forward`` (Hungarian on M_l->g alone),
+    ``backward`` (on M_g->l alone), ``nn`` (each local instance takes its best global instance by M_l->g,
+    several may take the same one: the nearest-neighbour baseline). The 1 / N_ins cut applies to the
+    scores the mode uses.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import Callable, List, Optional, Tuple
 
 import numpy as np
 
@@ -35,28 +39,86 @@ class MatchResult:
     pairs: List[Tuple[int, int]]  # (local id, global id) accepted
 
 
+MODES = ("nn", "forward", "backward", "bidirectional")
+
+
+def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, labels: np.ndarray,
+                  ids: np.ndarray, max_voxels: int = 0) -> np.ndarray:
+    """sum of C[r] * F[r] over the ``rows`` whose ``labels`` is each of the sorted ``ids``: (n_ids, D) float64.
+
+    ``F_flat`` is a float16 grid of rows of ``D`` channels (D a multiple of 16), read in place by
+    ``kernels/instance_features.py``; ``rows`` index it and ``C``. ``max_voxels > 0`` sums at most that many
+    evenly spaced voxels of each instance (in row order): the mean of a wall's 40 000 voxels and of 2 000 of
+    them agree to within float16 noise, at a fraction of the cost.
+    """
+    from onlinepg_ti.kernels.instance_features import instance_sums_kernel
+
+    pos = np.minimum(np.searchsorted(ids, labels), max(len(ids) - 1, 0))
+    ok = (labels >= 0) & (len(ids) > 0)
+    ok[ok] &= ids[pos[ok]] == labels[ok]
+    if not D or not len(ids):
+        return np.zeros((len(ids), D), np.float64)
+    order = np.argsort(pos[ok], kind="stable")
+    grouped = rows[ok][order].astype(np.int32)
+    starts = np.searchsorted(pos[ok][order], np.arange(len(ids) + 1))
+    if max_voxels > 0:
+        size = np.diff(starts)
+        take = np.minimum(size, max_voxels)
+        group = np.repeat(np.arange(len(ids)), take)
+        j = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)  # 0.. take-1 within each group
+        grouped = grouped[starts[group] + (j * size[group]) // np.maximum(take[group], 1)]
+        starts = np.concatenate([[0], np.cumsum(take)])
+    out = np.zeros(len(ids) * D, np.float32)
+    instance_sums_kernel(starts.astype(np.int32), grouped, F_flat, np.ascontiguousarray(C, np.float32), D, out)
+    return out.reshape(len(ids), D).astype(np.float64)
+
+
+def instance_feature_sums(F: np.ndarray, C: np.ndarray, T: np.ndarray, ids: np.ndarray,
+                          max_voxels: int = 0) -> np.ndarray:
+    """sum of C * F over the voxels of each instance id in sorted ``ids`` (float64, rows of 0 if none)."""
+    D = F.shape[1] if F.ndim == 2 else 0
+    if not D:
+        return np.zeros((len(ids), 0), np.float64)
+    Dp = -(-D // 16) * 16
+    Fp = F if Dp == D else np.pad(F, ((0, 0), (0, Dp - D)))
+    Fp = np.ascontiguousarray(Fp, np.float16).reshape(-1)
+    return instance_sums(Fp, Dp, C, np.arange(len(T)), T, ids, max_voxels)[:, :D]
+
+
+def unit_rows(Z: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length (rows of 0 stay 0)."""
+    n = np.linalg.norm(Z, axis=1, keepdims=True)
+    return np.where(n > 0, Z / np.maximum(n, 1e-30), 0.0)
+
+
 def instance_features(F: np.ndarray, C: np.ndarray, T: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """Confidence-weighted mean feature of each instance id over its voxels, L2-normalised (rows of 0 if none)."""
-    pos = np.searchsorted(ids, T)
-    ok = (T >= 0) & (pos < len(ids))
-    ok[ok] &= ids[pos[ok]] == T[ok]
-    Z = np.zeros((len(ids), F.shape[1] if F.ndim == 2 else 0), np.float64)
-    if Z.shape[1]:
-        np.add.at(Z, pos[ok], F[ok].astype(np.float64) * C[ok, None])
-        n = np.linalg.norm(Z, axis=1, keepdims=True)
-        Z = np.where(n > 0, Z / np.maximum(n, 1e-30), 0.0)
-    return Z
+    return unit_rows(instance_feature_sums(F, C, T, ids))
 
 
 def _counts(rows_a: np.ndarray, rows_b: np.ndarray, na: int, nb: int) -> np.ndarray:
-    out = np.zeros((na, nb), np.float64)
-    np.add.at(out, (rows_a, rows_b), 1.0)
-    return out
+    flat = np.bincount(rows_a.astype(np.int64) * nb + rows_b, minlength=na * nb)
+    return flat.reshape(na, nb).astype(np.float64)
 
 
-def match_instances(local, glob) -> MatchResult:
-    """Eq. 10-11 between a local grid and the global grid (both with sorted ``keys``, ``T``, ``F``, ``C``)."""
+def _hungarian(score: np.ndarray) -> set:
     from scipy.optimize import linear_sum_assignment
+
+    r, c = linear_sum_assignment(score, maximize=True)
+    return set(zip(r.tolist(), c.tolist()))
+
+
+def match_instances(local, glob, mode: str = "bidirectional",
+                    zl: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                    zg: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> MatchResult:
+    """Eq. 10-11 between a local grid and the global grid (both with sorted ``keys``, ``T``, ``F``, ``C``).
+
+    ``glob`` may be the global map's part inside the window's region (``GlobalMap.region``): only global
+    voxels the window also holds enter the geometric terms. ``zl``/``zg`` (rows for the sorted local ids /
+    candidate global ids) are callables ids -> normalised features that replace reading them from the grids.
+    """
+    if mode not in MODES:
+        raise ValueError(f"matching mode {mode!r}: choose one of {MODES}")
 
     l_ids = np.unique(local.T[local.T >= 0])
     # global voxels inside the local region, and local voxels already in the global map
@@ -79,19 +141,26 @@ def match_instances(local, glob) -> MatchResult:
     inter = _counts(li[both], gi[both], n_l, n_g)
     g_seen = np.bincount(np.searchsorted(g_ids, g_T_seen[g_T_seen >= 0]), minlength=n_g).astype(np.float64)
     l_in_glob = np.bincount(li[l_ok & in_glob], minlength=n_l).astype(np.float64)
-    zl = instance_features(local.F, local.C, local.T, l_ids)
-    zg = instance_features(glob.F, glob.C, glob.T, g_ids)
+    zl = instance_features(local.F, local.C, local.T, l_ids) if zl is None else zl(l_ids)
+    zg = instance_features(glob.F, glob.C, glob.T, g_ids) if zg is None else zg(g_ids)
     cos = zl @ zg.T
     with np.errstate(divide="ignore", invalid="ignore"):
         fwd_geo = np.where(g_seen[None, :] > 0, inter / g_seen[None, :], 0.0)
         bwd_geo = np.where(l_in_glob[:, None] > 0, inter / l_in_glob[:, None], 0.0)
     forward = cos + fwd_geo
     backward = (cos + bwd_geo).T
-    fr, fc = linear_sum_assignment(forward, maximize=True)
-    br, bc = linear_sum_assignment(backward, maximize=True)
-    fwd_pairs = set(zip(fr.tolist(), fc.tolist()))
-    bwd_pairs = {(a, b) for b, a in zip(br.tolist(), bc.tolist())}
     thr = 1.0 / max(n_l, n_g)
-    pairs = sorted((int(l_ids[a]), int(g_ids[b])) for a, b in fwd_pairs & bwd_pairs
-                   if forward[a, b] >= thr and backward[b, a] >= thr)
+    if mode == "nn":
+        best = np.argmax(forward, axis=1)
+        cand = {(a, int(best[a])) for a in range(n_l)}
+    elif mode == "forward":
+        cand = _hungarian(forward)
+    elif mode == "backward":
+        cand = {(a, b) for b, a in _hungarian(backward)}
+    else:
+        cand = _hungarian(forward) & {(a, b) for b, a in _hungarian(backward)}
+    use_f = mode != "backward"
+    use_b = mode in ("backward", "bidirectional")
+    pairs = sorted((int(l_ids[a]), int(g_ids[b])) for a, b in cand
+                   if (not use_f or forward[a, b] >= thr) and (not use_b or backward[b, a] >= thr))
     return MatchResult(l_ids, g_ids, forward, backward, pairs)

@@ -1,0 +1,266 @@
+"""The global map (paper §3.3): each window's local grids matched (eq. 10-11) and fused (eq. 12-15) into it.
+
+Storage is the local grids' layout grown over the run: one row per voxel in arrival order, with a sorted
+key index beside it (``sorted_keys``/``sorted_rows``) for lookups; F in float16 (rows padded to the kernels'
+16-channel block), C, T, K. Appending a voxel never moves the rows, so the D-wide arrays are only copied
+when the capacity doubles. The per-voxel arithmetic runs in ``kernels/global_fuse.py``.
+
+Choices where the paper is terse (see also ``matching.py``):
+  - Eq. 12 says "each voxel occupied by a clustered instance". ``feature_voxels = all`` (default) fuses the
+    features of every voxel the window observed, so floor or wall pixels that no mask covered still get a
+    class; ``instances`` restricts eq. 12 to the voxels of the window's instances.
+  - Eq. 13-15 per voxel of a local instance whose global id is g (its match, or a new id when unmatched):
+    a voxel no instance holds takes g with K_l; a voxel g already holds gains K_l (eq. 13); a voxel another
+    instance holds keeps it with K_g - K_l when K_l <= K_g (eq. 14), else passes to g with K_l - K_g (eq. 15).
+    So a matched instance does not overwrite a voxel held more firmly by another instance.
+  - ``feature_grid = False`` (paper Table 3 #2) keeps one feature per global instance (the confidence-
+    weighted mean of everything fused into it) instead of the voxel grid F; matching and the output grid
+    then read that feature at each of the instance's voxels, and voxels of no instance have none.
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, Dict, Optional
+
+import numpy as np
+
+from ..reference.fusion import Grid, classify_voxels, unpack_keys
+from .grids import LocalGrid
+from .matching import MODES, instance_feature_sums, instance_sums, match_instances, unit_rows
+
+BLOCK = 16  # kernels/grid_fuse.py BLOCK: rows are padded to a multiple of it
+
+
+def _pad(D: int) -> int:
+    return -(-D // BLOCK) * BLOCK
+
+
+class GlobalMap:
+    def __init__(self, voxel_size: float, mode: str = "bidirectional", feature_grid: bool = True,
+                 feature_voxels: str = "all", feature_samples: int = 2048):
+        if mode not in MODES:
+            raise ValueError(f"matching.mode {mode!r}: choose one of {MODES}")
+        if feature_voxels not in ("all", "instances"):
+            raise ValueError(f"fusion.feature_voxels {feature_voxels!r}: choose all or instances")
+        self.voxel_size = float(voxel_size)
+        self.mode = mode
+        self.feature_grid = bool(feature_grid)
+        self.feature_voxels = feature_voxels
+        self.feature_samples = int(feature_samples)  # voxels per instance read for z (0 = all; matching.py)
+        self.D: Optional[int] = None
+        self.n = 0
+        self.next_id = 0
+        self.keys = np.zeros(0, np.int64)
+        self.F = np.zeros(0, np.float16)  # (capacity * Dp,)
+        self.C = np.zeros(0, np.float32)
+        self.T = np.zeros(0, np.int32)
+        self.K = np.zeros(0, np.float32)
+        self.sorted_keys = np.zeros(0, np.int64)
+        self.sorted_rows = np.zeros(0, np.int64)
+        self.inst_sum = np.zeros((0, 0), np.float64)  # feature_grid = False: sum C F per global id
+        self.inst_w = np.zeros(0, np.float64)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def Dp(self) -> int:
+        return _pad(self.D) if self.D else 0
+
+    # -- storage ----------------------------------------------------------------------------------------
+    def _grow(self, need: int) -> None:
+        cap = len(self.keys)
+        if need <= cap:
+            return
+        cap = max(need, 2 * cap, 4096)
+
+        def grow(a, size, fill=0):
+            b = np.full(size, fill, a.dtype)
+            b[:len(a)] = a
+            return b
+
+        self.keys = grow(self.keys, cap)
+        self.C, self.K = grow(self.C, cap), grow(self.K, cap)
+        self.T = grow(self.T, cap, -1)
+        if self.D:
+            self.F = grow(self.F, cap * self.Dp)
+
+    def lookup(self, keys: np.ndarray) -> np.ndarray:
+        """Row of each key, -1 where the voxel is not in the map."""
+        rows = np.full(len(keys), -1, np.int64)
+        if self.n == 0 or len(keys) == 0:
+            return rows
+        pos = np.minimum(np.searchsorted(self.sorted_keys, keys), self.n - 1)
+        hit = self.sorted_keys[pos] == keys
+        rows[hit] = self.sorted_rows[pos[hit]]
+        return rows
+
+    def _rows_for(self, keys: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``rows`` (from ``lookup``) with rows appended for the keys not yet in the map."""
+        new = np.nonzero(rows < 0)[0]
+        if len(new):
+            n = self.n
+            self._grow(n + len(new))
+            rows = rows.copy()
+            rows[new] = np.arange(n, n + len(new))
+            self.keys[n:n + len(new)] = keys[new]
+            self.n = n + len(new)
+            at = np.searchsorted(self.sorted_keys, keys[new])  # keys are sorted: one merge, no re-sort
+            self.sorted_keys = np.insert(self.sorted_keys, at, keys[new])
+            self.sorted_rows = np.insert(self.sorted_rows, at, rows[new])
+        return rows
+
+    def _features_at(self, rows: np.ndarray) -> np.ndarray:
+        if not self.D:
+            return np.zeros((len(rows), 0), np.float16)
+        if not self.feature_grid:
+            return self._instance_feature_at(self.T[rows]).astype(np.float16)
+        return self.F.reshape(-1, self.Dp)[rows, :self.D]
+
+    def _instance_feature_at(self, T: np.ndarray) -> np.ndarray:
+        Z = np.zeros((len(T), self.D or 0), np.float32)
+        ok = (T >= 0) & (T < len(self.inst_w))
+        ok[ok] &= self.inst_w[T[ok]] > 0
+        Z[ok] = self.inst_sum[T[ok]] / self.inst_w[T[ok], None]
+        return Z
+
+    def region(self, keys: np.ndarray, features: bool = True) -> LocalGrid:
+        """The part of the global map at these (sorted) voxel keys, as a grid: what a window is matched to.
+        ``features = False`` leaves F empty (matching reads it in place through ``instance_sums``)."""
+        rows = self.lookup(keys)
+        r = rows[rows >= 0]
+        C = self.C[r] if self.feature_grid else (self.T[r] >= 0).astype(np.float32)
+        F = self._features_at(r) if features else np.zeros((len(r), 0), np.float16)
+        return LocalGrid(self.voxel_size, keys[rows >= 0], F, C, self.T[r], self.K[r])
+
+    def _global_features(self, region_rows: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """ids -> z_g: the instance's mean feature over its voxels inside the window's region (the part both
+        maps hold), or its one feature when ``feature_grid`` is off."""
+        def z(ids: np.ndarray) -> np.ndarray:
+            if not self.D:
+                return np.zeros((len(ids), 0))
+            if not self.feature_grid:
+                return unit_rows(self.inst_sum[ids] if len(self.inst_sum) else np.zeros((len(ids), self.D)))
+            return unit_rows(instance_sums(self.F, self.Dp, self.C, region_rows, self.T[region_rows], ids,
+                                           self.feature_samples)[:, :self.D])
+        return z
+
+    # -- one window -------------------------------------------------------------------------------------
+    def fuse(self, local: LocalGrid) -> Dict[str, object]:
+        """Match ``local`` to the map (eq. 10-11) and fuse it in (eq. 12-15). Returns the window's figures."""
+        from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, fuse_features_kernel,
+                                                     update_labels_kernel)
+
+        t0 = time.perf_counter()
+        D = local.F.shape[1] if local.F.ndim == 2 else 0
+        if D and self.D is None:
+            self.D = D
+            self.F = np.zeros(len(self.keys) * self.Dp, np.float16)
+            self.inst_sum = np.zeros((len(self.inst_w), D), np.float64)
+        if D and D != self.D:
+            raise ValueError(f"feature dimension changed from {self.D} to {D}")
+        region_rows = self.lookup(local.keys)
+        region_rows = region_rows[region_rows >= 0]
+        if D:
+            Fp = local.F if D == self.Dp else np.pad(local.F, ((0, 0), (0, self.Dp - D)))
+            Fp = np.ascontiguousarray(Fp, np.float16).reshape(-1)
+        zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
+                                                  ids, self.feature_samples)[:, :D])) if D else None
+        match = match_instances(local, self.region(local.keys, features=False), self.mode, zl,
+                                self._global_features(region_rows))
+        t1 = time.perf_counter()
+        # local id -> global id: its match, else a new instance
+        l_ids = np.unique(local.T[local.T >= 0])
+        to_global = dict(match.pairs)  # in ``nn`` mode several local instances may share one global id
+        new_ids = [int(a) for a in l_ids if int(a) not in to_global]
+        for a in new_ids:
+            to_global[a] = self.next_id
+            self.next_id += 1
+        lut = np.full(int(l_ids.max()) + 1 if len(l_ids) else 1, -1, np.int32)
+        for a, g in to_global.items():
+            lut[a] = g
+        T_mapped = np.where(local.T >= 0, lut[np.maximum(local.T, 0)], -1).astype(np.int32)
+
+        rows = self._rows_for(local.keys, self.lookup(local.keys)).astype(np.int32)
+        if D and self.feature_grid:
+            C_l = local.C if self.feature_voxels == "all" else np.where(local.T >= 0, local.C, 0).astype(np.float32)
+            C_l = np.ascontiguousarray(C_l, np.float32)
+            fuse_features_kernel(rows, Fp, C_l, self.Dp, self.F, self.C)
+            add_confidence_kernel(rows, C_l, self.C)
+        elif D:  # one feature per instance: sum C F of each local instance into its global instance
+            need = self.next_id
+            if len(self.inst_w) < need:
+                grow = max(need, 2 * len(self.inst_w), 64)
+                self.inst_sum = np.vstack([self.inst_sum, np.zeros((grow - len(self.inst_w), D))])
+                self.inst_w = np.concatenate([self.inst_w, np.zeros(grow - len(self.inst_w))])
+            sums = instance_feature_sums(local.F, local.C, local.T, l_ids)
+            g = lut[l_ids]
+            np.add.at(self.inst_sum, g, sums)
+            np.add.at(self.inst_w, g, np.bincount(np.searchsorted(l_ids, local.T[local.T >= 0]),
+                                                  weights=local.C[local.T >= 0], minlength=len(l_ids)))
+            self.C[rows] += local.C  # rows are unique
+        before = self.T[rows].copy()
+        update_labels_kernel(rows, T_mapped, np.ascontiguousarray(local.K, np.float32), self.T, self.K)
+        t2 = time.perf_counter()
+        changed = (before >= 0) & (self.T[rows] != before)
+        return {"matched": len(match.pairs), "new_instances": len(new_ids), "candidates": int(len(match.global_ids)),
+                "relabelled_voxels": int(changed.sum()), "global_voxels": self.n,
+                "match_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4), "fuse_s": round(t2 - t0, 4)}
+
+    # -- outputs ----------------------------------------------------------------------------------------
+    def grid(self, text, min_instance_voxels: int = 20, split: str = "class") -> Grid:
+        """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
+
+        The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
+          - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
+          - ``class``: one class per instance. Its class is the argmax cosine of its mean feature; its voxels
+            of another class keep their class but leave the instance (a wall voxel read as "picture" is part
+            of neither the wall instance nor a picture instance).
+          (Measured and not kept: splitting each (instance, class) part into connected pieces, or giving
+          the voxels that leave an instance same-class components of their own; both add more fragments
+          than they recover on the realistic rooms, docs/panoptic.md.)
+        Then segments with fewer than ``min_instance_voxels`` voxels get no instance.
+        """
+        if split not in ("none", "class"):
+            raise ValueError(f"fusion.split_instances {split!r}: choose none or class")
+        r = self.sorted_rows[:self.n]
+        keys = self.sorted_keys[:self.n]
+        T = self.T[r].astype(np.int64)
+        F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
+        C = self.C[r]
+        if self.D and not self.feature_grid:
+            C = np.where(T >= 0, C, 0).astype(np.float32)
+        F = np.ascontiguousarray(F, np.float16)
+        sem = classify_voxels(F, C, text)
+        has = T >= 0
+        if split == "class" and text is not None and self.D and has.any():
+            ids = np.unique(T[has])
+            z = unit_rows(instance_feature_sums(F, C, T, ids))
+            cls = np.argmax(z @ text.embeddings.T.astype(np.float64), axis=1)
+            own = cls[np.searchsorted(ids, T[has])]
+            T[np.nonzero(has)[0][sem[has] != own]] = -1
+        if np.any(T >= 0):
+            _, inv, counts = np.unique(T[T >= 0], return_inverse=True, return_counts=True)
+            small = np.nonzero(T >= 0)[0][counts[inv] < min_instance_voxels]
+            T[small] = -1
+        T = T.astype(np.int32)
+        return Grid(self.voxel_size, unpack_keys(keys).astype(np.int32), F, C, T,
+                    np.where(T >= 0, self.K[r], 0).astype(np.float32), sem)
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        n = self.n
+        return {"keys": self.keys[:n].copy(), "F": self.F[:n * self.Dp].copy(), "C": self.C[:n].copy(),
+                "T": self.T[:n].copy(), "K": self.K[:n].copy(), "inst_sum": self.inst_sum.copy(),
+                "inst_w": self.inst_w.copy(),
+                "ints": np.array([-1 if self.D is None else self.D, self.next_id], np.int64)}
+
+    def load_state(self, d: dict) -> None:
+        D, self.next_id = (int(x) for x in d["ints"])
+        self.D = None if D < 0 else D
+        self.n = len(d["keys"])
+        self.keys, self.C, self.T, self.K = (np.array(d[k]) for k in ("keys", "C", "T", "K"))
+        self.F = np.array(d["F"])
+        self.inst_sum, self.inst_w = np.array(d["inst_sum"]), np.array(d["inst_w"])
+        order = np.argsort(self.keys, kind="stable")
+        self.sorted_keys, self.sorted_rows = self.keys[order], order

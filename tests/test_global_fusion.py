@@ -1,0 +1,203 @@
+"""Local-to-global fusion: the eq. 12-15 kernels against numpy, the instance-feature kernel, the global map on
+constructed windows (matching modes, eq. 13-15 cases, the instance-feature ablation, outputs, checkpoints)."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.panoptic.global_map import GlobalMap
+from onlinepg_ti.panoptic.grids import LocalGrid
+from onlinepg_ti.panoptic.matching import instance_feature_sums, match_instances
+from onlinepg_ti.reference.global_fusion import fuse_features_reference, update_labels_reference
+
+
+def test_feature_fusion_kernels_vs_numpy(arch):
+    from onlinepg_ti.kernels.global_fuse import add_confidence_kernel, fuse_features_kernel
+
+    rng = np.random.default_rng()
+    M, n, D = 500, 300, 32
+    F_g = rng.normal(size=(M, D)).astype(np.float16)
+    C_g = np.where(rng.random(M) < 0.3, 0, rng.uniform(0.1, 5, M)).astype(np.float32)  # some rows new
+    rows = rng.choice(M, n, replace=False).astype(np.int32)
+    F_l = rng.normal(size=(n, D)).astype(np.float16)
+    C_l = np.where(rng.random(n) < 0.1, 0, rng.uniform(0.1, 5, n)).astype(np.float32)
+    want_F, want_C = fuse_features_reference(rows, F_l, C_l, F_g, C_g)
+    F, C = F_g.reshape(-1).copy(), C_g.copy()
+    fuse_features_kernel(rows, F_l.reshape(-1), C_l, D, F, C)
+    add_confidence_kernel(rows, C_l, C)
+    assert np.allclose(C, want_C, rtol=1e-6)
+    assert np.allclose(F.reshape(M, D).astype(np.float64), want_F, atol=4e-3)  # float16 storage
+    untouched = np.setdiff1d(np.arange(M), rows)
+    assert np.array_equal(F.reshape(M, D)[untouched], F_g[untouched])
+
+
+def test_label_update_kernel_vs_numpy(arch):
+    from onlinepg_ti.kernels.global_fuse import update_labels_kernel
+
+    rng = np.random.default_rng()
+    M, n = 400, 250
+    T_g = rng.integers(-1, 5, M).astype(np.int32)
+    K_g = rng.integers(0, 8, M).astype(np.float32)
+    rows = rng.choice(M, n, replace=False).astype(np.int32)
+    T_l = rng.integers(-1, 5, n).astype(np.int32)
+    K_l = rng.integers(1, 8, n).astype(np.float32)
+    want_T, want_K = update_labels_reference(rows, T_l, K_l, T_g, K_g)
+    T, K = T_g.copy(), K_g.copy()
+    update_labels_kernel(rows, T_l, K_l, T, K)
+    assert np.array_equal(T, want_T) and np.array_equal(K, want_K.astype(np.float32))
+    # every branch of eq. 13-15 happened on these inputs
+    t, tg, kl, kg = T_l, T_g[rows], K_l, K_g[rows]
+    on = t >= 0
+    assert np.any(on & (tg < 0)) and np.any(on & (tg == t)) and np.any(on & (tg >= 0) & (tg != t) & (kl <= kg))
+    assert np.any(on & (tg >= 0) & (tg != t) & (kl > kg))
+
+
+@pytest.mark.parametrize("max_voxels", [0, 7])
+def test_instance_feature_kernel_vs_numpy(arch, max_voxels):
+    rng = np.random.default_rng()
+    N, D = 700, 40  # D not a multiple of 16: the padding path
+    F = rng.normal(size=(N, D)).astype(np.float16)
+    C = rng.uniform(0, 2, N).astype(np.float32)
+    T = rng.integers(-1, 9, N).astype(np.int32)
+    ids = np.array([0, 2, 3, 8, 20])  # 20 has no voxels
+    got = instance_feature_sums(F, C, T, ids, max_voxels)
+    want = np.zeros((len(ids), D))
+    for k, t in enumerate(ids):
+        rows = np.nonzero(T == t)[0]
+        if max_voxels and len(rows) > max_voxels:  # evenly spaced, in row order
+            rows = rows[(np.arange(max_voxels) * len(rows)) // max_voxels]
+        want[k] = (C[rows, None].astype(np.float64) * F[rows].astype(np.float64)).sum(0)
+    assert np.allclose(got, want, rtol=1e-4, atol=1e-3) and not got[-1].any()
+
+
+def grid(parts, D=16, C=1.0, K=1.0):
+    """parts: (voxel key range, local instance id or -1, feature axis) -> LocalGrid with sorted keys."""
+    keys, T, F, Kl = [], [], [], []
+    for rng_, inst, f, *k in parts:
+        kk = np.asarray(list(rng_), np.int64)
+        keys.append(kk)
+        T.append(np.full(len(kk), inst, np.int32))
+        e = np.zeros((len(kk), D), np.float32)
+        e[:, f] = 1.0
+        F.append(e)
+        Kl.append(np.full(len(kk), k[0] if k else K, np.float32))
+    keys, T, F, Kl = (np.concatenate(a) for a in (keys, T, F, Kl))
+    o = np.argsort(keys)
+    return LocalGrid(0.03, keys[o], F[o].astype(np.float16), np.full(len(keys), C, np.float32), T[o],
+                     np.where(T[o] >= 0, Kl[o], 0).astype(np.float32))
+
+
+def labels_at(g: GlobalMap, keys) -> np.ndarray:
+    return g.T[g.lookup(np.asarray(list(keys), np.int64))]
+
+
+def test_windows_match_grow_and_take_over():
+    g = GlobalMap(0.03)
+    # window 1: A (keys 0-99, feature 0) and B (100-199, feature 1)
+    r1 = g.fuse(grid([(range(0, 100), 0, 0, 3.0), (range(100, 200), 1, 1, 3.0)]))
+    assert r1["new_instances"] == 2 and r1["matched"] == 0 and len(g) == 200
+    a, b = labels_at(g, [0])[0], labels_at(g, [150])[0]
+    # window 2: A seen again and extended into new space (200-249); a new instance C (300-349)
+    r2 = g.fuse(grid([(list(range(50, 100)) + list(range(200, 250)), 4, 0, 2.0), (range(300, 350), 5, 2, 2.0)]))
+    assert r2["matched"] == 1 and r2["new_instances"] == 1 and len(g) == 300
+    assert set(labels_at(g, range(200, 250))) == {a}  # new voxels take the matched global id
+    rows = g.lookup(np.arange(50, 100))
+    assert np.all(g.K[rows] == 5.0)  # eq. 13: 3 + 2
+    assert np.all(g.C[rows] == 2.0)  # eq. 12's confidence sum
+    c = labels_at(g, [300])[0]
+    assert c not in (a, b)
+    # window 3: B's other half matches B (its feature); a local instance over B's first half with another
+    # feature stays unmatched (one-to-one): weaker than B there -> B kept, weakened (eq. 14) ...
+    r3 = g.fuse(grid([(range(100, 150), 7, 3, 1.0), (range(150, 200), 9, 1, 1.0)]))
+    assert r3["matched"] == 1 and r3["new_instances"] == 1
+    rows = g.lookup(np.arange(100, 150))
+    assert set(g.T[rows]) == {b} and np.all(g.K[rows] == 2.0)
+    # ... stronger than B -> taken by the new instance with the difference as weight (eq. 15)
+    g.fuse(grid([(range(100, 150), 8, 3, 6.0), (range(150, 200), 9, 1, 1.0)]))
+    new = set(g.T[rows].tolist())
+    assert len(new) == 1 and new.isdisjoint({a, b, c}) and np.all(g.K[rows] == 4.0)
+
+
+def test_feature_fusion_is_the_confidence_weighted_mean():
+    g = GlobalMap(0.03)
+    g.fuse(grid([(range(0, 20), 0, 0)], C=3.0))
+    g.fuse(grid([(range(0, 20), 0, 1)], C=1.0))
+    F = g.F.reshape(-1, g.Dp)[g.lookup(np.arange(20)), :16].astype(np.float64)
+    assert np.allclose(F[:, 0], 0.75, atol=1e-3) and np.allclose(F[:, 1], 0.25, atol=1e-3)
+    assert np.allclose(g.C[g.lookup(np.arange(20))], 4.0)
+
+
+def test_feature_voxels_instances_fuses_only_instance_voxels():
+    g = GlobalMap(0.03, feature_voxels="instances")
+    g.fuse(grid([(range(0, 20), 0, 0), (range(20, 40), -1, 1)]))
+    assert np.all(g.C[g.lookup(np.arange(20, 40))] == 0) and np.all(g.C[g.lookup(np.arange(20))] == 1)
+
+
+def fragments():
+    """Global: one object split in a big part G0 (0-89) and a fragment G1 (90-99); the window sees the whole
+    object as local 0 and a small piece of G0 as local 1 (a fragment of its own)."""
+    g = GlobalMap(0.03)
+    g.fuse(grid([(range(0, 90), 0, 0), (range(90, 100), 1, 0)]))
+    local = grid([(list(range(0, 80)) + list(range(90, 100)), 0, 0), (range(80, 90), 1, 0)])
+    return g, local
+
+
+@pytest.mark.parametrize("mode", ["nn", "forward", "backward", "bidirectional"])
+def test_matching_modes(mode):
+    g, local = fragments()
+    m = match_instances(local, g.region(local.keys), mode)
+    if mode == "nn":  # many-to-one allowed: both local instances take a global one
+        assert len(m.pairs) == 2
+    else:  # one-to-one
+        assert len({b for _, b in m.pairs}) == len(m.pairs) and len({a for a, _ in m.pairs}) == len(m.pairs)
+    if mode == "bidirectional":  # only pairs both Hungarians chose
+        f = set(match_instances(local, g.region(local.keys), "forward").pairs)
+        b = set(match_instances(local, g.region(local.keys), "backward").pairs)
+        assert set(m.pairs) <= f & b
+
+
+def test_instance_feature_ablation_keeps_one_feature_per_instance():
+    g = GlobalMap(0.03, feature_grid=False)
+    loc = grid([(range(0, 20), 0, 0), (range(20, 30), 0, 1), (range(30, 40), -1, 2)])
+    g.fuse(loc)
+    out = g.grid(None, min_instance_voxels=1, split="none")
+    F = out.F.astype(np.float32)
+    inst = out.T >= 0
+    assert np.allclose(F[inst], F[inst][0]) and np.isclose(F[inst][0, 0], 2 / 3, atol=1e-3)
+    assert np.all(out.C[~inst] == 0)  # voxels of no instance have no feature
+
+
+class _Text:
+    def __init__(self, E):
+        self.embeddings = E.astype(np.float32)
+        self.names = [f"c{i}" for i in range(len(E))]
+
+
+def test_output_grid_one_class_per_instance_and_small_ones_dropped():
+    g = GlobalMap(0.03)
+    # one instance over 30 voxels of class 0 and 5 of class 1 (their features say so); a 3-voxel instance
+    g.fuse(grid([(range(0, 30), 0, 0), (range(30, 35), 0, 1), (range(50, 53), 1, 0)]))
+    text = _Text(np.eye(16)[:3])
+    out = g.grid(text, min_instance_voxels=4, split="class")
+    by_key = dict(zip(np.arange(len(out.T)), out.T))
+    assert len(by_key) == 38
+    t = out.T[out.semantic == 0]
+    assert len(set(t[:30])) == 1 and t[0] >= 0  # the class-0 part is the instance
+    assert np.all(out.T[out.semantic == 1] == -1)  # the class-1 voxels left it
+    assert np.all(out.T[-3:] == -1)  # the 3-voxel instance is too small
+    none = g.grid(text, min_instance_voxels=4, split="none")
+    assert np.all(none.T[out.semantic == 1] >= 0)
+
+
+def test_state_dict_roundtrip_continues_identically():
+    windows = [grid([(range(0, 100), 0, 0), (range(100, 200), 1, 1)]),
+               grid([(range(50, 250), 0, 0), (range(300, 340), 1, 2)], K=2.0),
+               grid([(range(0, 60), 0, 3), (range(200, 320), 1, 2)], K=4.0)]
+    a = GlobalMap(0.03)
+    a.fuse(windows[0])
+    b = GlobalMap(0.03)
+    b.load_state(a.state_dict())
+    for w in windows[1:]:
+        a.fuse(w)
+        b.fuse(w)
+    ga, gb = a.grid(None, 1), b.grid(None, 1)
+    for k in ("coords", "F", "C", "T", "K"):
+        assert np.array_equal(getattr(ga, k), getattr(gb, k)), k

@@ -1,0 +1,103 @@
+"""``onlinepg-ti query`` on a saved run, the text-encoder plug-in, and the full system's run outputs."""
+import json
+import sys
+import types
+
+import cv2
+import numpy as np
+import pytest
+
+from fixtures import run_cli
+from onlinepg_ti.io.priors import read_text_embeddings
+from onlinepg_ti.query.relevance import rank_instances, voxel_relevance
+
+FAST = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.25", "--set", "mapping.iterations=6",
+        "--set", "mapping.history_keyframes=2", "--set", "mapping.quality_views=0"]
+
+
+@pytest.fixture(scope="module")
+def full_run(clean_small, tmp_path_factory):
+    """The full system (mapping, clustering, matching, fusion) on the small clean scene."""
+    out = tmp_path_factory.mktemp("full") / "run"
+    from onlinepg_ti.cli import main
+
+    assert main(["run", str(clean_small), "--out", str(out), *FAST]) == 0
+    return out
+
+
+def test_full_run_outputs_and_fusion_stage(full_run):
+    t = json.loads((full_run / "timings.json").read_text())
+    assert t["fusion"] == "onlinepg" and t["stages_s"]["fuse"] > 0 and t["fuse_s_per_window"] > 0
+    windows = json.loads((full_run / "windows.json").read_text())
+    assert windows and all("matched" in w and "fuse_s" in w for w in windows)
+    assert sum(w["matched"] for w in windows[1:]) > 0  # later windows find the instances of earlier ones
+    m = json.loads((full_run / "metrics.json").read_text())["mean"]
+    assert m["mIoU"] >= 90 and m["PRQ_S"] >= 85 and m["PRQ_T"] >= 60, m  # exact priors
+    inst = json.loads((full_run / "instances.json").read_text())["instances"]
+    g = np.load(full_run / "grid.npz")
+    assert {r["id"] for r in inst} == set(np.unique(g["T"][g["T"] >= 0]).tolist())
+    assert all(r["voxels"] >= 20 for r in inst)  # fusion.min_instance_voxels
+    z = np.load(full_run / "instance_features.npz")
+    assert z["features"].shape == (len(inst), g["F"].shape[1])
+
+
+def test_query_vocabulary_word(full_run, capsys):
+    inst = json.loads((full_run / "instances.json").read_text())["instances"]
+    cls = next(r["class_name"] for r in sorted(inst, key=lambda r: -r["voxels"]) if r["class_name"] not in
+               ("wall", "floor", "ceiling"))
+    code, text, err = run_cli(["query", full_run, cls, "--top", 2], capsys)
+    assert code == 0, err
+    res = json.loads((full_run / "query" / f"{cls}.json").read_text())
+    assert res["in_vocabulary"] and res["top"][0]["class_name"] == cls and res["top"][0]["relevance"] > 0.5
+    assert cls in text and "relevance" in text
+    img = cv2.imread(res["files"]["png"])
+    assert img is not None and res["render"]["base"] == "map" and res["render"]["highlighted_pixels"] > 0
+    from plyfile import PlyData
+
+    v = PlyData.read(res["files"]["ply"])["vertex"]
+    assert {"relevance", "cosine", "instance", "red"} <= set(v.data.dtype.names)
+    hi = (v["red"] == 255) & (v["green"] == 225)
+    assert set(np.unique(v["instance"][hi])) == {r["id"] for r in res["top"]}
+
+
+def test_query_outside_the_vocabulary_needs_an_encoder(full_run, capsys):
+    code, _, err = run_cli(["query", full_run, "office chair", "--no-render"], capsys)
+    assert code == 2 and "text_embeddings.npz" in err and "--text-encoder" in err
+    code, _, err = run_cli(["query", full_run, "x", "--text-encoder", "open_clip:ViT-B-32:/nonexistent.bin"], capsys)
+    assert code == 2 and "/nonexistent.bin" in err
+
+
+def test_query_with_a_plugged_in_encoder(full_run, capsys):
+    vocab = read_text_embeddings(full_run / "text_embeddings.npz")
+    row = vocab.index("chair")
+
+    class Encoder:  # "seat" -> near the chair embedding, as a real text tower would put it
+        def encode(self, texts):
+            return np.stack([vocab.embeddings[row] * 2.0 for _ in texts])
+
+    mod = types.ModuleType("fake_text_encoder")
+    mod.make = Encoder
+    sys.modules["fake_text_encoder"] = mod
+    try:
+        code, text, err = run_cli(["query", full_run, "seat", "--text-encoder", "fake_text_encoder:make",
+                                   "--no-render"], capsys)
+    finally:
+        del sys.modules["fake_text_encoder"]
+    assert code == 0, err
+    res = json.loads((full_run / "query" / "seat.json").read_text())
+    assert not res["in_vocabulary"] and res["top"][0]["class_name"] == "chair"
+    code, _, err = run_cli(["query", full_run, "seat", "--text-encoder", "no_such_module:make"], capsys)
+    assert code == 2 and "no_such_module" in err
+
+
+def test_relevance_and_ranking_by_hand():
+    q = np.array([1.0, 0, 0])
+    neg = np.array([[0, 1.0, 0], [0, 0, 1.0]])
+    F = np.array([[2, 0, 0], [0, 1, 0], [1, 1, 0], [0, 0, 0]], np.float32)
+    C = np.array([1, 1, 1, 0], np.float32)
+    cos, rel = voxel_relevance(F, C, q, neg, tau=0.1)
+    assert np.allclose(cos, [1, 0, np.sqrt(0.5), 0], atol=1e-6)
+    assert rel[0] > 0.99 and rel[1] < 0.01 and rel[3] == 0
+    assert np.isclose(rel[2], 1 / (2 + np.exp(-np.sqrt(0.5) / 0.1)), atol=1e-6)  # ties with one negative
+    ranked = rank_instances(np.array([5, 6, 5, -1]), cos, rel)
+    assert [r["id"] for r in ranked] == [5, 6] and ranked[0]["voxels"] == 2
