@@ -45,6 +45,8 @@ clustering:
   occlusion_abs: 0.06   # a voxel is occluded when behind the observed depth by more than 6 cm
   occlusion_rel: 0.02   # + 2% of its depth
   vis_stride: 4         # visibility tests on every 4th depth pixel
+  min_views: 1          # V only for pairs both visible in >= this many keyframes (1 = the paper; see docs/panoptic.md)
+  overlap_visible_only: false   # eq. 4 terms only where the Cont. segment is visible from the keyframe
 grid:
   voxel_size: 0.03      # 3 cm voxels for the spatial attribute grids
   max_depth: 6.0        # metres; farther depth pixels are not fused

@@ -12,7 +12,7 @@ from conftest import ARCHS, shared_scene
 from fixtures import run_cli
 from onlinepg_ti.cli import main
 
-# The fusion tests map no Gaussians (the grids do not depend on them yet); tests/test_mapping.py runs the mapper.
+# These tests map no Gaussians (the grids do not depend on them); tests/test_run_mapping.py runs the mapper.
 FUSION_ONLY = ["--set", "mapping.enabled=false"]
 
 
@@ -39,7 +39,8 @@ def test_clean_oracle_agrees(clean_small, tmp_path, capsys):
     """Exact priors + the reference fusion + the evaluator: near-perfect semantics and stuff (benchmark,
     readers and evaluator agree)."""
     out = tmp_path / "run"
-    code, text, err = run_cli(["run", clean_small, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY], capsys)
+    code, text, err = run_cli(["run", clean_small, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY,
+                               "--set", "fusion.method=reference"], capsys)
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())["mean"]
     assert m["mIoU"] >= 93 and m["PRQ_S"] >= 90, m

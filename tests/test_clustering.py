@@ -312,3 +312,21 @@ def test_window_without_masks_or_features():
     assert r.n_instances == 0 and len(r.labels) == 0
     grid = build_local_grid(obs, r, VOX)
     assert len(grid) == len(obs[0].vox_keys) and (grid.T == -1).all() and grid.F.shape == (len(grid), 8)
+
+
+def test_view_consensus_min_views_and_visible_only_overlap():
+    from onlinepg_ti.panoptic.clustering import geometry_cue, view_consensus
+
+    visible = np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1]], bool)
+    contain = np.array([[4, 5, -1], [4, 5, 6], [-1, 7, 6]])
+    V1 = view_consensus(visible, contain, 1)
+    assert np.isclose(V1[0, 1], 1.0) and np.isclose(V1[1, 2], 0.5)
+    V3 = view_consensus(visible, contain, 3)
+    assert not V3.any()  # no pair is seen together 3 times
+    # two segments from keyframes 0 and 1 sharing 10 voxels; segment 1 barely shows from keyframe 0
+    overlap = np.array([[0, 10], [10, 0]])
+    vis = np.array([[40, 40], [10, 40]])  # voxels of segment (row) visible from keyframe (column)
+    seg_kf = np.array([0, 1])
+    vis_ok = np.array([[True, True], [False, True]])
+    assert np.isclose(geometry_cue(overlap, vis, seg_kf)[0, 1], 0.5 * (10 / 10 + 10 / 40))
+    assert np.isclose(geometry_cue(overlap, vis, seg_kf, vis_ok)[0, 1], 0.5 * (10 / 40))  # the 10/10 term is out

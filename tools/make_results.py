@@ -4,8 +4,9 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 45 minutes
-on 2 CPU cores with the defaults (the mapping section alone about 30, most of it the 1000-frame apartment).
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 80 minutes
+on 2 CPU cores with the defaults (the mapping section alone about 30, most of it the 1000-frame apartment; the
+panoptic section, the full system and its ablations, about 25).
 """
 from __future__ import annotations
 
@@ -63,7 +64,8 @@ def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
         for seed in seeds:
             scene, synth_s = ensure_scene(work, "room", noise, seed, dim, fresh)
             run = work / "runs" / f"reference_{scene.name}"
-            cli("run", scene, "--out", run, "--set", "mapping.enabled=false")  # the grids do not use the Gaussians
+            cli("run", scene, "--out", run, "--set", "mapping.enabled=false",  # the grids do not use the Gaussians
+                "--set", "fusion.method=reference")
             m = json.loads((run / "metrics.json").read_text())
             t = json.loads((run / "timings.json").read_text())
             s = next(iter(m["scenes"].values()))
@@ -102,7 +104,7 @@ def real_data_section(work: Path) -> tuple:
             lines.append(f"- {name}: not present at {src}, skipped.")
             continue
         run = work / "runs" / f"reference_{name}"
-        cli("run", src, "--out", run, "--set", "mapping.enabled=false")
+        cli("run", src, "--out", run, "--set", "mapping.enabled=false", "--set", "fusion.method=reference")
         t = json.loads((run / "timings.json").read_text())
         import numpy as np
 
@@ -167,7 +169,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
              "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
              "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
-             "(320x240), insertion at every 4th depth pixel the map does not explain. Quality is measured "
+             "(320x240), insertion at every 4th depth pixel the map does not explain. The runs are the whole "
+             "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
              "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
              "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
              "(silhouette >= 0.5); *PSNR covered* = PSNR over those pixels only (a diagnostic: the headline PSNR "
@@ -184,7 +187,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
               "the paper's per-stage split:", "",
               "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
-              "#2 optimise (s) | fuse (s) | s per keyframe (optimise) |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | s per keyframe (optimise) | peak RSS (MB) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
               "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)"}
     for key, label in labels.items():
@@ -193,8 +197,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         t = rows[key]["timings"]
         st = t["stages_s"]
         lines.append(f"| {label} | {t['frames']} | {t['keyframes']} | {t['gaussians']} | {t['wall_s']:.1f} | "
-                     f"{t['fps']:.2f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | {st['fuse']:.1f} | "
-                     f"{st['optimize'] / max(t['keyframes'], 1):.2f} |")
+                     f"{t['fps']:.2f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | {st['cluster']:.1f} | "
+                     f"{st['fuse']:.1f} | {st['optimize'] / max(t['keyframes'], 1):.2f} | {t['peak_rss_mb']:.0f} |")
     per = rows["apartment"]["timings"]["per_keyframe"]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
               "10 keyframes):", "", "| keyframes | Gaussians at the end of the block | optimise s / keyframe | "
@@ -261,7 +265,133 @@ def clustering_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), {"runs": rows, "bench": bench}
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "clustering")
+PANOPTIC_VARIANTS = [  # (name, what it is, --set options): the paper's Tables 1-3 and Fig. 6
+    ("full", "OnlinePG (bidirectional matching, feature grid, clustering)", []),
+    ("reference", "reference fusion baseline (no masks: same-class components)", ["fusion.method=reference"]),
+    ("nn", "Table 2 #1: NN matching on M_l->g", ["matching.mode=nn"]),
+    ("forward", "Table 2 #2: forward matching only", ["matching.mode=forward"]),
+    ("backward", "Table 2 #3: backward matching only", ["matching.mode=backward"]),
+    ("no_clustering", "Table 3 #1: w/o segment clustering", ["clustering.enabled=false"]),
+    ("no_feature_grid", "Table 3 #2: w/o feature grid (one feature per instance)", ["fusion.feature_grid=false"]),
+    ("no_class_split", "outputs: instances keep voxels of other classes", ["fusion.split_instances=none"]),
+    ("visible_overlap", "option: eq. 4 terms only from views where the segment is visible",
+     ["clustering.overlap_visible_only=true"]),
+]
+VOXEL_SIZES = (0.02, 0.05)  # Fig. 6 (right), besides the default 0.03
+
+
+def _panoptic_run(scene: Path, run: Path, sets) -> dict:
+    args = ["run", scene, "--out", run, "--set", "mapping.enabled=false"]  # the grids do not use the Gaussians
+    for o in sets:
+        args += ["--set", o]
+    cli(*args)
+    m = next(iter(json.loads((run / "metrics.json").read_text())["scenes"].values()))
+    t = json.loads((run / "timings.json").read_text())
+    row = {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
+    row.update(wall_s=t["wall_s"], rss=t["peak_rss_mb"], stages=t["stages_s"])
+    if (run / "windows.json").exists() and t.get("fusion") == "onlinepg":
+        w = json.loads((run / "windows.json").read_text())
+        warm = w[1:] or w  # the first window also compiles the kernels
+        row["fuse_ms"] = 1000 * sum(r["fuse_s"] for r in warm) / len(warm)
+        row["fuse_ms_max"] = 1000 * max(r["fuse_s"] for r in warm)
+        row["matched"] = sum(r["matched"] for r in w[1:])
+        row["new"] = sum(r["new_instances"] for r in w[1:])
+    return row
+
+
+def panoptic_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
+    """Issue 6: the full system against the reference fusion and each ablation (paper Tables 1-3, Fig. 6)."""
+    bench = [("realistic", s) for s in seeds] + [("harsh", seeds[0])]
+    rows = []
+    for noise, seed in bench:
+        scene, _ = ensure_scene(work, "room", noise, seed, dim, fresh)
+        for name, _, sets in PANOPTIC_VARIANTS:
+            run = work / "runs" / f"panoptic_{name}_{scene.name}"
+            rows.append(dict(variant=name, noise=noise, seed=seed, **_panoptic_run(scene, run, sets)))
+    for seed in seeds:  # the clean oracle: the issue's targets
+        scene, _ = ensure_scene(work, "room", "clean", seed, dim, fresh)
+        for name in ("full", "reference"):
+            sets = next(v[2] for v in PANOPTIC_VARIANTS if v[0] == name)
+            run = work / "runs" / f"panoptic_{name}_{scene.name}"
+            rows.append(dict(variant=name, noise="clean", seed=seed, **_panoptic_run(scene, run, sets)))
+    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
+    for vs in VOXEL_SIZES:
+        run = work / "runs" / f"panoptic_voxel{vs}_{scene.name}"
+        rows.append(dict(variant=f"voxel {vs}", noise="realistic", seed=seeds[0],
+                         **_panoptic_run(scene, run, [f"grid.voxel_size={vs}"])))
+
+    def mean(variant, noises, key):
+        vals = [r[key] for r in rows if r["variant"] == variant and r["noise"] in noises]
+        return sum(vals) / len(vals) if vals else float("nan")
+
+    desc = {v[0]: v[1] for v in PANOPTIC_VARIANTS}
+    lines = ["## Panoptic mapping: the full system, the baseline and the ablations (issue 6)", "",
+             "`onlinepg-ti run` with `mapping.enabled=false` (the grids, and so every metric, do not depend on the "
+             "Gaussians; the mapping section runs the whole system with them) on the `room` scenes (300 frames, "
+             f"15 keyframes, 3 windows, D = {dim}). Metrics in percent on the GT points (DATA.md §5). "
+             "*realistic* = mean over seeds " + ", ".join(map(str, seeds)) + f"; *harsh* = seed {seeds[0]}.", "",
+             "| variant | realistic mIoU | mAcc | PRQ(T) | PRQ(S) | PRQ(T)+PRQ(S) | harsh PRQ(T) | harsh PRQ(S) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, _, _ in PANOPTIC_VARIANTS:
+        r = {k: mean(name, ("realistic",), k) for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
+        h = {k: mean(name, ("harsh",), k) for k in ("PRQ_T", "PRQ_S")}
+        lines.append(f"| {desc[name]} | {r['mIoU']:.2f} | {r['mAcc']:.2f} | {r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} | "
+                     f"{r['PRQ_T'] + r['PRQ_S']:.2f} | {h['PRQ_T']:.2f} | {h['PRQ_S']:.2f} |")
+    lines += ["", "Per scene:", "", "| variant | priors | seed | mIoU | mAcc | PRQ(T) | PRQ(S) |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['noise']} | {r['seed']} | {r['mIoU']:.2f} | {r['mAcc']:.2f} | "
+                     f"{r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} |")
+    full = [r for r in rows if r["variant"] == "full" and "fuse_ms" in r]
+    lines += ["", "Clean priors (the oracle; issue targets mIoU >= 95, PRQ(T) >= 85, PRQ(S) >= 90): full system "
+              f"mIoU {mean('full', ('clean',), 'mIoU'):.2f}, PRQ(T) {mean('full', ('clean',), 'PRQ_T'):.2f}, "
+              f"PRQ(S) {mean('full', ('clean',), 'PRQ_S'):.2f}; reference fusion "
+              f"{mean('reference', ('clean',), 'mIoU'):.2f} / {mean('reference', ('clean',), 'PRQ_T'):.2f} / "
+              f"{mean('reference', ('clean',), 'PRQ_S'):.2f} (mean over seeds).", "",
+              "Local-to-global fusion (stage #4: matching + eq. 12-15 update, CPU arch, windows after the first, "
+              f"which also compiles the kernels): mean {sum(r['fuse_ms'] for r in full) / len(full):.0f} ms per window "
+              f"over the {len(full)} full runs, slowest window {max(r['fuse_ms_max'] for r in full):.0f} ms (the "
+              "paper: 1400 ms on an RTX 4090 machine). Over those runs, later windows matched "
+              f"{sum(r['matched'] for r in full)} local instances to global ones and added {sum(r['new'] for r in full)} new.",
+              "", "Voxel size (Fig. 6 right; realistic seed " + str(seeds[0]) + "):", "",
+              "| voxel (m) | mIoU | PRQ(T) | PRQ(S) | run wall (s) | peak RSS (MB) |", "|---|---|---|---|---|---|"]
+    full0 = next(r for r in rows if r["variant"] == "full" and r["noise"] == "realistic" and r["seed"] == seeds[0])
+    for vs, r in [(0.03, full0)] + [(vs, next(x for x in rows if x["variant"] == f"voxel {vs}")) for vs in VOXEL_SIZES]:
+        lines.append(f"| {vs} | {r['mIoU']:.2f} | {r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} | {r['wall_s']:.1f} | {r['rss']:.0f} |")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
+def query_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 6: `onlinepg-ti query` on the mapping section's saved room run (it has map.ply), as a user runs
+    it; the picture goes to docs/images/ for the README."""
+    import shutil
+
+    run = work / "runs" / "mapping_room"
+    if not (run / "map.ply").exists():
+        raise SystemExit(f"{run} has no map.ply: run `--sections mapping` first")
+    lines = ["## Open-vocabulary query on a saved run (issue 6)", ""]
+    rows = []
+    for text in ("chair", "bookshelf"):
+        cmd = [sys.executable, "-m", "onlinepg_ti.cli", "query", str(run), text, "--top", "3"]
+        print("$", "onlinepg-ti query", run, text, "--top 3", flush=True)
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        res = json.loads((run / "query" / f"{text}.json").read_text())
+        rows.append(res)
+        shown = "\n".join(l for l in out.splitlines() if not l.startswith("wrote"))
+        lines += [f"`onlinepg-ti query runs/results/runs/mapping_room {text} --top 3` (the realistic room, seed 0, "
+                  "mapped by the whole system in the mapping section):", "", "```", shown, "```", ""]
+        if res.get("render"):
+            img = ROOT / "docs" / "images" / f"query_{text}.png"
+            img.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(res["render"]["file"], img)
+            lines += [f"![{text}](images/query_{text}.png)", "",
+                      f"Rendered from frame {res['render']['frame']} of the sequence (the keyframe that sees most "
+                      f"of the top instances): the Gaussian map, with the top-3 instances' visible voxels in "
+                      "yellow.", ""]
+    return "\n".join(lines), rows
+
+
+SECTIONS = ("reference", "real", "raster", "mapping", "clustering", "panoptic", "query")
 
 
 def main() -> int:
@@ -287,6 +417,10 @@ def main() -> int:
             md, rows = mapping_section(work, args.dim, args.fresh)
         elif name == "clustering":
             md, rows = clustering_section(work, args.dim, args.seeds, args.fresh)
+        elif name == "panoptic":
+            md, rows = panoptic_section(work, args.dim, args.seeds, args.fresh)
+        elif name == "query":
+            md, rows = query_section(work, args.dim, args.fresh)
         else:
             md, rows = raster_section(work)
         stamp = (f"_Generated by `python tools/make_results.py --sections {name}` on {dt.date.today().isoformat()} "

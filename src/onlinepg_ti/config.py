@@ -83,6 +83,8 @@ class ClusteringConfig:
     occlusion_abs: float = 0.06  # metres; a voxel is occluded when behind the observed depth by more than
     occlusion_rel: float = 0.02  # occlusion_abs + occlusion_rel * depth
     vis_stride: int = 4  # visibility tests on every 4th depth pixel
+    min_views: int = 1  # V only for segment pairs both visible in >= this many keyframes (MaskClustering)
+    overlap_visible_only: bool = False  # eq. 4 terms only where the Cont. segment is visible from its keyframe
 
 
 @dataclass

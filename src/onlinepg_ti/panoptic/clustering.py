@@ -47,6 +47,8 @@ class ClusterConfig:
     undersegment_ratio: float = 0.5
     occlusion_abs: float = 0.06  # metres: voxel centre half-diagonal + depth noise
     occlusion_rel: float = 0.02  # x depth
+    min_views: int = 1  # V counts only for pairs both visible in at least this many keyframes
+    overlap_visible_only: bool = False  # an O term counts only where its Cont. segment is visible
 
 
 @dataclass
@@ -141,17 +143,24 @@ def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObserv
     return vis, contain
 
 
-def geometry_cue(overlap: np.ndarray, vis: np.ndarray, seg_kf: np.ndarray) -> np.ndarray:
+def geometry_cue(overlap: np.ndarray, vis: np.ndarray, seg_kf: np.ndarray,
+                 visible: Optional[np.ndarray] = None) -> np.ndarray:
     """Eq. 4: O_ij = 1/2 (|S_i n S_j| / Cont.(S_i, S_j) + |S_i n S_j| / Cont.(S_j, S_i)), clipped to [0, 1].
 
-    Cont.(S_i, S_j) = voxels of S_j visible from S_i's keyframe (see the module docstring).
+    Cont.(S_i, S_j) = voxels of S_j visible from S_i's keyframe (see the module docstring). With
+    ``visible`` (S, K), a term counts only where S_j is visible from S_i's keyframe (``visible_ratio``): a
+    segment of which a handful of voxels show there gives a tiny Cont. and a meaningless ratio of 1.
     """
     cont_ij = vis[:, seg_kf].T.astype(np.float64)  # [i, j] = vis[j, kf(i)]
     cont_ji = cont_ij.T
+    ok_ij = cont_ij > 0
+    if visible is not None:
+        ok_ij &= visible[:, seg_kf].T
+    ok_ji = ok_ij.T
     ov = overlap.astype(np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = np.where(cont_ij > 0, ov / cont_ij, 0.0)
-        b = np.where(cont_ji > 0, ov / cont_ji, 0.0)
+        a = np.where(ok_ij, ov / cont_ij, 0.0)
+        b = np.where(ok_ji, ov / cont_ji, 0.0)
     O = np.clip(0.5 * (a + b), 0.0, 1.0)
     np.fill_diagonal(O, 0.0)
     return O
@@ -174,8 +183,9 @@ def semantic_cue(features: Sequence[Optional[np.ndarray]]) -> np.ndarray:
     return X
 
 
-def view_consensus(visible: np.ndarray, contain: np.ndarray) -> np.ndarray:
-    """Eq. 5: V_ij = N_supp / N_vis (MaskClustering's view consensus rate), 0 where N_vis = 0."""
+def view_consensus(visible: np.ndarray, contain: np.ndarray, min_views: int = 1) -> np.ndarray:
+    """Eq. 5: V_ij = N_supp / N_vis (MaskClustering's view consensus rate), 0 where N_vis < ``min_views``
+    (MaskClustering's observer threshold: a rate of 1/1 or 2/2 is one noisy mask, not a consensus)."""
     vis = visible.astype(np.float64)
     n_vis = vis @ vis.T
     n_supp = np.zeros_like(n_vis)
@@ -185,13 +195,17 @@ def view_consensus(visible: np.ndarray, contain: np.ndarray) -> np.ndarray:
         same = (c[:, None] == c[None, :]) & has[:, None] & has[None, :]
         n_supp += same
     with np.errstate(divide="ignore", invalid="ignore"):
-        V = np.where(n_vis > 0, n_supp / n_vis, 0.0)
+        V = np.where(n_vis >= max(min_views, 1), n_supp / n_vis, 0.0)
     np.fill_diagonal(V, 0.0)
     return V
 
 
 def undersegmented(visible: np.ndarray, contain: np.ndarray, ratio: float) -> np.ndarray:
-    """Segments that most views split (visible there, contained by no single mask): see the module docstring."""
+    """Segments that most views split (visible there, contained by no single mask): see the module docstring.
+
+    The segment's own keyframe votes too (its mask contains it). Leaving it out was measured: a whole wall
+    seen once is then dropped by the one other view that over-segments it (tests/test_clustering.py).
+    """
     n_vis = visible.sum(axis=1)
     split = (visible & (contain < 0)).sum(axis=1)
     return (n_vis > 0) & (split > ratio * n_vis)
@@ -251,9 +265,9 @@ def cluster_window(obs: Sequence[KeyframeObservation], cfg: ClusterConfig) -> Lo
     voxels = np.array([s.voxels for s in segments], np.float64)
     visible = (vis > 0) & (vis >= cfg.visible_ratio * voxels[:, None])
     contain = np.where(visible, contain, -1)
-    O = geometry_cue(overlap, vis, seg_kf)
+    O = geometry_cue(overlap, vis, seg_kf, visible if cfg.overlap_visible_only else None)
     X = semantic_cue([s.feature for s in segments])
-    V = view_consensus(visible, contain)
+    V = view_consensus(visible, contain, cfg.min_views)
     dropped = undersegmented(visible, contain, cfg.undersegment_ratio)
     edge = merge_decision(O, X, V, cfg.cues, cfg.lambda1, cfg.lambda2)
     labels, n_obs = connected_instances(edge, ~dropped)

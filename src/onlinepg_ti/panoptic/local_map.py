@@ -30,7 +30,8 @@ def segment_config(cfg: Config) -> SegmentConfig:
 def cluster_config(cfg: Config) -> ClusterConfig:
     c = cfg.clustering
     return ClusterConfig(c.enabled, tuple(c.cues), c.lambda1, c.lambda2, cfg.grid.voxel_size, c.visible_ratio,
-                         c.contained_ratio, c.undersegment_ratio, c.occlusion_abs, c.occlusion_rel)
+                         c.contained_ratio, c.undersegment_ratio, c.occlusion_abs, c.occlusion_rel, c.min_views,
+                         c.overlap_visible_only)
 
 
 def attach_gaussians(segments: List, keyframe_tag: np.ndarray, mask_tag: np.ndarray) -> None:
