@@ -16,7 +16,7 @@ from onlinepg_ti.cli import main
 FUSION_ONLY = ["--set", "mapping.enabled=false"]
 
 
-@pytest.mark.parametrize("cmd", ["synth", "info", "run", "render", "eval", "bench"])
+@pytest.mark.parametrize("cmd", ["synth", "info", "run", "render", "query", "eval", "bench"])
 def test_every_subcommand_has_help(cmd, capsys):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])

@@ -6,7 +6,8 @@ import pytest
 from onlinepg_ti.panoptic.global_map import GlobalMap
 from onlinepg_ti.panoptic.grids import LocalGrid
 from onlinepg_ti.panoptic.matching import instance_feature_sums, match_instances
-from onlinepg_ti.reference.global_fusion import fuse_features_reference, update_labels_reference
+from onlinepg_ti.reference.global_fusion import (fuse_features_numpy, fuse_features_reference, update_labels_numpy,
+                                                 update_labels_reference)
 
 
 def test_feature_fusion_kernels_vs_numpy(arch):
@@ -201,3 +202,34 @@ def test_state_dict_roundtrip_continues_identically():
     ga, gb = a.grid(None, 1), b.grid(None, 1)
     for k in ("coords", "F", "C", "T", "K"):
         assert np.array_equal(getattr(ga, k), getattr(gb, k)), k
+
+
+def test_vectorised_numpy_update_matches_the_loops():
+    """The benchmark's numpy baseline does the same work as the obviously-right loops."""
+    rng = np.random.default_rng()
+    M, n, D = 300, 200, 8
+    F_g = rng.normal(size=(M, D)).astype(np.float16)
+    C_g = np.where(rng.random(M) < 0.3, 0, rng.uniform(0.1, 5, M)).astype(np.float32)
+    T_g = rng.integers(-1, 5, M).astype(np.int32)
+    K_g = rng.integers(0, 8, M).astype(np.float32)
+    rows = rng.choice(M, n, replace=False)
+    F_l = rng.normal(size=(n, D)).astype(np.float16)
+    C_l = np.where(rng.random(n) < 0.1, 0, rng.uniform(0.1, 5, n)).astype(np.float32)
+    T_l = rng.integers(-1, 5, n).astype(np.int32)
+    K_l = rng.integers(1, 8, n).astype(np.float32)
+    want_F, want_C = fuse_features_reference(rows, F_l, C_l, F_g, C_g)
+    want_T, want_K = update_labels_reference(rows, T_l, K_l, T_g, K_g)
+    F, C, T, K = F_g.copy(), C_g.copy(), T_g.copy(), K_g.copy()
+    fuse_features_numpy(rows, F_l, C_l, F, C)
+    update_labels_numpy(rows, T_l, K_l, T, K)
+    assert np.allclose(F.astype(np.float64), want_F, atol=4e-3) and np.allclose(C, want_C, rtol=1e-6)
+    assert np.array_equal(T, want_T) and np.array_equal(K, want_K.astype(np.float32))
+
+
+def test_bench_fuse_prints_windows_and_ratio(clean_small, capsys):
+    from onlinepg_ti.cli import main
+
+    assert main(["bench", "fuse", "--scene", str(clean_small), "--archs", "cpu", "--repeat", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "window 0" in out and "numpy update" in out and "matched" in out
+    assert main(["bench", "fuse", "--archs", "cpu"]) == 2

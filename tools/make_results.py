@@ -347,11 +347,12 @@ def panoptic_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
               f"PRQ(S) {mean('full', ('clean',), 'PRQ_S'):.2f}; reference fusion "
               f"{mean('reference', ('clean',), 'mIoU'):.2f} / {mean('reference', ('clean',), 'PRQ_T'):.2f} / "
               f"{mean('reference', ('clean',), 'PRQ_S'):.2f} (mean over seeds).", "",
-              "Local-to-global fusion (stage #4: matching + eq. 12-15 update, CPU arch, windows after the first, "
-              f"which also compiles the kernels): mean {sum(r['fuse_ms'] for r in full) / len(full):.0f} ms per window "
-              f"over the {len(full)} full runs, slowest window {max(r['fuse_ms_max'] for r in full):.0f} ms (the "
-              "paper: 1400 ms on an RTX 4090 machine). Over those runs, later windows matched "
-              f"{sum(r['matched'] for r in full)} local instances to global ones and added {sum(r['new'] for r in full)} new.",
+              "Local-to-global fusion in these runs (stage #4 as `timings.json` counts it: matching, the eq. 12-15 "
+              "update, and writing the outputs at the end): "
+              f"{sum(r['stages']['fuse'] for r in full) / len(full):.1f} s per run (3 windows) on average; later "
+              f"windows matched {sum(r['matched'] for r in full)} local instances to global ones and added "
+              f"{sum(r['new'] for r in full)} new over the {len(full)} full runs. Per window, warm, see the fusion "
+              "benchmark below.",
               "", "Voxel size (Fig. 6 right; realistic seed " + str(seeds[0]) + "):", "",
               "| voxel (m) | mIoU | PRQ(T) | PRQ(S) | run wall (s) | peak RSS (MB) |", "|---|---|---|---|---|---|"]
     full0 = next(r for r in rows if r["variant"] == "full" and r["noise"] == "realistic" and r["seed"] == seeds[0])
@@ -391,7 +392,29 @@ def query_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "clustering", "panoptic", "query")
+def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
+    """Issue 6: ``onlinepg-ti bench fuse`` on the realistic room: stage #4 per window, warm, vs numpy."""
+    from onlinepg_ti.bench import bench_fuse
+
+    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
+    rows = bench_fuse(str(scene), ["cpu"], repeat=3, log=lambda s: None)
+    lines = ["## Local-to-global fusion per window (issue 6)", "",
+             f"`onlinepg-ti bench fuse --scene <realistic room, seed {seeds[0]}>` (CPU arch, D = {dim}): the "
+             "scene's 3 windows fused in order into a fresh global map, median of 3 passes after one that compiles "
+             "the kernels (its time in the last column). *numpy update* = the same eq. 12-15 update written as "
+             "vectorised numpy (`reference/global_fusion.py`), on the last window. The paper: 1400 ms per window "
+             "on a Ryzen 9 7950X + RTX 4090; the issue's target: <= 300 ms on 2 CPU cores.", "",
+             "| window | local voxels | global voxels after | matched | new | match (ms) | update (ms) | fuse (ms) | "
+             "numpy update (ms) | first pass (ms) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        npy = f"{r['numpy_update_ms']:.0f} (x{r['numpy_update_ms'] / r['update_ms']:.1f})" if "numpy_update_ms" in r else "-"
+        lines.append(f"| {r['window']} | {r['local_voxels']} | {r['global_voxels']} | {r['matched']} | {r['new']} | "
+                     f"{r['match_ms']:.0f} | {r['update_ms']:.0f} | {r['fuse_ms']:.0f} | {npy} | {r['first_pass_ms']:.0f} |")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
+SECTIONS = ("reference", "real", "raster", "mapping", "clustering", "panoptic", "fusion", "query")
 
 
 def main() -> int:
@@ -419,6 +442,8 @@ def main() -> int:
             md, rows = clustering_section(work, args.dim, args.seeds, args.fresh)
         elif name == "panoptic":
             md, rows = panoptic_section(work, args.dim, args.seeds, args.fresh)
+        elif name == "fusion":
+            md, rows = fusion_section(work, args.dim, args.seeds, args.fresh)
         elif name == "query":
             md, rows = query_section(work, args.dim, args.fresh)
         else:

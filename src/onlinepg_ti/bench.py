@@ -128,3 +128,79 @@ def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callab
             f"{r['overlap_numpy_sparse_ms']:.1f} ms (x{r['overlap_numpy_sparse_ms'] / r['overlap_kernel_ms']:.1f})")
     backend.init("cpu")
     return rows
+
+
+def _scene_windows(scene: str, cfg) -> list:
+    """The local grids of every window of ``scene`` with the run's schedule (no Gaussians), in order."""
+    from .io.detect import open_sequence
+    from .io.priors import PriorsReader
+    from .panoptic.local_map import LocalMapStage
+
+    seq = open_sequence(scene, "auto", 1, 0, None)
+    pri = PriorsReader(f"{scene}/priors")
+    if not pri.exists:
+        from .errors import DataError
+
+        raise DataError(scene, "has no priors/ folder: the fusion benchmark needs masks and features")
+    grids = []
+    stage = LocalMapStage(cfg, on_local_map=lambda win, inst, grid: grids.append(grid))
+    for n, i in enumerate(range(0, len(seq), cfg.mapping.keyframe_every)):
+        f = seq.load(i)
+        stage.push(stage.observe(n, f, pri.read(f.stem, *f.depth.shape)))
+    stage.flush()
+    return grids
+
+
+def bench_fuse(scene: str, archs: Sequence[str], repeat: int = 3, log: Callable[[str], None] = print) -> List[dict]:
+    """Stage #4 per window of ``scene``: matching and the eq. 12-15 update (Taichi kernels), warm (the
+    median of ``repeat`` passes over all windows after one pass that compiles), beside the same update
+    written as vectorised numpy (``reference/global_fusion.py``)."""
+    from . import backend
+    from .config import load_config
+    from .panoptic.global_map import GlobalMap
+    from .reference.global_fusion import fuse_features_numpy, update_labels_numpy
+
+    cfg = load_config()
+    backend.init("cpu")
+    grids = _scene_windows(scene, cfg)
+    rows = []
+    for arch in archs:
+        backend.init(arch)
+        passes = []
+        for p in range(repeat + 1):  # pass 0 compiles the kernels
+            g = GlobalMap(cfg.grid.voxel_size, cfg.matching.mode, feature_samples=cfg.matching.feature_samples)
+            passes.append([g.fuse(w) for w in grids])
+        for k, w in enumerate(grids):
+            warm = [ps[k] for ps in passes[1:]]
+            r = dict(arch=arch, window=k, local_voxels=len(w), global_voxels=warm[0]["global_voxels"],
+                     matched=warm[0]["matched"], new=warm[0]["new_instances"],
+                     match_ms=1000 * float(np.median([x["match_s"] for x in warm])),
+                     update_ms=1000 * float(np.median([x["update_s"] for x in warm])),
+                     fuse_ms=1000 * float(np.median([x["fuse_s"] for x in warm])),
+                     first_pass_ms=1000 * passes[0][k]["fuse_s"])
+            rows.append(r)
+        # the numpy update of the last window on the map the earlier windows built (same inputs as the kernels)
+        g = GlobalMap(cfg.grid.voxel_size, cfg.matching.mode, feature_samples=cfg.matching.feature_samples)
+        for w in grids[:-1]:
+            g.fuse(w)
+        last = grids[-1]
+        rws = g._rows_for(last.keys, g.lookup(last.keys))
+        F = g.F.reshape(-1, g.Dp)[:, :g.D] if g.D == g.Dp else None
+        T_l = np.where(last.T >= 0, last.T + g.next_id, -1).astype(np.int32)  # as new ids: every branch runs
+        times = []
+        for _ in range(repeat):
+            Fc, Cc, Tc, Kc = (F.copy() if F is not None else None), g.C.copy(), g.T.copy(), g.K.copy()
+            t0 = time.perf_counter()
+            if Fc is not None:
+                fuse_features_numpy(rws, last.F, last.C, Fc, Cc)
+            update_labels_numpy(rws, T_l, last.K, Tc, Kc)
+            times.append(time.perf_counter() - t0)
+        rows[-1]["numpy_update_ms"] = 1000 * float(np.median(times))
+        for r in rows[-len(grids):]:
+            extra = (f" | numpy update {r['numpy_update_ms']:.0f} ms (x{r['numpy_update_ms'] / r['update_ms']:.1f})"
+                     if "numpy_update_ms" in r else "")
+            log(f"{arch:<7} window {r['window']}: {r['local_voxels']:>7} local voxels -> {r['global_voxels']:>7} global, "
+                f"{r['matched']:>3} matched {r['new']:>3} new | match {r['match_ms']:6.1f} ms, update "
+                f"{r['update_ms']:6.1f} ms, fuse {r['fuse_ms']:6.1f} ms (first pass {r['first_pass_ms']:.0f}){extra}")
+    backend.init("cpu")
+    return rows

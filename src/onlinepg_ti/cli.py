@@ -127,10 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, arch=False)
     p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
                        description="Time Taichi kernels and their numpy references side by side in one run.")
-    p.add_argument("what", choices=["raster", "cluster"],
+    p.add_argument("what", choices=["raster", "cluster", "fuse"],
                    help="raster: Gaussian splat forward and forward+backward; cluster: one window's clustering "
-                        "and local grids, and the overlap kernel against numpy (needs --scene)")
-    p.add_argument("--scene", help="cluster: a scene with priors (e.g. one made by `onlinepg-ti synth`)")
+                        "and local grids, and the overlap kernel against numpy (needs --scene); fuse: the "
+                        "local-to-global fusion per window, and its update against numpy (needs --scene)")
+    p.add_argument("--scene", help="cluster, fuse: a scene with priors (e.g. one made by `onlinepg-ti synth`)")
     p.add_argument("--archs", nargs="+", default=None, help="archs to time (default: every one available here)")
     p.add_argument("--sizes", nargs="+", default=["640x480", "320x240"], help="image sizes WxH")
     p.add_argument("--gaussians", nargs="+", type=int, default=[10000, 100000, 300000])
@@ -359,6 +360,15 @@ def cmd_bench(args, cfg: Config) -> int:
         if not args.scene:
             raise OnlinePGError("bench cluster needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
         rows = bench_cluster(args.scene, archs, repeat=args.repeat)
+        if args.json:
+            write_json(args.json, rows)
+        return 0
+    if args.what == "fuse":
+        from .bench import bench_fuse
+
+        if not args.scene:
+            raise OnlinePGError("bench fuse needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
+        rows = bench_fuse(args.scene, archs, repeat=max(1, min(args.repeat, 3)))
         if args.json:
             write_json(args.json, rows)
         return 0

@@ -72,7 +72,7 @@ class GlobalMap:
         cap = len(self.keys)
         if need <= cap:
             return
-        cap = max(need, 2 * cap, 4096)
+        cap = max(need + need // 2, 2 * cap, 4096)  # headroom: the first windows do not copy the D-wide rows
 
         def grow(a, size, fill=0):
             b = np.full(size, fill, a.dtype)

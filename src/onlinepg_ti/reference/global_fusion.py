@@ -33,3 +33,27 @@ def update_labels_reference(rows: np.ndarray, T_l: np.ndarray, K_l: np.ndarray, 
         else:
             T[r], K[r] = t, kl - K[r]
     return T, K
+
+
+def fuse_features_numpy(rows: np.ndarray, F_l: np.ndarray, C_l: np.ndarray, F_g: np.ndarray,
+                        C_g: np.ndarray) -> None:
+    """Eq. 12 vectorised in numpy, in place on float16 ``F_g`` (M, D) and ``C_g``: the benchmark baseline."""
+    on = C_l > 0
+    r, cl = rows[on], C_l[on].astype(np.float32)
+    cg = C_g[r]
+    F_g[r] = ((cl[:, None] * F_l[on].astype(np.float32) + cg[:, None] * F_g[r].astype(np.float32))
+              / (cl + cg)[:, None]).astype(np.float16)
+    C_g[r] = cg + cl
+
+
+def update_labels_numpy(rows: np.ndarray, T_l: np.ndarray, K_l: np.ndarray, T_g: np.ndarray,
+                        K_g: np.ndarray) -> None:
+    """Eq. 13-15 vectorised in numpy, in place: the benchmark baseline."""
+    on = T_l >= 0
+    r, t, kl = rows[on], T_l[on], K_l[on]
+    tg, kg = T_g[r], K_g[r]
+    free, same = tg < 0, tg == t
+    keep = ~free & ~same & (kl <= kg)
+    take = ~free & ~same & (kl > kg)
+    K_g[r] = np.select([free, same, keep, take], [kl, kg + kl, kg - kl, kl - kg])
+    T_g[r] = np.where(free | take, t, tg)
