@@ -57,7 +57,7 @@ def test_query_vocabulary_word(full_run, capsys):
     v = PlyData.read(res["files"]["ply"])["vertex"]
     assert {"relevance", "cosine", "instance", "red"} <= set(v.data.dtype.names)
     hi = (v["red"] == 255) & (v["green"] == 225)
-    assert set(np.unique(v["instance"][hi])) == {r["id"] for r in res["top"]}
+    assert set(np.unique(v["instance"][hi])) == set(res["highlighted"]) and res["highlighted"][0] == res["top"][0]["id"]
 
 
 def test_query_outside_the_vocabulary_needs_an_encoder(full_run, capsys):

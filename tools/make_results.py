@@ -378,7 +378,7 @@ def query_section(work: Path, dim: int, fresh: bool) -> tuple:
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         res = json.loads((run / "query" / f"{text}.json").read_text())
         rows.append(res)
-        shown = "\n".join(l for l in out.splitlines() if not l.startswith("wrote"))
+        shown = "\n".join(l for l in out.splitlines() if not l.startswith(("wrote", "[Taichi]")))
         lines += [f"`onlinepg-ti query runs/results/runs/mapping_room {text} --top 3` (the realistic room, seed 0, "
                   "mapped by the whole system in the mapping section):", "", "```", shown, "```", ""]
         if res.get("render"):
@@ -387,8 +387,8 @@ def query_section(work: Path, dim: int, fresh: bool) -> tuple:
             shutil.copyfile(res["render"]["file"], img)
             lines += [f"![{text}](images/query_{text}.png)", "",
                       f"Rendered from frame {res['render']['frame']} of the sequence (the keyframe that sees most "
-                      f"of the top instances): the Gaussian map, with the top-3 instances' visible voxels in "
-                      "yellow.", ""]
+                      f"of them): the Gaussian map, with the visible voxels of the highlighted instances (those of "
+                      "the top 3 with mean relevance >= 0.5) in yellow.", ""]
     return "\n".join(lines), rows
 
 

@@ -30,30 +30,41 @@ def _relevance_colours(rel: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     return col
 
 
-def _best_frame(seq, centers: np.ndarray, step: int) -> int:
-    """The keyframe (every ``step``-th frame) whose image holds most of ``centers`` in front of the camera."""
+def _best_frame(seq, centers: np.ndarray, step: int, voxel_size: float) -> int:
+    """The keyframe (every ``step``-th frame) that sees most of ``centers``: in its image, in front of the
+    camera and not behind its observed depth (by more than 2 voxels)."""
     best, best_n = 0, -1
     for i in range(0, len(seq), max(step, 1)):
         try:
             f = seq.load(i)
         except DataError:
             continue
-        K, (H, W) = f.intrinsics, f.depth.shape
-        cam = (centers - f.pose[:3, 3]) @ f.pose[:3, :3]
-        z = cam[:, 2]
-        ok = z > 0.1
-        u = K.fx * cam[ok, 0] / z[ok] + K.cx
-        v = K.fy * cam[ok, 1] / z[ok] + K.cy
-        n = int(np.sum((u >= 0) & (u < W) & (v >= 0) & (v < H)))
+        n = int(_visible(centers, f.pose, f.intrinsics, f.depth, voxel_size)[0].sum())
         if n > best_n:
             best, best_n = i, n
     return best
 
 
+def _visible(centers: np.ndarray, pose: np.ndarray, K, depth: np.ndarray, voxel_size: float):
+    """(visible mask over ``centers``, pixel u, v, depth z of the visible ones)."""
+    H, W = depth.shape
+    cam = (centers - pose[:3, 3]) @ pose[:3, :3]
+    z = cam[:, 2]
+    ok = z > 0.05
+    zs = np.where(ok, z, 1.0)
+    u = np.round(K.fx * cam[:, 0] / zs + K.cx).astype(np.int64)
+    v = np.round(K.fy * cam[:, 1] / zs + K.cy).astype(np.int64)
+    ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    d = np.zeros(len(z))
+    d[ok] = depth[v[ok], u[ok]]
+    ok &= (d <= 0) | (z < d + 2 * voxel_size)
+    return ok, u[ok], v[ok], z[ok]
+
+
 def render_highlight(run: Path, dataset: str, frame: Optional[int], centers: np.ndarray, voxel_size: float,
                      step: int, out_png: Path) -> dict:
     """The map rendered (or the frame itself, without map.ply) at ``frame``, the highlighted voxels that
-    are visible there (within 2 voxels of the depth) painted yellow."""
+    are visible there (not behind the rendered depth by more than 2 voxels) painted yellow."""
     import cv2
 
     from ..config import load_run_config
@@ -63,7 +74,7 @@ def render_highlight(run: Path, dataset: str, frame: Optional[int], centers: np.
     cfg, _ = load_run_config(run / "config.yaml")
     seq = open_sequence(dataset, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
     if frame is None:
-        frame = _best_frame(seq, centers, step) if len(centers) else 0
+        frame = _best_frame(seq, centers, step, voxel_size) if len(centers) else 0
     if not 0 <= frame < len(seq):
         raise DataError(dataset, f"frame {frame} out of range: the sequence has {len(seq)} frames")
     f = seq.load(frame)
@@ -76,20 +87,10 @@ def render_highlight(run: Path, dataset: str, frame: Optional[int], centers: np.
         o = Rasterizer().render(read_gaussian_ply(run / "map.ply"), Camera.from_intrinsics(f.pose, f.intrinsics))
         rgb, depth, base = np.clip(o.color, 0, 1), np.where(o.alpha > 0.5, o.depth, f.depth), "map"
     H, W = depth.shape
-    K = f.intrinsics
-    cam = (centers - f.pose[:3, 3]) @ f.pose[:3, :3]
-    z = cam[:, 2]
-    ok = z > 0.05
-    u = np.round(K.fx * cam[ok, 0] / z[ok] + K.cx).astype(np.int64)
-    v = np.round(K.fy * cam[ok, 1] / z[ok] + K.cy).astype(np.int64)
-    z = z[ok]
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    u, v, z = u[inside], v[inside], z[inside]
-    d = depth[v, u]
-    vis = (d <= 0) | (z < d + 2 * voxel_size)
+    _, u, v, z = _visible(centers, f.pose, f.intrinsics, depth, voxel_size)
     mask = np.zeros((H, W), np.uint8)
-    radius = np.maximum(1, np.round(0.75 * K.fx * voxel_size / z[vis])).astype(int)  # cover the voxel
-    for uu, vv, rr in zip(u[vis], v[vis], radius):
+    radius = np.maximum(1, np.round(0.75 * f.intrinsics.fx * voxel_size / z)).astype(int)  # cover the voxel
+    for uu, vv, rr in zip(u, v, radius):
         cv2.circle(mask, (int(uu), int(vv)), int(rr), 1, -1)
     img = (rgb * 255).astype(np.uint8)
     m = mask.astype(bool)
@@ -127,7 +128,8 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
     if (run / "instances.json").exists():
         table = json.loads((run / "instances.json").read_text()).get("instances", [])
     ranked = rank_instances(grid["T"], cos, rel, table)
-    chosen_ids = [r["id"] for r in ranked[:top]]
+    # highlighted: the top instances that answer the query (mean relevance >= 0.5), at least the first
+    chosen_ids = [r["id"] for k, r in enumerate(ranked[:top]) if k == 0 or r["relevance"] >= 0.5]
     chosen = np.isin(grid["T"], chosen_ids) & (grid["T"] >= 0)
     centers = (grid["coords"].astype(np.float64) + 0.5) * grid["voxel_size"]
     out_dir = Path(out) if out else run / "query"
@@ -139,6 +141,7 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
         ("z", centers[:, 2].astype(np.float32)), ("cosine", cos), ("relevance", rel),
         ("instance", grid["T"].astype(np.int32)), ("red", col[:, 0]), ("green", col[:, 1]), ("blue", col[:, 2])])
     result = {"query": text, "in_vocabulary": own is not None, "tau": tau, "top": ranked[:top],
+              "highlighted": chosen_ids,
               "instances_ranked": len(ranked), "voxels_relevant": int(np.sum(rel > 0.5)),
               "files": {"ply": str(out_dir / f"{slug}.ply")}}
     if render:
