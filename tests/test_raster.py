@@ -127,22 +127,43 @@ def linear_functional(rng, H, W):
     return rng.standard_normal((H, W, 3)), rng.standard_normal((H, W)) * 0.3
 
 
-def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
+def _fd_entry(params64, cam, Wc, Wd, k, idx, eps):
     def L(p):
         r = render_reference(*p, cam)
         return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum())
 
+    plus = [a.copy() for a in params64]
+    minus = [a.copy() for a in params64]
+    plus[k][idx] += eps
+    minus[k][idx] -= eps
+    return (L(plus) - L(minus)) / (2 * eps)
+
+
+def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
     out = []
     for k, arr in enumerate(params64):
         g = np.zeros_like(arr)
         for idx in np.ndindex(arr.shape):
-            plus = [a.copy() for a in params64]
-            minus = [a.copy() for a in params64]
-            plus[k][idx] += eps
-            minus[k][idx] -= eps
-            g[idx] = (L(plus) - L(minus)) / (2 * eps)
+            g[idx] = _fd_entry(params64, cam, Wc, Wd, k, idx, eps)
         out.append(g)
     return out
+
+
+def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
+    """The render is only piecewise smooth (the 1/255 alpha cut, the 3-sigma footprint): a central difference
+    whose +-1e-6 step straddles a cut is wrong, not the gradient. Entries that disagree are recomputed with
+    steps of 1e-7 and 1e-8; where those two agree (smooth at that scale) their value replaces the estimate.
+    Returns the refined estimates and how many entries were refined; a wrong gradient stays wrong."""
+    refined, n = [f.copy() for f in fd], 0
+    for k, (f, g) in enumerate(zip(fd, got)):
+        scale = max(np.abs(f).max(), 1e-8)
+        for idx in zip(*np.nonzero(np.abs(g - f) > tol * scale)):
+            a = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-7)
+            b = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-8)
+            if abs(a - b) <= 1e-3 * max(abs(a), 1.0):
+                refined[k][idx] = a
+                n += 1
+    return refined, n
 
 
 @pytest.mark.parametrize("schedule", ["tiles", "pixels"])
@@ -164,6 +185,9 @@ def test_gradients_match_finite_differences(arch, trial, schedule):
     p64 = as64(g)
     fd = fd_grads(p64, cam, Wc, Wd)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
+    fd, n_refined = refine_at_discontinuities(fd, [getattr(grads, k).astype(np.float64) for k in names], p64, cam,
+                                              Wc, Wd)
+    assert n_refined <= 3, f"{n_refined} entries needed a smaller finite-difference step"
     for name, want in zip(names, fd):
         got = getattr(grads, name).astype(np.float64)
         rel = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-8)
