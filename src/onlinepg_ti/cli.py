@@ -270,7 +270,8 @@ def cmd_run(args, cfg: Config) -> int:
             if q[name].get("views"):
                 print(f"quality on {q[name]['views']} {name.replace('_', '-')}: PSNR {q[name]['psnr']:.2f} dB, "
                       f"depth L1 {q[name]['depth_l1_cm']:.2f} cm")
-    files = "config.yaml grid.npz panoptic.ply instances.json timings.json"
+    files = "config.yaml grid.npz panoptic.ply instances.json instance_features.npz timings.json"
+    files += " windows.json" if (Path(res.out) / "windows.json").exists() else ""
     files += " map.ply map_tags.npz" if "gaussians" in t else ""
     files += " quality.json" if res.quality else ""
     print(f"wrote {res.out}/: {files}" + (" metrics.json" if res.metrics else ""))
