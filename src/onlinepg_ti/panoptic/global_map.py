@@ -124,10 +124,11 @@ class GlobalMap:
         Z[ok] = self.inst_sum[T[ok]] / self.inst_w[T[ok], None]
         return Z
 
-    def region(self, keys: np.ndarray, features: bool = True) -> LocalGrid:
+    def region(self, keys: np.ndarray, features: bool = True, rows: Optional[np.ndarray] = None) -> LocalGrid:
         """The part of the global map at these (sorted) voxel keys, as a grid: what a window is matched to.
-        ``features = False`` leaves F empty (matching reads it in place through ``instance_sums``)."""
-        rows = self.lookup(keys)
+        ``features = False`` leaves F empty (matching reads it in place through ``instance_sums``); ``rows``
+        is ``lookup(keys)`` when the caller has it."""
+        rows = self.lookup(keys) if rows is None else rows
         r = rows[rows >= 0]
         C = self.C[r] if self.feature_grid else (self.T[r] >= 0).astype(np.float32)
         F = self._features_at(r) if features else np.zeros((len(r), 0), np.float16)
@@ -159,14 +160,14 @@ class GlobalMap:
             self.inst_sum = np.zeros((len(self.inst_w), D), np.float64)
         if D and D != self.D:
             raise ValueError(f"feature dimension changed from {self.D} to {D}")
-        region_rows = self.lookup(local.keys)
-        region_rows = region_rows[region_rows >= 0]
+        found = self.lookup(local.keys)  # one lookup serves the region, the features and the update
+        region_rows = found[found >= 0]
         if D:
             Fp = local.F if D == self.Dp else np.pad(local.F, ((0, 0), (0, self.Dp - D)))
             Fp = np.ascontiguousarray(Fp, np.float16).reshape(-1)
         zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
                                                   ids, self.feature_samples)[:, :D])) if D else None
-        match = match_instances(local, self.region(local.keys, features=False), self.mode, zl,
+        match = match_instances(local, self.region(local.keys, features=False, rows=found), self.mode, zl,
                                 self._global_features(region_rows))
         t1 = time.perf_counter()
         # local id -> global id: its match, else a new instance
@@ -181,7 +182,7 @@ class GlobalMap:
             lut[a] = g
         T_mapped = np.where(local.T >= 0, lut[np.maximum(local.T, 0)], -1).astype(np.int32)
 
-        rows = self._rows_for(local.keys, self.lookup(local.keys)).astype(np.int32)
+        rows = self._rows_for(local.keys, found).astype(np.int32)
         if D and self.feature_grid:
             C_l = local.C if self.feature_voxels == "all" else np.where(local.T >= 0, local.C, 0).astype(np.float32)
             C_l = np.ascontiguousarray(C_l, np.float32)
