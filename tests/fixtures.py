@@ -1,4 +1,4 @@
-"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each)."""
+"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each), and constructed voxel grids."""
 from __future__ import annotations
 
 import json
@@ -6,6 +6,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from onlinepg_ti.panoptic.grids import LocalGrid
 
 W, H = 8, 6
 
@@ -100,3 +102,19 @@ def run_cli(args, capsys):
     out = capsys.readouterr()
     return code, out.out, out.err
 
+
+def constructed_grid(parts, D=16, C=1.0, K=1.0):
+    """parts: (voxel key range, local instance id or -1, feature axis) -> LocalGrid with sorted keys."""
+    keys, T, F, Kl = [], [], [], []
+    for rng_, inst, f, *k in parts:
+        kk = np.asarray(list(rng_), np.int64)
+        keys.append(kk)
+        T.append(np.full(len(kk), inst, np.int32))
+        e = np.zeros((len(kk), D), np.float32)
+        e[:, f] = 1.0
+        F.append(e)
+        Kl.append(np.full(len(kk), k[0] if k else K, np.float32))
+    keys, T, F, Kl = (np.concatenate(a) for a in (keys, T, F, Kl))
+    o = np.argsort(keys)
+    return LocalGrid(0.03, keys[o], F[o].astype(np.float16), np.full(len(keys), C, np.float32), T[o],
+                     np.where(T[o] >= 0, Kl[o], 0).astype(np.float32))

@@ -3,8 +3,8 @@ constructed windows (matching modes, eq. 13-15 cases, the instance-feature ablat
 import numpy as np
 import pytest
 
+from fixtures import constructed_grid as grid
 from onlinepg_ti.panoptic.global_map import GlobalMap
-from onlinepg_ti.panoptic.grids import LocalGrid
 from onlinepg_ti.panoptic.matching import instance_feature_sums, match_instances
 from onlinepg_ti.reference.global_fusion import (fuse_features_numpy, fuse_features_reference, update_labels_numpy,
                                                  update_labels_reference)
@@ -67,23 +67,6 @@ def test_instance_feature_kernel_vs_numpy(arch, max_voxels):
             rows = rows[(np.arange(max_voxels) * len(rows)) // max_voxels]
         want[k] = (C[rows, None].astype(np.float64) * F[rows].astype(np.float64)).sum(0)
     assert np.allclose(got, want, rtol=1e-4, atol=1e-3) and not got[-1].any()
-
-
-def grid(parts, D=16, C=1.0, K=1.0):
-    """parts: (voxel key range, local instance id or -1, feature axis) -> LocalGrid with sorted keys."""
-    keys, T, F, Kl = [], [], [], []
-    for rng_, inst, f, *k in parts:
-        kk = np.asarray(list(rng_), np.int64)
-        keys.append(kk)
-        T.append(np.full(len(kk), inst, np.int32))
-        e = np.zeros((len(kk), D), np.float32)
-        e[:, f] = 1.0
-        F.append(e)
-        Kl.append(np.full(len(kk), k[0] if k else K, np.float32))
-    keys, T, F, Kl = (np.concatenate(a) for a in (keys, T, F, Kl))
-    o = np.argsort(keys)
-    return LocalGrid(0.03, keys[o], F[o].astype(np.float16), np.full(len(keys), C, np.float32), T[o],
-                     np.where(T[o] >= 0, Kl[o], 0).astype(np.float32))
 
 
 def labels_at(g: GlobalMap, keys) -> np.ndarray:

@@ -1,24 +1,12 @@
 """Bidirectional matching (eq. 10-11) on constructed local and global grids."""
 import numpy as np
 
-from onlinepg_ti.panoptic.grids import LocalGrid
+from fixtures import constructed_grid
 from onlinepg_ti.panoptic.matching import instance_features, match_instances
 
 
 def grid(parts, D=4):
-    """parts: list of (voxel key range, instance id, feature index); -> LocalGrid with sorted keys."""
-    keys, T, F = [], [], []
-    for rng_, inst, f in parts:
-        k = np.asarray(list(rng_), np.int64)
-        keys.append(k)
-        T.append(np.full(len(k), inst, np.int32))
-        e = np.zeros((len(k), D), np.float32)
-        e[:, f] = 1.0
-        F.append(e)
-    keys, T, F = np.concatenate(keys), np.concatenate(T), np.concatenate(F)
-    o = np.argsort(keys)
-    return LocalGrid(0.03, keys[o], F[o].astype(np.float16), np.ones(len(keys), np.float32), T[o],
-                     np.ones(len(keys), np.float32))
+    return constructed_grid(parts, D)
 
 
 def test_matches_overlapping_instances_and_leaves_new_ones():

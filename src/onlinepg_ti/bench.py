@@ -185,14 +185,17 @@ def bench_fuse(scene: str, archs: Sequence[str], repeat: int = 3, log: Callable[
             g.fuse(w)
         last = grids[-1]
         rws = g._rows_for(last.keys, g.lookup(last.keys))
-        F = g.F.reshape(-1, g.Dp)[:, :g.D] if g.D == g.Dp else None
+        from .panoptic.matching import padded_rows
+
+        F = g.F.reshape(-1, g.Dp) if g.D else None
+        F_l = padded_rows(last.F).reshape(len(last), g.Dp) if g.D else None
         T_l = np.where(last.T >= 0, last.T + g.next_id, -1).astype(np.int32)  # as new ids: every branch runs
         times = []
         for _ in range(repeat):
             Fc, Cc, Tc, Kc = (F.copy() if F is not None else None), g.C.copy(), g.T.copy(), g.K.copy()
             t0 = time.perf_counter()
             if Fc is not None:
-                fuse_features_numpy(rws, last.F, last.C, Fc, Cc)
+                fuse_features_numpy(rws, F_l, last.C, Fc, Cc)
             update_labels_numpy(rws, T_l, last.K, Tc, Kc)
             times.append(time.perf_counter() - t0)
         rows[-1]["numpy_update_ms"] = 1000 * float(np.median(times))

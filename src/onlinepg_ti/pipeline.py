@@ -286,7 +286,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local)
         if progress:
             frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
-            info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": len(fusion) if method == "onlinepg" else fusion.n}
+            info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
             if mapper is not None:
                 info["Gaussians"] = len(mapper)
             progress(step + 1, len(kf_idx), info)

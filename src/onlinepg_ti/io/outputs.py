@@ -84,6 +84,7 @@ def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.
     out = []
     if not len(ids):
         return out, ids, Z.astype(np.float32)
+    E = embeddings.astype(np.float64) if embeddings is not None else None
     order = np.argsort(T, kind="stable")
     Ts = T[order]
     starts = np.searchsorted(Ts, ids)
@@ -91,8 +92,8 @@ def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.
     for k, (tid, a, b) in enumerate(zip(ids.tolist(), starts, ends)):
         rows = order[a:b]
         cls, score = -1, None
-        if embeddings is not None and Z.shape[1] and np.any(Z[k]):
-            cos = embeddings.astype(np.float64) @ Z[k]
+        if E is not None and Z.shape[1] and np.any(Z[k]):
+            cos = E @ Z[k]
             cls, score = int(np.argmax(cos)), float(np.max(cos))
         lo = centers[rows].min(0) - voxel_size / 2
         hi = centers[rows].max(0) + voxel_size / 2

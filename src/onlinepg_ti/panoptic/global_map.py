@@ -26,13 +26,8 @@ import numpy as np
 
 from ..reference.fusion import Grid, classify_voxels, unpack_keys
 from .grids import LocalGrid
-from .matching import MODES, instance_feature_sums, instance_sums, match_instances, unit_rows
-
-BLOCK = 16  # kernels/grid_fuse.py BLOCK: rows are padded to a multiple of it
-
-
-def _pad(D: int) -> int:
-    return -(-D // BLOCK) * BLOCK
+from .matching import (MODES, instance_feature_sums, instance_sums, match_instances, padded_dim, padded_rows,
+                       unit_rows)
 
 
 class GlobalMap:
@@ -65,7 +60,7 @@ class GlobalMap:
 
     @property
     def Dp(self) -> int:
-        return _pad(self.D) if self.D else 0
+        return padded_dim(self.D) if self.D else 0
 
     # -- storage ----------------------------------------------------------------------------------------
     def _grow(self, need: int) -> None:
@@ -162,9 +157,7 @@ class GlobalMap:
             raise ValueError(f"feature dimension changed from {self.D} to {D}")
         found = self.lookup(local.keys)  # one lookup serves the region, the features and the update
         region_rows = found[found >= 0]
-        if D:
-            Fp = local.F if D == self.Dp else np.pad(local.F, ((0, 0), (0, self.Dp - D)))
-            Fp = np.ascontiguousarray(Fp, np.float16).reshape(-1)
+        Fp = padded_rows(local.F) if D else None
         zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
                                                   ids, self.feature_samples)[:, :D])) if D else None
         match = match_instances(local, self.region(local.keys, features=False, rows=found), self.mode, zl,

@@ -40,6 +40,18 @@ class MatchResult:
 
 
 MODES = ("nn", "forward", "backward", "bidirectional")
+BLOCK = 16  # kernels/grid_fuse.py BLOCK (kernel modules load only after the backend): rows are padded to it
+
+
+def padded_dim(D: int) -> int:
+    return -(-D // BLOCK) * BLOCK
+
+
+def padded_rows(F: np.ndarray) -> np.ndarray:
+    """(N, D) features -> flat float16 rows padded to ``padded_dim(D)`` channels, as the kernels read them."""
+    D = F.shape[1]
+    Fp = F if padded_dim(D) == D else np.pad(F, ((0, 0), (0, padded_dim(D) - D)))
+    return np.ascontiguousarray(Fp, np.float16).reshape(-1)
 
 
 def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, labels: np.ndarray,
@@ -79,10 +91,7 @@ def instance_feature_sums(F: np.ndarray, C: np.ndarray, T: np.ndarray, ids: np.n
     D = F.shape[1] if F.ndim == 2 else 0
     if not D:
         return np.zeros((len(ids), 0), np.float64)
-    Dp = -(-D // 16) * 16
-    Fp = F if Dp == D else np.pad(F, ((0, 0), (0, Dp - D)))
-    Fp = np.ascontiguousarray(Fp, np.float16).reshape(-1)
-    return instance_sums(Fp, Dp, C, np.arange(len(T)), T, ids, max_voxels)[:, :D]
+    return instance_sums(padded_rows(F), padded_dim(D), C, np.arange(len(T)), T, ids, max_voxels)[:, :D]
 
 
 def unit_rows(Z: np.ndarray) -> np.ndarray:

@@ -61,20 +61,18 @@ def _visible(centers: np.ndarray, pose: np.ndarray, K, depth: np.ndarray, voxel_
     return ok, u[ok], v[ok], z[ok]
 
 
-def render_highlight(run: Path, dataset: str, frame: Optional[int], centers: np.ndarray, voxel_size: float,
-                     step: int, out_png: Path) -> dict:
+def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers: np.ndarray, voxel_size: float,
+                     out_png: Path) -> dict:
     """The map rendered (or the frame itself, without map.ply) at ``frame``, the highlighted voxels that
     are visible there (not behind the rendered depth by more than 2 voxels) painted yellow."""
     import cv2
 
-    from ..config import load_run_config
     from ..io.atomic import atomic_path
     from ..io.detect import open_sequence
 
-    cfg, _ = load_run_config(run / "config.yaml")
     seq = open_sequence(dataset, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
     if frame is None:
-        frame = _best_frame(seq, centers, step, voxel_size) if len(centers) else 0
+        frame = _best_frame(seq, centers, cfg.mapping.keyframe_every, voxel_size) if len(centers) else 0
     if not 0 <= frame < len(seq):
         raise DataError(dataset, f"frame {frame} out of range: the sequence has {len(seq)} frames")
     f = seq.load(frame)
@@ -145,12 +143,11 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
               "instances_ranked": len(ranked), "voxels_relevant": int(np.sum(rel > 0.5)),
               "files": {"ply": str(out_dir / f"{slug}.ply")}}
     if render:
-        _, extra = load_run_config(run / "config.yaml")
+        cfg, extra = load_run_config(run / "config.yaml")
         data = dataset or extra.get("dataset")
         if data and Path(data).exists():
-            cfg, _ = load_run_config(run / "config.yaml")
-            result["render"] = render_highlight(run, data, frame, centers[chosen], grid["voxel_size"],
-                                                cfg.mapping.keyframe_every, out_dir / f"{slug}.png")
+            result["render"] = render_highlight(run, cfg, data, frame, centers[chosen], grid["voxel_size"],
+                                                out_dir / f"{slug}.png")
             result["files"]["png"] = result["render"]["file"]
         else:
             result["render"] = None
