@@ -53,7 +53,7 @@ grid:
   pixel_stride: 1       # fuse every n-th pixel of a keyframe
 matching:
   mode: bidirectional   # nn | forward | backward | bidirectional (paper Table 2; eq. 11 = bidirectional)
-  feature_samples: 2048 # an instance's feature z = mean over at most this many of its voxels (0 = all)
+  feature_samples: 512 # an instance's feature z = mean over at most this many of its voxels (0 = all)
 fusion:
   method: onlinepg      # onlinepg: windows matched and fused into the global map; reference: numpy baseline
   min_instance_voxels: 20   # instances with fewer voxels are left out of the outputs

@@ -3,6 +3,10 @@
 ``fuse_features_kernel`` (eq. 12): F_g <- (C_l F_l + C_g F_g) / (C_l + C_g) for the global rows the window's
 voxels landed in (new rows arrive zeroed, so they take the local values); ``add_confidence_kernel`` then
 C_g <- C_g + C_l. Two kernels because every channel block of a row reads the old C_g.
+``copy_rows_kernel`` serves the rows new to the map's features (C_g = 0, so eq. 12 is F_g = F_l): it moves
+them as 32-bit words, ~3x faster than the float16 arithmetic (the first window is all new rows). Such rows
+hold zeros, so it ORs the words in: the read matters, because Taichi's Vulkan launcher uploads an ndarray
+only when the kernel reads it, and a write-only argument comes back with its other elements zeroed.
 ``update_labels_kernel`` (eq. 13-15) applies the instance label rule per voxel. Local rows are unique in
 the global grid, so every output element has one writer: no atomics, the same result on every backend.
 """
@@ -29,6 +33,19 @@ def fuse_features_kernel(rows: ti.types.ndarray(dtype=ti.i32, ndim=1),  # (n,) g
             for q in ti.static(range(BLOCK)):
                 f = (cl * ti.cast(F_l[src + q], ti.f32) + cg * ti.cast(F_g[dst + q], ti.f32)) * inv
                 F_g[dst + q] = ti.cast(f, ti.f16)
+
+
+@ti.kernel
+def copy_rows_kernel(src: ti.types.ndarray(dtype=ti.i32, ndim=1),  # (m,) local row
+                     dst: ti.types.ndarray(dtype=ti.i32, ndim=1),  # (m,) global row it lands in
+                     F_l: ti.types.ndarray(dtype=ti.u32, ndim=1),  # local rows as words (two float16 each)
+                     W: ti.i32,  # words per row
+                     F_g: ti.types.ndarray(dtype=ti.u32, ndim=1)):
+    for i in range(src.shape[0]):
+        s = src[i] * W
+        d = dst[i] * W
+        for k in range(W):
+            F_g[d + k] = F_g[d + k] | F_l[s + k]  # the row holds zeros: a copy
 
 
 @ti.kernel

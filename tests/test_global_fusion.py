@@ -30,6 +30,59 @@ def test_feature_fusion_kernels_vs_numpy(arch):
     assert np.array_equal(F.reshape(M, D)[untouched], F_g[untouched])
 
 
+def test_copy_rows_kernel_vs_numpy(arch):
+    from onlinepg_ti.kernels.global_fuse import copy_rows_kernel
+
+    rng = np.random.default_rng()
+    M, n, D = 400, 150, 48
+    F_g = rng.normal(size=(M, D)).astype(np.float16)
+    F_l = rng.normal(size=(n, D)).astype(np.float16)
+    src = rng.choice(n, 90, replace=False).astype(np.int32)
+    dst = rng.choice(M, 90, replace=False).astype(np.int32)
+    F_g[dst] = 0  # the rows it fills hold no features yet
+    want = F_g.copy()
+    want[dst] = F_l[src]
+    got = F_g.reshape(-1).copy()
+    copy_rows_kernel(src, dst, F_l.reshape(-1).view(np.uint32), D // 2, got.view(np.uint32))
+    assert np.array_equal(got.reshape(M, D), want)  # bit-exact, and the other rows intact on every backend
+
+
+def test_global_features_follow_eq12_over_windows_with_new_and_old_voxels():
+    """The map's F and C after several random windows (rows new to the map take the copy path, the others
+    the weighted mean) against a float64 dictionary of running sums."""
+    from onlinepg_ti.panoptic.grids import LocalGrid
+
+    rng = np.random.default_rng()
+    D = 20
+    g = GlobalMap(0.03)
+    sums, confs = {}, {}
+    for _ in range(4):
+        keys = np.sort(rng.choice(300, 120, replace=False)).astype(np.int64)
+        F = rng.normal(size=(len(keys), D)).astype(np.float16)
+        C = np.where(rng.random(len(keys)) < 0.1, 0, rng.uniform(0.2, 3, len(keys))).astype(np.float32)
+        g.fuse(LocalGrid(0.03, keys, F, C, np.full(len(keys), -1, np.int32), np.zeros(len(keys), np.float32)))
+        for k, f, c in zip(keys.tolist(), F.astype(np.float64), C.astype(np.float64)):
+            if c > 0:  # eq. 12 as a running mean: the map's mean is rounded to float16 after each window
+                old = sums.get(k, np.zeros(D)) / max(confs.get(k, 0.0), 1e-30)
+                confs[k] = confs.get(k, 0.0) + c
+                sums[k] = (old * (confs[k] - c) + f * c)
+    keys = np.array(sorted(sums))
+    rows = g.lookup(keys)
+    want = np.stack([sums[k] / confs[k] for k in keys.tolist()])
+    assert np.allclose(g.C[rows], [confs[k] for k in keys.tolist()], rtol=1e-5)
+    assert np.allclose(g.F.reshape(-1, g.Dp)[rows, :D].astype(np.float64), want, atol=6e-3)
+    assert not g.F.reshape(-1, g.Dp)[rows, D:].any()  # padding stays zero
+
+
+def test_instance_sums_ignore_labels_outside_the_ids():
+    rng = np.random.default_rng()
+    F = rng.normal(size=(50, 16)).astype(np.float16)
+    C = np.ones(50, np.float32)
+    T = np.repeat(np.array([-1, 3, 40, 7, 3]), 10).astype(np.int32)
+    got = instance_feature_sums(F, C, T, np.array([3, 5]))
+    assert np.allclose(got[0], F[T == 3].astype(np.float64).sum(0), atol=1e-2) and not got[1].any()
+
+
 def test_label_update_kernel_vs_numpy(arch):
     from onlinepg_ti.kernels.global_fuse import update_labels_kernel
 

@@ -276,6 +276,8 @@ PANOPTIC_VARIANTS = [  # (name, what it is, --set options): the paper's Tables 1
     ("no_class_split", "outputs: instances keep voxels of other classes", ["fusion.split_instances=none"]),
     ("visible_overlap", "option: eq. 4 terms only from views where the segment is visible",
      ["clustering.overlap_visible_only=true"]),
+    ("z_all_voxels", "option: z of eq. 10 over all of an instance's voxels (default: 512 evenly spaced)",
+     ["matching.feature_samples=0"]),
 ]
 VOXEL_SIZES = (0.02, 0.05)  # Fig. 6 (right), besides the default 0.03
 

@@ -99,7 +99,7 @@ class MatchingConfig:
     """Local-to-global instance matching (paper eq. 10-11, Table 2)."""
 
     mode: str = "bidirectional"  # nn | forward | backward | bidirectional
-    feature_samples: int = 2048  # voxels per instance read for its feature z (evenly spaced; 0 = all)
+    feature_samples: int = 512  # voxels per instance read for its feature z (evenly spaced; 0 = all)
 
 
 @dataclass

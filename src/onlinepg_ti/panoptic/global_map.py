@@ -32,7 +32,7 @@ from .matching import (MODES, instance_feature_sums, instance_sums, match_instan
 
 class GlobalMap:
     def __init__(self, voxel_size: float, mode: str = "bidirectional", feature_grid: bool = True,
-                 feature_voxels: str = "all", feature_samples: int = 2048):
+                 feature_voxels: str = "all", feature_samples: int = 512):
         if mode not in MODES:
             raise ValueError(f"matching.mode {mode!r}: choose one of {MODES}")
         if feature_voxels not in ("all", "instances"):
@@ -70,6 +70,8 @@ class GlobalMap:
         cap = max(need + need // 2, 2 * cap, 4096)  # headroom: the first windows do not copy the D-wide rows
 
         def grow(a, size, fill=0):
+            # np.full writes (pre-faults) the whole capacity here: lazily mapped np.zeros pages, faulted
+            # inside the fusion kernel's threads instead, measured several times slower on the first window
             b = np.full(size, fill, a.dtype)
             b[:len(a)] = a
             return b
@@ -144,7 +146,7 @@ class GlobalMap:
     # -- one window -------------------------------------------------------------------------------------
     def fuse(self, local: LocalGrid) -> Dict[str, object]:
         """Match ``local`` to the map (eq. 10-11) and fuse it in (eq. 12-15). Returns the window's figures."""
-        from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, fuse_features_kernel,
+        from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, copy_rows_kernel, fuse_features_kernel,
                                                      update_labels_kernel)
 
         t0 = time.perf_counter()
@@ -161,7 +163,7 @@ class GlobalMap:
         zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
                                                   ids, self.feature_samples)[:, :D])) if D else None
         match = match_instances(local, self.region(local.keys, features=False, rows=found), self.mode, zl,
-                                self._global_features(region_rows))
+                                self._global_features(region_rows), in_glob=found >= 0)
         t1 = time.perf_counter()
         # local id -> global id: its match, else a new instance
         l_ids = np.unique(local.T[local.T >= 0])
@@ -179,7 +181,11 @@ class GlobalMap:
         if D and self.feature_grid:
             C_l = local.C if self.feature_voxels == "all" else np.where(local.T >= 0, local.C, 0).astype(np.float32)
             C_l = np.ascontiguousarray(C_l, np.float32)
-            fuse_features_kernel(rows, Fp, C_l, self.Dp, self.F, self.C)
+            fresh = (C_l > 0) & (self.C[rows] == 0)  # no features yet (rows with C_g = 0 hold zeros): a copy
+            if fresh.any():
+                src = np.nonzero(fresh)[0].astype(np.int32)
+                copy_rows_kernel(src, rows[src], Fp.view(np.uint32), self.Dp // 2, self.F.view(np.uint32))
+            fuse_features_kernel(rows, Fp, np.where(fresh, 0, C_l).astype(np.float32), self.Dp, self.F, self.C)
             add_confidence_kernel(rows, C_l, self.C)
         elif D:  # one feature per instance: sum C F of each local instance into its global instance
             need = self.next_id

@@ -60,19 +60,24 @@ def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, l
 
     ``F_flat`` is a float16 grid of rows of ``D`` channels (D a multiple of 16), read in place by
     ``kernels/instance_features.py``; ``rows`` index it and ``C``. ``max_voxels > 0`` sums at most that many
-    evenly spaced voxels of each instance (in row order): the mean of a wall's 40 000 voxels and of 2 000 of
-    them agree to within float16 noise, at a fraction of the cost.
+    evenly spaced voxels of each instance (in row order): z only enters a cosine against other instances'
+    means, and on the benchmark 512 of them and all of them give the same metrics (docs/RESULTS.md, the
+    ``z_all_voxels`` row), at a fraction of the cost.
     """
     from onlinepg_ti.kernels.instance_features import instance_sums_kernel
 
-    pos = np.minimum(np.searchsorted(ids, labels), max(len(ids) - 1, 0))
-    ok = (labels >= 0) & (len(ids) > 0)
-    ok[ok] &= ids[pos[ok]] == labels[ok]
     if not D or not len(ids):
         return np.zeros((len(ids), D), np.float64)
-    order = np.argsort(pos[ok], kind="stable")
+    # labels are small instance ids: a lookup table replaces a binary search per voxel
+    lut = np.full(max(int(ids[-1]), int(labels.max(initial=-1))) + 2, -1, np.int64)
+    lut[ids] = np.arange(len(ids))
+    pos = lut[np.where(labels >= 0, labels, -1)]  # -1 -> the table's last slot, which holds -1
+    ok = pos >= 0
+    slot = pos[ok]
+    # a stable sort of small integers: numpy radix-sorts 16-bit keys (several times faster than int64)
+    order = np.argsort(slot.astype(np.int16) if len(ids) < 2 ** 15 else slot, kind="stable")
     grouped = rows[ok][order].astype(np.int32)
-    starts = np.searchsorted(pos[ok][order], np.arange(len(ids) + 1))
+    starts = np.concatenate([[0], np.cumsum(np.bincount(slot, minlength=len(ids)))])
     if max_voxels > 0:
         size = np.diff(starts)
         take = np.minimum(size, max_voxels)
@@ -119,21 +124,29 @@ def _hungarian(score: np.ndarray) -> set:
 
 def match_instances(local, glob, mode: str = "bidirectional",
                     zl: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-                    zg: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> MatchResult:
+                    zg: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                    in_glob: Optional[np.ndarray] = None) -> MatchResult:
     """Eq. 10-11 between a local grid and the global grid (both with sorted ``keys``, ``T``, ``F``, ``C``).
 
     ``glob`` may be the global map's part inside the window's region (``GlobalMap.region``): only global
     voxels the window also holds enter the geometric terms. ``zl``/``zg`` (rows for the sorted local ids /
     candidate global ids) are callables ids -> normalised features that replace reading them from the grids.
+    ``in_glob`` (which local voxels ``glob`` holds) may be given when ``glob.keys == local.keys[in_glob]``,
+    as for a region: it saves a second search of the keys.
     """
     if mode not in MODES:
         raise ValueError(f"matching mode {mode!r}: choose one of {MODES}")
 
     l_ids = np.unique(local.T[local.T >= 0])
     # global voxels inside the local region, and local voxels already in the global map
-    pos = np.minimum(np.searchsorted(glob.keys, local.keys), max(len(glob.keys) - 1, 0))
-    in_glob = (glob.keys[pos] == local.keys) if len(glob.keys) else np.zeros(len(local.keys), bool)
-    g_rows = pos[in_glob]  # global rows seen by the window
+    if in_glob is None:
+        pos = np.minimum(np.searchsorted(glob.keys, local.keys), max(len(glob.keys) - 1, 0))
+        in_glob = (glob.keys[pos] == local.keys) if len(glob.keys) else np.zeros(len(local.keys), bool)
+        g_rows = pos[in_glob]  # global rows seen by the window
+    else:
+        if int(np.count_nonzero(in_glob)) != len(glob.keys):
+            raise ValueError("in_glob must mark exactly the local voxels glob holds")
+        g_rows = np.arange(len(glob.keys))
     g_T_seen = glob.T[g_rows]
     g_ids = np.unique(g_T_seen[g_T_seen >= 0])
     n_l, n_g = len(l_ids), len(g_ids)
