@@ -22,29 +22,12 @@ def test_feature_fusion_kernels_vs_numpy(arch):
     C_l = np.where(rng.random(n) < 0.1, 0, rng.uniform(0.1, 5, n)).astype(np.float32)
     want_F, want_C = fuse_features_reference(rows, F_l, C_l, F_g, C_g)
     F, C = F_g.reshape(-1).copy(), C_g.copy()
-    fuse_features_kernel(rows, F_l.reshape(-1), C_l, D, F, C)
+    fuse_features_kernel(rows, F_l.reshape(n, D // 16, 16), C_l, F.reshape(M, D // 16, 16), C)
     add_confidence_kernel(rows, C_l, C)
     assert np.allclose(C, want_C, rtol=1e-6)
     assert np.allclose(F.reshape(M, D).astype(np.float64), want_F, atol=4e-3)  # float16 storage
     untouched = np.setdiff1d(np.arange(M), rows)
     assert np.array_equal(F.reshape(M, D)[untouched], F_g[untouched])
-
-
-def test_copy_rows_kernel_vs_numpy(arch):
-    from onlinepg_ti.kernels.global_fuse import copy_rows_kernel
-
-    rng = np.random.default_rng()
-    M, n, D = 400, 150, 48
-    F_g = rng.normal(size=(M, D)).astype(np.float16)
-    F_l = rng.normal(size=(n, D)).astype(np.float16)
-    src = rng.choice(n, 90, replace=False).astype(np.int32)
-    dst = rng.choice(M, 90, replace=False).astype(np.int32)
-    F_g[dst] = 0  # the rows it fills hold no features yet
-    want = F_g.copy()
-    want[dst] = F_l[src]
-    got = F_g.reshape(-1).copy()
-    copy_rows_kernel(src, dst, F_l.reshape(-1).view(np.uint32), D // 2, got.view(np.uint32))
-    assert np.array_equal(got.reshape(M, D), want)  # bit-exact, and the other rows intact on every backend
 
 
 def test_global_features_follow_eq12_over_windows_with_new_and_old_voxels():

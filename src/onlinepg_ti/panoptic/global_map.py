@@ -26,8 +26,8 @@ import numpy as np
 
 from ..reference.fusion import Grid, classify_voxels, unpack_keys
 from .grids import LocalGrid
-from .matching import (MODES, instance_feature_sums, instance_sums, match_instances, padded_dim, padded_rows,
-                       unit_rows)
+from .matching import (MODES, block_rows, instance_feature_sums, instance_sums, match_instances, padded_dim,
+                       padded_rows, unit_rows)
 
 
 class GlobalMap:
@@ -70,9 +70,8 @@ class GlobalMap:
         cap = max(need + need // 2, 2 * cap, 4096)  # headroom: the first windows do not copy the D-wide rows
 
         def grow(a, size, fill=0):
-            # np.full writes (pre-faults) the whole capacity here: lazily mapped np.zeros pages, faulted
-            # inside the fusion kernel's threads instead, measured several times slower on the first window
-            b = np.full(size, fill, a.dtype)
+            # np.zeros maps the headroom lazily; _rows_for pre-faults the feature rows it hands out
+            b = np.zeros(size, a.dtype) if fill == 0 else np.full(size, fill, a.dtype)
             b[:len(a)] = a
             return b
 
@@ -101,6 +100,8 @@ class GlobalMap:
             rows = rows.copy()
             rows[new] = np.arange(n, n + len(new))
             self.keys[n:n + len(new)] = keys[new]
+            if self.D:  # zeros over zeros: touches the fresh pages here, in one thread; page faults taken
+                self.F[n * self.Dp:(n + len(new)) * self.Dp] = 0  # inside the kernel's threads measured slower
             self.n = n + len(new)
             at = np.searchsorted(self.sorted_keys, keys[new])  # keys are sorted: one merge, no re-sort
             self.sorted_keys = np.insert(self.sorted_keys, at, keys[new])
@@ -146,7 +147,7 @@ class GlobalMap:
     # -- one window -------------------------------------------------------------------------------------
     def fuse(self, local: LocalGrid) -> Dict[str, object]:
         """Match ``local`` to the map (eq. 10-11) and fuse it in (eq. 12-15). Returns the window's figures."""
-        from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, copy_rows_kernel, fuse_features_kernel,
+        from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, fuse_features_kernel,
                                                      update_labels_kernel)
 
         t0 = time.perf_counter()
@@ -181,11 +182,7 @@ class GlobalMap:
         if D and self.feature_grid:
             C_l = local.C if self.feature_voxels == "all" else np.where(local.T >= 0, local.C, 0).astype(np.float32)
             C_l = np.ascontiguousarray(C_l, np.float32)
-            fresh = (C_l > 0) & (self.C[rows] == 0)  # no features yet (rows with C_g = 0 hold zeros): a copy
-            if fresh.any():
-                src = np.nonzero(fresh)[0].astype(np.int32)
-                copy_rows_kernel(src, rows[src], Fp.view(np.uint32), self.Dp // 2, self.F.view(np.uint32))
-            fuse_features_kernel(rows, Fp, np.where(fresh, 0, C_l).astype(np.float32), self.Dp, self.F, self.C)
+            fuse_features_kernel(rows, block_rows(Fp, self.Dp), C_l, block_rows(self.F, self.Dp), self.C)
             add_confidence_kernel(rows, C_l, self.C)
         elif D:  # one feature per instance: sum C F of each local instance into its global instance
             need = self.next_id

@@ -54,6 +54,12 @@ def padded_rows(F: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(Fp, np.float16).reshape(-1)
 
 
+def block_rows(F_flat: np.ndarray, D: int) -> np.ndarray:
+    """A flat float16 grid of rows of ``D`` channels (a multiple of ``BLOCK``) as the kernels' (rows, D / BLOCK,
+    BLOCK) view of vector elements (no copy)."""
+    return F_flat.reshape(-1, D // BLOCK, BLOCK)
+
+
 def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, labels: np.ndarray,
                   ids: np.ndarray, max_voxels: int = 0) -> np.ndarray:
     """sum of C[r] * F[r] over the ``rows`` whose ``labels`` is each of the sorted ``ids``: (n_ids, D) float64.
@@ -85,8 +91,9 @@ def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, l
         j = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)  # 0.. take-1 within each group
         grouped = grouped[starts[group] + (j * size[group]) // np.maximum(take[group], 1)]
         starts = np.concatenate([[0], np.cumsum(take)])
-    out = np.zeros(len(ids) * D, np.float32)
-    instance_sums_kernel(starts.astype(np.int32), grouped, F_flat, np.ascontiguousarray(C, np.float32), D, out)
+    out = np.zeros((len(ids), D // BLOCK, BLOCK), np.float32)
+    instance_sums_kernel(starts.astype(np.int32), grouped, block_rows(F_flat, D), np.ascontiguousarray(C, np.float32),
+                         out)
     return out.reshape(len(ids), D).astype(np.float64)
 
 
