@@ -21,30 +21,35 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
 
-from .raster_forward import TILE_PIXELS, tile_pixel
+from .raster_forward import TILE_PIXELS, Row, tile_pixel
 
 NGRAD = 10
+# vector elements, addressed once each (see raster_forward.Row)
+Grad = ti.types.vector(NGRAD, ti.f32)
+State = ti.types.vector(5, ti.f32)  # a pixel's replay state: T, S r g b, S_D
+Vec3 = ti.types.vector(3, ti.f32)
 
 
 @ti.func
-def _slot_terms(packed: ti.template(), j, u, v, T, S, SD, gC, gD):
-    """Replay slot j at pixel (u, v): returns (hit, T before j, S, SD, grads[10]) with S, SD updated."""
+def _slot_terms(p, u, v, T, S, SD, gC, gD):
+    """Replay the slot whose packed row is p at pixel (u, v): returns (hit, T before it, S, SD, grads[10]) with
+    S, SD updated."""
     g = ti.Vector.zero(ti.f32, NGRAD)
     hit = False
-    dx = u - packed[j, 0]
-    dy = v - packed[j, 1]
-    a, b, c = packed[j, 2], packed[j, 3], packed[j, 4]
+    dx = u - p[0]
+    dy = v - p[1]
+    a, b, c = p[2], p[3], p[4]
     power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-    if power <= 0.0 and power >= packed[j, 10]:
-        op = packed[j, 5]
+    if power <= 0.0 and power >= p[10]:
+        op = p[5]
         G = ti.exp(power)
         alpha = ti.min(ALPHA_MAX, op * G)
         if alpha >= ALPHA_MIN:
             hit = True
             T = T / (1.0 - alpha)  # transmittance in front of this Gaussian
             w = alpha * T
-            col = ti.Vector([packed[j, 6], packed[j, 7], packed[j, 8]])
-            z = packed[j, 9]
+            col = ti.Vector([p[6], p[7], p[8]])
+            z = p[9]
             inv = 1.0 / (1.0 - alpha)
             d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv)
             S += w * col
@@ -66,16 +71,16 @@ def _slot_terms(packed: ti.template(), j, u, v, T, S, SD, gC, gD):
 
 @ti.kernel
 def backward_tiles_kernel(
-    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    packed: ti.types.ndarray(dtype=Row, ndim=1),
     tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
     tiles_x: ti.i32, tiles_y: ti.i32,
     bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
     final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    state: ti.types.ndarray(dtype=ti.f32, ndim=3),  # scratch (H, W, 5): T, S r g b, S_D
-    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10); every slot it covers is written
+    state: ti.types.ndarray(dtype=State, ndim=2),  # scratch (H, W): T, S r g b, S_D
+    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot it covers is written
 ):
     H, W = final_T.shape[0], final_T.shape[1]
     for t in range(tiles_x * tiles_y):
@@ -88,11 +93,7 @@ def backward_tiles_kernel(
             v = y0 + l // BIN
             if u < W and v < H:
                 T = final_T[v, u]
-                state[v, u, 0] = T
-                state[v, u, 1] = T * bg_r
-                state[v, u, 2] = T * bg_g
-                state[v, u, 3] = T * bg_b
-                state[v, u, 4] = 0.0
+                state[v, u] = State(T, T * bg_r, T * bg_g, T * bg_b, 0.0)
                 max_last = ti.max(max_last, last[v, u])
         x1 = ti.min(x0 + BIN, W)
         y1 = ti.min(y0 + BIN, H)
@@ -100,7 +101,8 @@ def backward_tiles_kernel(
         while jj >= 0:
             j = start + jj
             acc = ti.Vector.zero(ti.f32, NGRAD)
-            mx, my, ex, ey = packed[j, 0], packed[j, 1], packed[j, 11], packed[j, 12]
+            p = packed[j]
+            mx, my, ex, ey = p[0], p[1], p[11], p[12]
             if ex > 0:  # only the pixels of the box where alpha can reach 1/255 (see raster_forward.pack)
                 # clamp in float before the cast: a Gaussian near the camera plane has a huge 2D mean
                 bu0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
@@ -110,31 +112,25 @@ def backward_tiles_kernel(
                 for v in range(bv0, bv1):
                     for u in range(bu0, bu1):
                         if jj < last[v, u]:
-                            S = ti.Vector([state[v, u, 1], state[v, u, 2], state[v, u, 3]])
-                            gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
-                            hit, T, S, SD, g = _slot_terms(packed, j, u, v, state[v, u, 0], S, state[v, u, 4], gC,
-                                                           grad_depth_img[v, u])
+                            st = state[v, u]
+                            hit, T, S, SD, g = _slot_terms(p, u, v, st[0], ti.Vector([st[1], st[2], st[3]]), st[4],
+                                                           grad_color_img[v, u], grad_depth_img[v, u])
                             if hit:
                                 acc += g
-                                state[v, u, 0] = T
-                                state[v, u, 1] = S[0]
-                                state[v, u, 2] = S[1]
-                                state[v, u, 3] = S[2]
-                                state[v, u, 4] = SD
-            for q in ti.static(range(NGRAD)):
-                grad_slot[j, q] = acc[q]
+                                state[v, u] = State(T, S[0], S[1], S[2], SD)
+            grad_slot[j] = acc
             jj -= 1
 
 
 @ti.kernel
 def backward_pixels_kernel(
-    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    packed: ti.types.ndarray(dtype=Row, ndim=1),
     tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
     tiles_x: ti.i32, tiles_y: ti.i32,
     bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
     final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10), zeroed by the caller
 ):
@@ -146,11 +142,11 @@ def backward_pixels_kernel(
             T = final_T[v, u]
             S = T * ti.Vector([bg_r, bg_g, bg_b])
             SD = 0.0
-            gC = ti.Vector([grad_color_img[v, u, 0], grad_color_img[v, u, 1], grad_color_img[v, u, 2]])
+            gC = grad_color_img[v, u]
             gD = grad_depth_img[v, u]
             j = start + last[v, u] - 1
             while j >= start:
-                hit, T, S, SD, g = _slot_terms(packed, j, u, v, T, S, SD, gC, gD)
+                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD)
                 if hit:
                     for q in ti.static(range(NGRAD)):
                         ti.atomic_add(grad_slot[j, q], g[q])
@@ -159,7 +155,7 @@ def backward_pixels_kernel(
 
 @ti.kernel
 def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1), grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1), grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),
                   g_mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2), g_conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
                   g_opacity: ti.types.ndarray(dtype=ti.f32, ndim=1), g_colors: ti.types.ndarray(dtype=ti.f32, ndim=2),
                   g_depth: ti.types.ndarray(dtype=ti.f32, ndim=1)):
@@ -170,9 +166,7 @@ def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
             begin = offset_end[i - 1]
         acc = ti.Vector.zero(ti.f32, NGRAD)
         for p in range(begin, offset_end[i]):
-            s = pair_slot[p]
-            for q in ti.static(range(NGRAD)):
-                acc[q] += grad_slot[s, q]
+            acc += grad_slot[pair_slot[p]]
         g_mean2d[i, 0] = acc[0]
         g_mean2d[i, 1] = acc[1]
         for q in ti.static(range(3)):

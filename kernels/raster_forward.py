@@ -16,25 +16,20 @@ from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, T_MIN
 
 PACK = 13  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255
 TILE_PIXELS = BIN * BIN  # pixels of one list bin
+# A row is one vector element: the CPU backend addresses it once, instead of once per number (every scalar
+# ndarray access recomputes its address after any store), measured ~x faster in the kernels below.
+Row = ti.types.vector(PACK, ti.f32)
 
 
 @ti.kernel
 def pack_gauss_kernel(n: ti.i32, mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
                       conic: ti.types.ndarray(dtype=ti.f32, ndim=2), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
                       opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                      colors: ti.types.ndarray(dtype=ti.f32, ndim=2), rows: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+                      colors: ti.types.ndarray(dtype=ti.f32, ndim=2), rows: ti.types.ndarray(dtype=Row, ndim=1)):
     """One row of PACK numbers per Gaussian (the exp, log and sqrt once per Gaussian, not once per slot)."""
     for g in range(n):
         op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
-        rows[g, 0] = mean2d[g, 0]
-        rows[g, 1] = mean2d[g, 1]
-        for k in ti.static(range(3)):
-            rows[g, 2 + k] = conic[g, k]
-            rows[g, 6 + k] = colors[g, k]
-        rows[g, 5] = op
-        rows[g, 9] = depth[g]
         thr = ti.log(ALPHA_MIN / op)  # alpha < 1/255 whenever power < thr
-        rows[g, 10] = thr
         # Bounding box of the ellipse power >= thr (d^T Q d <= -2 thr): |dx| <= sqrt(-2 thr Sigma'_xx), +1 px
         # for rounding. Every pixel outside it has alpha < 1/255; the per-bin backward visits only the box.
         a, b, c = conic[g, 0], conic[g, 1], conic[g, 2]
@@ -44,18 +39,16 @@ def pack_gauss_kernel(n: ti.i32, mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
         if thr < 0 and det > 0:
             ex = ti.sqrt(-2.0 * thr * c / det) + 1.0
             ey = ti.sqrt(-2.0 * thr * a / det) + 1.0
-        rows[g, 11] = ex
-        rows[g, 12] = ey
+        rows[g] = Row(mean2d[g, 0], mean2d[g, 1], a, b, c, op, colors[g, 0], colors[g, 1], colors[g, 2], depth[g], thr,
+                      ex, ey)
 
 
 @ti.kernel
 def pack_kernel(n_slots: ti.i32, gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                rows: ti.types.ndarray(dtype=ti.f32, ndim=2), packed: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+                rows: ti.types.ndarray(dtype=Row, ndim=1), packed: ti.types.ndarray(dtype=Row, ndim=1)):
     """Slot s gets its Gaussian's row, so compositing streams the rows of a bin in list order."""
     for s in range(n_slots):
-        g = gauss_ids[s]
-        for k in ti.static(range(PACK)):
-            packed[s, k] = rows[g, k]
+        packed[s] = rows[gauss_ids[s]]
 
 
 @ti.func
@@ -68,7 +61,7 @@ def tile_pixel(k, tiles_x):
 
 @ti.kernel
 def raster_forward_kernel(
-    packed: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    packed: ti.types.ndarray(dtype=Row, ndim=1),
     gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
     features: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, F); F = 0 renders none
     n_feat: ti.i32,
@@ -96,18 +89,19 @@ def raster_forward_kernel(
                 out_feat[v, u, f] = 0.0
             j = start
             while j < end:
-                dx = u - packed[j, 0]
-                dy = v - packed[j, 1]
-                power = -0.5 * (packed[j, 2] * dx * dx + packed[j, 4] * dy * dy) - packed[j, 3] * dx * dy
-                if power <= 0.0 and power >= packed[j, 10]:
-                    alpha = ti.min(ALPHA_MAX, packed[j, 5] * ti.exp(power))
+                p = packed[j]
+                dx = u - p[0]
+                dy = v - p[1]
+                power = -0.5 * (p[2] * dx * dx + p[4] * dy * dy) - p[3] * dx * dy
+                if power <= 0.0 and power >= p[10]:
+                    alpha = ti.min(ALPHA_MAX, p[5] * ti.exp(power))
                     if alpha >= ALPHA_MIN:
                         test_T = T * (1.0 - alpha)
                         if test_T < T_MIN:
                             break
                         w = alpha * T
-                        C += w * ti.Vector([packed[j, 6], packed[j, 7], packed[j, 8]])
-                        D += w * packed[j, 9]
+                        C += w * ti.Vector([p[6], p[7], p[8]])
+                        D += w * p[9]
                         if n_feat > 0:
                             g = gauss_ids[j]
                             for f in range(n_feat):
