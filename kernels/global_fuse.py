@@ -7,9 +7,9 @@ then C_g <- C_g + C_l, in a second kernel so that every block of a row reads the
 the global grid, so every output element has one writer: no atomics, the same result on every backend.
 
 Feature rows are (rows, D / BLOCK) arrays of ``Row16`` (16 float16 channels), one thread per row looping over
-its blocks: on the CPU backend this runs ~3x faster than one thread per (row, block) over scalar float16
-elements (measured on the fusion benchmark's windows: 47-62 ms vs 175-199 ms for 280k rows of 512 channels),
-because the vector element is addressed once per block instead of once per channel.
+its blocks. On the CPU backend a scalar ndarray access reloads the array's address after every store, so
+the LLVM code stays scalar; a vector element is addressed once per block. The update of `bench fuse`
+fell from ~260 to ~110 ms per window with this layout (commit 879f037 against its parent).
 """
 import taichi as ti
 

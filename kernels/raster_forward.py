@@ -16,8 +16,8 @@ from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, T_MIN
 
 PACK = 13  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255
 TILE_PIXELS = BIN * BIN  # pixels of one list bin
-# A row is one vector element: the CPU backend addresses it once, instead of once per number (every scalar
-# ndarray access recomputes its address after any store), measured ~x faster in the kernels below.
+# A row is one vector element: the CPU backend addresses it once, instead of once per number (a scalar
+# ndarray access reloads the array's address after any store); a few per cent on `bench raster`.
 Row = ti.types.vector(PACK, ti.f32)
 
 
