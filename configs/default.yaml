@@ -23,6 +23,7 @@ mapping:
   insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
+  visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05

@@ -184,3 +184,43 @@ def test_store_and_fusion_state_round_trip():
     g = ReferenceFusion()
     g.load_state(f.state_dict())
     assert g.n == 3 and np.array_equal(g._sorted_keys, [1, 5, 9]) and np.array_equal(g._F[:3], f._F[:3])
+
+
+def test_visible_only_leaves_unseen_gaussians_and_their_moments_alone():
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m.optimize()  # every Gaussian has Adam moments now
+    n_seen = len(m)
+    far = GaussianParams(np.array([[0.0, -30.0, 1.0], [40.0, 0.0, 1.0]], np.float32),  # behind / beside the camera
+                         np.full((2, 3), -3.0, np.float32), np.tile(np.float32([1, 0, 0, 0]), (2, 1)),
+                         np.zeros(2, np.float32), np.full((2, 3), 0.5, np.float32))
+    m.store.append(far)
+    m.store._m["means"][n_seen:] = 0.3  # stale momentum: dense Adam would move them with zero gradient
+    m.store._v["means"][n_seen:] = 0.01
+    before = m.store.state_dict()
+    m.optimize()
+    after = m.store.state_dict()
+    assert m.stats.optimised == n_seen
+    for k in before:
+        if k.startswith(("p/", "m/", "v/")):
+            assert np.array_equal(after[k][n_seen:], before[k][n_seen:]), k  # unseen: untouched
+    assert not np.array_equal(after["p/means"][:n_seen], before["p/means"][:n_seen])  # seen: optimised
+    assert after["step_count"] == before["step_count"] + 5
+    # the dense schedule moves the unseen ones by their moments
+    m.cfg.visible_only = False
+    m.store.restore(before)
+    m.optimize()
+    assert not np.array_equal(m.store.params().means[n_seen:], before["p/means"][n_seen:])
+
+
+def test_visible_only_is_the_dense_schedule_when_everything_is_seen():
+    rng = np.random.default_rng()
+    seed = int(rng.integers(1 << 30))
+    stores = []
+    for visible_only in (True, False):
+        m, *_ = small_mapper(np.random.default_rng(seed), iterations=6, visible_only=visible_only)
+        m.optimize()
+        assert m.stats.optimised == len(m)
+        stores.append(m.store.state_dict())
+    for k in stores[0]:
+        assert np.array_equal(stores[0][k], stores[1][k]), k

@@ -51,6 +51,9 @@ class MappingConfig:
     insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
     prune_opacity: float = 0.005
     prune_scale: float = 0.5  # metres: larger Gaussians are removed
+    # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
+    # the others, and their Adam moments, wait untouched); false: every Gaussian takes every Adam step
+    visible_only: bool = True
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05

@@ -110,6 +110,26 @@ class GaussianStore:
         self.n = m
         return removed
 
+    def subset(self, idx: np.ndarray) -> "GaussianStore":
+        """A store of copies of the Gaussians ``idx`` (parameters, Adam moments, step count; no tags), to be
+        optimised on its own and written back with ``assign``."""
+        s = GaussianStore(max(len(idx), 16))
+        s.n = len(idx)
+        s.step_count = self.step_count
+        for mine, theirs in ((self._p, s._p), (self._m, s._m), (self._v, s._v)):
+            for name in GROUPS:
+                theirs[name][:s.n] = mine[name][idx]
+        return s
+
+    def assign(self, idx: np.ndarray, sub: "GaussianStore") -> None:
+        """Write a ``subset(idx)`` back (parameters, moments, step count)."""
+        if sub.n != len(idx):
+            raise ValueError("subset of another size")
+        for mine, theirs in ((self._p, sub._p), (self._m, sub._m), (self._v, sub._v)):
+            for name in GROUPS:
+                mine[name][idx] = theirs[name][:sub.n]
+        self.step_count = sub.step_count
+
     def params(self) -> GaussianParams:
         """Views (no copies) of the live parameters."""
         return GaussianParams(*(self._p[name][:self.n] for name in GROUPS))

@@ -11,6 +11,10 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    resumed run draws the same ones; with ``batch = all`` every iteration renders all 6 views, averages their
    losses and takes one Adam step (``batch = one`` cycles one view per iteration). Afterwards Gaussians more
    transparent than ``prune_opacity`` or larger than ``prune_scale`` are removed.
+   ``visible_only`` (default): the iterations run on a copy of the Gaussians that touch one of the 6 views
+   (``Rasterizer.touches``), written back afterwards. The others would get zero gradients anyway; this way
+   their stale Adam moments do not move them either (selective Adam, as gsplat's), and the per-step work
+   (projection, Adam, the finite-check snapshot) scales with what the views see, not with the whole map.
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
@@ -74,6 +78,7 @@ class MapperStats:
     rejected_steps: int = 0
     last_loss: float = float("nan")
     history: List[int] = field(default_factory=list)
+    optimised: int = 0  # Gaussians the last keyframe's iterations optimised
 
 
 def _accumulate(total: Optional[Gradients], g: Gradients, w: float) -> Gradients:
@@ -141,8 +146,9 @@ class GaussianMapper:
         rng = np.random.default_rng([self.seed, kf_number])
         return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
 
-    def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients]):
-        out = self.rasterizer.render(self.store.params(), view.camera)
+    def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
+                  store: Optional[GaussianStore] = None):
+        out = self.rasterizer.render((self.store if store is None else store).params(), view.camera)
         loss, g_rgb, g_d = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha)
         return loss, _accumulate(total, self.rasterizer.backward(out, g_rgb, g_d), weight)
 
@@ -154,28 +160,41 @@ class GaussianMapper:
         hist = self.history_for(newest)
         self.stats.history = hist
         views = [self.keyframes[newest]] + [self.keyframes[i] for i in hist]
+        store, idx = self.store, None
+        if self.cfg.visible_only and self.cfg.iterations > 0:
+            p = self.store.params()
+            seen = np.zeros(len(self.store), bool)
+            for v in views:
+                seen |= self.rasterizer.touches(p, v.camera)
+            if not seen.all():
+                idx = np.nonzero(seen)[0]
+                store = self.store.subset(idx)
+        self.stats.optimised = len(store)
         loss = float("nan")
-        for it in range(self.cfg.iterations):
+        for it in range(self.cfg.iterations if len(store) else 0):
             batch = views if self.cfg.batch == "all" else [views[it % len(views)]]
             total, loss = None, 0.0
             for v in batch:
-                lv, total = self.view_loss(v, 1.0 / len(batch), total)
+                lv, total = self.view_loss(v, 1.0 / len(batch), total, store)
                 loss += lv / len(batch)
-            self._safe_step(total, loss)
+            self._safe_step(total, loss, store)
+        if idx is not None:
+            self.store.assign(idx, store)
         self.prune()
         self.stats.last_loss = loss
         return loss
 
-    def _safe_step(self, grads: Gradients, loss: float) -> bool:
+    def _safe_step(self, grads: Gradients, loss: float, store: Optional[GaussianStore] = None) -> bool:
+        store = self.store if store is None else store
         if not (np.isfinite(loss) and _finite(grads)):
             self.stats.rejected_steps += 1
             log.warning("optimisation step rejected: non-finite loss or gradients (keyframe %d)",
                         len(self.keyframes) - 1)
             return False
-        snap = self.store.snapshot()
-        self.store.step(grads, self.adam)
-        if not self.store.finite():
-            self.store.restore(snap)
+        snap = store.snapshot()
+        store.step(grads, self.adam)
+        if not store.finite():
+            store.restore(snap)
             self.stats.rejected_steps += 1
             log.warning("optimisation step undone: it made parameters non-finite (keyframe %d)",
                         len(self.keyframes) - 1)

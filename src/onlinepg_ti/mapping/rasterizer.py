@@ -159,6 +159,20 @@ class Rasterizer:
     def __init__(self, config: Optional[RasterConfig] = None):
         self.config = config or RasterConfig()
 
+    def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
+        """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): exactly the
+        ones a render of ``cam`` composites and sends gradients to."""
+        from onlinepg_ti.kernels.project import project_kernel
+
+        n = len(g)
+        if n == 0:
+            return np.zeros(0, bool)
+        rect = np.zeros((n, 4), np.int32)
+        project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy,
+                       cam.width, cam.height, self.config.near, n, np.zeros((n, 2), np.float32),
+                       np.zeros((n, 3), np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), rect)
+        return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
+
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
         from onlinepg_ti.kernels.project import project_kernel
         from onlinepg_ti.kernels.raster_forward import raster_forward_kernel
