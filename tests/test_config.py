@@ -63,3 +63,18 @@ def test_dump_roundtrip(tmp_path):
     again = load_config([str(tmp_path / "cfg.yaml")])
     assert again == cfg
     assert yaml.safe_load((tmp_path / "cfg.yaml").read_text())["grid"]["voxel_size"] == 0.04
+
+
+def test_peak_rss_counts_this_process_not_the_parent():
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from onlinepg_ti.pipeline import peak_rss_mb
+
+    big = np.ones(600 * 2 ** 20 // 8)  # 600 MiB resident here, in the parent
+    code = "from onlinepg_ti.pipeline import peak_rss_mb; print(peak_rss_mb())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert peak_rss_mb() > 600 and child < 400, (peak_rss_mb(), child)
+    del big

@@ -56,6 +56,16 @@ class RunResult:
 
 
 def peak_rss_mb() -> float:
+    """This process's peak resident memory in MiB. Linux: VmHWM of /proc/self/status, because getrusage's
+    ru_maxrss of a process started by fork + exec also counts the parent's resident memory at the fork
+    (a run launched by a 5 GB parent reported 5 GB)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
