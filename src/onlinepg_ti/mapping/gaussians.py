@@ -116,7 +116,7 @@ class GaussianStore:
         s = GaussianStore(max(len(idx), 16))
         s.n = len(idx)
         s.step_count = self.step_count
-        for mine, theirs in ((self._p, s._p), (self._m, s._m), (self._v, s._v)):
+        for (_, mine), (_, theirs) in zip(self._stores(False), s._stores(False)):
             for name in GROUPS:
                 theirs[name][:s.n] = mine[name][idx]
         return s
@@ -125,7 +125,7 @@ class GaussianStore:
         """Write a ``subset(idx)`` back (parameters, moments, step count)."""
         if sub.n != len(idx):
             raise ValueError("subset of another size")
-        for mine, theirs in ((self._p, sub._p), (self._m, sub._m), (self._v, sub._v)):
+        for (_, mine), (_, theirs) in zip(self._stores(False), sub._stores(False)):
             for name in GROUPS:
                 mine[name][idx] = theirs[name][:sub.n]
         self.step_count = sub.step_count

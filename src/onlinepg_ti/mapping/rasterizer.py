@@ -159,37 +159,37 @@ class Rasterizer:
     def __init__(self, config: Optional[RasterConfig] = None):
         self.config = config or RasterConfig()
 
-    def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
-        """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): exactly the
-        ones a render of ``cam`` composites and sends gradients to."""
+    def _project(self, g: GaussianParams, cam: Camera, w2c: np.ndarray):
+        """Stage 1 (``kernels/project.py``): mean2d, conic, depth, radius, rect, with one row at least."""
         from onlinepg_ti.kernels.project import project_kernel
 
         n = len(g)
-        if n == 0:
-            return np.zeros(0, bool)
-        rect = np.zeros((n, 4), np.int32)
-        project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy,
-                       cam.width, cam.height, self.config.near, n, np.zeros((n, 2), np.float32),
-                       np.zeros((n, 3), np.float32), np.zeros(n, np.float32), np.zeros(n, np.int32), rect)
-        return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
-
-    def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
-        from onlinepg_ti.kernels.project import project_kernel
-        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel
-
-        n = len(g)
-        H, W = cam.height, cam.width
-        tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN  # list bins
         nb = max(n, 1)
         mean2d = np.zeros((nb, 2), np.float32)
         conic = np.zeros((nb, 3), np.float32)
         depth = np.zeros(nb, np.float32)
         radius = np.zeros(nb, np.int32)
         rect = np.zeros((nb, 4), np.int32)
-        w2c = _w2c(cam)
         if n:
-            project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
-                           self.config.near, n, mean2d, conic, depth, radius, rect)
+            project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy,
+                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect)
+        return mean2d, conic, depth, radius, rect
+
+    def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
+        """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): exactly the
+        ones a render of ``cam`` composites and sends gradients to."""
+        rect = self._project(g, cam, _w2c(cam))[4][:len(g)]
+        return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
+
+    def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
+        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel
+
+        n = len(g)
+        H, W = cam.height, cam.width
+        tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN  # list bins
+        nb = max(n, 1)
+        w2c = _w2c(cam)
+        mean2d, conic, depth, radius, rect = self._project(g, cam, w2c)
         tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
             rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort())
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
