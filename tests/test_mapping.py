@@ -224,3 +224,36 @@ def test_visible_only_is_the_dense_schedule_when_everything_is_seen():
         stores.append(m.store.state_dict())
     for k in stores[0]:
         assert np.array_equal(stores[0][k], stores[1][k]), k
+
+
+def test_keyframe_seen_checks_frustum_validity_and_occlusion():
+    """keyframe_seen against hand-made cases: a wall at 2 m seen by a keyframe that sees half of it, has a hole
+    and an occluder; at another resolution."""
+    from onlinepg_ti.mapping.quality import keyframe_seen
+    from onlinepg_ti.mapping.rasterizer import Camera
+
+    W, H = 40, 30
+    view = Camera(np.eye(4), 30.0, 30.0, (W - 1) / 2, (H - 1) / 2, W, H)
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[0, 0] = 0  # invalid: never seen
+    assert keyframe_seen(depth, view, []).sum() == 0
+    same = keyframe_seen(depth, view, [(depth, view)])
+    assert same.sum() == H * W - 1 and not same[0, 0]
+    # a keyframe shifted 0.5 m right sees the wall from x >= -0.5 + ... : exactly the points inside its image
+    pose = np.eye(4)
+    pose[0, 3] = 0.5
+    kf = Camera(pose, 15.0, 15.0, (W / 2 - 1) / 2, (H / 2 - 1) / 2, W // 2, H // 2)  # half resolution
+    kd = np.full((H // 2, W // 2), 2.0, np.float32)
+    kd[:, :3] = 0  # a hole in its depth
+    kd[:4, :] = 1.0  # an occluder 1 m in front of the wall
+    got = keyframe_seen(depth, view, [(kd, kf)])
+    vv, uu = np.mgrid[0:H, 0:W]
+    x = (uu - view.cx) / view.fx * 2.0 - 0.5  # in the keyframe's frame
+    y = (vv - view.cy) / view.fy * 2.0
+    ku = np.round(x / 2.0 * kf.fx + kf.cx).astype(int)
+    kv = np.round(y / 2.0 * kf.fy + kf.cy).astype(int)
+    inside = (ku >= 0) & (ku < kf.width) & (kv >= 0) & (kv < kf.height)
+    expect = inside & (depth > 0)
+    expect[inside] &= kd[kv[inside], ku[inside]] == 2.0
+    assert expect.sum() > 100 and (~expect & (depth > 0)).sum() > 100  # both kinds present
+    np.testing.assert_array_equal(got, expect)

@@ -35,6 +35,9 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
     # even this short schedule at a quarter resolution reproduces the views it mapped
     assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
+    # a keyframe view is seen by its own keyframe; the map cannot cover much more than the keyframes saw
+    assert q["keyframes"]["kf_seen"] > 0.99
+    assert 0 < q["non_keyframes"]["kf_seen"] <= 1 and q["non_keyframes"]["coverage"] <= q["non_keyframes"]["kf_seen"] + 0.05
     assert "PSNR" in text and "map.ply" in text
     # the window's segments know the Gaussians inserted from their (keyframe, mask id)
     w = json.loads((out / "windows.json").read_text())

@@ -151,11 +151,45 @@ def _mapping_run(src: Path, run: Path, *extra) -> dict:
     return {"timings": t, "quality": q}
 
 
+def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
+    """Synthetic scenes: on the quality views, the sensor's noise floor (mean |observed - noise-free depth|)
+    and the map's depth L1 against the noise-free depth, over the pixels with valid observed depth (those the
+    headline depth L1 averages). The noise-free depth is ray cast again from the scene's generator."""
+    import numpy as np
+
+    from onlinepg_ti import backend
+    from onlinepg_ti.io.detect import open_sequence
+    from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
+    from onlinepg_ti.mapping.rasterizer import Camera, Rasterizer
+    from onlinepg_ti.synth.render import raycast
+    from onlinepg_ti.synth.scene import build_scene
+
+    backend.init("cpu")
+    opts = json.loads((scene / "scene.json").read_text())["summary"]["options"]
+    prims = build_scene(opts["scene"], opts["seed"]).arrays()
+    seq = open_sequence(scene)
+    g = read_gaussian_ply(run / "map.ply")
+    ras = Rasterizer()
+    out = {}
+    for view in ("keyframes", "non_keyframes"):
+        floor, err = [], []
+        for r in quality[view]["frames"]:
+            f = seq.load(r["frame"])
+            clean = raycast(f.pose, f.intrinsics, prims)[0]
+            valid = f.depth > 0
+            rendered = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics)).depth
+            floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
+            err.append(np.abs(rendered[valid] - clean[valid]).mean() * 100)
+        out[view] = {"noise_floor_cm": float(np.mean(floor)), "depth_l1_clean_cm": float(np.mean(err))}
+    return out
+
+
 def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
     rows = {}
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
     rows["room"] = _mapping_run(room, work / "runs" / "mapping_room")
+    rows["room"]["clean"] = clean_depth_check(room, work / "runs" / "mapping_room", rows["room"]["quality"])
     rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
     if red.is_dir():
@@ -174,8 +208,11 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
              "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
              "(silhouette >= 0.5); *PSNR covered* = PSNR over those pixels only (a diagnostic: the headline PSNR "
-             "is over all pixels).", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | PSNR covered (dB) |", "|---|---|---|---|---|---|"]
+             "is over all pixels); *seen by a keyframe* = share of valid-depth pixels whose surface point some "
+             "keyframe observed (its depth agrees within max(5 cm, 3 %)): Gaussians are inserted only at "
+             "keyframes, so this bounds the coverage a keyframe-only mapper can reach on the other frames.", "",
+             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | seen by a keyframe | PSNR covered (dB) |",
+             "|---|---|---|---|---|---|---|"]
     names = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
     for key in ("room", "redwood"):
         if key not in rows:
@@ -183,7 +220,18 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         for view in ("keyframes", "non_keyframes"):
             q = rows[key]["quality"][view]
             lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
-                         f"{q['depth_l1_cm']:.2f} | {100 * q['coverage']:.1f}% | {q['psnr_covered']:.2f} |")
+                         f"{q['depth_l1_cm']:.2f} | {100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
+                         f"{q['psnr_covered']:.2f} |")
+    c = rows["room"]["clean"]
+    lines += ["", "The headline depth L1 is against the observed depth, which on the synthetic room carries the "
+              "simulated Kinect noise (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2, ~1.4 cm at the room's 2-4 m). Against "
+              "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
+              "tools/make_results.py), on the same views and pixels:", "",
+              "| room views | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 vs observed (cm) | "
+              "map depth L1 vs noise-free (cm) |", "|---|---|---|---|"]
+    for view in ("keyframes", "non_keyframes"):
+        lines.append(f"| {view.replace('_', '-')} | {c[view]['noise_floor_cm']:.2f} | "
+                     f"{rows['room']['quality'][view]['depth_l1_cm']:.2f} | {c[view]['depth_l1_clean_cm']:.2f} |")
     lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
               "the paper's per-stage split:", "",
               "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "

@@ -142,7 +142,7 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
 
 def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
     """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes."""
-    from .mapping.quality import summarize_views, view_quality
+    from .mapping.quality import keyframe_seen, summarize_views, view_quality
     from .mapping.rasterizer import Camera
 
     def pick(idx: List[int]) -> List[int]:
@@ -164,7 +164,9 @@ def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
             except DataError as exc:
                 log.warning("quality: skipping %s", exc)
                 continue
-            q = view_quality(mapper.render(Camera.from_intrinsics(f.pose, f.intrinsics)), f.rgb, f.depth)
+            cam = Camera.from_intrinsics(f.pose, f.intrinsics)
+            seen = keyframe_seen(f.depth, cam, [(k.depth, k.camera) for k in mapper.keyframes])
+            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen)
             rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
         result[name] = {**summarize_views(rows), "frames": rows}
     return result

@@ -1,11 +1,14 @@
 """Map quality on views: PSNR of the colour and L1 of the depth (cm), as 3DGS SLAM papers report them."""
 from __future__ import annotations
 
-from typing import Dict, Iterable, List
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .rasterizer import RenderOutput
+from .rasterizer import Camera, RenderOutput
+
+SEEN_TOLERANCE_M = 0.05  # a keyframe saw a point if its depth there agrees within max(5 cm, 3 % of the depth)
+SEEN_TOLERANCE_REL = 0.03
 
 
 def psnr(rendered: np.ndarray, target: np.ndarray) -> float:
@@ -20,21 +23,62 @@ def depth_l1_cm(rendered_depth: np.ndarray, depth: np.ndarray) -> float:
     return float(np.abs(rendered_depth[valid] - depth[valid]).mean() * 100.0) if valid.any() else float("nan")
 
 
-def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray) -> Dict[str, float]:
-    """PSNR and depth L1 over the whole view (the headline numbers), plus two diagnostics that separate
+def keyframe_seen(depth: np.ndarray, cam: Camera, keyframes: Sequence[Tuple[np.ndarray, Camera]]) -> np.ndarray:
+    """Which valid-depth pixels of a view show a surface point that one of ``keyframes`` observed.
+
+    A pixel's point (back-projected from its observed depth) counts as seen by a keyframe (depth image and
+    camera, any resolution) when it projects inside that image, in front of the camera, onto a valid depth
+    that agrees with the point's depth within max(SEEN_TOLERANCE_M, SEEN_TOLERANCE_REL x depth) (nearest
+    pixel). A mapper that inserts Gaussians only at keyframes cannot cover the others: the share of seen
+    pixels bounds ``coverage`` on frames between keyframes. Returns a bool image (False where depth is invalid).
+    """
+    vv, uu = np.nonzero(depth > 0)
+    z = depth[vv, uu].astype(np.float64)
+    pc = np.stack([(uu - cam.cx) / cam.fx * z, (vv - cam.cy) / cam.fy * z, z], 1)
+    pw = pc @ cam.pose[:3, :3].T + cam.pose[:3, 3]
+    seen = np.zeros(len(z), bool)
+    for kd, kc in keyframes:
+        R, t = kc.world_to_camera()
+        q = pw[~seen] @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+        zk = q[:, 2]
+        front = zk > 1e-6
+        u = np.full(len(zk), -1, np.int64)
+        v = np.full(len(zk), -1, np.int64)
+        u[front] = np.round(q[front, 0] / zk[front] * kc.fx + kc.cx).astype(np.int64)
+        v[front] = np.round(q[front, 1] / zk[front] * kc.fy + kc.cy).astype(np.int64)
+        inside = front & (u >= 0) & (u < kc.width) & (v >= 0) & (v < kc.height)
+        ok = np.zeros(len(zk), bool)
+        dk = kd[v[inside], u[inside]]
+        ok[inside] = (dk > 0) & (np.abs(dk - zk[inside]) <= np.maximum(SEEN_TOLERANCE_M, SEEN_TOLERANCE_REL * zk[inside]))
+        idx = np.nonzero(~seen)[0]
+        seen[idx[ok]] = True
+        if seen.all():
+            break
+    img = np.zeros(depth.shape, bool)
+    img[vv, uu] = seen
+    return img
+
+
+def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
+                 seen: Optional[np.ndarray] = None) -> Dict[str, float]:
+    """PSNR and depth L1 over the whole view (the headline numbers), plus diagnostics that separate
     "the map is wrong" from "the map never saw it": ``coverage``, the fraction of valid-depth pixels whose
-    silhouette is >= 0.5, and ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5."""
+    silhouette is >= 0.5, ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5, and, given
+    ``seen`` (``keyframe_seen``), ``kf_seen``, the fraction of valid-depth pixels some keyframe observed."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
-    return {"psnr": psnr(out.color, col), "depth_l1_cm": depth_l1_cm(out.depth, depth),
-            "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
-            "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan")}
+    q = {"psnr": psnr(out.color, col), "depth_l1_cm": depth_l1_cm(out.depth, depth),
+         "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
+         "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan")}
+    if seen is not None:
+        q["kf_seen"] = float(seen[valid].mean()) if valid.any() else float("nan")
+    return q
 
 
 def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     rows: List[Dict[str, float]] = list(rows)
     if not rows:
         return {"views": 0}
-    keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered") if k in rows[0]]
+    keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "kf_seen") if k in rows[0]]
     return {"views": len(rows), **{k: float(np.nanmean([r[k] for r in rows])) for k in keys}}
