@@ -190,6 +190,12 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
     rows["room"] = _mapping_run(room, work / "runs" / "mapping_room")
     rows["room"]["clean"] = clean_depth_check(room, work / "runs" / "mapping_room", rows["room"]["quality"])
+    prof_json = work / "runs" / "profile_room.json"
+    print("$ python tools/profile_kernels.py --json", prof_json, "-- run", room, "...", flush=True)
+    subprocess.run([sys.executable, str(ROOT / "tools" / "profile_kernels.py"), "--json", str(prof_json), "--", "run",
+                    str(room), "--out", str(work / "runs" / "profile_room"), "--no-eval", *MAPPING_SPEED, "--set",
+                    "mapping.quality_views=0"], check=True, stdout=subprocess.DEVNULL)
+    rows["profile"] = json.loads(prof_json.read_text())
     rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
     if red.is_dir():
@@ -247,6 +253,18 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         lines.append(f"| {label} | {t['frames']} | {t['keyframes']} | {t['gaussians']} | {t['wall_s']:.1f} | "
                      f"{t['fps']:.2f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | {st['cluster']:.1f} | "
                      f"{st['fuse']:.1f} | {st['optimize'] / max(t['keyframes'], 1):.2f} | {t['peak_rss_mb']:.0f} |")
+    prof = rows["profile"]
+    kern = {r["kernel"]: r for r in prof["kernels"]}
+    frames = rows["room"]["timings"]["frames"]
+    raster_s = sum(kern[k]["seconds"] for k in ("raster_forward_kernel", "backward_tiles_kernel") if k in kern)
+    lines += ["", "Where the time goes (room, batch all, the same command with every kernel synchronised and timed: "
+              f"`tools/profile_kernels.py`; wall {prof['wall_s']:.1f} s, {prof['kernels_s']:.1f} s in kernels):", "",
+              "| kernel | calls | ms per call | total (s) |", "|---|---|---|---|"]
+    for r in prof["kernels"][:8]:
+        lines.append(f"| `{r['kernel']}` | {r['calls']} | {r['ms_per_call']:.2f} | {r['seconds']:.1f} |")
+    lines += ["", f"The compositing forward and backward alone take {raster_s:.1f} s: even with every other stage "
+              f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
+              "machine."]
     per = rows["apartment"]["timings"]["per_keyframe"]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
               "10 keyframes):", "", "| keyframes | Gaussians at the end of the block | optimise s / keyframe | "

@@ -1,0 +1,82 @@
+"""Where the time goes: run an `onlinepg-ti` command with every Taichi kernel synchronised and timed.
+
+    python tools/profile_kernels.py [--json OUT.json] -- run DATASET --out RUN [options...]
+
+Each ``*_kernel`` of ``onlinepg_ti.kernels`` is wrapped before the CLI is imported, so every caller gets the
+timed version; a call is timed from launch to ``ti.sync()``. The sync after each launch removes any overlap
+between kernels and Python, so the command runs a little slower than it does normally: use it for the split,
+and the command's own timings.json for the speed.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import importlib
+import json
+import pkgutil
+import sys
+import time
+from typing import Dict, List
+
+
+def instrument() -> Dict[str, list]:
+    """Wrap every kernel; returns {name: [seconds, calls]}, filled as they run."""
+    import taichi as ti
+
+    import onlinepg_ti.kernels as kernels
+
+    stats: Dict[str, list] = collections.defaultdict(lambda: [0.0, 0])
+    for info in pkgutil.iter_modules(kernels.__path__):
+        mod = importlib.import_module(f"onlinepg_ti.kernels.{info.name}")
+        for name in dir(mod):
+            if not name.endswith("_kernel") or not callable(getattr(mod, name)):
+                continue
+
+            def timed(*args, _k=getattr(mod, name), _name=name, **kw):
+                t0 = time.perf_counter()
+                result = _k(*args, **kw)
+                ti.sync()
+                s = stats[_name]
+                s[0] += time.perf_counter() - t0
+                s[1] += 1
+                return result
+
+            setattr(mod, name, timed)
+    return stats
+
+
+def table(stats: Dict[str, list], top: int = 12) -> List[dict]:
+    rows = [{"kernel": k, "seconds": round(v[0], 3), "calls": v[1], "ms_per_call": round(1000 * v[0] / v[1], 3)}
+            for k, v in stats.items() if v[1]]
+    return sorted(rows, key=lambda r: -r["seconds"])[:top]
+
+
+def main(argv: List[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", help="also write the table here")
+    ap.add_argument("--top", type=int, default=12)
+    ap.add_argument("command", nargs=argparse.REMAINDER, help="-- and an onlinepg-ti command line")
+    args = ap.parse_args(argv)
+    cmd = args.command[1:] if args.command[:1] == ["--"] else args.command
+    if not cmd:
+        ap.error("give an onlinepg-ti command after --")
+    stats = instrument()
+    from onlinepg_ti import cli
+
+    t0 = time.perf_counter()
+    code = cli.main(cmd)
+    wall = time.perf_counter() - t0
+    rows = table(stats, args.top)
+    total = sum(v[0] for v in stats.values())
+    print(f"wall {wall:.1f} s, in kernels {total:.1f} s")
+    print(f"{'kernel':<32}{'total s':>9}{'calls':>8}{'ms/call':>10}")
+    for r in rows:
+        print(f"{r['kernel']:<32}{r['seconds']:>9.2f}{r['calls']:>8}{r['ms_per_call']:>10.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"wall_s": wall, "kernels_s": total, "command": cmd, "kernels": rows}, f, indent=1)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
