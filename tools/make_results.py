@@ -230,7 +230,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                          f"{q['psnr_covered']:.2f} |")
     c = rows["room"]["clean"]
     lines += ["", "The headline depth L1 is against the observed depth, which on the synthetic room carries the "
-              "simulated Kinect noise (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2, ~1.4 cm at the room's 2-4 m). Against "
+              "simulated Kinect noise (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2). Against "
               "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
               "tools/make_results.py), on the same views and pixels:", "",
               "| room views | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 vs observed (cm) | "
