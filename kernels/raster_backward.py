@@ -21,7 +21,7 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
 
-from .raster_forward import TILE_PIXELS, Row, tile_pixel
+from .raster_forward import TILE_PIXELS, Row, exp_neg, tile_pixel
 
 NGRAD = 10
 # vector elements, addressed once each (see raster_forward.Row)
@@ -42,7 +42,7 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD):
     power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
     if power <= 0.0 and power >= p[10]:
         op = p[5]
-        G = ti.exp(power)
+        G = exp_neg(power)  # the forward's exp, so both agree on the thresholds
         alpha = ti.min(ALPHA_MAX, op * G)
         if alpha >= ALPHA_MIN:
             hit = True

@@ -47,15 +47,16 @@ def as64(g):
     return [np.asarray(a, np.float64) for a in (g.means, g.log_scales, g.quats, g.opacity_logits, g.colors)]
 
 
+@pytest.mark.parametrize("forward", ["rows", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_forward_matches_reference(arch, trial):
+def test_forward_matches_reference(arch, trial, forward):
     rng = np.random.default_rng()
     g = random_gaussians(rng, 150)
     pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
     # look_at gives z up; this scene is laid out along +z: any rigid pose is a fair test
-    cam = small_camera(pose=pose)
+    cam = small_camera(W=61, H=45, pose=pose)  # not a whole number of 8x8 bins
     ref = render_reference(*as64(g), cam)
-    out = Rasterizer().render(g, cam)
+    out = Rasterizer(RasterConfig(forward=forward)).render(g, cam)
     assert ref["alpha"].max() > 0.5  # the view really sees the Gaussians
     assert_images_close(out.color, ref["color"], 2e-4)
     assert_images_close(out.depth, ref["depth"], 8e-4, scale=5.0)
@@ -235,6 +236,25 @@ def test_schedules_agree_on_a_room():
     for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
         x, y = getattr(grads[0], name), getattr(grads[1], name)
         assert np.linalg.norm(x - y) <= 1e-3 * np.linalg.norm(y) + 1e-7, name  # summation order differs
+
+
+def test_forward_schedules_agree(arch):
+    """rows and pixels forward kernels on a realistic view with a feature image: the same slots composited
+    (``last`` equal), images within float rounding."""
+    rng = np.random.default_rng()
+    g, cam = anisotropic_room(4000, 101, 77, int(rng.integers(100)), rng)
+    feats = rng.standard_normal((len(g), 5)).astype(np.float32)
+    outs = []
+    for fwd in ("rows", "pixels"):
+        o = Rasterizer(RasterConfig(forward=fwd)).render(g, cam, features=feats)
+        outs.append(o)
+    a, b = outs
+    assert b.alpha.mean() > 0.5
+    np.testing.assert_array_equal(a.ctx["last"], b.ctx["last"])
+    for k in ("color", "depth", "alpha", "features"):
+        np.testing.assert_allclose(getattr(a, k), getattr(b, k), atol=1e-5, err_msg=k)
+    with pytest.raises(ValueError, match="forward"):
+        RasterConfig(forward="tiles").resolved_forward()
 
 
 def test_tiles_schedule_refused_off_cpu(arch):

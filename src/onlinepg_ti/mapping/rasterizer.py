@@ -33,6 +33,18 @@ class RasterConfig:
     # binning: "ordered" (a stable depth argsort + one serial pass: CPUs), "heap" (parallel counting and a
     # heap sort per bin: every backend), or "auto" (ordered on cpu, heap elsewhere). Identical lists.
     sort: str = "auto"
+    # forward schedule: "rows" (one thread per pixel row of a bin, its pixels as vector lanes, branch-free:
+    # CPUs), "pixels" (one thread per pixel: GPUs), or "auto" (rows on cpu, pixels elsewhere). Same images.
+    forward: str = "auto"
+
+    def resolved_forward(self) -> str:
+        from onlinepg_ti import backend
+
+        if self.forward == "auto":
+            return "rows" if (backend.current() or "cpu") == "cpu" else "pixels"
+        if self.forward not in ("rows", "pixels"):
+            raise ValueError(f"RasterConfig.forward must be auto, rows or pixels, got {self.forward!r}")
+        return self.forward
 
     def resolved_sort(self) -> str:
         from onlinepg_ti import backend
@@ -182,7 +194,7 @@ class Rasterizer:
         return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
 
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
-        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel
+        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
 
         n = len(g)
         H, W = cam.height, cam.width
@@ -207,8 +219,9 @@ class Rasterizer:
         last = np.empty((H, W), np.int32)
         fimg = np.empty((H, W, max(nf, 1)), np.float32)
         bg = self.config.background
-        raster_forward_kernel(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
-                              bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
+        forward = raster_forward_rows_kernel if self.config.resolved_forward() == "rows" else raster_forward_kernel
+        forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
+                bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
         ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
                    tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last, pairs=pairs, pair_slot=pair_slot,
                    offset_end=offset_end)
