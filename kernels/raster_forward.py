@@ -1,14 +1,16 @@
-"""Stage 3 of the rasterizer: per-pixel front-to-back alpha compositing over the pixel's tile list.
+"""Stage 3 of the rasterizer: front-to-back alpha compositing over each pixel's bin list.
 
 alpha = min(0.99, sigma exp(power)); a Gaussian with power > 0 or alpha < 1/255 is skipped; a pixel stops
 (without adding the Gaussian) once T (1 - alpha) would fall below 1e-4. Outputs colour (+ T * background),
 expected depth D = sum w_i z_i, the final transmittance T (alpha image = 1 - T), the number of list entries
 up to and including the last contributor (where the backward replay starts), and optionally an F-channel
-feature image. One thread per pixel, no shared memory or block sync, so every backend runs it.
+feature image. No shared memory or block sync, so every backend runs both schedules:
+``raster_forward_kernel`` (one thread per pixel: GPUs) and ``raster_forward_rows_kernel`` (one thread per
+pixel row of a bin, its pixels as vector lanes, branch-free: CPUs).
 
 Speed on a CPU comes from layout, not from intrinsics: ``pack_kernel`` copies what compositing reads into
-one row per list slot (in tile order, so the 256 pixels of a tile stream the same rows), pixels are visited
-tile by tile, and ``power`` is compared with log(1 / (255 sigma)) before any exp.
+one row per list slot (in bin order, so the pixels of a bin stream the same rows), pixels are visited bin by
+bin, and the rows kernel keeps a bin row in SIMD registers.
 """
 import taichi as ti
 

@@ -256,7 +256,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     prof = rows["profile"]
     kern = {r["kernel"]: r for r in prof["kernels"]}
     frames = rows["room"]["timings"]["frames"]
-    raster_s = sum(kern[k]["seconds"] for k in ("raster_forward_kernel", "backward_tiles_kernel") if k in kern)
+    compositing = ("raster_forward_kernel", "raster_forward_rows_kernel", "backward_tiles_kernel",
+                   "backward_pixels_kernel")
+    raster_s = sum(kern[k]["seconds"] for k in compositing if k in kern)
     lines += ["", "Where the time goes (room, batch all, the same command with every kernel synchronised and timed: "
               f"`tools/profile_kernels.py`; wall {prof['wall_s']:.1f} s, {prof['kernels_s']:.1f} s in kernels):", "",
               "| kernel | calls | ms per call | total (s) |", "|---|---|---|---|"]
