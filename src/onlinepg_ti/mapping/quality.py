@@ -38,8 +38,9 @@ def keyframe_seen(depth: np.ndarray, cam: Camera, keyframes: Sequence[Tuple[np.n
     pw = pc @ cam.pose[:3, :3].T + cam.pose[:3, 3]
     seen = np.zeros(len(z), bool)
     for kd, kc in keyframes:
+        idx = np.nonzero(~seen)[0]
         R, t = kc.world_to_camera()
-        q = pw[~seen] @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+        q = pw[idx] @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
         zk = q[:, 2]
         front = zk > 1e-6
         u = np.full(len(zk), -1, np.int64)
@@ -50,7 +51,6 @@ def keyframe_seen(depth: np.ndarray, cam: Camera, keyframes: Sequence[Tuple[np.n
         ok = np.zeros(len(zk), bool)
         dk = kd[v[inside], u[inside]]
         ok[inside] = (dk > 0) & (np.abs(dk - zk[inside]) <= np.maximum(SEEN_TOLERANCE_M, SEEN_TOLERANCE_REL * zk[inside]))
-        idx = np.nonzero(~seen)[0]
         seen[idx[ok]] = True
         if seen.all():
             break

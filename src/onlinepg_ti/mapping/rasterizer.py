@@ -37,38 +37,34 @@ class RasterConfig:
     # CPUs), "pixels" (one thread per pixel: GPUs), or "auto" (rows on cpu, pixels elsewhere). Same images.
     forward: str = "auto"
 
-    def resolved_forward(self) -> str:
+    def _resolve(self, field: str, choices: Tuple[str, str]) -> str:
+        """``field``'s value, with "auto" meaning choices[0] on the cpu arch and choices[1] elsewhere."""
         from onlinepg_ti import backend
 
-        if self.forward == "auto":
-            return "rows" if (backend.current() or "cpu") == "cpu" else "pixels"
-        if self.forward not in ("rows", "pixels"):
-            raise ValueError(f"RasterConfig.forward must be auto, rows or pixels, got {self.forward!r}")
-        return self.forward
+        value = getattr(self, field)
+        if value == "auto":
+            return choices[0] if (backend.current() or "cpu") == "cpu" else choices[1]
+        if value not in choices:
+            raise ValueError(f"RasterConfig.{field} must be auto, {choices[0]} or {choices[1]}, got {value!r}")
+        return value
+
+    def resolved_forward(self) -> str:
+        return self._resolve("forward", ("rows", "pixels"))
 
     def resolved_sort(self) -> str:
-        from onlinepg_ti import backend
-
-        if self.sort == "auto":
-            return "ordered" if (backend.current() or "cpu") == "cpu" else "heap"
-        if self.sort not in ("ordered", "heap"):
-            raise ValueError(f"RasterConfig.sort must be auto, ordered or heap, got {self.sort!r}")
-        return self.sort
+        return self._resolve("sort", ("ordered", "heap"))
 
     def resolved_schedule(self) -> str:
         from onlinepg_ti import backend
 
         arch = backend.current() or "cpu"
-        if self.schedule == "auto":
-            return "tiles" if arch == "cpu" else "pixels"
-        if self.schedule not in ("tiles", "pixels"):
-            raise ValueError(f"RasterConfig.schedule must be auto, tiles or pixels, got {self.schedule!r}")
-        if self.schedule == "tiles" and arch != "cpu":
+        schedule = self._resolve("schedule", ("tiles", "pixels"))
+        if schedule == "tiles" and arch != "cpu":
             # Observed: on Vulkan (lavapipe, Taichi 1.7.4) the per-tile backward returns wrong gradients,
             # like the lost integer atomics of kernels/binning.py. Not root-caused; GPUs want pixels anyway.
             raise ValueError(f"the 'tiles' backward schedule is CPU-only (gives wrong gradients on {arch}); "
                              "use 'pixels' or 'auto'")
-        return self.schedule
+        return schedule
 
 
 @dataclass
