@@ -157,7 +157,7 @@ def raster_forward_rows_kernel(
     within float rounding, ~2e-7, as the compiler may fuse multiply-adds differently). Written this way LLVM
     keeps the row in SIMD registers; the per-pixel kernel spends most of its time in mispredicted hit/miss
     branches (a third of the slots a pixel walks hit it). The row walks its list until every lane has stopped.
-    Measured 2.5x faster than the per-pixel kernel at 320x240 with 10k and 100k Gaussians (CPU, 2 cores).
+    `onlinepg-ti bench raster --forward rows pixels` times the two side by side.
     """
     H, W = out_depth.shape[0], out_depth.shape[1]
     for k in range(tiles_x * tiles_y * BIN):
