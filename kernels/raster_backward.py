@@ -10,12 +10,13 @@ composited behind Gaussian i, including T_final * background:
 and alpha = sigma exp(power) (when not clamped at 0.99) carries dL/dalpha to the opacity logit (through the
 sigmoid), the 2D mean and the conic. Gradients go to one row per list *slot* (``grad_slot``, 10 numbers:
 mean2d x y, conic a b c, logit, colour r g b, z); ``reduce_kernel`` then sums each Gaussian's slots, so no
-gradient is added with a global per-Gaussian atomic. Two schedules fill ``grad_slot``:
-  - ``backward_tiles_kernel`` (CPU only, see RasterConfig): one thread per bin walks the list once, back to
-    front, over the pixels of each Gaussian's alpha >= 1/255 box, keeping each pixel's replay state (T, S, S_D)
-    in a scratch image; no atomics at all, so the result is deterministic.
-  - ``backward_pixels_kernel`` (GPU): one thread per pixel, float atomics into the slot rows (contention only
-    among the pixels of one tile).
+gradient is added with a global per-Gaussian atomic. Three schedules fill ``grad_slot`` (RasterConfig.schedule):
+  - ``backward_rows_kernel`` (CPUs): one thread per bin walks the list once, back to front, and replays the
+    bin rows of each Gaussian's alpha >= 1/255 box with the row's pixels as vector lanes, branch-free; no
+    atomics, so the result is deterministic.
+  - ``backward_tiles_kernel``: the same walk pixel by pixel with branches (its scalar cross-check).
+  - ``backward_pixels_kernel`` (GPUs): one thread per pixel, float atomics into the slot rows (contention
+    only among the pixels of one tile).
 """
 import taichi as ti
 
@@ -69,6 +70,20 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD):
     return hit, T, S, SD, g
 
 
+@ti.func
+def _zero_unreached(t, n_tiles, begin, tile_start: ti.template(), grad_slot: ti.template()):
+    """Zero bin t's slots behind every pixel's last contributor (begin .. the next bin's start).
+
+    The per-bin kernels write grad_slot and never read it, and a Vulkan launch uploads a numpy array only if
+    the kernel reads it: a slot left unwritten comes back holding whatever the device buffer held before
+    (seen: another kernel's sort keys), not the caller's zeros. So these kernels write every slot."""
+    end = grad_slot.shape[0]
+    if t + 1 < n_tiles:
+        end = tile_start[t + 1]
+    for j in range(begin, end):
+        grad_slot[j] = ti.Vector.zero(ti.f32, NGRAD)
+
+
 @ti.kernel
 def backward_tiles_kernel(
     packed: ti.types.ndarray(dtype=Row, ndim=1),
@@ -80,7 +95,7 @@ def backward_tiles_kernel(
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     state: ti.types.ndarray(dtype=State, ndim=2),  # scratch (H, W): T, S r g b, S_D
-    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot it covers is written
+    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
 ):
     H, W = final_T.shape[0], final_T.shape[1]
     for t in range(tiles_x * tiles_y):
@@ -120,6 +135,140 @@ def backward_tiles_kernel(
                                 state[v, u] = State(T, S[0], S[1], S[2], SD)
             grad_slot[j] = acc
             jj -= 1
+        _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
+
+
+Lane = ti.types.vector(BIN, ti.f32)  # one number for each pixel of a bin row
+# per bin row: T and X = dL/dC . S + dL/dD S_D (the replay state), dL/dC r g b, dL/dD, last (read-only)
+NROW = 7
+
+
+@ti.kernel
+def backward_rows_kernel(
+    packed: ti.types.ndarray(dtype=Row, ndim=1),
+    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    tiles_x: ti.i32, tiles_y: ti.i32,
+    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
+    final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    last: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
+    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    rows: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles * BIN, NROW)
+    accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles, NGRAD)
+    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
+):
+    """``backward_tiles_kernel``'s replay with each bin row's BIN pixels as vector lanes, branch-free (CPUs).
+
+    One thread per bin walks its list back to front once; for each slot it visits the bin rows of the
+    slot's alpha >= 1/255 box and replays all BIN pixels of a row together. A lane that the slot does not
+    reach (outside the ellipse, alpha < 1/255, or at or after the pixel's last contributor) replays alpha = 0,
+    which leaves its state exactly as it was (T / 1, X + 0), and its gradient terms are selected away (a
+    select, not a product, so a non-finite intermediate cannot leak). Since dL/dC and dL/dD are fixed per
+    pixel, the four sums S, S_D enter dL/dalpha only as X = dL/dC . S + dL/dD S_D, so a pixel replays two
+    numbers, not five: dL/dalpha_i = T_i (dL/dC . c_i + dL/dD z_i) - X / (1 - alpha_i). State, inputs and the
+    slot's gradient sums live in BIN-wide vector scratch rows (written as whole vectors, which LLVM's
+    vectoriser turns into SIMD code; register-carried vector sums were left half scalar). Same slots and
+    terms as the per-pixel kernels; only the summation order differs.
+    """
+    H, W = final_T.shape[0], final_T.shape[1]
+    for t in range(tiles_x * tiles_y):
+        start = tile_start[t]
+        x0 = (t % tiles_x) * BIN
+        y0 = (t // tiles_x) * BIN
+        ux = ti.Vector([0.0] * BIN)
+        for q in ti.static(range(BIN)):
+            ux[q] = ti.cast(x0 + q, ti.f32)
+        max_last = 0
+        for r in range(BIN):
+            v = y0 + r
+            T = ti.Vector([0.0] * BIN)
+            gr = ti.Vector([0.0] * BIN)
+            gg = ti.Vector([0.0] * BIN)
+            gb = ti.Vector([0.0] * BIN)
+            gd = ti.Vector([0.0] * BIN)
+            lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
+            if v < H:
+                for q in ti.static(range(BIN)):
+                    if x0 + q < W:
+                        T[q] = final_T[v, x0 + q]
+                        gc = grad_color_img[v, x0 + q]
+                        gr[q], gg[q], gb[q] = gc[0], gc[1], gc[2]
+                        gd[q] = grad_depth_img[v, x0 + q]
+                        lst[q] = ti.cast(last[v, x0 + q], ti.f32)
+                        max_last = ti.max(max_last, last[v, x0 + q])
+            row = t * BIN + r
+            rows[row, 0] = T
+            rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b)  # S starts as T_final * background, S_D as 0
+            rows[row, 2] = gr
+            rows[row, 3] = gg
+            rows[row, 4] = gb
+            rows[row, 5] = gd
+            rows[row, 6] = lst
+        x1 = ti.min(x0 + BIN, W)
+        y1 = ti.min(y0 + BIN, H)
+        jj = max_last - 1
+        while jj >= 0:
+            j = start + jj
+            p = packed[j]
+            mx, my, ex, ey = p[0], p[1], p[11], p[12]
+            acc = ti.Vector.zero(ti.f32, NGRAD)
+            bu0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
+            bu1 = ti.cast(ti.min(ti.max(ti.floor(mx + ex) + 1.0, x0), x1), ti.i32)
+            if ex > 0 and bu0 < bu1:  # the box meets the bin (so |dx| stays bounded in the lanes)
+                bv0 = ti.cast(ti.min(ti.max(ti.ceil(my - ey), y0), y1), ti.i32)
+                bv1 = ti.cast(ti.min(ti.max(ti.floor(my + ey) + 1.0, y0), y1), ti.i32)
+                a, b, c, op, thr = p[2], p[3], p[4], p[5], p[10]
+                cr, cg, cb, z = p[6], p[7], p[8], p[9]
+                dop = op * (1.0 - op)  # d sigma / d logit
+                fj = ti.cast(jj, ti.f32)
+                dx = ux - mx
+                hx = -0.5 * a * dx * dx  # the row-invariant parts of power and of its derivatives
+                adx = a * dx
+                bdx = b * dx
+                dx2 = dx * dx
+                for k in ti.static(range(NGRAD)):
+                    accs[t, k] = ti.Vector([0.0] * BIN)
+                for v in range(bv0, bv1):
+                    row = t * BIN + v - y0
+                    T, X, gr, gg, gb, gd, lst = (rows[row, 0], rows[row, 1], rows[row, 2], rows[row, 3], rows[row, 4],
+                                                 rows[row, 5], rows[row, 6])
+                    dy = ti.cast(v, ti.f32) - my
+                    power = hx - dy * (bdx + 0.5 * c * dy)
+                    cdot = gr * cr + gg * cg + gb * cb + gd * z
+                    d_power = ti.Vector([0.0] * BIN)
+                    g_op = ti.Vector([0.0] * BIN)
+                    w = ti.Vector([0.0] * BIN)
+                    for q in ti.static(range(BIN)):
+                        G = exp_neg(power[q])
+                        opG = op * G
+                        al = ti.min(ALPHA_MAX, opG)
+                        act = (fj < lst[q]) & (power[q] <= 0.0) & (power[q] >= thr) & (al >= ALPHA_MIN)
+                        al = ti.select(act, al, 0.0)
+                        inv = 1.0 / (1.0 - al)
+                        Tq = T[q] * inv  # transmittance in front of this Gaussian
+                        d_alpha = ti.select(act & (opG < ALPHA_MAX), Tq * cdot[q] - X[q] * inv, 0.0)
+                        d_power[q] = d_alpha * al
+                        g_op[q] = d_alpha * G
+                        w[q] = al * Tq
+                        T[q] = Tq
+                    accs[t, 0] += d_power * (adx + b * dy)
+                    accs[t, 1] += d_power * (c * dy + bdx)
+                    accs[t, 2] += d_power * dx2
+                    accs[t, 3] += d_power * (dx * dy)
+                    accs[t, 4] += d_power * (dy * dy)
+                    accs[t, 5] += g_op
+                    accs[t, 6] += w * gr
+                    accs[t, 7] += w * gg
+                    accs[t, 8] += w * gb
+                    accs[t, 9] += w * gd
+                    rows[row, 0] = T
+                    rows[row, 1] = X + w * cdot
+                acc = ti.Vector([accs[t, 0].sum(), accs[t, 1].sum(), -0.5 * accs[t, 2].sum(), -accs[t, 3].sum(),
+                                 -0.5 * accs[t, 4].sum(), dop * accs[t, 5].sum(), accs[t, 6].sum(), accs[t, 7].sum(),
+                                 accs[t, 8].sum(), accs[t, 9].sum()])
+            grad_slot[j] = acc
+            jj -= 1
+        _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
 
 
 @ti.kernel

@@ -157,17 +157,19 @@ def test_bench_raster_prints_side_by_side(tmp_path, capsys):
     assert "numpy fwd" in text and "x f+b" in text
     rows = json.loads((tmp_path / "b.json").read_text())
     assert rows[0]["arch"] == "cpu" and rows[0]["speedup_fwdbwd"] > 0 and rows[0]["pairs"] > 0
-    assert rows[0]["forward"] == "rows"  # the cpu arch's own schedule
+    assert rows[0]["forward"] == "rows" and rows[0]["backward"] == "rows"  # the cpu arch's own schedules
 
 
-def test_bench_raster_times_each_forward_schedule(tmp_path, capsys):
+def test_bench_raster_times_each_schedule(tmp_path, capsys):
     code, text, err = run_cli(["bench", "raster", "--archs", "cpu", "--sizes", "64x48", "--gaussians", 500,
-                               "--repeat", 1, "--no-numpy", "--forward", "rows", "pixels",
-                               "--json", tmp_path / "b.json"], capsys)
+                               "--repeat", 1, "--no-numpy", "--forward", "rows", "pixels", "--backward", "tiles",
+                               "rows", "--json", tmp_path / "b.json"], capsys)
     assert code == 0, err
     rows = json.loads((tmp_path / "b.json").read_text())
-    assert [r["forward"] for r in rows] == ["rows", "pixels"] and rows[0]["pairs"] == rows[1]["pairs"]
-    assert "pixels" in text and "rows" in text
+    assert [(r["forward"], r["backward"]) for r in rows] == [("rows", "tiles"), ("rows", "rows"),
+                                                            ("pixels", "tiles"), ("pixels", "rows")]
+    assert len({r["pairs"] for r in rows}) == 1
+    assert "pixels" in text and "tiles" in text
 
 
 def test_run_keeps_the_map_when_gt_does_not_fit(clean_small, tmp_path, capsys):

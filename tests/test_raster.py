@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer
-from onlinepg_ti.reference.raster import project_reference, render_reference
+from onlinepg_ti.reference.raster import BIN, project_reference, render_reference
 from onlinepg_ti.synth.trajectory import look_at
 
 
@@ -167,11 +167,9 @@ def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
     return refined, n
 
 
-@pytest.mark.parametrize("schedule", ["tiles", "pixels"])
+@pytest.mark.parametrize("schedule", ["rows", "tiles", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
 def test_gradients_match_finite_differences(arch, trial, schedule):
-    if schedule == "tiles" and arch != "cpu":
-        pytest.skip("the tiles backward schedule is CPU-only (wrong gradients on Vulkan; see RasterConfig)")
     rng = np.random.default_rng()
     n = 10
     means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
@@ -216,26 +214,47 @@ def test_numpy_tile_rasterizer_agrees():
         assert np.linalg.norm(x - y) <= 2e-3 * np.linalg.norm(y) + 1e-6, name
 
 
-def test_schedules_agree_on_a_room():
-    """tiles and pixels backward schedules: the same gradients on a realistic view (CPU, where both run)."""
-    from onlinepg_ti import backend
-
-    backend.init("cpu")
+def test_backward_schedules_agree_on_a_room(arch):
+    """rows, tiles and pixels backward schedules: the same gradients on a realistic view, on every arch."""
     rng = np.random.default_rng()
-    g, cam = anisotropic_room(5000, 128, 96, 2, rng)
-    gc = rng.standard_normal((96, 128, 3)).astype(np.float32)
-    gd = rng.standard_normal((96, 128)).astype(np.float32)
-    outs, grads = [], []
-    for sch in ("tiles", "pixels"):
-        r = Rasterizer(RasterConfig(schedule=sch))
-        o = r.render(g, cam)
-        outs.append(o)
-        grads.append(r.backward(o, gc, gd))
-    np.testing.assert_allclose(outs[0].color, outs[1].color, atol=1e-5)
-    np.testing.assert_array_equal(outs[0].ctx["last"], outs[1].ctx["last"])
-    for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
-        x, y = getattr(grads[0], name), getattr(grads[1], name)
-        assert np.linalg.norm(x - y) <= 1e-3 * np.linalg.norm(y) + 1e-7, name  # summation order differs
+    g, cam = anisotropic_room(5000, 131, 96, int(rng.integers(100)), rng)  # width not a multiple of BIN
+    gc = rng.standard_normal((96, 131, 3)).astype(np.float32)
+    gd = rng.standard_normal((96, 131)).astype(np.float32)
+    out = Rasterizer().render(g, cam)
+    assert out.alpha.mean() > 0.5
+    grads = {sch: Rasterizer(RasterConfig(schedule=sch)).backward(out, gc, gd) for sch in ("rows", "tiles", "pixels")}
+    for sch in ("rows", "tiles"):
+        for name in ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d"):
+            x, y = getattr(grads[sch], name), getattr(grads["pixels"], name)
+            assert np.isfinite(x).all(), (sch, name)
+            # summation order differs
+            assert np.linalg.norm(x - y) <= 1e-4 * np.linalg.norm(y) + 1e-7, (sch, name, arch)
+
+
+@pytest.mark.parametrize("schedule", ["rows", "tiles"])
+def test_per_bin_backward_writes_every_slot(arch, schedule):
+    """The per-bin kernels never read grad_slot, so (on Vulkan) they must write all of it, the slots behind
+    every pixel's last contributor included: a poisoned output comes back equal to the atomics kernel's."""
+    from onlinepg_ti.kernels import raster_backward as rb
+
+    rng = np.random.default_rng()
+    g, cam = anisotropic_room(3000, 70, 52, int(rng.integers(100)), rng)
+    out = Rasterizer().render(g, cam)
+    c = out.ctx
+    gc = rng.standard_normal((52, 70, 3)).astype(np.float32)
+    gd = rng.standard_normal((52, 70)).astype(np.float32)
+    args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], 0.2, 0.3, 0.4, c["T"], c["last"], gc, gd)
+    want = np.zeros((c["pairs"], rb.NGRAD), np.float32)
+    rb.backward_pixels_kernel(*args, want)
+    n_bins = c["tiles_x"] * c["tiles_y"]
+    got = np.full((c["pairs"], rb.NGRAD), np.nan, np.float32)
+    if schedule == "rows":
+        rb.backward_rows_kernel(*args, np.empty((n_bins * BIN, rb.NROW, BIN), np.float32),
+                                np.empty((n_bins, rb.NGRAD, BIN), np.float32), got)
+    else:
+        rb.backward_tiles_kernel(*args, np.empty((52, 70, 5), np.float32), got)
+    assert (want == 0).all(axis=1).sum() > 100  # there are slots no pixel reaches
+    np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())
 
 
 def test_forward_schedules_agree(arch):
@@ -257,14 +276,12 @@ def test_forward_schedules_agree(arch):
         RasterConfig(forward="tiles").resolved_forward()
 
 
-def test_tiles_schedule_refused_off_cpu(arch):
-    if arch == "cpu":
-        assert RasterConfig(schedule="tiles").resolved_schedule() == "tiles"
-        assert RasterConfig().resolved_schedule() == "tiles"
-    else:
-        assert RasterConfig().resolved_schedule() == "pixels"
-        with pytest.raises(ValueError, match="CPU-only"):
-            RasterConfig(schedule="tiles").resolved_schedule()
+def test_schedule_resolution(arch):
+    want = "rows" if arch == "cpu" else "pixels"
+    assert RasterConfig().resolved_schedule() == want and RasterConfig().resolved_forward() == want
+    assert RasterConfig(schedule="tiles").resolved_schedule() == "tiles"
+    with pytest.raises(ValueError, match="schedule must be auto, rows, pixels or tiles"):
+        RasterConfig(schedule="bins").resolved_schedule()
 
 
 def test_cpu_and_other_archs_give_the_same_images():

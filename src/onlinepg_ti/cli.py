@@ -139,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference (it is slow)")
     p.add_argument("--forward", nargs="+", default=["auto"], choices=["auto", "rows", "pixels"],
                    help="raster: forward schedules to time on each arch (default: each arch's own)")
+    p.add_argument("--backward", nargs="+", default=["auto"], choices=["auto", "rows", "tiles", "pixels"],
+                   help="raster: backward schedules to time on each arch (default: each arch's own)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     _common(p, arch=False)
     return ap
@@ -381,7 +383,7 @@ def cmd_bench(args, cfg: Config) -> int:
         raise OnlinePGError(f"--sizes takes WxH, e.g. 640x480; got {args.sizes}") from None
     print(RASTER_HEADER)
     rows = bench_raster(archs, sizes, args.gaussians, repeat=args.repeat, with_numpy=not args.no_numpy,
-                        forwards=args.forward)
+                        forwards=args.forward, backwards=args.backward)
     if args.json:
         write_json(args.json, rows)
     if args.dump_config:

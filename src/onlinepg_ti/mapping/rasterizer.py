@@ -27,8 +27,11 @@ class RasterConfig:
 
     near: float = 0.01
     background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
-    # backward schedule: "tiles" (one thread per tile, no atomics, deterministic: best on CPUs), "pixels"
-    # (one thread per pixel, float atomics: GPUs), or "auto" (tiles on cpu, pixels elsewhere).
+    # backward schedule: "rows" (one thread per bin, each bin row's pixels as vector lanes, branch-free, no
+    # atomics: CPUs), "tiles" (one thread per bin, pixel by pixel: the scalar form of rows, kept as its
+    # cross-check), "pixels" (one thread per pixel, float atomics: GPUs, which want more threads than
+    # bins), or "auto" (rows on cpu, pixels elsewhere). All run on every arch; same gradients up to
+    # summation order.
     schedule: str = "auto"
     # binning: "ordered" (a stable depth argsort + one serial pass: CPUs), "heap" (parallel counting and a
     # heap sort per bin: every backend), or "auto" (ordered on cpu, heap elsewhere). Identical lists.
@@ -37,7 +40,7 @@ class RasterConfig:
     # CPUs), "pixels" (one thread per pixel: GPUs), or "auto" (rows on cpu, pixels elsewhere). Same images.
     forward: str = "auto"
 
-    def _resolve(self, field: str, choices: Tuple[str, str]) -> str:
+    def _resolve(self, field: str, choices: Tuple[str, ...]) -> str:
         """``field``'s value, with "auto" meaning choices[0] on the cpu arch and choices[1] elsewhere."""
         from onlinepg_ti import backend
 
@@ -45,7 +48,8 @@ class RasterConfig:
         if value == "auto":
             return choices[0] if (backend.current() or "cpu") == "cpu" else choices[1]
         if value not in choices:
-            raise ValueError(f"RasterConfig.{field} must be auto, {choices[0]} or {choices[1]}, got {value!r}")
+            raise ValueError(f"RasterConfig.{field} must be auto, {', '.join(choices[:-1])} or {choices[-1]}, "
+                             f"got {value!r}")
         return value
 
     def resolved_forward(self) -> str:
@@ -55,16 +59,7 @@ class RasterConfig:
         return self._resolve("sort", ("ordered", "heap"))
 
     def resolved_schedule(self) -> str:
-        from onlinepg_ti import backend
-
-        arch = backend.current() or "cpu"
-        schedule = self._resolve("schedule", ("tiles", "pixels"))
-        if schedule == "tiles" and arch != "cpu":
-            # Observed: on Vulkan (lavapipe, Taichi 1.7.4) the per-tile backward returns wrong gradients,
-            # like the lost integer atomics of kernels/binning.py. Not root-caused; GPUs want pixels anyway.
-            raise ValueError(f"the 'tiles' backward schedule is CPU-only (gives wrong gradients on {arch}); "
-                             "use 'pixels' or 'auto'")
-        return schedule
+        return self._resolve("schedule", ("rows", "pixels", "tiles"))
 
 
 @dataclass
@@ -226,8 +221,8 @@ class Rasterizer:
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
         from onlinepg_ti.kernels.project_backward import project_backward_kernel
-        from onlinepg_ti.kernels.raster_backward import (NGRAD, backward_pixels_kernel, backward_tiles_kernel,
-                                                         reduce_kernel)
+        from onlinepg_ti.kernels.raster_backward import (NGRAD, NROW, backward_pixels_kernel, backward_rows_kernel,
+                                                         backward_tiles_kernel, reduce_kernel)
 
         c = out.ctx
         g: GaussianParams = c["g"]
@@ -243,12 +238,17 @@ class Rasterizer:
         schedule = self.config.resolved_schedule()
         if c["pairs"]:
             H, W = cam.height, cam.width
-            grad_slot = np.zeros((c["pairs"], NGRAD), np.float32)
+            # the per-bin kernels write every slot; the atomics of "pixels" need zeros
+            grad_slot = (np.zeros if schedule == "pixels" else np.empty)((c["pairs"], NGRAD), np.float32)
             gc = np.ascontiguousarray(grad_color, np.float32)
             gd = np.ascontiguousarray(grad_depth, np.float32)
             args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], bg[0], bg[1], bg[2], c["T"], c["last"],
                     gc, gd)
-            if schedule == "tiles":
+            if schedule == "rows":
+                n_rows = c["tiles_x"] * c["tiles_y"] * BIN
+                backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32),
+                                     np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot)
+            elif schedule == "tiles":
                 backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
             else:
                 backward_pixels_kernel(*args, grad_slot)
