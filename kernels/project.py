@@ -22,46 +22,52 @@ def quat_to_rotmat(w, x, y, z):
     ])
 
 
+Vec2 = ti.types.vector(2, ti.f32)
+Vec3 = ti.types.vector(3, ti.f32)
+Vec4 = ti.types.vector(4, ti.f32)
+Rect = ti.types.vector(4, ti.i32)
+
+
 @ti.kernel
 def project_kernel(
-    means: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
-    log_scales: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 3)
-    quats: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, 4) w x y z
+    means: ti.types.ndarray(dtype=Vec3, ndim=1),  # (N, 3)
+    log_scales: ti.types.ndarray(dtype=Vec3, ndim=1),  # (N, 3)
+    quats: ti.types.ndarray(dtype=Vec4, ndim=1),  # (N, 4) w x y z
     opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
     w2c: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (3, 4) world -> camera [R | t]
     fx: ti.f32, fy: ti.f32, cx: ti.f32, cy: ti.f32, width: ti.i32, height: ti.i32, near: ti.f32,
     n: ti.i32,
-    mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 2)
-    conic: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 3) a b c
+    mean2d: ti.types.ndarray(dtype=Vec2, ndim=1),  # out (N, 2)
+    conic: ti.types.ndarray(dtype=Vec3, ndim=1),  # out (N, 3) a b c
     depth: ti.types.ndarray(dtype=ti.f32, ndim=1),  # out (N,)
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # out (N,)
-    rect: ti.types.ndarray(dtype=ti.i32, ndim=2),  # out (N, 4) bin x0 y0 x1 y1 (exclusive): the list bins
+    rect: ti.types.ndarray(dtype=Rect, ndim=1),  # out (N, 4) bin x0 y0 x1 y1 (exclusive): the list bins
 ):
+    """Every output row is written once, as a whole vector (culled Gaussians get zeros), after the inputs
+    are read as whole rows: a scalar ndarray access reloads the array's address after any store."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     lim_x = FOV_CLAMP * 0.5 * width / fx
     lim_y = FOV_CLAMP * 0.5 * height / fy
+    W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
+    t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
     for i in range(n):
-        W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
-        t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
-        p = W @ ti.Vector([means[i, 0], means[i, 1], means[i, 2]]) + t
+        p = W @ means[i] + t
         z = p[2]
-        radius[i] = 0
-        for k in ti.static(range(4)):
-            rect[i, k] = 0
-        mean2d[i, 0] = 0.0
-        mean2d[i, 1] = 0.0
-        depth[i] = z
-        for k in ti.static(range(3)):
-            conic[i, k] = 0.0
+        rad = 0
+        box = ti.Vector([0, 0, 0, 0])
+        m2 = ti.Vector([0.0, 0.0])
+        cn = ti.Vector([0.0, 0.0, 0.0])
         if z > near:
+            q = quats[i]
+            ls = log_scales[i]
+            logit = opacity_logits[i]
             tx = ti.min(ti.max(p[0] / z, -lim_x), lim_x) * z
             ty = ti.min(ti.max(p[1] / z, -lim_y), lim_y) * z
             J = ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
-            qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-            qn = ti.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            R = quat_to_rotmat(qw / qn, qx / qn, qy / qn, qz / qn)
-            S = ti.Vector([ti.exp(log_scales[i, 0]), ti.exp(log_scales[i, 1]), ti.exp(log_scales[i, 2])])
+            qn = q.norm()
+            R = quat_to_rotmat(q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
+            S = ti.Vector([ti.exp(ls[0]), ti.exp(ls[1]), ti.exp(ls[2])])
             M = R @ ti.Matrix([[S[0], 0.0, 0.0], [0.0, S[1], 0.0], [0.0, 0.0, S[2]]])
             T = J @ W
             TM = T @ M
@@ -81,10 +87,10 @@ def project_kernel(
                 x1 = ti.min(ti.max(ti.floor((mx + r) / TILE) + 1.0, 0.0), tiles_x)
                 y1 = ti.min(ti.max(ti.floor((my + r) / TILE) + 1.0, 0.0), tiles_y)
                 if x1 > x0 and y1 > y0:  # visible: its 16x16-tile rectangle is on screen
-                    radius[i] = ti.cast(r, ti.i32)
+                    rad = ti.cast(r, ti.i32)
                     # bins: where alpha can reach 1/255 (power >= log(1/(255 sigma)), an exact ellipse box,
                     # +1 px for rounding) inside the tile rectangle that defines which pixels see it
-                    op = 1.0 / (1.0 + ti.exp(-opacity_logits[i]))
+                    op = 1.0 / (1.0 + ti.exp(-logit))
                     thr = ti.log(ALPHA_MIN / op)
                     if thr < 0:
                         ex = ti.sqrt(-2.0 * thr * a) + 1.0
@@ -96,12 +102,12 @@ def project_kernel(
                         bx1 = ti.min(bx1, ti.cast((width + BIN - 1) // BIN, ti.f32))
                         by1 = ti.min(by1, ti.cast((height + BIN - 1) // BIN, ti.f32))
                         if bx1 > bx0 and by1 > by0:
-                            rect[i, 0] = ti.cast(bx0, ti.i32)
-                            rect[i, 1] = ti.cast(by0, ti.i32)
-                            rect[i, 2] = ti.cast(bx1, ti.i32)
-                            rect[i, 3] = ti.cast(by1, ti.i32)
-                    mean2d[i, 0] = mx
-                    mean2d[i, 1] = my
-                    conic[i, 0] = c / det
-                    conic[i, 1] = -b / det
-                    conic[i, 2] = a / det
+                            box = ti.Vector([ti.cast(bx0, ti.i32), ti.cast(by0, ti.i32), ti.cast(bx1, ti.i32),
+                                             ti.cast(by1, ti.i32)])
+                    m2 = ti.Vector([mx, my])
+                    cn = ti.Vector([c / det, -b / det, a / det])
+        radius[i] = rad
+        rect[i] = box
+        mean2d[i] = m2
+        depth[i] = z
+        conic[i] = cn

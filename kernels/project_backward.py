@@ -5,43 +5,48 @@ quaternion. Conic = Sigma'^-1 gives dL/dSigma' = -Q G_Q Q; Sigma' = T Sigma T^T 
 dL/dSigma = T^T G T and dL/dT = 2 G T Sigma; J depends on the camera-space mean (with the 1.3 tan(fov/2)
 clamp of x/z, y/z, whose clamped branch has no x or y derivative); Sigma = (R S)(R S)^T gives the scale and
 rotation terms, and the quaternion's normalisation is differentiated too.
+
+Rows are read and written as whole vector elements (one address computation each; see raster_forward.Row),
+and each Gaussian's output row is stored once.
 """
 import taichi as ti
 
 from onlinepg_ti.reference.raster import FOV_CLAMP
 
 from .project import quat_to_rotmat
+from .raster_backward import NGRAD, Grad
+
+Vec3 = ti.types.vector(3, ti.f32)
+Vec4 = ti.types.vector(4, ti.f32)
+NGEO = 10  # per Gaussian: dL/dmean (3), dL/dlog_scale (3), dL/dquat (4)
+Geo = ti.types.vector(NGEO, ti.f32)
 
 
 @ti.kernel
 def project_backward_kernel(
-    means: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    log_scales: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    quats: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    means: ti.types.ndarray(dtype=Vec3, ndim=1),
+    log_scales: ti.types.ndarray(dtype=Vec3, ndim=1),
+    quats: ti.types.ndarray(dtype=Vec4, ndim=1),
     w2c: ti.types.ndarray(dtype=ti.f32, ndim=2),
     fx: ti.f32, fy: ti.f32, width: ti.i32, height: ti.i32,
     n: ti.i32,
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    g_mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    g_conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    g_depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    g_means: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 3), overwritten
-    g_log_scales: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 3)
-    g_quats: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (N, 4)
+    conic: ti.types.ndarray(dtype=Vec3, ndim=1),
+    g_screen: ti.types.ndarray(dtype=Grad, ndim=1),  # reduce_kernel's rows: mean2d 0:2, conic 2:5, z 9
+    g_geo: ti.types.ndarray(dtype=Geo, ndim=1),  # out (N,): mean 0:3, log-scale 3:6, quaternion 6:10
 ):
     lim_x = FOV_CLAMP * 0.5 * width / fx
     lim_y = FOV_CLAMP * 0.5 * height / fy
+    W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
+    t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
     for i in range(n):
-        for k in ti.static(range(3)):
-            g_means[i, k] = 0.0
-            g_log_scales[i, k] = 0.0
-        for k in ti.static(range(4)):
-            g_quats[i, k] = 0.0
+        out = ti.Vector.zero(ti.f32, NGEO)
         if radius[i] > 0:
-            W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
-            t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
-            p = W @ ti.Vector([means[i, 0], means[i, 1], means[i, 2]]) + t
+            gs_ = g_screen[i]
+            cn = conic[i]
+            q = quats[i]
+            ls = log_scales[i]
+            p = W @ means[i] + t
             x, y, z = p[0], p[1], p[2]
             rx = x / z
             ry = y / z
@@ -50,18 +55,17 @@ def project_backward_kernel(
             tx = ti.min(ti.max(rx, -lim_x), lim_x) * z
             ty = ti.min(ti.max(ry, -lim_y), lim_y) * z
             J = ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
-            qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-            qn = ti.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            w_, x_, y_, z_ = qw / qn, qx / qn, qy / qn, qz / qn
+            qn = q.norm()
+            w_, x_, y_, z_ = q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn
             R = quat_to_rotmat(w_, x_, y_, z_)
-            s = ti.Vector([ti.exp(log_scales[i, 0]), ti.exp(log_scales[i, 1]), ti.exp(log_scales[i, 2])])
+            s = ti.Vector([ti.exp(ls[0]), ti.exp(ls[1]), ti.exp(ls[2])])
             M = R @ ti.Matrix([[s[0], 0.0, 0.0], [0.0, s[1], 0.0], [0.0, 0.0, s[2]]])
             Sigma = M @ M.transpose()
             T = J @ W
 
             # conic -> 2D covariance
-            Q = ti.Matrix([[conic[i, 0], conic[i, 1]], [conic[i, 1], conic[i, 2]]])
-            GQ = ti.Matrix([[g_conic[i, 0], 0.5 * g_conic[i, 1]], [0.5 * g_conic[i, 1], g_conic[i, 2]]])
+            Q = ti.Matrix([[cn[0], cn[1]], [cn[1], cn[2]]])
+            GQ = ti.Matrix([[gs_[2], 0.5 * gs_[3]], [0.5 * gs_[3], gs_[4]]])
             G2 = -(Q @ GQ @ Q)
             # 2D covariance -> 3D covariance and T
             G3 = T.transpose() @ G2 @ T
@@ -69,11 +73,12 @@ def project_backward_kernel(
             GJ = GT @ W.transpose()
 
             # camera-space mean: 2D mean, depth and J
+            gm2x, gm2y = gs_[0], gs_[1]
             gp = ti.Vector([0.0, 0.0, 0.0])
-            gp[0] += g_mean2d[i, 0] * fx / z
-            gp[1] += g_mean2d[i, 1] * fy / z
-            gp[2] += -(g_mean2d[i, 0] * fx * x + g_mean2d[i, 1] * fy * y) / (z * z)
-            gp[2] += g_depth[i]
+            gp[0] += gm2x * fx / z
+            gp[1] += gm2y * fy / z
+            gp[2] += -(gm2x * fx * x + gm2y * fy * y) / (z * z)
+            gp[2] += gs_[9]
             gp[2] += GJ[0, 0] * (-fx / (z * z)) + GJ[1, 1] * (-fy / (z * z))
             if clamp_x:
                 gp[2] += GJ[0, 2] * (fx * tx / (z * z * z))  # J02 = -fx * lim / z
@@ -87,17 +92,17 @@ def project_backward_kernel(
                 gp[2] += GJ[1, 2] * (2.0 * fy * y / (z * z * z))
             gm = W.transpose() @ gp
             for k in ti.static(range(3)):
-                g_means[i, k] = gm[k]
+                out[k] = gm[k]
 
             # 3D covariance -> scales and rotation
             GM = 2.0 * (G3 @ M)
             GR = ti.Matrix.zero(ti.f32, 3, 3)
             for k in ti.static(range(3)):
-                gs = 0.0
+                gsk = 0.0
                 for j in ti.static(range(3)):
-                    gs += GM[j, k] * R[j, k]
+                    gsk += GM[j, k] * R[j, k]
                     GR[j, k] = GM[j, k] * s[k]
-                g_log_scales[i, k] = gs * s[k]
+                out[3 + k] = gsk * s[k]
             gw = 2.0 * (-z_ * GR[0, 1] + y_ * GR[0, 2] + z_ * GR[1, 0] - x_ * GR[1, 2] - y_ * GR[2, 0] + x_ * GR[2, 1])
             gx = 2.0 * (y_ * GR[0, 1] + z_ * GR[0, 2] + y_ * GR[1, 0] - 2.0 * x_ * GR[1, 1] - w_ * GR[1, 2]
                         + z_ * GR[2, 0] + w_ * GR[2, 1] - 2.0 * x_ * GR[2, 2])
@@ -106,7 +111,8 @@ def project_backward_kernel(
             gz = 2.0 * (-2.0 * z_ * GR[0, 0] - w_ * GR[0, 1] + x_ * GR[0, 2] + w_ * GR[1, 0] - 2.0 * z_ * GR[1, 1]
                         + y_ * GR[1, 2] + x_ * GR[2, 0] + y_ * GR[2, 1])
             dot = gw * w_ + gx * x_ + gy * y_ + gz * z_
-            g_quats[i, 0] = (gw - dot * w_) / qn
-            g_quats[i, 1] = (gx - dot * x_) / qn
-            g_quats[i, 2] = (gy - dot * y_) / qn
-            g_quats[i, 3] = (gz - dot * z_) / qn
+            out[6] = (gw - dot * w_) / qn
+            out[7] = (gx - dot * x_) / qn
+            out[8] = (gy - dot * y_) / qn
+            out[9] = (gz - dot * z_) / qn
+        g_geo[i] = out

@@ -305,10 +305,9 @@ def backward_pixels_kernel(
 @ti.kernel
 def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
                   pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1), grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),
-                  g_mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2), g_conic: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  g_opacity: ti.types.ndarray(dtype=ti.f32, ndim=1), g_colors: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  g_depth: ti.types.ndarray(dtype=ti.f32, ndim=1)):
-    """Sum each Gaussian's slot rows (its pairs are contiguous: offset_end[i-1] .. offset_end[i])."""
+                  g_screen: ti.types.ndarray(dtype=Grad, ndim=1)):
+    """Sum each Gaussian's slot rows (its pairs are contiguous: offset_end[i-1] .. offset_end[i]) into its
+    row of g_screen (N, NGRAD: mean2d x y, conic a b c, logit, colour r g b, z), every row written."""
     for i in range(n):
         begin = 0
         if i > 0:
@@ -316,10 +315,4 @@ def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
         acc = ti.Vector.zero(ti.f32, NGRAD)
         for p in range(begin, offset_end[i]):
             acc += grad_slot[pair_slot[p]]
-        g_mean2d[i, 0] = acc[0]
-        g_mean2d[i, 1] = acc[1]
-        for q in ti.static(range(3)):
-            g_conic[i, q] = acc[2 + q]
-            g_colors[i, q] = acc[6 + q]
-        g_opacity[i] = acc[5]
-        g_depth[i] = acc[9]
+        g_screen[i] = acc

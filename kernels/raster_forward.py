@@ -156,7 +156,9 @@ def raster_forward_rows_kernel(
     they were, so every pixel takes the per-pixel kernel's steps (the same slots, `last` identical; colours
     within float rounding, ~2e-7, as the compiler may fuse multiply-adds differently). Written this way LLVM
     keeps the row in SIMD registers; the per-pixel kernel spends most of its time in mispredicted hit/miss
-    branches (a third of the slots a pixel walks hit it). The row walks its list until every lane has stopped.
+    branches (a third of the slots a pixel walks hit it). The row walks its list until every lane has stopped,
+    skipping with one scalar test the slots whose alpha >= 1/255 box misses the row (about a quarter of them
+    on the benchmark room; its pixels would all have failed the alpha test).
     `onlinepg-ti bench raster --forward rows pixels` times the two side by side.
     """
     H, W = out_depth.shape[0], out_depth.shape[1]
@@ -182,11 +184,15 @@ def raster_forward_rows_kernel(
                     for f in range(n_feat):
                         out_feat[v, x0 + q, f] = 0.0
             n_live = live.sum()
+            fv = ti.cast(v, ti.f32)
             j = start
             while j < end and n_live > 0:
                 p = packed[j]
+                dy = fv - p[1]
+                if ti.abs(dy) > p[12]:  # the row is outside the slot's alpha >= 1/255 box (or it has none)
+                    j += 1
+                    continue
                 dx = ux - p[0]
-                dy = v - p[1]
                 power = -0.5 * (p[2] * dx * dx + p[4] * dy * dy) - p[3] * dx * dy
                 wv = ti.Vector([0.0] * BIN)
                 for q in ti.static(range(BIN)):

@@ -131,14 +131,25 @@ def raster_section(work: Path) -> tuple:
              "(`reference/raster_tiles.py`: the same algorithm, float32, per-tile matrices); *x* = numpy time / "
              "Taichi time. *contrib/px* = list entries a pixel walks up to its last contributor (depth "
              "complexity). Vulkan here is Mesa's lavapipe, a CPU software driver: correctness, not speed.", "",
-             "| arch | image | Gaussians | pairs | contrib/px | fwd (ms) | fwd+bwd (ms) | numpy fwd (ms) | numpy fwd+bwd (ms) | x fwd | x fwd+bwd |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| arch | schedules (fwd/bwd) | image | Gaussians | pairs | contrib/px | fwd (ms) | fwd+bwd (ms) | numpy fwd (ms) | numpy fwd+bwd (ms) | x fwd | x fwd+bwd |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['arch']} | {r['width']}x{r['height']} | {r['gaussians']} | {r['pairs']} | "
+        lines.append(f"| {r['arch']} | {r['forward']}/{r['backward']} | {r['width']}x{r['height']} | {r['gaussians']} | {r['pairs']} | "
                      f"{r['mean_last']:.0f} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} | {r['numpy_fwd_ms']:.0f} | "
                      f"{r['numpy_fwdbwd_ms']:.0f} | {r['speedup_fwd']:.1f} | {r['speedup_fwdbwd']:.1f} |")
+    # every CPU schedule pair on one case, in the same run (what `bench raster --forward rows pixels
+    # --backward rows tiles pixels --archs cpu` prints)
+    sched = bench_raster(["cpu"], [(320, 240)], [100000], repeat=5, with_numpy=False,
+                         forwards=("rows", "pixels"), backwards=("rows", "tiles", "pixels"))
+    lines += ["", "Every schedule pair on the CPU arch, 320x240 / 100k Gaussians, in one run (median of 5; "
+                  "`onlinepg-ti bench raster --archs cpu --sizes 320x240 --gaussians 100000 --no-numpy --forward "
+                  "rows pixels --backward rows tiles pixels`). fwd+bwd - fwd is the backward with its "
+                  "projection backward; the render is not shared between the two timings.", "",
+              "| forward | backward | fwd (ms) | fwd+bwd (ms) |", "|---|---|---|---|"]
+    for r in sched:
+        lines.append(f"| {r['forward']} | {r['backward']} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} |")
     lines.append("")
-    return "\n".join(lines), rows
+    return "\n".join(lines), rows + sched
 
 
 MAPPING_SPEED = ["--set", "mapping.render_scale=0.5"]  # the speed setting; the rest is the paper's
@@ -256,8 +267,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     prof = rows["profile"]
     kern = {r["kernel"]: r for r in prof["kernels"]}
     frames = rows["room"]["timings"]["frames"]
-    compositing = ("raster_forward_kernel", "raster_forward_rows_kernel", "backward_tiles_kernel",
-                   "backward_pixels_kernel")
+    compositing = ("raster_forward_kernel", "raster_forward_rows_kernel", "backward_rows_kernel",
+                   "backward_tiles_kernel", "backward_pixels_kernel")
     raster_s = sum(kern[k]["seconds"] for k in compositing if k in kern)
     lines += ["", "Where the time goes (room, batch all, the same command with every kernel synchronised and timed: "
               f"`tools/profile_kernels.py`; wall {prof['wall_s']:.1f} s, {prof['kernels_s']:.1f} s in kernels):", "",

@@ -168,11 +168,12 @@ class Rasterizer:
 
         n = len(g)
         nb = max(n, 1)
-        mean2d = np.zeros((nb, 2), np.float32)
-        conic = np.zeros((nb, 3), np.float32)
-        depth = np.zeros(nb, np.float32)
-        radius = np.zeros(nb, np.int32)
-        rect = np.zeros((nb, 4), np.int32)
+        alloc = np.empty if n else np.zeros  # project_kernel writes every row
+        mean2d = alloc((nb, 2), np.float32)
+        conic = alloc((nb, 3), np.float32)
+        depth = alloc(nb, np.float32)
+        radius = alloc(nb, np.int32)
+        rect = alloc((nb, 4), np.int32)
         if n:
             project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy,
                            cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect)
@@ -220,7 +221,7 @@ class Rasterizer:
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
-        from onlinepg_ti.kernels.project_backward import project_backward_kernel
+        from onlinepg_ti.kernels.project_backward import NGEO, project_backward_kernel
         from onlinepg_ti.kernels.raster_backward import (NGRAD, NROW, backward_pixels_kernel, backward_rows_kernel,
                                                          backward_tiles_kernel, reduce_kernel)
 
@@ -229,13 +230,10 @@ class Rasterizer:
         cam: Camera = c["cam"]
         n = len(g)
         nb = max(n, 1)
-        g_mean2d = np.zeros((nb, 2), np.float32)
-        g_conic = np.zeros((nb, 3), np.float32)
-        g_op = np.zeros(nb, np.float32)
-        g_col = np.zeros((nb, 3), np.float32)
-        g_z = np.zeros(nb, np.float32)
         bg = self.config.background
         schedule = self.config.resolved_schedule()
+        # mean2d 0:2, conic 2:5, logit 5, colour 6:9, z 9; reduce_kernel writes every row
+        g_screen = (np.empty if c["pairs"] else np.zeros)((nb, NGRAD), np.float32)
         if c["pairs"]:
             H, W = cam.height, cam.width
             # the per-bin kernels write every slot; the atomics of "pixels" need zeros
@@ -252,15 +250,14 @@ class Rasterizer:
                 backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
             else:
                 backward_pixels_kernel(*args, grad_slot)
-            reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_mean2d, g_conic, g_op, g_col, g_z)
-        g_means = np.zeros((nb, 3), np.float32)
-        g_ls = np.zeros((nb, 3), np.float32)
-        g_q = np.zeros((nb, 4), np.float32)
+            reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_screen)
+        g_geo = (np.empty if n else np.zeros)((nb, NGEO), np.float32)  # mean 0:3, log-scale 3:6, quaternion 6:10
         if n:
             project_backward_kernel(g.means, g.log_scales, g.quats, c["w2c"], cam.fx, cam.fy, cam.width,
-                                    cam.height, n, c["radius"], c["conic"], g_mean2d, g_conic, g_z,
-                                    g_means, g_ls, g_q)
-        return Gradients(g_means[:n], g_ls[:n], g_q[:n], g_op[:n], g_col[:n], g_mean2d[:n])
+                                    cam.height, n, c["radius"], c["conic"], g_screen, g_geo)
+        g_geo, g_screen = g_geo[:n], g_screen[:n]
+        return Gradients(g_geo[:, 0:3], g_geo[:, 3:6], g_geo[:, 6:10], g_screen[:, 5], g_screen[:, 6:9],
+                         g_screen[:, 0:2])
 
 
 def loss_and_backward(rasterizer: "Rasterizer", out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
