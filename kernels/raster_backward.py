@@ -154,13 +154,15 @@ def backward_rows_kernel(
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     rows: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles * BIN, NROW)
+    row_last: ti.types.ndarray(dtype=ti.i32, ndim=1),  # scratch (tiles * BIN,): a bin row's largest `last`
     accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles, NGRAD)
     grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
 ):
     """``backward_tiles_kernel``'s replay with each bin row's BIN pixels as vector lanes, branch-free (CPUs).
 
     One thread per bin walks its list back to front once; for each slot it visits the bin rows of the
-    slot's alpha >= 1/255 box and replays all BIN pixels of a row together. A lane that the slot does not
+    slot's alpha >= 1/255 box that still have a pixel at or before its last contributor, and replays all
+    BIN pixels of such a row together. A lane that the slot does not
     reach (outside the ellipse, alpha < 1/255, or at or after the pixel's last contributor) replays alpha = 0,
     which leaves its state exactly as it was (T / 1, X + 0), and its gradient terms are selected away (a
     select, not a product, so a non-finite intermediate cannot leak). Since dL/dC and dL/dD are fixed per
@@ -187,6 +189,7 @@ def backward_rows_kernel(
             gb = ti.Vector([0.0] * BIN)
             gd = ti.Vector([0.0] * BIN)
             lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
+            r_last = 0
             if v < H:
                 for q in ti.static(range(BIN)):
                     if x0 + q < W:
@@ -195,8 +198,10 @@ def backward_rows_kernel(
                         gr[q], gg[q], gb[q] = gc[0], gc[1], gc[2]
                         gd[q] = grad_depth_img[v, x0 + q]
                         lst[q] = ti.cast(last[v, x0 + q], ti.f32)
-                        max_last = ti.max(max_last, last[v, x0 + q])
+                        r_last = ti.max(r_last, last[v, x0 + q])
+            max_last = ti.max(max_last, r_last)
             row = t * BIN + r
+            row_last[row] = r_last
             rows[row, 0] = T
             rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b)  # S starts as T_final * background, S_D as 0
             rows[row, 2] = gr
@@ -230,6 +235,8 @@ def backward_rows_kernel(
                     accs[t, k] = ti.Vector([0.0] * BIN)
                 for v in range(bv0, bv1):
                     row = t * BIN + v - y0
+                    if jj >= row_last[row]:  # every pixel of the row stopped before this slot
+                        continue
                     T, X, gr, gg, gb, gd, lst = (rows[row, 0], rows[row, 1], rows[row, 2], rows[row, 3], rows[row, 4],
                                                  rows[row, 5], rows[row, 6])
                     dy = ti.cast(v, ti.f32) - my

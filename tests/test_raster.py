@@ -250,7 +250,7 @@ def test_per_bin_backward_writes_every_slot(arch, schedule):
     got = np.full((c["pairs"], rb.NGRAD), np.nan, np.float32)
     if schedule == "rows":
         rb.backward_rows_kernel(*args, np.empty((n_bins * BIN, rb.NROW, BIN), np.float32),
-                                np.empty((n_bins, rb.NGRAD, BIN), np.float32), got)
+                                np.empty(n_bins * BIN, np.int32), np.empty((n_bins, rb.NGRAD, BIN), np.float32), got)
     else:
         rb.backward_tiles_kernel(*args, np.empty((52, 70, 5), np.float32), got)
     assert (want == 0).all(axis=1).sum() > 100  # there are slots no pixel reaches

@@ -244,7 +244,7 @@ class Rasterizer:
                     gc, gd)
             if schedule == "rows":
                 n_rows = c["tiles_x"] * c["tiles_y"] * BIN
-                backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32),
+                backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32), np.empty(n_rows, np.int32),
                                      np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot)
             elif schedule == "tiles":
                 backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
