@@ -197,3 +197,26 @@ def test_priors_with_foreign_stems_are_reported(clean_small, tmp_path, capsys):
                 f.rename(d / f"{int(f.stem):06d}{f.suffix}")  # 0.png -> 000000.png: no longer the colour stems
     code, _, err = run_cli(["run", scene, "--out", tmp_path / "run", "--no-eval", *FUSION_ONLY], capsys)
     assert code == 0 and "none for the keyframes" in err and "000000" in err
+
+
+def test_profile_kernels_splits_first_calls(tmp_path):
+    """tools/profile_kernels.py (its own process: it wraps the kernels for good): every kernel's first call is
+    reported apart, ms/call is the mean of the later calls, and the totals add up."""
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "profile_kernels.py"
+    out = tmp_path / "prof.json"
+    proc = subprocess.run([sys.executable, str(tool), "--json", str(out), "--", "bench", "raster", "--archs", "cpu",
+                           "--sizes", "64x48", "--gaussians", "300", "--repeat", "3", "--no-numpy"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    prof = json.loads(out.read_text())
+    rows = {r["kernel"]: r for r in prof["kernels"]}
+    fwd = rows["raster_forward_rows_kernel"]
+    assert fwd["calls"] == 1 + 1 + 3 + 1 + 3  # bench: warm-up render, 3 timed, warm-up f+b, 3 timed f+b
+    later = (fwd["seconds"] - fwd["first_ms"] / 1000) / (fwd["calls"] - 1)
+    # the JSON rounds seconds to 1 ms
+    assert fwd["ms_per_call"] == pytest.approx(1000 * later, abs=0.6 / (fwd["calls"] - 1))
+    assert fwd["first_ms"] > fwd["ms_per_call"]  # the first call compiled (or loaded) the kernel
+    assert "backward_rows_kernel" in rows and "first ms" in proc.stdout
+    assert prof["kernels_s"] <= prof["wall_s"]

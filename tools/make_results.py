@@ -272,9 +272,10 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     raster_s = sum(kern[k]["seconds"] for k in compositing if k in kern)
     lines += ["", "Where the time goes (room, batch all, the same command with every kernel synchronised and timed: "
               f"`tools/profile_kernels.py`; wall {prof['wall_s']:.1f} s, {prof['kernels_s']:.1f} s in kernels):", "",
-              "| kernel | calls | ms per call | total (s) |", "|---|---|---|---|"]
+              "| kernel | calls | first call (ms; compiles) | ms per later call | total (s) |", "|---|---|---|---|---|"]
     for r in prof["kernels"][:8]:
-        lines.append(f"| `{r['kernel']}` | {r['calls']} | {r['ms_per_call']:.2f} | {r['seconds']:.1f} |")
+        lines.append(f"| `{r['kernel']}` | {r['calls']} | {r['first_ms']:.0f} | {r['ms_per_call']:.2f} | "
+                     f"{r['seconds']:.1f} |")
     lines += ["", f"The compositing forward and backward alone take {raster_s:.1f} s: even with every other stage "
               f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
               "machine."]

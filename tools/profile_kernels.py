@@ -5,7 +5,9 @@
 Each ``*_kernel`` of ``onlinepg_ti.kernels`` is wrapped before the CLI is imported, so every caller gets the
 timed version; a call is timed from launch to ``ti.sync()``. The sync after each launch removes any overlap
 between kernels and Python, so the command runs a little slower than it does normally: use it for the split,
-and the command's own timings.json for the speed.
+and the command's own timings.json for the speed. A kernel's first call compiles it (or loads it from
+Taichi's offline cache), so the table shows that call apart (*first ms*) and *ms/call* over the later ones;
+*total s* counts every call.
 """
 from __future__ import annotations
 
@@ -20,12 +22,12 @@ from typing import Dict, List
 
 
 def instrument() -> Dict[str, list]:
-    """Wrap every kernel; returns {name: [seconds, calls]}, filled as they run."""
+    """Wrap every kernel; returns {name: [seconds, calls, first call's seconds]}, filled as they run."""
     import taichi as ti
 
     import onlinepg_ti.kernels as kernels
 
-    stats: Dict[str, list] = collections.defaultdict(lambda: [0.0, 0])
+    stats: Dict[str, list] = collections.defaultdict(lambda: [0.0, 0, 0.0])
     for info in pkgutil.iter_modules(kernels.__path__):
         mod = importlib.import_module(f"onlinepg_ti.kernels.{info.name}")
         for name in dir(mod):
@@ -37,8 +39,11 @@ def instrument() -> Dict[str, list]:
                 result = _k(*args, **kw)
                 ti.sync()
                 s = stats[_name]
-                s[0] += time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                s[0] += dt
                 s[1] += 1
+                if s[1] == 1:
+                    s[2] = dt  # the first call compiles (or loads from the offline cache)
                 return result
 
             setattr(mod, name, timed)
@@ -46,7 +51,9 @@ def instrument() -> Dict[str, list]:
 
 
 def table(stats: Dict[str, list], top: int = 12) -> List[dict]:
-    rows = [{"kernel": k, "seconds": round(v[0], 3), "calls": v[1], "ms_per_call": round(1000 * v[0] / v[1], 3)}
+    # ms_per_call leaves the first call out (it includes the compile) wherever there are later calls
+    rows = [{"kernel": k, "seconds": round(v[0], 3), "calls": v[1], "first_ms": round(1000 * v[2], 3),
+             "ms_per_call": round(1000 * ((v[0] - v[2]) / (v[1] - 1) if v[1] > 1 else v[0]), 3)}
             for k, v in stats.items() if v[1]]
     return sorted(rows, key=lambda r: -r["seconds"])[:top]
 
@@ -69,9 +76,9 @@ def main(argv: List[str]) -> int:
     rows = table(stats, args.top)
     total = sum(v[0] for v in stats.values())
     print(f"wall {wall:.1f} s, in kernels {total:.1f} s")
-    print(f"{'kernel':<32}{'total s':>9}{'calls':>8}{'ms/call':>10}")
+    print(f"{'kernel':<32}{'total s':>9}{'calls':>8}{'first ms':>10}{'ms/call':>10}")
     for r in rows:
-        print(f"{r['kernel']:<32}{r['seconds']:>9.2f}{r['calls']:>8}{r['ms_per_call']:>10.2f}")
+        print(f"{r['kernel']:<32}{r['seconds']:>9.2f}{r['calls']:>8}{r['first_ms']:>10.1f}{r['ms_per_call']:>10.2f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"wall_s": wall, "kernels_s": total, "command": cmd, "kernels": rows}, f, indent=1)
