@@ -30,6 +30,11 @@ mapping:
   lr_scale: 0.001
   lr_color: 0.001
   lr_rotation: 0.01
+raster:                 # the rasterizer (docs/rasterizer.md); auto = each arch's own; the schedules change speed only
+  near: 0.01            #   metres; Gaussians nearer the camera plane are culled
+  forward: auto         # auto | rows | pixels (rows on cpu, pixels elsewhere)
+  backward: auto        # auto | rows | tiles | pixels (rows on cpu, pixels elsewhere)
+  sort: auto            # auto | ordered | heap (ordered on cpu, heap elsewhere)
 window:
   size: 12              # keyframes in the sliding window
   step: 7               # keyframes between two window moves

@@ -37,6 +37,8 @@ def test_packaged_configs_resolve_by_name():
     ("input.stride=abc", "must be an integer"),
     ("runtime.arch=tpu", "must be one of"),
     ("grid.voxel_size=-1", "voxel_size must be > 0"),
+    ("raster.backward=bins", "must be one of"),
+    ("raster.near=0", "raster.near must be > 0"),
     ("novalue", "expected key=value"),
 ])
 def test_bad_overrides_are_clear(bad, words):
@@ -78,3 +80,13 @@ def test_peak_rss_counts_this_process_not_the_parent():
     child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
     assert peak_rss_mb() > 600 and child < 400, (peak_rss_mb(), child)
     del big
+
+
+def test_raster_section_reaches_the_rasterizer():
+    """`--set raster.*` picks the rasterizer's schedules; auto leaves each arch its own."""
+    from onlinepg_ti.mapping.rasterizer import RasterConfig
+
+    r = RasterConfig.from_settings(load_config([], ["raster.backward=tiles", "raster.near=0.05"]).raster)
+    assert (r.schedule, r.near, r.forward, r.sort) == ("tiles", 0.05, "auto", "auto")
+    assert r.resolved_schedule() == "tiles"
+    assert RasterConfig.from_settings(load_config().raster) == RasterConfig()

@@ -137,3 +137,27 @@ def test_run_on_real_frames(tmp_path, capsys):
     assert code == 0, err
     q = json.loads((out / "quality.json").read_text())
     assert q["keyframes"]["psnr"] > 15 and q["keyframes"]["depth_l1_cm"] < 15, q
+
+
+def test_run_with_other_raster_schedules_maps_the_same(clean_small, tmp_path, capsys):
+    """`--set raster.*` reaches the mapper: the tiles backward and pixels forward map what the CPU's own
+    schedules map, up to float summation order (which may flip a threshold decision, so not bit for bit), and
+    the run's config.yaml records the choice."""
+    import yaml
+
+    few = [*FAST, "--set", "input.max_frames=30", "--set", "mapping.quality_views=2"]
+    runs = []
+    for name, extra in (("own", []), ("other", ["--set", "raster.backward=tiles", "--set", "raster.forward=pixels"]),
+                        ("blind", ["--set", "raster.near=100"])):  # culls every Gaussian: nothing rendered
+        out = tmp_path / name
+        code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", *few, *extra], capsys)
+        assert code == 0, err
+        runs.append((json.loads((out / "timings.json").read_text()), json.loads((out / "quality.json").read_text())))
+    saved = yaml.safe_load((tmp_path / "other" / "config.yaml").read_text())
+    assert saved["raster"]["backward"] == "tiles" and saved["raster"]["forward"] == "pixels"
+    (ta, qa), (tb, qb), (_, qc) = runs
+    assert qc["keyframes"]["coverage"] == 0 and qa["keyframes"]["coverage"] > 0.9
+    assert abs(ta["gaussians"] - tb["gaussians"]) <= 0.005 * ta["gaussians"]
+    for view in ("keyframes", "non_keyframes"):
+        assert qa[view]["psnr"] == pytest.approx(qb[view]["psnr"], abs=0.05), view
+        assert qa[view]["depth_l1_cm"] == pytest.approx(qb[view]["depth_l1_cm"], abs=0.05), view

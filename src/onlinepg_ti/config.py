@@ -63,6 +63,18 @@ class MappingConfig:
 
 
 @dataclass
+class RasterSettings:
+    """The Gaussian rasterizer's schedules (``mapping.rasterizer.RasterConfig``, docs/rasterizer.md). "auto" takes
+    each arch's own: rows / rows / ordered on cpu, pixels / pixels / heap elsewhere. Same images and gradients
+    up to float summation order whichever is chosen; only the speed differs."""
+
+    near: float = 0.01  # metres: Gaussians nearer the camera plane are culled
+    forward: str = "auto"  # auto | rows | pixels
+    backward: str = "auto"  # auto | rows | tiles | pixels (RasterConfig.schedule)
+    sort: str = "auto"  # auto | ordered | heap: how each bin's list is put in depth order
+
+
+@dataclass
 class WindowConfig:
     """Sliding window over keyframes (paper §3.2: size 12, step 7)."""
 
@@ -127,6 +139,7 @@ class Config:
     input: InputConfig = field(default_factory=InputConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    raster: RasterSettings = field(default_factory=RasterSettings)
     window: WindowConfig = field(default_factory=WindowConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     grid: GridConfig = field(default_factory=GridConfig)
@@ -147,6 +160,9 @@ _CHOICES = {
     ("fusion", "split_instances"): {"none", "class"},
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
+    ("raster", "forward"): {"auto", "rows", "pixels"},
+    ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
+    ("raster", "sort"): {"auto", "ordered", "heap"},
 }
 
 
@@ -263,6 +279,7 @@ def validate(cfg: Config) -> None:
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
         (cfg.mapping.quality_views >= 0, "mapping.quality_views must be >= 0"),
         (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
+        (cfg.raster.near > 0, "raster.near must be > 0"),
         (cfg.grid.voxel_size > 0, "grid.voxel_size must be > 0"),
         (cfg.grid.pixel_stride >= 1, "grid.pixel_stride must be >= 1"),
         (cfg.eval.radius > 0, "eval.radius must be > 0"),

@@ -178,6 +178,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     """Map ``dataset`` into ``out``. Bad priors either stop the run (after saving what was mapped) or are
     skipped (``input.bad_priors = skip``); unreadable frames are always skipped with a warning."""
     from .mapping.mapper import GaussianMapper
+    from .mapping.rasterizer import RasterConfig
 
     t_start = time.perf_counter()
     out_dir = Path(out)
@@ -208,7 +209,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                            cfg.matching.feature_samples)
     else:
         fusion = ReferenceFusion(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride)
-    mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None
+    mapper = (GaussianMapper(cfg.mapping, cfg.runtime.seed, raster=RasterConfig.from_settings(cfg.raster),
+                             max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None)
     gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
     local = None
     if priors.exists:

@@ -39,7 +39,7 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
     from .io.detect import open_sequence
     from .io.gaussian_ply import read_gaussian_ply
     from .mapping.quality import view_quality
-    from .mapping.rasterizer import Camera, Rasterizer
+    from .mapping.rasterizer import Camera, RasterConfig, Rasterizer
 
     run = Path(run_dir)
     for name in ("config.yaml", "map.ply"):
@@ -51,7 +51,7 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
         raise DataError(run / "config.yaml", "records no dataset; pass --dataset")
     seq = open_sequence(data, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
     g = read_gaussian_ply(run / "map.ply")
-    r = Rasterizer()
+    r = Rasterizer(RasterConfig.from_settings(cfg.raster))
     out_dir = Path(out) if out else run / "renders"
     rows = []
     for i in frames:

@@ -81,4 +81,9 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     if not rows:
         return {"views": 0}
     keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "kf_seen") if k in rows[0]]
-    return {"views": len(rows), **{k: float(np.nanmean([r[k] for r in rows])) for k in keys}}
+
+    def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered
+        v = np.asarray(values, np.float64)
+        return float(v[~np.isnan(v)].mean()) if (~np.isnan(v)).any() else float("nan")
+
+    return {"views": len(rows), **{k: mean([r[k] for r in rows]) for k in keys}}

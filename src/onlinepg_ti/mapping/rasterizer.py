@@ -52,6 +52,12 @@ class RasterConfig:
                              f"got {value!r}")
         return value
 
+    @staticmethod
+    def from_settings(settings) -> "RasterConfig":
+        """From the run config's ``raster`` section (``config.RasterSettings``)."""
+        return RasterConfig(near=settings.near, forward=settings.forward, schedule=settings.backward,
+                            sort=settings.sort)
+
     def resolved_forward(self) -> str:
         return self._resolve("forward", ("rows", "pixels"))
 
