@@ -128,16 +128,17 @@ def linear_functional(rng, H, W):
     return rng.standard_normal((H, W, 3)), rng.standard_normal((H, W)) * 0.3
 
 
-def _fd_entry(params64, cam, Wc, Wd, k, idx, eps):
+def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0):
+    """Central difference (side 0), or one-sided towards +eps (side 1) or -eps (side -1)."""
     def L(p):
         r = render_reference(*p, cam)
         return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum())
 
     plus = [a.copy() for a in params64]
     minus = [a.copy() for a in params64]
-    plus[k][idx] += eps
-    minus[k][idx] -= eps
-    return (L(plus) - L(minus)) / (2 * eps)
+    plus[k][idx] += eps if side >= 0 else 0.0
+    minus[k][idx] -= eps if side <= 0 else 0.0
+    return (L(plus) - L(minus)) / (eps if side else 2 * eps)
 
 
 def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
@@ -153,24 +154,30 @@ def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
 def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
     """The render is only piecewise smooth (the 1/255 alpha cut, the 3-sigma footprint): a central difference
     whose +-1e-6 step straddles a cut is wrong, not the gradient. Entries that disagree are recomputed with
-    steps of 1e-7 and 1e-8; where those two agree (smooth at that scale) their value replaces the estimate.
-    Returns the refined estimates and how many entries were refined; a wrong gradient stays wrong."""
-    refined, n = [f.copy() for f in fd], 0
+    steps of 1e-7 and 1e-8, central first, then one-sided on either side (a cut closer than 1e-7 lies on one
+    side only); the first pair that agrees (smooth at that scale) replaces the estimate. The kernel's value is
+    never consulted beyond choosing which entries to recompute, so a wrong gradient stays wrong. A Gaussian
+    sitting on a cut has all its parameters straddle it, so the count returned is of Gaussians refined (rows
+    of the parameter arrays), with the refined estimates."""
+    refined, rows = [f.copy() for f in fd], set()
     for k, (f, g) in enumerate(zip(fd, got)):
         scale = max(np.abs(f).max(), 1e-8)
         for idx in zip(*np.nonzero(np.abs(g - f) > tol * scale)):
-            a = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-7)
-            b = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-8)
-            if abs(a - b) <= 1e-3 * max(abs(a), 1.0):
-                refined[k][idx] = a
-                n += 1
-    return refined, n
+            for side in (0, 1, -1):
+                a = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-7, side)
+                b = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-8, side)
+                if abs(a - b) <= 1e-3 * max(abs(a), 1.0):
+                    refined[k][idx] = a
+                    rows.add(int(idx[0]))
+                    break
+    return refined, len(rows)
 
 
 @pytest.mark.parametrize("schedule", ["rows", "tiles", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_gradients_match_finite_differences(arch, trial, schedule):
-    rng = np.random.default_rng()
+def test_gradients_match_finite_differences(arch, trial, schedule, seed=None):
+    seed = np.random.SeedSequence().entropy if seed is None else seed  # fresh each run, named on failure
+    rng = np.random.default_rng(seed)
     n = 10
     means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
     g = GaussianParams.cast(means, np.log(rng.uniform(0.05, 0.2, (n, 3))), rng.standard_normal((n, 4)),
@@ -186,11 +193,11 @@ def test_gradients_match_finite_differences(arch, trial, schedule):
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
     fd, n_refined = refine_at_discontinuities(fd, [getattr(grads, k).astype(np.float64) for k in names], p64, cam,
                                               Wc, Wd)
-    assert n_refined <= 3, f"{n_refined} entries needed a smaller finite-difference step"
+    assert n_refined <= 2, f"{n_refined} Gaussians needed a smaller finite-difference step (seed {seed})"
     for name, want in zip(names, fd):
         got = getattr(grads, name).astype(np.float64)
         rel = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-8)
-        assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch}"
+        assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch} (seed {seed})"
 
 
 def test_numpy_tile_rasterizer_agrees():
