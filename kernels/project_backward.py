@@ -13,11 +13,8 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import FOV_CLAMP
 
-from .project import quat_to_rotmat
-from .raster_backward import NGRAD, Grad
-
-Vec3 = ti.types.vector(3, ti.f32)
-Vec4 = ti.types.vector(4, ti.f32)
+from .project import Vec3, Vec4, quat_to_rotmat
+from .raster_backward import Grad
 NGEO = 10  # per Gaussian: dL/dmean (3), dL/dlog_scale (3), dL/dquat (4)
 Geo = ti.types.vector(NGEO, ti.f32)
 

@@ -71,6 +71,19 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD):
 
 
 @ti.func
+def _alpha_box_in_bin(p, x0, x1, y0, y1):
+    """The pixel box [u0, u1) x [v0, v1) of slot row p's alpha >= 1/255 box (see raster_forward.pack) clipped
+    to the bin [x0, x1) x [y0, y1); clamped in float before the cast, since a Gaussian near the camera plane
+    has a huge 2D mean."""
+    mx, my, ex, ey = p[0], p[1], p[11], p[12]
+    u0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
+    u1 = ti.cast(ti.min(ti.max(ti.floor(mx + ex) + 1.0, x0), x1), ti.i32)
+    v0 = ti.cast(ti.min(ti.max(ti.ceil(my - ey), y0), y1), ti.i32)
+    v1 = ti.cast(ti.min(ti.max(ti.floor(my + ey) + 1.0, y0), y1), ti.i32)
+    return u0, u1, v0, v1
+
+
+@ti.func
 def _zero_unreached(t, n_tiles, begin, tile_start: ti.template(), grad_slot: ti.template()):
     """Zero bin t's slots behind every pixel's last contributor (begin .. the next bin's start).
 
@@ -117,13 +130,8 @@ def backward_tiles_kernel(
             j = start + jj
             acc = ti.Vector.zero(ti.f32, NGRAD)
             p = packed[j]
-            mx, my, ex, ey = p[0], p[1], p[11], p[12]
-            if ex > 0:  # only the pixels of the box where alpha can reach 1/255 (see raster_forward.pack)
-                # clamp in float before the cast: a Gaussian near the camera plane has a huge 2D mean
-                bu0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
-                bu1 = ti.cast(ti.min(ti.max(ti.floor(mx + ex) + 1.0, x0), x1), ti.i32)
-                bv0 = ti.cast(ti.min(ti.max(ti.ceil(my - ey), y0), y1), ti.i32)
-                bv1 = ti.cast(ti.min(ti.max(ti.floor(my + ey) + 1.0, y0), y1), ti.i32)
+            if p[11] > 0:  # only the pixels of the box where alpha can reach 1/255
+                bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
                 for v in range(bv0, bv1):
                     for u in range(bu0, bu1):
                         if jj < last[v, u]:
@@ -215,13 +223,10 @@ def backward_rows_kernel(
         while jj >= 0:
             j = start + jj
             p = packed[j]
-            mx, my, ex, ey = p[0], p[1], p[11], p[12]
+            mx, my = p[0], p[1]
             acc = ti.Vector.zero(ti.f32, NGRAD)
-            bu0 = ti.cast(ti.min(ti.max(ti.ceil(mx - ex), x0), x1), ti.i32)
-            bu1 = ti.cast(ti.min(ti.max(ti.floor(mx + ex) + 1.0, x0), x1), ti.i32)
-            if ex > 0 and bu0 < bu1:  # the box meets the bin (so |dx| stays bounded in the lanes)
-                bv0 = ti.cast(ti.min(ti.max(ti.ceil(my - ey), y0), y1), ti.i32)
-                bv1 = ti.cast(ti.min(ti.max(ti.floor(my + ey) + 1.0, y0), y1), ti.i32)
+            bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
+            if p[11] > 0 and bu0 < bu1:  # the box meets the bin (so |dx| stays bounded in the lanes)
                 a, b, c, op, thr = p[2], p[3], p[4], p[5], p[10]
                 cr, cg, cb, z = p[6], p[7], p[8], p[9]
                 dop = op * (1.0 - op)  # d sigma / d logit
