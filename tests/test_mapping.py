@@ -257,3 +257,45 @@ def test_keyframe_seen_checks_frustum_validity_and_occlusion():
     expect[inside] &= kd[kv[inside], ku[inside]] == 2.0
     assert expect.sum() > 100 and (~expect & (depth > 0)).sum() > 100  # both kinds present
     np.testing.assert_array_equal(got, expect)
+
+
+def test_psnr_protocols_on_hand_made_images():
+    """psnr over every pixel, and SplaTAM's protocol (both images zeroed where depth is invalid, MSE over
+    all pixels), against values worked out by hand on fresh random images."""
+    from onlinepg_ti.mapping.quality import psnr, psnr_depth_masked
+
+    rng = np.random.default_rng()
+    H, W = 12, 10
+    target = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
+    target[5, 5] = 0.5
+    rendered = target.copy()
+    depth = np.ones((H, W), np.float32)
+    depth[:3] = 0  # 30 of 120 pixels without depth
+    rendered[:3] = 1.0 - target[:3]  # wrong only where depth is invalid
+    rendered[5, 5] += 0.2  # and one channel triple off by 0.2 elsewhere
+    err_valid = 3 * 0.2 ** 2
+    err_invalid = float(((1.0 - 2 * target[:3]) ** 2).sum())
+    n = H * W * 3
+    assert abs(psnr_depth_masked(rendered, target, depth) - (-10 * np.log10(err_valid / n))) < 1e-3
+    assert abs(psnr(rendered, target) - (-10 * np.log10((err_valid + err_invalid) / n))) < 1e-3
+    # all-valid depth makes the two protocols one, clipping included
+    assert psnr_depth_masked(rendered + 2.0, target, np.ones((H, W))) == psnr(rendered + 2.0, target)
+
+
+def test_view_quality_seen_exact_ceiling():
+    """psnr_seen_exact replaces the seen pixels by the truth: all seen is exact (inf), none seen is the PSNR."""
+    from onlinepg_ti.mapping.quality import view_quality
+
+    rng = np.random.default_rng()
+    H, W = 8, 9
+    rgb = rng.integers(0, 256, (H, W, 3)).astype(np.uint8)
+    depth = rng.uniform(0.5, 3, (H, W)).astype(np.float32)
+    out = RenderOutput(rng.uniform(0, 1, (H, W, 3)).astype(np.float32), depth, np.ones((H, W), np.float32))
+    none = view_quality(out, rgb, depth, np.zeros((H, W), bool))
+    assert none["psnr_seen_exact"] == none["psnr"] and none["kf_seen"] == 0
+    assert view_quality(out, rgb, depth, np.ones((H, W), bool))["psnr_seen_exact"] == float("inf")
+    half = np.zeros((H, W), bool)
+    half[:4] = True
+    q = view_quality(out, rgb, depth, half)
+    err = (out.color - rgb / 255.0) ** 2
+    assert abs(q["psnr_seen_exact"] + 10 * np.log10(err[4:].sum() / err.size)) < 1e-3 and q["kf_seen"] == 0.5

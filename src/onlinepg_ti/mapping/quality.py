@@ -17,6 +17,15 @@ def psnr(rendered: np.ndarray, target: np.ndarray) -> float:
     return float("inf") if mse == 0 else -10.0 * np.log10(mse)
 
 
+def psnr_depth_masked(rendered: np.ndarray, target: np.ndarray, depth: np.ndarray) -> float:
+    """PSNR in dB as SplaTAM's evaluation computes it: both images multiplied by the valid-depth mask, the
+    MSE then taken over all pixels and channels, so pixels without depth count as exact (and still count
+    in the mean). The protocol of the 3DGS SLAM papers whose PSNRs OnlinePG's mapping is compared with;
+    ``psnr`` (every pixel) is the stricter headline."""
+    valid = (depth > 0)[..., None]
+    return psnr(np.where(valid, np.clip(rendered, 0, 1), 0.0), np.where(valid, target, 0.0))
+
+
 def depth_l1_cm(rendered_depth: np.ndarray, depth: np.ndarray) -> float:
     """Mean |rendered - observed| depth in centimetres over the pixels with valid observed depth."""
     valid = depth > 0
@@ -63,16 +72,22 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
                  seen: Optional[np.ndarray] = None) -> Dict[str, float]:
     """PSNR and depth L1 over the whole view (the headline numbers), plus diagnostics that separate
     "the map is wrong" from "the map never saw it": ``coverage``, the fraction of valid-depth pixels whose
-    silhouette is >= 0.5, ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5, and, given
-    ``seen`` (``keyframe_seen``), ``kf_seen``, the fraction of valid-depth pixels some keyframe observed."""
+    silhouette is >= 0.5, ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5,
+    ``psnr_depth_masked``, the PSNR by SplaTAM's protocol (``psnr_depth_masked``), and, given ``seen``
+    (``keyframe_seen``), ``kf_seen``, the fraction of valid-depth pixels some keyframe observed, and
+    ``psnr_seen_exact``, the PSNR of the rendering with every seen pixel replaced by the truth: what a map
+    perfect wherever a keyframe looked would score, its other pixels as they are (a map can cover a few
+    unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it)."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
     q = {"psnr": psnr(out.color, col), "depth_l1_cm": depth_l1_cm(out.depth, depth),
          "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
-         "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan")}
+         "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan"),
+         "psnr_depth_masked": psnr_depth_masked(out.color, col, depth)}
     if seen is not None:
         q["kf_seen"] = float(seen[valid].mean()) if valid.any() else float("nan")
+        q["psnr_seen_exact"] = psnr(np.where(seen[..., None], col, np.clip(out.color, 0, 1)), col)
     return q
 
 
@@ -80,7 +95,8 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     rows: List[Dict[str, float]] = list(rows)
     if not rows:
         return {"views": 0}
-    keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "kf_seen") if k in rows[0]]
+    keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "psnr_depth_masked", "kf_seen",
+                                 "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered
         v = np.asarray(values, np.float64)
