@@ -24,6 +24,7 @@ mapping:
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
   visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
+  occlusion_cull: true  # ... and, after the first iteration's renders, only those some pixel reached
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05

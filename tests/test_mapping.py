@@ -206,8 +206,8 @@ def test_visible_only_leaves_unseen_gaussians_and_their_moments_alone():
             assert np.array_equal(after[k][n_seen:], before[k][n_seen:]), k  # unseen: untouched
     assert not np.array_equal(after["p/means"][:n_seen], before["p/means"][:n_seen])  # seen: optimised
     assert after["step_count"] == before["step_count"] + 5
-    # the dense schedule moves the unseen ones by their moments
-    m.cfg.visible_only = False
+    # the dense schedule (no culling at all) moves the unseen ones by their moments
+    m.cfg.visible_only = m.cfg.occlusion_cull = False
     m.store.restore(before)
     m.optimize()
     assert not np.array_equal(m.store.params().means[n_seen:], before["p/means"][n_seen:])
@@ -280,6 +280,51 @@ def test_psnr_protocols_on_hand_made_images():
     assert abs(psnr(rendered, target) - (-10 * np.log10((err_valid + err_invalid) / n))) < 1e-3
     # all-valid depth makes the two protocols one, clipping included
     assert psnr_depth_masked(rendered + 2.0, target, np.ones((H, W))) == psnr(rendered + 2.0, target)
+
+
+def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():
+    """Gaussians behind an opaque wall touch the view but no pixel reaches them: after the first iteration
+    they are dropped, so their parameters and stale Adam moments stay as they were; without the cull the
+    moments move them."""
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m.optimize()
+    n_wall = len(m)
+    m.store._p["opacity_logits"][:n_wall] = 8.0  # opaque: every pixel saturates on the wall
+    k = 20
+    hidden = GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.5, 3.0, k),
+                                           rng.uniform(0.7, 1.3, k)], 1),  # the wall is the plane y = 0
+                                 np.full((k, 3), -3.0), np.tile([1.0, 0, 0, 0], (k, 1)), np.zeros(k),
+                                 rng.uniform(0, 1, (k, 3)))
+    m.store.append(hidden)
+    m.store._m["means"][n_wall:] = 0.3
+    m.store._v["means"][n_wall:] = 0.01
+    before = m.store.state_dict()
+    m.optimize()
+    after = m.store.state_dict()
+    # (a wall Gaussian may hide behind its opaque neighbours too)
+    assert m.stats.touching == n_wall + k and 0.9 * n_wall < m.stats.optimised <= n_wall
+    for key in before:
+        if key.startswith(("p/", "m/", "v/")):
+            assert np.array_equal(after[key][n_wall:], before[key][n_wall:]), key
+    assert not np.array_equal(after["p/means"][:n_wall], before["p/means"][:n_wall])
+    m.cfg.occlusion_cull = False
+    m.store.restore(before)
+    m.optimize()
+    assert m.stats.optimised == n_wall + k
+    assert not np.array_equal(m.store.params().means[n_wall:], before["p/means"][n_wall:])
+
+
+def test_occlusion_cull_changes_nothing_when_every_gaussian_is_reached():
+    seed = int(np.random.default_rng().integers(1 << 30))
+    stores = []
+    for cull in (True, False):
+        m, *_ = small_mapper(np.random.default_rng(seed), iterations=6, occlusion_cull=cull)
+        m.optimize()
+        assert m.stats.optimised == len(m)
+        stores.append(m.store.state_dict())
+    for key in stores[0]:
+        assert np.array_equal(stores[0][key], stores[1][key]), key
 
 
 def test_view_quality_seen_exact_ceiling():

@@ -319,3 +319,41 @@ def test_cpu_and_other_archs_give_the_same_images():
         for name in ("means", "colors", "opacity_logits"):
             x, y = getattr(ga, name), getattr(gc, name)
             assert np.linalg.norm(x - y) <= 1e-3 * np.linalg.norm(y) + 1e-7, (a, name)
+
+
+def test_walked_gaussians_carry_every_gradient(arch):
+    """Rasterizer.walked on a view half blocked by an opaque wall: the Gaussians it leaves out get exactly zero
+    gradients, and rendering only the walked ones gives the same image (up to the <= 1 % a pixel that stopped
+    on a dropped Gaussian may add) and the same gradients."""
+    rng = np.random.default_rng()
+    xs, ys = np.meshgrid(np.arange(-1.6, 0.2, 0.04), np.arange(-1.2, 1.2, 0.04))
+    wall = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 2.0)], 1)
+    behind = np.stack([rng.uniform(-2, 2, 600), rng.uniform(-1.5, 1.5, 600), rng.uniform(3, 4, 600)], 1)
+    n_wall = len(wall)
+    means = np.concatenate([wall, behind])
+    n = len(means)
+    log_scales = np.log(np.concatenate([np.full((n_wall, 3), 0.04), rng.uniform(0.03, 0.2, (n - n_wall, 3))]))
+    logits = np.concatenate([np.full(n_wall, 6.0), rng.uniform(-1, 3, n - n_wall)])
+    g = GaussianParams.cast(means, log_scales, rng.standard_normal((n, 4)), logits, rng.uniform(0, 1, (n, 3)))
+    cam = small_camera()
+    ras = Rasterizer()
+    out = ras.render(g, cam)
+    walked = ras.walked(out)
+    touching = ras.touches(g, cam)
+    hidden = ~walked & touching
+    assert not walked[~touching].any()
+    # behind the wall (x < -0.2 at z = 3..4 projects inside it) most are hidden; right of it none need be
+    assert hidden[n_wall:].sum() > 50 and walked[n_wall:].sum() > 50, (hidden.sum(), walked.sum())
+    gc = rng.standard_normal((cam.height, cam.width, 3)).astype(np.float32)
+    gd = rng.standard_normal((cam.height, cam.width)).astype(np.float32)
+    full = ras.backward(out, gc, gd)
+    idx = np.nonzero(walked)[0]
+    sub = GaussianParams(*(getattr(g, k)[idx] for k in ("means", "log_scales", "quats", "opacity_logits", "colors")))
+    out_sub = ras.render(sub, cam)
+    part = ras.backward(out_sub, gc, gd)
+    err = np.abs(out_sub.color - out.color).max(-1)
+    assert err.max() <= 0.01 and np.mean(err > 1e-5) < 0.01, (err.max(), np.mean(err > 1e-5))
+    for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
+        x = getattr(full, name)
+        assert (x[~walked] == 0).all(), name
+        np.testing.assert_allclose(getattr(part, name), x[walked], atol=1e-3 * np.abs(x).max(), err_msg=name)

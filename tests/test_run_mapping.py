@@ -31,6 +31,13 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     t = json.loads((out / "timings.json").read_text())
     assert t["stages_s"]["optimize"] > 0 and t["gaussians"] == len(v) and t["rejected_steps"] == 0
     assert len(t["per_keyframe"]) == 8 and "optimize" in t["stages_run"]
+    per = t["per_keyframe"]
+    # the first keyframe's iterations see every Gaussian it inserted (pruning afterwards only removes)
+    assert per[0]["optimised"] >= per[0]["gaussians"] > 0
+    # each touching Gaussian covers a tile at least: a render has at least as many pairs as its Gaussians
+    assert all(r["optimised"] > 0 and r["pairs_per_render"] >= r["optimised"] / 3 for r in per), per
+    # 6 iterations over the keyframe and min(2, earlier keyframes) history keyframes, one render each
+    assert [r["renders"] for r in per] == [6 * (1 + min(2, k)) for k in range(8)], per
     q = json.loads((out / "quality.json").read_text())
     assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
     # even this short schedule at a quarter resolution reproduces the views it mapped

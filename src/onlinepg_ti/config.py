@@ -54,6 +54,9 @@ class MappingConfig:
     # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
     # the others, and their Adam moments, wait untouched); false: every Gaussian takes every Adam step
     visible_only: bool = True
+    # true (with batch = all): after the first iteration, only the Gaussians some pixel of the views reached
+    # (not those behind the surfaces they show) take the remaining steps (mapping/mapper.py)
+    occlusion_cull: bool = True
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05

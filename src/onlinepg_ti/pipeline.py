@@ -38,6 +38,7 @@ from .reference.fusion import ReferenceFusion
 log = logging.getLogger("onlinepg_ti")
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
 CHECKPOINT = "checkpoint.npz"
+KF_TIME_COLUMNS = 8  # _Loop.kf_times row width
 
 
 @dataclass
@@ -85,7 +86,9 @@ class _Loop:
     wall_before: float = 0.0  # wall time of earlier (interrupted) processes of this run
     stages: Dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
     warnings: List[str] = field(default_factory=list)
-    kf_times: List[List[float]] = field(default_factory=list)  # per keyframe: index, insert s, optimise s, Gaussians
+    # per keyframe: index, insert s, optimise s, Gaussians, Gaussians touching its views, Gaussians optimised,
+    # tile-Gaussian pairs per render, renders
+    kf_times: List[List[float]] = field(default_factory=list)
 
 
 def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, mapper, local=None) -> None:
@@ -100,7 +103,7 @@ def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, m
     d["loop/stages"] = np.array([loop.stages[s] for s in STAGES], np.float64)
     d["loop/wall"] = np.array(wall, np.float64)
     d["loop/warnings"] = np.array(loop.warnings, dtype=str)
-    d["loop/kf_times"] = np.array(loop.kf_times, np.float64).reshape(-1, 4)
+    d["loop/kf_times"] = np.array(loop.kf_times, np.float64).reshape(-1, KF_TIME_COLUMNS)
     d["config"] = np.array(_config_text(cfg))
     write_npz(path, **d)
 
@@ -136,7 +139,8 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     loop = _Loop(int(ints[0]), int(ints[1]), int(ints[2]), float(d["loop/wall"]))
     loop.stages = {s: float(v) for s, v in zip(STAGES, d["loop/stages"])}
     loop.warnings = [str(w) for w in d["loop/warnings"]]
-    loop.kf_times = d["loop/kf_times"].tolist()
+    kt = d["loop/kf_times"]  # checkpoints before the last four columns have 4; they read as unknown (-1)
+    loop.kf_times = np.pad(kt, ((0, 0), (0, KF_TIME_COLUMNS - kt.shape[1])), constant_values=-1).tolist()
     return loop
 
 
@@ -291,7 +295,9 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                 stages["preprocess"] += time.perf_counter() - t3
                 stages["cluster"] += local.push(obs)
             if mapper is not None:
-                loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper))])
+                loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper)), float(mapper.stats.touching),
+                                      float(mapper.stats.optimised),
+                                      mapper.stats.pairs_per_render, float(mapper.stats.renders)])
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
         loop.next_step = step + 1
@@ -351,8 +357,12 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     if mapper is not None:
         timings["gaussians"] = len(mapper)
         timings["rejected_steps"] = mapper.stats.rejected_steps
+        # touching: Gaussians touching one of the keyframe's views; optimised: those its iterations after the
+        # first worked on (mapping.occlusion_cull); pairs_per_render: the mean tile-Gaussian pairs of its renders
+        # (the compositing load); renders: how many
         timings["per_keyframe"] = [{"frame": int(r[0]), "insert_s": round(r[1], 4), "optimize_s": round(r[2], 4),
-                                    "gaussians": int(r[3])} for r in loop.kf_times]
+                                    "gaussians": int(r[3]), "touching": int(r[4]), "optimised": int(r[5]),
+                                    "pairs_per_render": round(r[6]), "renders": int(r[7])} for r in loop.kf_times]
     write_json(out_dir / "timings.json", timings)
     result = RunResult(out_dir, int(frames_done), n_kf, n_kf_priors, len(grid.coords),
                        len(instances), timings, partial=error is not None, warnings=warnings)

@@ -15,6 +15,12 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    (``Rasterizer.touches``), written back afterwards. The others would get zero gradients anyway; this way
    their stale Adam moments do not move them either (selective Adam, as gsplat's), and the per-step work
    (projection, Adam, the finite-check snapshot) scales with what the views see, not with the whole map.
+   ``occlusion_cull`` (default, with ``batch = all``): from the first iteration's step on, only the Gaussians
+   that some pixel of the 6 views reached in its renders (``Rasterizer.walked``) are stepped and rendered;
+   the others sit behind surfaces the views saturate on, have exactly zero gradients there, and are left
+   alone (moments included), like the Gaussians outside the views. Views that look through a doorway into rooms mapped earlier touch twice the
+   Gaussians they reach; without this their cost grows with the map behind the walls. An approximation
+   after the first step: a dropped Gaussian that the next 19 steps would uncover stays as it is.
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
@@ -78,7 +84,10 @@ class MapperStats:
     rejected_steps: int = 0
     last_loss: float = float("nan")
     history: List[int] = field(default_factory=list)
-    optimised: int = 0  # Gaussians the last keyframe's iterations optimised
+    touching: int = 0  # Gaussians touching one of the last keyframe's views
+    optimised: int = 0  # of those, the ones its iterations after the first optimised (occlusion_cull)
+    pairs_per_render: float = 0.0  # mean tile-Gaussian pairs of the last keyframe's renders (their compositing load)
+    renders: int = 0  # renders (each with its backward) of the last keyframe's iterations
 
 
 def _accumulate(total: Optional[Gradients], g: Gradients, w: float) -> Gradients:
@@ -88,6 +97,11 @@ def _accumulate(total: Optional[Gradients], g: Gradients, w: float) -> Gradients
     for k in names:
         getattr(total, k).__iadd__(getattr(g, k) * w)
     return total
+
+
+def _take(g: Gradients, idx: np.ndarray) -> Gradients:
+    return Gradients(*(getattr(g, k)[idx] for k in ("means", "log_scales", "quats", "opacity_logits", "colors",
+                                                      "mean2d")))
 
 
 def _finite(g: Gradients) -> bool:
@@ -107,6 +121,7 @@ class GaussianMapper:
         self.insertion = InsertionConfig(cfg.insert_stride, cfg.insert_silhouette, cfg.insert_depth_error, max_depth)
         self.keyframes: List[KeyframeView] = []
         self.stats = MapperStats()
+        self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
 
     def __len__(self) -> int:
         return len(self.store)
@@ -147,8 +162,14 @@ class GaussianMapper:
         return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
 
     def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
-                  store: Optional[GaussianStore] = None):
+                  store: Optional[GaussianStore] = None, walked: Optional[np.ndarray] = None):
+        """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``walked`` (bool per Gaussian of
+        the store), when given, is or-ed with the Gaussians the render reached."""
         out = self.rasterizer.render((self.store if store is None else store).params(), view.camera)
+        self._pairs += out.ctx["pairs"]
+        self._renders += 1
+        if walked is not None:
+            walked |= self.rasterizer.walked(out)
         loss, g_rgb, g_d = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha)
         return loss, _accumulate(total, self.rasterizer.backward(out, g_rgb, g_d), weight)
 
@@ -169,17 +190,31 @@ class GaussianMapper:
             if not seen.all():
                 idx = np.nonzero(seen)[0]
                 store = self.store.subset(idx)
-        self.stats.optimised = len(store)
+        self.stats.optimised = self.stats.touching = len(store)
+        self._pairs, self._renders = 0, 0
         loss = float("nan")
+        cull = self.cfg.occlusion_cull and self.cfg.batch == "all" and self.cfg.iterations > 1
+        outer, inner_idx = store, None
         for it in range(self.cfg.iterations if len(store) else 0):
             batch = views if self.cfg.batch == "all" else [views[it % len(views)]]
+            walked = np.zeros(len(store), bool) if cull and it == 0 else None
             total, loss = None, 0.0
             for v in batch:
-                lv, total = self.view_loss(v, 1.0 / len(batch), total, store)
+                lv, total = self.view_loss(v, 1.0 / len(batch), total, store, walked)
                 loss += lv / len(batch)
+            if walked is not None and walked.any() and not walked.all():
+                # the others' gradients are exactly zero: step only the walked ones, from here on
+                inner_idx = np.nonzero(walked)[0]
+                store = outer.subset(inner_idx)
+                total = _take(total, inner_idx)
+                self.stats.optimised = len(store)
             self._safe_step(total, loss, store)
+        if inner_idx is not None:
+            outer.assign(inner_idx, store)
         if idx is not None:
-            self.store.assign(idx, store)
+            self.store.assign(idx, outer)
+        self.stats.pairs_per_render = self._pairs / max(self._renders, 1)
+        self.stats.renders = self._renders
         self.prune()
         self.stats.last_loss = loss
         return loss

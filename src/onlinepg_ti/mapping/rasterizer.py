@@ -191,6 +191,30 @@ class Rasterizer:
         rect = self._project(g, cam, _w2c(cam))[4][:len(g)]
         return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
 
+    @staticmethod
+    def walked(out: RenderOutput) -> np.ndarray:
+        """Which Gaussians of a render some pixel's compositing reached: those with a slot before the last
+        contributor of some pixel of its bin. The others lie behind what the pixels had saturated on (or
+        reach them with alpha < 1/255): they add nothing and their gradients are exactly zero. A render
+        without them is the same image but where a pixel's compositing stopped on one of them (it stops
+        without adding the Gaussian that would take T below 1e-4): that pixel then goes on, and can add at
+        most the T < 1 / (1 - ALPHA_MAX) x 1e-4 = 0.01 it had left."""
+        c = out.ctx
+        n = len(c["g"])
+        walked = np.zeros(n, bool)
+        if not c["pairs"]:
+            return walked
+        ty, tx = c["tiles_y"], c["tiles_x"]
+        H, W = c["last"].shape
+        last = np.zeros((ty * BIN, tx * BIN), np.int32)
+        last[:H, :W] = c["last"]
+        bin_last = last.reshape(ty, BIN, tx, BIN).max(axis=(1, 3)).ravel()  # slots any pixel of the bin walked
+        count = c["tile_count"]
+        slot_bin = np.repeat(np.arange(len(count)), count)
+        rank = np.arange(c["pairs"]) - c["tile_start"][slot_bin]
+        walked[c["gauss_ids"][:c["pairs"]][rank < bin_last[slot_bin]]] = True
+        return walked
+
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
         from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
 
@@ -221,8 +245,8 @@ class Rasterizer:
         forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
                 bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
         ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
-                   tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last, pairs=pairs, pair_slot=pair_slot,
-                   offset_end=offset_end)
+                   tile_count=tile_count, gauss_ids=gauss_ids, tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last,
+                   pairs=pairs, pair_slot=pair_slot, offset_end=offset_end)
         return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, ctx)
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
