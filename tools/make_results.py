@@ -162,10 +162,25 @@ def _mapping_run(src: Path, run: Path, *extra) -> dict:
     return {"timings": t, "quality": q}
 
 
+def depth_edges(depth, margin: int = 2):
+    """Pixels within ``margin`` pixels of a depth discontinuity (a 4-neighbour farther than max(5 cm, 3 %))."""
+    import numpy as np
+    from scipy.ndimage import binary_dilation
+
+    jump = np.zeros(depth.shape, bool)
+    for a, b, sl_a, sl_b in ((depth[:, 1:], depth[:, :-1], (slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                             (depth[1:], depth[:-1], (slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
+        j = np.abs(a - b) > np.maximum(0.05, 0.03 * np.minimum(a, b))
+        jump[sl_a] |= j
+        jump[sl_b] |= j
+    return binary_dilation(jump, iterations=margin)
+
+
 def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
     """Synthetic scenes: on the quality views, the sensor's noise floor (mean |observed - noise-free depth|)
     and the map's depth L1 against the noise-free depth, over the pixels with valid observed depth (those the
-    headline depth L1 averages). The noise-free depth is ray cast again from the scene's generator."""
+    headline depth L1 averages), also split into pixels near a depth edge of the noise-free depth
+    (``depth_edges``) and the rest. The noise-free depth is ray cast again from the scene's generator."""
     import numpy as np
 
     from onlinepg_ti import backend
@@ -183,15 +198,28 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
     ras = Rasterizer()
     out = {}
     for view in ("keyframes", "non_keyframes"):
-        floor, err = [], []
+        floor, err, edge_share, err_edge, err_flat, signed_flat, tz_flat = [], [], [], [], [], [], []
         for r in quality[view]["frames"]:
             f = seq.load(r["frame"])
             clean = raycast(f.pose, f.intrinsics, prims)[0]
             valid = f.depth > 0
-            rendered = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics)).depth
+            out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics))
+            rendered = out_r.depth
+            e = np.abs(rendered - clean) * 100
+            edge = depth_edges(clean)
             floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
-            err.append(np.abs(rendered[valid] - clean[valid]).mean() * 100)
-        out[view] = {"noise_floor_cm": float(np.mean(floor)), "depth_l1_clean_cm": float(np.mean(err))}
+            err.append(e[valid].mean())
+            edge_share.append((valid & edge).sum() / valid.sum())
+            err_edge.append(e[valid & edge].mean() if (valid & edge).any() else np.nan)
+            flat = valid & ~edge
+            err_flat.append(e[flat].mean())
+            signed_flat.append((rendered - clean)[flat].mean() * 100)
+            # the expected depth sum w_i z_i falls short of the surface by about T z where T is left over
+            tz_flat.append(((1.0 - out_r.alpha) * clean)[flat].mean() * 100)
+        out[view] = {"noise_floor_cm": float(np.mean(floor)), "depth_l1_clean_cm": float(np.mean(err)),
+                     "edge_share": float(np.mean(edge_share)), "depth_l1_clean_edge_cm": float(np.nanmean(err_edge)),
+                     "depth_l1_clean_off_edge_cm": float(np.mean(err_flat)),
+                     "signed_clean_off_edge_cm": float(np.mean(signed_flat)), "residual_Tz_off_edge_cm": float(np.mean(tz_flat))}
     return out
 
 
@@ -220,16 +248,25 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
              "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
              "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
-             "(320x240), insertion at every 4th depth pixel the map does not explain. The runs are the whole "
+             "(320x240), insertion at every 4th depth pixel the map does not explain, each keyframe's iterations "
+             "on the Gaussians its views touch and, after the first step, reach (`mapping.visible_only`, "
+             "`mapping.occlusion_cull`). The runs are the whole "
              "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
              "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
              "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
              "(silhouette >= 0.5); *PSNR covered* = PSNR over those pixels only (a diagnostic: the headline PSNR "
              "is over all pixels); *seen by a keyframe* = share of valid-depth pixels whose surface point some "
              "keyframe observed (its depth agrees within max(5 cm, 3 %)): Gaussians are inserted only at "
-             "keyframes, so this bounds the coverage a keyframe-only mapper can reach on the other frames.", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | seen by a keyframe | PSNR covered (dB) |",
-             "|---|---|---|---|---|---|---|"]
+             "keyframes, so this bounds the coverage a keyframe-only mapper can reach on the other frames. "
+             "*PSNR, SplaTAM protocol* = both images zeroed where the observed depth is invalid, MSE over all "
+             "pixels (`quality.psnr_depth_masked`), as SplaTAM's evaluation and the 3DGS SLAM papers that "
+             "follow it report PSNR; it differs from the headline only where depth is missing. *PSNR if seen "
+             "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
+             "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
+             "inserts only at keyframes, from their depth, can reach.", "",
+             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | seen by a keyframe | PSNR covered (dB) | "
+             "PSNR, SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     names = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
     for key in ("room", "redwood"):
         if key not in rows:
@@ -238,17 +275,28 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
             q = rows[key]["quality"][view]
             lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
                          f"{q['depth_l1_cm']:.2f} | {100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
-                         f"{q['psnr_covered']:.2f} |")
+                         f"{q['psnr_covered']:.2f} | {q['psnr_depth_masked']:.2f} | "
+                         f"{q['psnr_seen_exact']:.2f} |")
     c = rows["room"]["clean"]
     lines += ["", "The headline depth L1 is against the observed depth, which on the synthetic room carries the "
               "simulated Kinect noise (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2). Against "
               "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
-              "tools/make_results.py), on the same views and pixels:", "",
+              "tools/make_results.py), on the same views and pixels, and split at the depth edges of the "
+              "noise-free depth (pixels within 2 px of a jump larger than max(5 cm, 3 %), `depth_edges`), where "
+              "a splat blends the near and the far surface. *signed* = mean (rendered - noise-free); *T x depth* "
+              "= mean of the transmittance left after compositing times the depth: the rendered depth is the "
+              "expected depth sum w_i z_i (as SplaTAM and MonoGS render it), which falls short of the surface by "
+              "about that much where the Gaussians do not saturate the pixel:", "",
               "| room views | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 vs observed (cm) | "
-              "map depth L1 vs noise-free (cm) |", "|---|---|---|---|"]
+              "map depth L1 vs noise-free (cm) | pixels near a depth edge | vs noise-free near edges (cm) | "
+              "vs noise-free elsewhere (cm) | elsewhere, signed (cm) | elsewhere, T x depth (cm) |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for view in ("keyframes", "non_keyframes"):
         lines.append(f"| {view.replace('_', '-')} | {c[view]['noise_floor_cm']:.2f} | "
-                     f"{rows['room']['quality'][view]['depth_l1_cm']:.2f} | {c[view]['depth_l1_clean_cm']:.2f} |")
+                     f"{rows['room']['quality'][view]['depth_l1_cm']:.2f} | {c[view]['depth_l1_clean_cm']:.2f} | "
+                     f"{100 * c[view]['edge_share']:.1f}% | {c[view]['depth_l1_clean_edge_cm']:.2f} | "
+                     f"{c[view]['depth_l1_clean_off_edge_cm']:.2f} | {c[view]['signed_clean_off_edge_cm']:.2f} | "
+                     f"{c[view]['residual_Tz_off_edge_cm']:.2f} |")
     lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
               "the paper's per-stage split:", "",
               "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
@@ -281,13 +329,17 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "machine."]
     per = rows["apartment"]["timings"]["per_keyframe"]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes):", "", "| keyframes | Gaussians at the end of the block | optimise s / keyframe | "
-              "insert s / keyframe |", "|---|---|---|---|"]
+              "10 keyframes). *optimised* = Gaussians touching one of the keyframe's views (the ones its 20 "
+              "iterations work on); *pairs per render* = tile-Gaussian pairs of one of its renders, the "
+              "compositing load; *ns per pair* = optimise time / (renders x pairs per render):", "",
+              "| keyframes | Gaussians at the end of the block | optimised / keyframe | pairs per render | "
+              "optimise s / keyframe | ns per pair | insert s / keyframe |", "|---|---|---|---|---|---|---|"]
     for a in range(0, len(per), 10):
         blk = per[a:a + 10]
-        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | "
-                     f"{sum(r['optimize_s'] for r in blk) / len(blk):.2f} | "
-                     f"{sum(r['insert_s'] for r in blk) / len(blk):.3f} |")
+        m = lambda key: sum(r[key] for r in blk) / len(blk)
+        ns = sum(r["optimize_s"] for r in blk) / sum(r["renders"] * r["pairs_per_render"] for r in blk) * 1e9
+        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('optimised'):.0f} | "
+                     f"{m('pairs_per_render'):.0f} | {m('optimize_s'):.2f} | {ns:.0f} | {m('insert_s'):.3f} |")
     lines.append("")
     return "\n".join(lines), rows
 
