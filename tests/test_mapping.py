@@ -344,3 +344,38 @@ def test_view_quality_seen_exact_ceiling():
     q = view_quality(out, rgb, depth, half)
     err = (out.color - rgb / 255.0) ** 2
     assert abs(q["psnr_seen_exact"] + 10 * np.log10(err[4:].sum() / err.size)) < 1e-3 and q["kf_seen"] == 0.5
+
+
+def test_occlusion_cull_renders_each_view_with_what_it_reached():
+    """Two views of an opaque wall from either side, an opaque sheet behind it for the first: both views
+    reach something, so nearly every Gaussian keeps being optimised, but the first view stops rendering the
+    sheet and the second the wall it hides: fewer pairs per render, nearly the same map as without the cull."""
+    from onlinepg_ti.mapping.mapper import KeyframeView
+
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m.optimize()
+    n_wall = len(m)
+    m.store._p["opacity_logits"][:n_wall] = 8.0
+    xs, zs = np.meshgrid(np.arange(-1.2, 1.2, 0.06), np.arange(0.3, 1.7, 0.06))  # an opaque sheet behind
+    k = xs.size
+    cluster = GaussianParams.cast(np.stack([xs.ravel(), rng.uniform(0.5, 0.6, k), zs.ravel()], 1),
+                                  np.full((k, 3), np.log(0.05)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 6.0),
+                                  rng.uniform(0, 1, (k, 3)))
+    m.store.append(cluster)
+    back = Camera.from_intrinsics(look_at(np.array([0.0, 2.5, 1.0]), np.array([0.0, 0.0, 1.0])), K)
+    col_b, d_b = rgb / 255.0, np.full((K.height, K.width), 1.9, np.float32)
+    m.keyframes.append(KeyframeView(1, "1", col_b.astype(np.float32), d_b, back))
+    before = m.store.state_dict()
+    results = {}
+    for cull in (False, True):
+        m.store.restore(before)
+        m.cfg.occlusion_cull = cull
+        m.optimize()
+        results[cull] = (m.stats.touching, m.stats.optimised, m.stats.pairs_per_render, m.store.params().means.copy())
+    t_off, o_off, p_off, means_off = results[False]
+    t_on, o_on, p_on, means_on = results[True]
+    assert t_on == t_off == n_wall + k and o_off == n_wall + k
+    assert o_on > 0.8 * (n_wall + k)  # each side is seen by one view: little is dropped for good
+    assert p_on < 0.9 * p_off, (p_on, p_off)
+    assert np.abs(means_on - means_off).max() < 0.01

@@ -16,11 +16,12 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    their stale Adam moments do not move them either (selective Adam, as gsplat's), and the per-step work
    (projection, Adam, the finite-check snapshot) scales with what the views see, not with the whole map.
    ``occlusion_cull`` (default, with ``batch = all``): from the first iteration's step on, only the Gaussians
-   that some pixel of the 6 views reached in its renders (``Rasterizer.walked``) are stepped and rendered;
-   the others sit behind surfaces the views saturate on, have exactly zero gradients there, and are left
-   alone (moments included), like the Gaussians outside the views. Views that look through a doorway into rooms mapped earlier touch twice the
+   that some pixel of the 6 views reached in its renders (``Rasterizer.walked``) are stepped, and each view
+   renders only the ones it reached itself; the others sit behind surfaces that view saturates on, have
+   exactly zero gradients from it, and are left out of it (a Gaussian no view reached is left alone,
+   moments included, like the Gaussians outside the views). Views that look through a doorway into rooms mapped earlier touch twice the
    Gaussians they reach; without this their cost grows with the map behind the walls. An approximation
-   after the first step: a dropped Gaussian that the next 19 steps would uncover stays as it is.
+   after the first step: a dropped Gaussian that the next 19 steps would uncover in a view stays out of it.
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
@@ -35,7 +36,7 @@ import numpy as np
 from ..config import MappingConfig
 from .gaussians import AdamConfig, GaussianStore
 from .insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
-from .rasterizer import Camera, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
+from .rasterizer import Camera, GaussianParams, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 
 log = logging.getLogger("onlinepg_ti")
 
@@ -90,18 +91,27 @@ class MapperStats:
     renders: int = 0  # renders (each with its backward) of the last keyframe's iterations
 
 
-def _accumulate(total: Optional[Gradients], g: Gradients, w: float) -> Gradients:
-    names = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
+_GRADS = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
+_PARAMS = ("means", "log_scales", "quats", "opacity_logits", "colors")
+
+
+def _accumulate(total: Optional[Gradients], g: Gradients, w: float, rows: Optional[np.ndarray] = None,
+                n: int = 0) -> Gradients:
+    """total += w * g, where g holds the Gaussians ``rows`` of a store of ``n`` (all of them if None)."""
+    if rows is None and total is None:
+        return Gradients(*(getattr(g, k) * w for k in _GRADS))
     if total is None:
-        return Gradients(*(getattr(g, k) * w for k in names))
-    for k in names:
-        getattr(total, k).__iadd__(getattr(g, k) * w)
+        total = Gradients(*(np.zeros((n,) + getattr(g, k).shape[1:], np.float32) for k in _GRADS))
+    for k in _GRADS:
+        if rows is None:
+            getattr(total, k).__iadd__(getattr(g, k) * w)
+        else:
+            getattr(total, k)[rows] += getattr(g, k) * w  # rows are distinct
     return total
 
 
 def _take(g: Gradients, idx: np.ndarray) -> Gradients:
-    return Gradients(*(getattr(g, k)[idx] for k in ("means", "log_scales", "quats", "opacity_logits", "colors",
-                                                      "mean2d")))
+    return Gradients(*(getattr(g, k)[idx] for k in _GRADS))
 
 
 def _finite(g: Gradients) -> bool:
@@ -162,16 +172,23 @@ class GaussianMapper:
         return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
 
     def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
-                  store: Optional[GaussianStore] = None, walked: Optional[np.ndarray] = None):
-        """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``walked`` (bool per Gaussian of
-        the store), when given, is or-ed with the Gaussians the render reached."""
-        out = self.rasterizer.render((self.store if store is None else store).params(), view.camera)
+                  store: Optional[GaussianStore] = None, rows: Optional[np.ndarray] = None, want_reached: bool = False):
+        """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``rows`` (indices into the
+        store), when given, renders only those Gaussians (the others get no gradient). Returns the loss, the
+        total and, if ``want_reached``, the Gaussians (store indices) the render reached (``Rasterizer.walked``)."""
+        params = (self.store if store is None else store).params()
+        if rows is not None:
+            params = GaussianParams(*(getattr(params, k)[rows] for k in _PARAMS))
+        out = self.rasterizer.render(params, view.camera)
         self._pairs += out.ctx["pairs"]
         self._renders += 1
-        if walked is not None:
-            walked |= self.rasterizer.walked(out)
+        reached = None
+        if want_reached:
+            w = self.rasterizer.walked(out)
+            reached = np.nonzero(w)[0] if rows is None else rows[w]
         loss, g_rgb, g_d = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha)
-        return loss, _accumulate(total, self.rasterizer.backward(out, g_rgb, g_d), weight)
+        g = self.rasterizer.backward(out, g_rgb, g_d)
+        return loss, _accumulate(total, g, weight, rows, len(self.store if store is None else store)), reached
 
     def optimize(self) -> float:
         """Optimise the newest keyframe with its history (eq. 2, Adam); returns the last iteration's loss."""
@@ -195,19 +212,28 @@ class GaussianMapper:
         loss = float("nan")
         cull = self.cfg.occlusion_cull and self.cfg.batch == "all" and self.cfg.iterations > 1
         outer, inner_idx = store, None
+        rows: List[Optional[np.ndarray]] = [None] * len(views)  # per view, the Gaussians it renders
         for it in range(self.cfg.iterations if len(store) else 0):
-            batch = views if self.cfg.batch == "all" else [views[it % len(views)]]
-            walked = np.zeros(len(store), bool) if cull and it == 0 else None
-            total, loss = None, 0.0
-            for v in batch:
-                lv, total = self.view_loss(v, 1.0 / len(batch), total, store, walked)
+            batch = range(len(views)) if self.cfg.batch == "all" else [it % len(views)]
+            total, loss, reached = None, 0.0, []
+            for j in batch:
+                lv, total, r = self.view_loss(views[j], 1.0 / len(batch), total, store, rows[j], cull and it == 0)
+                reached.append(r)
                 loss += lv / len(batch)
-            if walked is not None and walked.any() and not walked.all():
-                # the others' gradients are exactly zero: step only the walked ones, from here on
-                inner_idx = np.nonzero(walked)[0]
-                store = outer.subset(inner_idx)
-                total = _take(total, inner_idx)
-                self.stats.optimised = len(store)
+            if cull and it == 0:
+                walked = np.zeros(len(store), bool)
+                for r in reached:
+                    walked[r] = True
+                if walked.any():
+                    if not walked.all():
+                        # the others' gradients are exactly zero: step only the reached ones, from here on
+                        inner_idx = np.nonzero(walked)[0]
+                        store = outer.subset(inner_idx)
+                        total = _take(total, inner_idx)
+                        self.stats.optimised = len(store)
+                    # each view renders only what it reached itself (positions in the stepped store)
+                    pos = np.cumsum(walked) - 1
+                    rows = [None if len(r) == len(store) else pos[r] for r in reached]
             self._safe_step(total, loss, store)
         if inner_idx is not None:
             outer.assign(inner_idx, store)
