@@ -329,17 +329,21 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "machine."]
     per = rows["apartment"]["timings"]["per_keyframe"]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes). *optimised* = Gaussians touching one of the keyframe's views (the ones its 20 "
-              "iterations work on); *pairs per render* = tile-Gaussian pairs of one of its renders, the "
-              "compositing load; *ns per pair* = optimise time / (renders x pairs per render):", "",
-              "| keyframes | Gaussians at the end of the block | optimised / keyframe | pairs per render | "
-              "optimise s / keyframe | ns per pair | insert s / keyframe |", "|---|---|---|---|---|---|---|"]
+              "10 keyframes). *touching* = Gaussians touching one of the keyframe's views; *optimised* = those "
+              "its iterations stepped after the first (reached by a pixel of some view, "
+              "`mapping.occlusion_cull`); *pairs per render* = tile-Gaussian pairs of one of its renders (each "
+              "view renders what it reached itself), the compositing load; *ns per pair* = optimise time / "
+              "(renders x pairs per render):", "",
+              "| keyframes | Gaussians at the end of the block | touching / keyframe | optimised / keyframe | "
+              "pairs per render | optimise s / keyframe | ns per pair | insert s / keyframe |",
+              "|---|---|---|---|---|---|---|---|"]
     for a in range(0, len(per), 10):
         blk = per[a:a + 10]
         m = lambda key: sum(r[key] for r in blk) / len(blk)
         ns = sum(r["optimize_s"] for r in blk) / sum(r["renders"] * r["pairs_per_render"] for r in blk) * 1e9
-        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('optimised'):.0f} | "
-                     f"{m('pairs_per_render'):.0f} | {m('optimize_s'):.2f} | {ns:.0f} | {m('insert_s'):.3f} |")
+        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('touching'):.0f} | "
+                     f"{m('optimised'):.0f} | {m('pairs_per_render'):.0f} | {m('optimize_s'):.2f} | {ns:.0f} | "
+                     f"{m('insert_s'):.3f} |")
     lines.append("")
     return "\n".join(lines), rows
 
