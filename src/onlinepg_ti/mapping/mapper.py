@@ -19,9 +19,10 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    that some pixel of the 6 views reached in its renders (``Rasterizer.walked``) are stepped, and each view
    renders only the ones it reached itself; the others sit behind surfaces that view saturates on, have
    exactly zero gradients from it, and are left out of it (a Gaussian no view reached is left alone,
-   moments included, like the Gaussians outside the views). Views that look through a doorway into rooms mapped earlier touch twice the
-   Gaussians they reach; without this their cost grows with the map behind the walls. An approximation
-   after the first step: a dropped Gaussian that the next 19 steps would uncover in a view stays out of it.
+   moments included, like the Gaussians outside the views). Views that look through a doorway into rooms
+   mapped earlier touch Gaussians behind the walls that no pixel reaches; without this they are composited
+   in every iteration. An approximation after the first step: a dropped Gaussian that the next 19 steps
+   would uncover in a view stays out of it.
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
