@@ -213,12 +213,14 @@ def test_visible_only_leaves_unseen_gaussians_and_their_moments_alone():
     assert not np.array_equal(m.store.params().means[n_seen:], before["p/means"][n_seen:])
 
 
-def test_visible_only_is_the_dense_schedule_when_everything_is_seen():
-    rng = np.random.default_rng()
-    seed = int(rng.integers(1 << 30))
+@pytest.mark.parametrize("flag", ["visible_only", "occlusion_cull"])
+def test_culling_changes_nothing_when_everything_is_seen_and_reached(flag):
+    """visible_only and occlusion_cull drop only Gaussians outside or behind the views: on a wall the one
+    view sees whole, the map is the dense schedule's, bit for bit."""
+    seed = int(np.random.default_rng().integers(1 << 30))
     stores = []
-    for visible_only in (True, False):
-        m, *_ = small_mapper(np.random.default_rng(seed), iterations=6, visible_only=visible_only)
+    for on in (True, False):
+        m, *_ = small_mapper(np.random.default_rng(seed), iterations=6, **{flag: on})
         m.optimize()
         assert m.stats.optimised == len(m)
         stores.append(m.store.state_dict())
@@ -313,18 +315,6 @@ def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():
     m.optimize()
     assert m.stats.optimised == n_wall + k
     assert not np.array_equal(m.store.params().means[n_wall:], before["p/means"][n_wall:])
-
-
-def test_occlusion_cull_changes_nothing_when_every_gaussian_is_reached():
-    seed = int(np.random.default_rng().integers(1 << 30))
-    stores = []
-    for cull in (True, False):
-        m, *_ = small_mapper(np.random.default_rng(seed), iterations=6, occlusion_cull=cull)
-        m.optimize()
-        assert m.stats.optimised == len(m)
-        stores.append(m.store.state_dict())
-    for key in stores[0]:
-        assert np.array_equal(stores[0][key], stores[1][key]), key
 
 
 def test_view_quality_seen_exact_ceiling():

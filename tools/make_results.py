@@ -167,12 +167,14 @@ def depth_edges(depth, margin: int = 2):
     import numpy as np
     from scipy.ndimage import binary_dilation
 
+    thr = lambda a, b: np.abs(a - b) > np.maximum(0.05, 0.03 * np.minimum(a, b))
     jump = np.zeros(depth.shape, bool)
-    for a, b, sl_a, sl_b in ((depth[:, 1:], depth[:, :-1], (slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                             (depth[1:], depth[:-1], (slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        j = np.abs(a - b) > np.maximum(0.05, 0.03 * np.minimum(a, b))
-        jump[sl_a] |= j
-        jump[sl_b] |= j
+    across = thr(depth[:, 1:], depth[:, :-1])  # between columns j and j + 1
+    jump[:, 1:] |= across
+    jump[:, :-1] |= across
+    down = thr(depth[1:], depth[:-1])  # between rows i and i + 1
+    jump[1:] |= down
+    jump[:-1] |= down
     return binary_dilation(jump, iterations=margin)
 
 

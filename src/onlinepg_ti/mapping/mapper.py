@@ -116,7 +116,7 @@ def _take(g: Gradients, idx: np.ndarray) -> Gradients:
 
 
 def _finite(g: Gradients) -> bool:
-    return all(np.isfinite(getattr(g, k)).all() for k in ("means", "log_scales", "quats", "opacity_logits", "colors"))
+    return all(np.isfinite(getattr(g, k)).all() for k in _PARAMS)
 
 
 class GaussianMapper:

@@ -96,7 +96,7 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     if not rows:
         return {"views": 0}
     keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "psnr_depth_masked", "kf_seen",
-                                 "psnr_seen_exact") if k in rows[0]]
+                        "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered
         v = np.asarray(values, np.float64)
