@@ -6,6 +6,7 @@ composited behind Gaussian i, including T_final * background:
 
     dL/dc_i     = alpha_i T_i dL/dC                  dL/dz_i = alpha_i T_i dL/dD
     dL/dalpha_i = sum_k dL/dC_k (T_i c_ik - S_k / (1 - alpha_i))  (+ the same with z_i and S_D for depth)
+                  + dL/dA T_final / (1 - alpha_i)               (the silhouette A = 1 - T_final)
 
 and alpha = sigma exp(power) (when not clamped at 0.99) carries dL/dalpha to the opacity logit (through the
 sigmoid), the 2D mean and the conic. Gradients go to one row per list *slot* (``grad_slot``, 10 numbers:
@@ -32,9 +33,9 @@ Vec3 = ti.types.vector(3, ti.f32)
 
 
 @ti.func
-def _slot_terms(p, u, v, T, S, SD, gC, gD):
+def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT):
     """Replay the slot whose packed row is p at pixel (u, v): returns (hit, T before it, S, SD, grads[10]) with
-    S, SD updated."""
+    S, SD updated; gAT = dL/dA x T_final, the pixel's silhouette term (constant over its replay)."""
     g = ti.Vector.zero(ti.f32, NGRAD)
     hit = False
     dx = u - p[0]
@@ -52,7 +53,7 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD):
             col = ti.Vector([p[6], p[7], p[8]])
             z = p[9]
             inv = 1.0 / (1.0 - alpha)
-            d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv)
+            d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv) + gAT * inv
             S += w * col
             SD += w * z
             g[6] = w * gC[0]
@@ -107,6 +108,7 @@ def backward_tiles_kernel(
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     state: ti.types.ndarray(dtype=State, ndim=2),  # scratch (H, W): T, S r g b, S_D
     grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
 ):
@@ -137,7 +139,8 @@ def backward_tiles_kernel(
                         if jj < last[v, u]:
                             st = state[v, u]
                             hit, T, S, SD, g = _slot_terms(p, u, v, st[0], ti.Vector([st[1], st[2], st[3]]), st[4],
-                                                           grad_color_img[v, u], grad_depth_img[v, u])
+                                                           grad_color_img[v, u], grad_depth_img[v, u],
+                                                           grad_alpha_img[v, u] * final_T[v, u])
                             if hit:
                                 acc += g
                                 state[v, u] = State(T, S[0], S[1], S[2], SD)
@@ -161,6 +164,7 @@ def backward_rows_kernel(
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     rows: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles * BIN, NROW)
     row_last: ti.types.ndarray(dtype=ti.i32, ndim=1),  # scratch (tiles * BIN,): a bin row's largest `last`
     accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles, NGRAD)
@@ -175,8 +179,9 @@ def backward_rows_kernel(
     which leaves its state exactly as it was (T / 1, X + 0), and its gradient terms are selected away (a
     select, not a product, so a non-finite intermediate cannot leak). Since dL/dC and dL/dD are fixed per
     pixel, the four sums S, S_D enter dL/dalpha only as X = dL/dC . S + dL/dD S_D, so a pixel replays two
-    numbers, not five: dL/dalpha_i = T_i (dL/dC . c_i + dL/dD z_i) - X / (1 - alpha_i). State, inputs and the
-    slot's gradient sums live in BIN-wide vector scratch rows (written as whole vectors, which LLVM's
+    numbers, not five: dL/dalpha_i = T_i (dL/dC . c_i + dL/dD z_i) - X / (1 - alpha_i). The silhouette's
+    term dL/dA T_final / (1 - alpha_i) has X's form with a constant numerator, so X simply starts at
+    T_final (dL/dC . background - dL/dA). State, inputs and the slot's gradient sums live in BIN-wide vector scratch rows (written as whole vectors, which LLVM's
     vectoriser turns into SIMD code; register-carried vector sums were left half scalar). Same slots and
     terms as the per-pixel kernels; only the summation order differs.
     """
@@ -196,6 +201,7 @@ def backward_rows_kernel(
             gg = ti.Vector([0.0] * BIN)
             gb = ti.Vector([0.0] * BIN)
             gd = ti.Vector([0.0] * BIN)
+            ga = ti.Vector([0.0] * BIN)
             lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
             r_last = 0
             if v < H:
@@ -205,13 +211,16 @@ def backward_rows_kernel(
                         gc = grad_color_img[v, x0 + q]
                         gr[q], gg[q], gb[q] = gc[0], gc[1], gc[2]
                         gd[q] = grad_depth_img[v, x0 + q]
+                        ga[q] = grad_alpha_img[v, x0 + q]
                         lst[q] = ti.cast(last[v, x0 + q], ti.f32)
                         r_last = ti.max(r_last, last[v, x0 + q])
             max_last = ti.max(max_last, r_last)
             row = t * BIN + r
             row_last[row] = r_last
             rows[row, 0] = T
-            rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b)  # S starts as T_final * background, S_D as 0
+            # S starts as T_final * background, S_D as 0; the silhouette's dL/dA T_final / (1 - alpha_i) is the
+            # same shape as X's term, so it enters X's start with a minus sign and is carried along unchanged
+            rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b - ga)
             rows[row, 2] = gr
             rows[row, 3] = gg
             rows[row, 4] = gb
@@ -293,6 +302,7 @@ def backward_pixels_kernel(
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10), zeroed by the caller
 ):
     H, W = final_T.shape[0], final_T.shape[1]
@@ -305,9 +315,10 @@ def backward_pixels_kernel(
             SD = 0.0
             gC = grad_color_img[v, u]
             gD = grad_depth_img[v, u]
+            gAT = grad_alpha_img[v, u] * T
             j = start + last[v, u] - 1
             while j >= start:
-                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD)
+                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD, gAT)
                 if hit:
                     for q in ti.static(range(NGRAD)):
                         ti.atomic_add(grad_slot[j, q], g[q])

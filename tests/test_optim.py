@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from onlinepg_ti.mapping.gaussians import AdamConfig, GaussianStore
-from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Gradients, Rasterizer, l1_rgbd_loss
+from onlinepg_ti.mapping.rasterizer import (Camera, GaussianParams, Gradients, Rasterizer, RenderOutput, l1_rgbd_loss,
+                                            rendered_depth)
 
 
 def test_adam_kernel_matches_numpy(arch):
@@ -62,7 +63,8 @@ def test_store_grows_and_prunes():
     assert len(s) == keep.sum() + 100 and s.capacity >= len(s)
 
 
-def test_optimisation_converges(arch):
+@pytest.mark.parametrize("depth_render", ["expected", "normalized"])
+def test_optimisation_converges(arch, depth_render):
     """Fit perturbed Gaussians to a target rendered from the true ones: loss falls >= 10x in 300 steps."""
     rng = np.random.default_rng(7)
     n = 60
@@ -72,6 +74,7 @@ def test_optimisation_converges(arch):
                                rng.uniform(0.5, 2.5, n), rng.uniform(0, 1, (n, 3)))
     r = Rasterizer()
     target = r.render(true, cam)
+    target_depth = rendered_depth(target, depth_render)
     init = GaussianParams.cast(true.means + rng.normal(0, 0.05, (n, 3)), true.log_scales + np.log(1.4),
                                true.quats + rng.normal(0, 0.3, (n, 4)), np.zeros(n), rng.uniform(0, 1, (n, 3)))
     store = GaussianStore()
@@ -80,9 +83,10 @@ def test_optimisation_converges(arch):
     losses = []
     for _ in range(300):
         out = r.render(store.params(), cam)
-        loss, gc, gd = l1_rgbd_loss(out, target.color, target.depth, alpha=0.9)
+        loss, gc, gd, ga = l1_rgbd_loss(out, target.color, target_depth, 0.9, depth_render)
+        assert (ga is None) == (depth_render == "expected")
         losses.append(loss)
-        store.step(r.backward(out, gc, gd), cfg)
+        store.step(r.backward(out, gc, gd, ga), cfg)
     assert store.finite()
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
 
@@ -95,13 +99,46 @@ def test_l1_loss_gradient():
     out = RenderOutput(rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W)), np.ones((H, W)))
     rgb, depth = rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W))
     depth[0, :] = 0  # invalid depth: no gradient there
-    loss, gc, gd = l1_rgbd_loss(out, rgb, depth, 0.9)
+    loss, gc, gd, ga = l1_rgbd_loss(out, rgb, depth, 0.9)
+    assert ga is None
     eps = 1e-6
     k = (2, 3, 1)
     out.color[k] += eps
-    l2, _, _ = l1_rgbd_loss(out, rgb, depth, 0.9)
+    l2 = l1_rgbd_loss(out, rgb, depth, 0.9)[0]
     assert (l2 - loss) / eps == pytest.approx(gc[k], rel=1e-4)
     assert np.all(gd[0] == 0) and np.all(gd[1:] != 0)
     valid = depth > 0
     want = 0.9 * np.abs(out.color - rgb).mean() + 0.1 * np.abs(out.depth - depth)[valid].mean()
     assert l2 == pytest.approx(want, rel=1e-6)
+
+
+def test_normalized_depth_loss_gradients():
+    """depth_render = normalized: D = N / max(A, floor). Its image gradients (dL/dN, dL/dA) against central
+    differences in float64, on pixels with the silhouette above and below the floor."""
+    rng = np.random.default_rng()
+    H, W, floor = 6, 7, 0.5
+    N = rng.uniform(0.5, 2.0, (H, W))
+    A = rng.uniform(0.05, 1.0, (H, W))
+    A[0, :3], A[1, :3] = 0.2, 0.9  # both sides of the floor for sure
+    color = rng.uniform(0, 1, (H, W, 3))
+    rgb = rng.uniform(0, 1, (H, W, 3))
+    depth = rng.uniform(1, 3, (H, W))
+    depth[2, 0] = 0  # invalid: no gradient
+
+    def loss(n, a):
+        return l1_rgbd_loss(RenderOutput(color, n, a), rgb, depth, 0.9, "normalized", floor)
+
+    _, _, gd, ga = loss(N, A)
+    assert np.allclose(rendered_depth(RenderOutput(color, N, A), "normalized", floor), N / np.maximum(A, floor))
+    eps = 1e-7
+    for k in np.ndindex(H, W):
+        for grad, which in ((gd, 0), (ga, 1)):
+            p, m = [N.copy(), A.copy()], [N.copy(), A.copy()]
+            p[which][k] += eps
+            m[which][k] -= eps
+            fd = (loss(*p)[0] - loss(*m)[0]) / (2 * eps)
+            assert fd == pytest.approx(grad[k], rel=1e-3, abs=1e-9), (k, which)
+    assert gd[2, 0] == 0 and ga[2, 0] == 0
+    assert np.all(ga[A < floor] == 0) and np.all(ga[(A > floor) & (depth > 0)] != 0)
+    with pytest.raises(ValueError, match="depth render"):
+        rendered_depth(RenderOutput(color, N, A), "median")

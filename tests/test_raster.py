@@ -124,15 +124,18 @@ def test_binning_vs_numpy(arch, sort):
 
 
 def linear_functional(rng, H, W):
-    """L = sum(Wc * color) + sum(Wd * depth): smooth, so finite differences are exact up to O(eps^2)."""
-    return rng.standard_normal((H, W, 3)), rng.standard_normal((H, W)) * 0.3
+    """L = sum(Wc * color) + sum(Wd * depth) + sum(Wa * alpha): smooth, so finite differences are exact up to
+    O(eps^2). Returns (Wc, (Wd, Wa)): the weights of the depth and of the silhouette travel together."""
+    return rng.standard_normal((H, W, 3)), (rng.standard_normal((H, W)) * 0.3, rng.standard_normal((H, W)) * 0.5)
 
 
 def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0):
     """Central difference (side 0), or one-sided towards +eps (side 1) or -eps (side -1)."""
+    Wd, Wa = Wd
+
     def L(p):
         r = render_reference(*p, cam)
-        return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum())
+        return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum() + (r["alpha"] * Wa).sum())
 
     plus = [a.copy() for a in params64]
     minus = [a.copy() for a in params64]
@@ -187,7 +190,7 @@ def test_gradients_match_finite_differences(arch, trial, schedule, seed=None):
     Wc, Wd = linear_functional(rng, cam.height, cam.width)
     r = Rasterizer(RasterConfig(schedule=schedule))
     out = r.render(g, cam)
-    grads = r.backward(out, Wc.astype(np.float32), Wd.astype(np.float32))
+    grads = r.backward(out, Wc.astype(np.float32), Wd[0].astype(np.float32), Wd[1].astype(np.float32))
     p64 = as64(g)
     fd = fd_grads(p64, cam, Wc, Wd)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
@@ -210,12 +213,13 @@ def test_numpy_tile_rasterizer_agrees():
     g, cam = anisotropic_room(3000, 96, 72, 1, rng)
     gc = rng.standard_normal((72, 96, 3)).astype(np.float32)
     gd = rng.standard_normal((72, 96)).astype(np.float32)
+    gs = rng.standard_normal((72, 96)).astype(np.float32)  # dL/dalpha (the silhouette)
     ti_r, np_r = Rasterizer(), NumpyTileRasterizer()
     a, b = ti_r.render(g, cam), np_r.render(g, cam)
     assert a.alpha.mean() > 0.3
     assert_images_close(a.color, b["color"], 2e-4)
     assert_images_close(a.depth, b["depth"], 1e-3, scale=5.0)
-    ga, gb = ti_r.backward(a, gc, gd), np_r.backward(b, gc, gd)
+    ga, gb = ti_r.backward(a, gc, gd, gs), np_r.backward(b, gc, gd, gs)
     for name in ("means", "log_scales", "quats", "opacity_logits", "colors"):
         x, y = getattr(ga, name), gb[name]
         assert np.linalg.norm(x - y) <= 2e-3 * np.linalg.norm(y) + 1e-6, name
@@ -227,9 +231,11 @@ def test_backward_schedules_agree_on_a_room(arch):
     g, cam = anisotropic_room(5000, 131, 96, int(rng.integers(100)), rng)  # width not a multiple of BIN
     gc = rng.standard_normal((96, 131, 3)).astype(np.float32)
     gd = rng.standard_normal((96, 131)).astype(np.float32)
+    gs = rng.standard_normal((96, 131)).astype(np.float32)  # dL/dalpha
     out = Rasterizer().render(g, cam)
     assert out.alpha.mean() > 0.5
-    grads = {sch: Rasterizer(RasterConfig(schedule=sch)).backward(out, gc, gd) for sch in ("rows", "tiles", "pixels")}
+    grads = {sch: Rasterizer(RasterConfig(schedule=sch)).backward(out, gc, gd, gs)
+             for sch in ("rows", "tiles", "pixels")}
     for sch in ("rows", "tiles"):
         for name in ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d"):
             x, y = getattr(grads[sch], name), getattr(grads["pixels"], name)
@@ -250,7 +256,8 @@ def test_per_bin_backward_writes_every_slot(arch, schedule):
     c = out.ctx
     gc = rng.standard_normal((52, 70, 3)).astype(np.float32)
     gd = rng.standard_normal((52, 70)).astype(np.float32)
-    args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], 0.2, 0.3, 0.4, c["T"], c["last"], gc, gd)
+    gs = rng.standard_normal((52, 70)).astype(np.float32)
+    args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], 0.2, 0.3, 0.4, c["T"], c["last"], gc, gd, gs)
     want = np.zeros((c["pairs"], rb.NGRAD), np.float32)
     rb.backward_pixels_kernel(*args, want)
     n_bins = c["tiles_x"] * c["tiles_y"]

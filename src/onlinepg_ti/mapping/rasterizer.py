@@ -249,8 +249,10 @@ class Rasterizer:
                    pairs=pairs, pair_slot=pair_slot, offset_end=offset_end)
         return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, ctx)
 
-    def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray) -> Gradients:
-        """Gradients of a scalar loss given dL/dcolor (H, W, 3) and dL/ddepth (H, W) of ``out``."""
+    def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray,
+                 grad_alpha: Optional[np.ndarray] = None) -> Gradients:
+        """Gradients of a scalar loss given dL/dcolor (H, W, 3), dL/ddepth (H, W) and, optionally, dL/dalpha
+        (H, W; the silhouette 1 - T_final) of ``out``."""
         from onlinepg_ti.kernels.project_backward import NGEO, project_backward_kernel
         from onlinepg_ti.kernels.raster_backward import (NGRAD, NROW, backward_pixels_kernel, backward_rows_kernel,
                                                          backward_tiles_kernel, reduce_kernel)
@@ -270,8 +272,10 @@ class Rasterizer:
             grad_slot = (np.zeros if schedule == "pixels" else np.empty)((c["pairs"], NGRAD), np.float32)
             gc = np.ascontiguousarray(grad_color, np.float32)
             gd = np.ascontiguousarray(grad_depth, np.float32)
+            ga = (np.zeros((H, W), np.float32) if grad_alpha is None
+                  else np.ascontiguousarray(grad_alpha, np.float32))
             args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], bg[0], bg[1], bg[2], c["T"], c["last"],
-                    gc, gd)
+                    gc, gd, ga)
             if schedule == "rows":
                 n_rows = c["tiles_x"] * c["tiles_y"] * BIN
                 backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32), np.empty(n_rows, np.int32),
@@ -290,25 +294,53 @@ class Rasterizer:
                          g_screen[:, 0:2])
 
 
+DEPTH_RENDERS = ("expected", "normalized")
+
+
+def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float = 0.5) -> np.ndarray:
+    """The depth a view's loss and metrics read from a render (H, W).
+
+    ``expected``: the expected depth sum w_i z_i, as SplaTAM and MonoGS render it; where the Gaussians do not
+    saturate a pixel it falls short of the surface by T_final x depth. ``normalized``: that sum divided by
+    max(silhouette, alpha_floor), the weighted mean depth of what the pixel composites (as 2DGS renders it),
+    unbiased wherever the silhouette reaches alpha_floor; below it the division stops growing, so a hole's
+    depth still reads short and its loss still asks for more opacity (and the gradient stays bounded).
+    """
+    if mode == "expected":
+        return out.depth
+    if mode != "normalized":
+        raise ValueError(f"depth render must be one of {DEPTH_RENDERS}, got {mode!r}")
+    return out.depth / np.maximum(out.alpha, alpha_floor)
+
+
 def loss_and_backward(rasterizer: "Rasterizer", out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
-                      alpha: float = 0.9) -> Tuple[float, Gradients]:
+                      alpha: float = 0.9, depth_render: str = "expected",
+                      alpha_floor: float = 0.5) -> Tuple[float, Gradients]:
     """Eq. 2 on a rendered view and the gradients of every parameter group: (loss, gradients)."""
-    loss, g_color, g_depth = l1_rgbd_loss(out, rgb, depth, alpha)
-    return loss, rasterizer.backward(out, g_color, g_depth)
+    loss, g_color, g_depth, g_alpha = l1_rgbd_loss(out, rgb, depth, alpha, depth_render, alpha_floor)
+    return loss, rasterizer.backward(out, g_color, g_depth, g_alpha)
 
 
-def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: float = 0.9):
-    """Eq. 2, L = alpha * L1(colour) + (1 - alpha) * L1(depth), and its gradients w.r.t. the rendered images.
+def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: float = 0.9,
+                 depth_render: str = "expected", alpha_floor: float = 0.5):
+    """Eq. 2, L = alpha * L1(colour) + (1 - alpha) * L1(depth), and its gradients w.r.t. the rendered images:
+    (loss, dL/dcolor, dL/ddepth, dL/dalpha), the last None unless the depth read depends on the silhouette.
 
     Colour L1 is the mean over H x W x 3; depth L1 the mean over pixels whose observed depth is valid (> 0),
-    so invalid depth never pulls the geometry. The L1 subgradient at 0 is taken as 0.
+    so invalid depth never pulls the geometry. The L1 subgradient at 0 is taken as 0. The rendered depth is
+    ``rendered_depth(out, depth_render, alpha_floor)``; for "normalized", D = N / max(A, floor) with N the
+    depth sum and A the silhouette, so dL/dN = dL/dD / max(A, floor) and dL/dA = -dL/dD D / A where A > floor.
     """
-    H, W = out.depth.shape
     dc = out.color - rgb
     valid = depth > 0
     nv = max(int(valid.sum()), 1)
-    dd = np.where(valid, out.depth - depth, 0.0)
+    d = rendered_depth(out, depth_render, alpha_floor)
+    dd = np.where(valid, d - depth, 0.0)
     loss = alpha * float(np.abs(dc).mean()) + (1 - alpha) * float(np.abs(dd).sum() / nv)
-    g_color = (alpha / dc.size) * np.sign(dc)
-    g_depth = ((1 - alpha) / nv) * np.sign(dd)
-    return loss, g_color.astype(np.float32), g_depth.astype(np.float32)
+    g_color = ((alpha / dc.size) * np.sign(dc)).astype(np.float32)
+    g_d = ((1 - alpha) / nv) * np.sign(dd)
+    if depth_render == "expected":
+        return loss, g_color, g_d.astype(np.float32), None
+    den = np.maximum(out.alpha, alpha_floor)
+    g_alpha = np.where(out.alpha > alpha_floor, -g_d * d / den, 0.0)
+    return loss, g_color, (g_d / den).astype(np.float32), g_alpha.astype(np.float32)

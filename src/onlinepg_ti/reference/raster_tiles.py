@@ -7,6 +7,7 @@ float32 like the kernels, so the benchmark compares like with like.
 """
 from __future__ import annotations
 
+from typing import Optional
 
 import numpy as np
 
@@ -82,8 +83,11 @@ class NumpyTileRasterizer:
             saved.append((ids, u, v, inside, dx, dy, G, alpha, valid, w, T_before, Tf))
         return dict(color=color, depth=depth, alpha=1 - T_img, ctx=(g, cam, pr, op, saved))
 
-    def backward(self, out: dict, grad_color: np.ndarray, grad_depth: np.ndarray) -> dict:
+    def backward(self, out: dict, grad_color: np.ndarray, grad_depth: np.ndarray,
+                 grad_alpha: Optional[np.ndarray] = None) -> dict:
         g, cam, pr, op, saved = out["ctx"]
+        if grad_alpha is None:
+            grad_alpha = np.zeros(grad_depth.shape, F)
         n = len(g.means)
         g2 = np.zeros((n, 2), F)
         gcon = np.zeros((n, 3), F)
@@ -99,6 +103,7 @@ class NumpyTileRasterizer:
             vv, uu = np.minimum(v, cam.height - 1), np.minimum(u, cam.width - 1)
             gC = np.where(inside[:, None], grad_color[vv, uu], 0).astype(F)  # (256, 3)
             gD = np.where(inside, grad_depth[vv, uu], 0).astype(F)
+            gA = np.where(inside, grad_alpha[vv, uu], 0).astype(F)
             cvals = g.colors[ids].astype(F)
             np.add.at(gcol, ids, w @ gC)
             np.add.at(gz, ids, w @ gD)
@@ -109,7 +114,7 @@ class NumpyTileRasterizer:
             behind_z = np.cumsum(wz[::-1], 0)[::-1] - wz
             inv = 1 / (1 - alpha)
             d_alpha = (gC[None] * (T_before[..., None] * cvals[:, None, :] - behind * inv[..., None])).sum(-1) \
-                + gD[None] * (T_before * z[ids, None] - behind_z * inv)
+                + gD[None] * (T_before * z[ids, None] - behind_z * inv) + (gA * Tf)[None] * inv  # A = 1 - T_final
             live = valid & (op[ids, None] * G < ALPHA_MAX)
             d_alpha = np.where(live, d_alpha, 0)
             d_power = d_alpha * alpha
