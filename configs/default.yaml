@@ -21,10 +21,17 @@ mapping:
   insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
   insert_silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
   insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
+  insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
   visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
   occlusion_cull: true  # ... and, after the first iteration's renders, only those some pixel reached
+  depth_cull: true      # each view leaves out the Gaussians wholly behind its observed depth by more than
+  depth_cull_margin: 0.10      # ... max(0.10 m,
+  depth_cull_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
+  depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre
+  depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected (SplaTAM)
+  depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05

@@ -45,6 +45,34 @@ def test_insertion_backprojects_pixels():
     assert np.array_equal(mask_id, masks[v, u])
 
 
+def test_edge_aware_insertion_narrows_footprints_at_depth_edges():
+    """A wall at 2 m with a box 1 m nearer in its right half, and a hole: with edge_aware, footprints are the
+    pixel distance to the nearest edge or hole pixel (1 at least, the stride at most); elsewhere as before."""
+    from onlinepg_ti.mapping.insertion import depth_jumps
+
+    rng = np.random.default_rng()
+    rgb, depth, pose = wall_frame(rng)
+    depth[:, 32:] = 1.0  # the step between columns 31 and 32
+    depth[:4] = 0.0  # a hole along the top
+    jumps = depth_jumps(depth)
+    assert jumps[10:, 31:33].all() and not jumps[10:, :31].any() and not jumps[10:, 33:].any()
+    where = depth > 0
+    plain, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4)
+    aware, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, edge_aware=True)
+    v, u = np.mgrid[2:K.height:4, 2:K.width:4]
+    keep = depth[v, u] > 0
+    v, u, z = v[keep], u[keep], depth[v, u][keep]
+    f = 0.5 * (K.fx + K.fy)
+    px_plain, px_aware = np.exp(plain.log_scales[:, 0]) * f / z, np.exp(aware.log_scales[:, 0]) * f / z
+    assert np.allclose(px_plain, 4, rtol=1e-5)
+    # the nearest edge or hole pixel: the step's columns 31 / 32 or the hole's last row 3 (L2 within 1 %)
+    d_edge = np.minimum(np.minimum(np.abs(u - 31), np.abs(u - 32)), v - 3)
+    want = np.clip(d_edge, 1, 4)
+    assert np.allclose(px_aware, want, rtol=0.02), np.c_[u, v, px_aware, want][np.abs(px_aware - want) > 0.05 * want]
+    assert (px_aware < 4).sum() >= 2 * K.height // 4 - 2  # the columns either side of the step narrowed
+    np.testing.assert_array_equal(aware.means, plain.means)
+
+
 def test_unexplained_pixels_rule():
     H, W = 10, 12
     depth = np.full((H, W), 2.0, np.float32)
@@ -213,10 +241,10 @@ def test_visible_only_leaves_unseen_gaussians_and_their_moments_alone():
     assert not np.array_equal(m.store.params().means[n_seen:], before["p/means"][n_seen:])
 
 
-@pytest.mark.parametrize("flag", ["visible_only", "occlusion_cull"])
+@pytest.mark.parametrize("flag", ["visible_only", "occlusion_cull", "depth_cull"])
 def test_culling_changes_nothing_when_everything_is_seen_and_reached(flag):
-    """visible_only and occlusion_cull drop only Gaussians outside or behind the views: on a wall the one
-    view sees whole, the map is the dense schedule's, bit for bit."""
+    """visible_only, occlusion_cull and depth_cull drop only Gaussians outside or behind the views: on a wall
+    the one view sees whole, the map is the dense schedule's, bit for bit."""
     seed = int(np.random.default_rng().integers(1 << 30))
     stores = []
     for on in (True, False):
@@ -289,7 +317,7 @@ def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():
     they are dropped, so their parameters and stale Adam moments stay as they were; without the cull the
     moments move them."""
     rng = np.random.default_rng()
-    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m, rgb, depth, pose = small_mapper(rng, iterations=5, depth_cull=False)  # the depth cull would drop them first
     m.optimize()
     n_wall = len(m)
     m.store._p["opacity_logits"][:n_wall] = 8.0  # opaque: every pixel saturates on the wall
@@ -343,7 +371,7 @@ def test_occlusion_cull_renders_each_view_with_what_it_reached():
     from onlinepg_ti.mapping.mapper import KeyframeView
 
     rng = np.random.default_rng()
-    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m, rgb, depth, pose = small_mapper(rng, iterations=5, depth_cull=False)  # the occlusion cull alone
     m.optimize()
     n_wall = len(m)
     m.store._p["opacity_logits"][:n_wall] = 8.0
@@ -369,3 +397,76 @@ def test_occlusion_cull_renders_each_view_with_what_it_reached():
     assert o_on > 0.8 * (n_wall + k)  # each side is seen by one view: little is dropped for good
     assert p_on < 0.9 * p_off, (p_on, p_off)
     assert np.abs(means_on - means_off).max() < 0.01
+
+
+def test_behind_observed_depth_on_hand_made_cases():
+    """A wall 2 m in front of the camera, a hole in its depth and a far strip: which Gaussians are culled."""
+    from onlinepg_ti.mapping.depth_cull import DepthCullConfig, behind_observed_depth
+
+    cam = Camera.from_intrinsics(np.eye(4), K)  # looks down +z
+    depth = np.full((K.height, K.width), 2.0, np.float32)
+    depth[:12, :20] = 0.0  # an L-shaped hole in the top left corner
+    depth[:20, :12] = 0.0
+    depth[:, 56:] = 4.0  # a far strip on the right
+    depth[30:48:3, 10:30:3] = 0.0  # scattered dropouts: 1 in 9 pixels
+    depth[38:48, 38:48] = 0.0  # a hole ...
+    depth[38:48:2, 38:48:2] = 2.0  # ... with a few valid pixels: a quarter of it
+    px = lambda u, v, z: [(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z]
+    cases = [  # (centre, sigma, culled?)
+        (px(30, 24, 1.5), 0.01, False),  # in front
+        (px(30, 24, 2.05), 0.01, False),  # on the surface, within the margin
+        (px(30, 24, 3.0), 0.01, True),  # behind
+        (px(30, 24, 2.15), 0.01, True),  # just behind the 10 cm margin
+        (px(30, 24, 2.2), 0.04, False),  # behind, but its 3-sigma near side comes within the margin
+        (px(30, 24, 2.3), 0.04, True),  # ... and a little farther it does not
+        (px(30, 24, 3.0), 0.2, False),  # behind, but its footprint is wider than the test window
+        (px(7, 7, 3.0), 0.01, False),  # behind a hole: no claim
+        (px(12, 12, 3.0), 0.01, False),  # on valid depth, but most of its box is the hole
+        (px(20, 38, 3.0), 0.01, True),  # behind valid depth among scattered dropouts
+        (px(42, 42, 3.0), 0.01, False),  # behind a valid pixel of a mostly invalid box
+        (px(53, 24, 3.0), 0.01, False),  # 3 px left of the far strip: the window sees the far surface
+        (px(45, 24, 3.0), 0.01, True),  # far enough from it
+        (px(80, 24, 3.0), 0.01, False),  # outside the image
+        ([0.0, 0.0, -3.0], 0.01, False),  # behind the camera
+    ]
+    means = np.array([c[0] for c in cases])
+    g = GaussianParams.cast(means, np.log(np.array([c[1] for c in cases]))[:, None].repeat(3, 1),
+                            np.tile([1.0, 0, 0, 0], (len(cases), 1)), np.zeros(len(cases)), np.zeros((len(cases), 3)))
+    got = behind_observed_depth(g, cam, depth, DepthCullConfig(margin=0.10, margin_rel=0.05, window=9))
+    assert got.tolist() == [c[2] for c in cases]
+    assert behind_observed_depth(GaussianParams.cast(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
+                                                     np.zeros(0), np.zeros((0, 3))), cam, depth).shape == (0,)
+
+
+def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():
+    """Gaussians behind a half-transparent wall are reached through it, so the occlusion cull keeps them; the
+    depth cull knows from the sensor that the wall is there: they are not rendered (fewer pairs per render),
+    and their parameters and Adam moments stay as they were; without it they are optimised."""
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=5)
+    m.optimize()
+    n_wall = len(m)
+    m.store._p["opacity_logits"][:n_wall] = 0.0  # opacity 0.5: pixels do not saturate on the wall
+    k = 30
+    hidden = GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.0, 2.0, k),
+                                           rng.uniform(0.7, 1.3, k)], 1),  # the wall is the plane y = 0
+                                 np.full((k, 3), np.log(0.03)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 3.0),
+                                 rng.uniform(0, 1, (k, 3)))
+    m.store.append(hidden)
+    m.store._m["means"][n_wall:] = 0.3
+    before = m.store.state_dict()
+    runs = {}
+    for on in (True, False):
+        m.store.restore(before)
+        m.cfg.depth_cull = on
+        m.optimize()
+        runs[on] = (m.stats.behind, m.stats.optimised, m.stats.pairs_per_render, m.store.state_dict())
+    behind, optimised, pairs, after = runs[True]
+    assert behind == k and optimised <= n_wall
+    for key in before:
+        if key.startswith(("p/", "m/", "v/")):
+            assert np.array_equal(after[key][n_wall:], before[key][n_wall:]), key
+    assert not np.array_equal(after["p/means"][:n_wall], before["p/means"][:n_wall])
+    behind_off, optimised_off, pairs_off, after_off = runs[False]
+    assert behind_off == 0 and optimised_off == n_wall + k and pairs < pairs_off
+    assert not np.array_equal(after_off["p/colors"][n_wall:], before["p/colors"][n_wall:])

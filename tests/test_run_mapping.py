@@ -42,6 +42,10 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
     # even this short schedule at a quarter resolution reproduces the views it mapped
     assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
+    # the headline depth L1 reads the depth the loss read (the default, normalized); both readings are there
+    assert q["keyframes"]["depth_l1_cm"] == q["keyframes"]["depth_l1_cm_normalized"]
+    assert all(f["depth_l1_cm_expected"] >= f["depth_l1_cm_normalized"] - 1.0 for f in q["keyframes"]["frames"])
+    assert all(r["behind"] >= 0 for r in per)
     # a keyframe view is seen by its own keyframe; the map cannot cover much more than the keyframes saw
     assert q["keyframes"]["kf_seen"] > 0.99
     assert 0 < q["non_keyframes"]["kf_seen"] <= 1 and q["non_keyframes"]["coverage"] <= q["non_keyframes"]["kf_seen"] + 0.05

@@ -49,6 +49,8 @@ class MappingConfig:
     insert_stride: int = 4  # new Gaussians at every n-th depth pixel (full resolution) the map misses
     insert_silhouette: float = 0.5
     insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
+    # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
+    insert_edge_aware: bool = False
     prune_opacity: float = 0.005
     prune_scale: float = 0.5  # metres: larger Gaussians are removed
     # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
@@ -57,6 +59,16 @@ class MappingConfig:
     # true (with batch = all): after the first iteration, only the Gaussians some pixel of the views reached
     # (not those behind the surfaces they show) take the remaining steps (mapping/mapper.py)
     occlusion_cull: bool = True
+    # the depth eq. 2 compares and quality.json measures (mapping.rasterizer.rendered_depth): "normalized", the
+    # sum w_i z_i / max(silhouette, depth_alpha_floor) (2DGS), or "expected", the sum itself (SplaTAM, MonoGS;
+    # short by T_final x depth where a pixel is not saturated). The paper does not say; docs/mapping.md
+    # true: each view renders none of the Gaussians lying wholly behind its observed depth (mapping/depth_cull.py)
+    depth_cull: bool = True
+    depth_cull_margin: float = 0.10  # metres behind the observed surface ...
+    depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
+    depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
+    depth_render: str = "normalized"
+    depth_alpha_floor: float = 0.5
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05
@@ -163,6 +175,7 @@ _CHOICES = {
     ("fusion", "split_instances"): {"none", "class"},
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
+    ("mapping", "depth_render"): {"expected", "normalized"},
     ("raster", "forward"): {"auto", "rows", "pixels"},
     ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
     ("raster", "sort"): {"auto", "ordered", "heap"},
@@ -280,6 +293,11 @@ def validate(cfg: Config) -> None:
         (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
         (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
+        (0.0 < cfg.mapping.depth_alpha_floor <= 1.0, "mapping.depth_alpha_floor must be in (0, 1]"),
+        (cfg.mapping.depth_cull_margin >= 0 and cfg.mapping.depth_cull_margin_rel >= 0,
+         "mapping.depth_cull_margin and depth_cull_margin_rel must be >= 0"),
+        (cfg.mapping.depth_cull_window >= 1 and cfg.mapping.depth_cull_window % 2 == 1,
+         "mapping.depth_cull_window must be an odd number >= 1"),
         (cfg.mapping.quality_views >= 0, "mapping.quality_views must be >= 0"),
         (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
         (cfg.raster.near > 0, "raster.near must be > 0"),

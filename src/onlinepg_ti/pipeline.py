@@ -38,7 +38,7 @@ from .reference.fusion import ReferenceFusion
 log = logging.getLogger("onlinepg_ti")
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
 CHECKPOINT = "checkpoint.npz"
-KF_TIME_COLUMNS = 8  # _Loop.kf_times row width
+KF_TIME_COLUMNS = 9  # _Loop.kf_times row width
 
 
 @dataclass
@@ -87,7 +87,7 @@ class _Loop:
     stages: Dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
     warnings: List[str] = field(default_factory=list)
     # per keyframe: index, insert s, optimise s, Gaussians, Gaussians touching its views, Gaussians optimised,
-    # tile-Gaussian pairs per render, renders
+    # tile-Gaussian pairs per render, renders, Gaussians behind a view's observed depth (mean over its views)
     kf_times: List[List[float]] = field(default_factory=list)
 
 
@@ -139,7 +139,7 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     loop = _Loop(int(ints[0]), int(ints[1]), int(ints[2]), float(d["loop/wall"]))
     loop.stages = {s: float(v) for s, v in zip(STAGES, d["loop/stages"])}
     loop.warnings = [str(w) for w in d["loop/warnings"]]
-    kt = d["loop/kf_times"]  # checkpoints before the last four columns have 4; they read as unknown (-1)
+    kt = d["loop/kf_times"]  # older checkpoints have fewer columns; the missing ones read as unknown (-1)
     loop.kf_times = np.pad(kt, ((0, 0), (0, KF_TIME_COLUMNS - kt.shape[1])), constant_values=-1).tolist()
     return loop
 
@@ -170,7 +170,8 @@ def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
                 continue
             cam = Camera.from_intrinsics(f.pose, f.intrinsics)
             seen = keyframe_seen(f.depth, cam, [(k.depth, k.camera) for k in mapper.keyframes])
-            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen)
+            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen, cfg.mapping.depth_render,
+                             cfg.mapping.depth_alpha_floor)
             rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
         result[name] = {**summarize_views(rows), "frames": rows}
     return result
@@ -297,7 +298,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             if mapper is not None:
                 loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper)), float(mapper.stats.touching),
                                       float(mapper.stats.optimised),
-                                      mapper.stats.pairs_per_render, float(mapper.stats.renders)])
+                                      mapper.stats.pairs_per_render, float(mapper.stats.renders),
+                                      float(mapper.stats.behind)])
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
         loop.next_step = step + 1
@@ -359,10 +361,12 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         timings["rejected_steps"] = mapper.stats.rejected_steps
         # touching: Gaussians touching one of the keyframe's views; optimised: those its iterations after the
         # first worked on (mapping.occlusion_cull); pairs_per_render: the mean tile-Gaussian pairs of its renders
-        # (the compositing load); renders: how many
+        # (the compositing load); renders: how many; behind: Gaussians a view left out as hidden behind its
+        # observed depth (mapping.depth_cull; mean over the keyframe's views)
         timings["per_keyframe"] = [{"frame": int(r[0]), "insert_s": round(r[1], 4), "optimize_s": round(r[2], 4),
                                     "gaussians": int(r[3]), "touching": int(r[4]), "optimised": int(r[5]),
-                                    "pairs_per_render": round(r[6]), "renders": int(r[7])} for r in loop.kf_times]
+                                    "pairs_per_render": round(r[6]), "renders": int(r[7]), "behind": int(r[8])}
+                                   for r in loop.kf_times]
     write_json(out_dir / "timings.json", timings)
     result = RunResult(out_dir, int(frames_done), n_kf, n_kf_priors, len(grid.coords),
                        len(instances), timings, partial=error is not None, warnings=warnings)

@@ -39,7 +39,7 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
     from .io.detect import open_sequence
     from .io.gaussian_ply import read_gaussian_ply
     from .mapping.quality import view_quality
-    from .mapping.rasterizer import Camera, RasterConfig, Rasterizer
+    from .mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
 
     run = Path(run_dir)
     for name in ("config.yaml", "map.ply"):
@@ -60,6 +60,9 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
                                         f"(stride {cfg.input.stride}, max_frames {cfg.input.max_frames})")
         f = seq.load(i)
         o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics))
-        files = write_render_pngs(out_dir, f.stem, o.color, o.depth, o.alpha)
-        rows.append({"frame": i, "stem": f.stem, **view_quality(o, f.rgb, f.depth), "files": files})
+        m = cfg.mapping  # the depth as the run's loss read it
+        files = write_render_pngs(out_dir, f.stem, o.color, rendered_depth(o, m.depth_render, m.depth_alpha_floor),
+                                  o.alpha)
+        q = view_quality(o, f.rgb, f.depth, depth_render=m.depth_render, alpha_floor=m.depth_alpha_floor)
+        rows.append({"frame": i, "stem": f.stem, **q, "files": files})
     return rows

@@ -5,8 +5,8 @@ where the map's rendered silhouette is below 0.5, or where the observed surface 
 rendered one by more than ``depth_error_factor`` x the median depth error (new geometry in front of the
 map). The issue's wording ("rendered depth in front of the observed depth") reads the other way round;
 we keep SplaTAM's test, because a Gaussian inserted *behind* a rendered surface would never be seen.
-New Gaussians are isotropic with sigma = stride * depth / f (the footprint of the pixels they stand for),
-opacity 0.5 and the pixel's colour.
+New Gaussians are isotropic with sigma = stride * depth / f (the footprint of the pixels they stand for;
+``edge_aware``: narrower next to depth edges), opacity 0.5 and the pixel's colour.
 """
 from __future__ import annotations
 
@@ -18,6 +18,24 @@ import numpy as np
 from .rasterizer import GaussianParams, RenderOutput
 
 INIT_OPACITY = 0.5  # SplaTAM
+EDGE_ABS = 0.05  # metres: neighbouring depths further apart than max(EDGE_ABS, EDGE_REL x depth) are an edge
+EDGE_REL = 0.03
+
+
+def depth_jumps(depth: np.ndarray) -> np.ndarray:
+    """Bool (H, W): pixels with a 4-neighbour whose depth differs by more than max(EDGE_ABS, EDGE_REL x the
+    nearer depth): the two sides of every depth discontinuity (a slope below that per pixel is not one).
+    Both depths must be valid (> 0): the border of a hole is not an edge here."""
+    d = np.asarray(depth, np.float64)
+    jump = np.zeros(d.shape, bool)
+    far = lambda a, b: (a > 0) & (b > 0) & (np.abs(a - b) > np.maximum(EDGE_ABS, EDGE_REL * np.minimum(a, b)))
+    across = far(d[:, 1:], d[:, :-1])  # between columns j and j + 1
+    jump[:, 1:] |= across
+    jump[:, :-1] |= across
+    down = far(d[1:], d[:-1])  # between rows i and i + 1
+    jump[1:] |= down
+    jump[:-1] |= down
+    return jump
 
 
 @dataclass
@@ -48,11 +66,16 @@ def unexplained_pixels(depth: np.ndarray, rendered: Optional[RenderOutput], cfg:
 
 def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, fx: float, fy: float, cx: float,
                          cy: float, where: np.ndarray, stride: int,
-                         masks: Optional[np.ndarray] = None) -> Tuple[GaussianParams, np.ndarray]:
+                         masks: Optional[np.ndarray] = None,
+                         edge_aware: bool = False) -> Tuple[GaussianParams, np.ndarray]:
     """New Gaussians at the stride-subsampled pixels of ``where``; returns (params, 2D mask id per Gaussian).
 
     rgb uint8 or float in [0, 1] (H, W, 3); depth metres; pose camera-to-world (OpenCV axes); ``masks`` the
     keyframe's instance mask (0 = none) at depth resolution, so each Gaussian remembers its 2D segment.
+    sigma = footprint x depth / f with a footprint of ``stride`` pixels (the pixels the Gaussian stands for);
+    ``edge_aware``: no more than the pixel distance to the nearest depth edge (``depth_jumps``) or invalid
+    pixel, and 1 at least, so that a Gaussian next to a depth discontinuity does not spill over onto the
+    surface on its other side, where its depth is wrong by the jump.
     """
     sub = np.zeros_like(where)
     sub[stride // 2::stride, stride // 2::stride] = True
@@ -63,7 +86,14 @@ def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, f
     col = rgb[v, u].astype(np.float32)
     if rgb.dtype == np.uint8:
         col /= 255.0
-    sigma = stride * z / (0.5 * (fx + fy))
+    footprint = np.full(len(z), float(stride))
+    if edge_aware:  # no wider than the distance to the nearest depth edge or hole, one pixel at least
+        import cv2
+
+        free = ~(depth_jumps(depth) | ~(depth > 0))
+        dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        footprint = np.clip(dist[v, u], 1.0, float(stride))
+    sigma = footprint * z / (0.5 * (fx + fy))
     n = len(z)
     log_scales = np.repeat(np.log(np.maximum(sigma, 1e-6))[:, None], 3, 1)
     quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, 1))

@@ -23,6 +23,9 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    mapped earlier touch Gaussians behind the walls that no pixel reaches; without this they are composited
    in every iteration. An approximation after the first step: a dropped Gaussian that the next 19 steps
    would uncover in a view stays out of it.
+   ``depth_cull`` (default): before the first render, each view leaves out the Gaussians lying wholly behind
+   its observed depth (``depth_cull.py``). The occlusion cull cannot drop those while the surface in front is
+   not yet opaque, since the compositing walks through it; the sensor's depth says they are hidden anyway.
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
@@ -36,6 +39,7 @@ import numpy as np
 
 from ..config import MappingConfig
 from .gaussians import AdamConfig, GaussianStore
+from .depth_cull import DepthCullConfig, behind_observed_depth
 from .insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
 from .rasterizer import Camera, GaussianParams, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 
@@ -90,6 +94,7 @@ class MapperStats:
     optimised: int = 0  # of those, the ones its iterations after the first optimised (occlusion_cull)
     pairs_per_render: float = 0.0  # mean tile-Gaussian pairs of the last keyframe's renders (their compositing load)
     renders: int = 0  # renders (each with its backward) of the last keyframe's iterations
+    behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
 
 
 _GRADS = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
@@ -130,6 +135,7 @@ class GaussianMapper:
         self.rasterizer = Rasterizer(raster or RasterConfig())
         self.adam = AdamConfig.from_mapping(cfg)
         self.insertion = InsertionConfig(cfg.insert_stride, cfg.insert_silhouette, cfg.insert_depth_error, max_depth)
+        self.depth_cull = DepthCullConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel, cfg.depth_cull_window)
         self.keyframes: List[KeyframeView] = []
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
@@ -156,7 +162,7 @@ class GaussianMapper:
             rendered = out
         where = unexplained_pixels(depth, rendered, self.insertion)
         params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
-                                               self.cfg.insert_stride, masks)
+                                               self.cfg.insert_stride, masks, self.cfg.insert_edge_aware)
         kf_number = len(self.keyframes)
         self.store.append(params, keyframe=kf_number, mask_id=mask_id)
         self.keyframes.append(kv)
@@ -187,8 +193,9 @@ class GaussianMapper:
         if want_reached:
             w = self.rasterizer.walked(out)
             reached = np.nonzero(w)[0] if rows is None else rows[w]
-        loss, g_rgb, g_d = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha)
-        g = self.rasterizer.backward(out, g_rgb, g_d)
+        loss, g_rgb, g_d, g_a = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth_render,
+                                             self.cfg.depth_alpha_floor)
+        g = self.rasterizer.backward(out, g_rgb, g_d, g_a)
         return loss, _accumulate(total, g, weight, rows, len(self.store if store is None else store)), reached
 
     def optimize(self) -> float:
@@ -214,6 +221,12 @@ class GaussianMapper:
         cull = self.cfg.occlusion_cull and self.cfg.batch == "all" and self.cfg.iterations > 1
         outer, inner_idx = store, None
         rows: List[Optional[np.ndarray]] = [None] * len(views)  # per view, the Gaussians it renders
+        self.stats.behind = 0
+        if self.cfg.depth_cull and len(store):
+            sp = store.params()
+            behind = [behind_observed_depth(sp, v.camera, v.depth, self.depth_cull) for v in views]
+            rows = [np.nonzero(~b)[0] if b.any() else None for b in behind]
+            self.stats.behind = int(np.mean([b.sum() for b in behind]))
         for it in range(self.cfg.iterations if len(store) else 0):
             batch = range(len(views)) if self.cfg.batch == "all" else [it % len(views)]
             total, loss, reached = None, 0.0, []

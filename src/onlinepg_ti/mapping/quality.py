@@ -5,7 +5,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .rasterizer import Camera, RenderOutput
+from .rasterizer import Camera, RenderOutput, rendered_depth
 
 SEEN_TOLERANCE_M = 0.05  # a keyframe saw a point if its depth there agrees within max(5 cm, 3 % of the depth)
 SEEN_TOLERANCE_REL = 0.03
@@ -68,8 +68,8 @@ def keyframe_seen(depth: np.ndarray, cam: Camera, keyframes: Sequence[Tuple[np.n
     return img
 
 
-def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
-                 seen: Optional[np.ndarray] = None) -> Dict[str, float]:
+def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Optional[np.ndarray] = None,
+                 depth_render: str = "expected", alpha_floor: float = 0.5) -> Dict[str, float]:
     """PSNR and depth L1 over the whole view (the headline numbers), plus diagnostics that separate
     "the map is wrong" from "the map never saw it": ``coverage``, the fraction of valid-depth pixels whose
     silhouette is >= 0.5, ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5,
@@ -77,11 +77,16 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
     (``keyframe_seen``), ``kf_seen``, the fraction of valid-depth pixels some keyframe observed, and
     ``psnr_seen_exact``, the PSNR of the rendering with every seen pixel replaced by the truth: what a map
     perfect wherever a keyframe looked would score, its other pixels as they are (a map can cover a few
-    unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it)."""
+    unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it).
+    ``depth_l1_cm`` reads the depth the map's loss reads (``rendered_depth(out, depth_render, alpha_floor)``);
+    ``depth_l1_cm_expected`` and ``depth_l1_cm_normalized`` give both readings, whichever the map used."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
-    q = {"psnr": psnr(out.color, col), "depth_l1_cm": depth_l1_cm(out.depth, depth),
+    q = {"psnr": psnr(out.color, col),
+         "depth_l1_cm": depth_l1_cm(rendered_depth(out, depth_render, alpha_floor), depth),
+         "depth_l1_cm_expected": depth_l1_cm(out.depth, depth),
+         "depth_l1_cm_normalized": depth_l1_cm(rendered_depth(out, "normalized", alpha_floor), depth),
          "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
          "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan"),
          "psnr_depth_masked": psnr_depth_masked(out.color, col, depth)}
@@ -95,7 +100,7 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     rows: List[Dict[str, float]] = list(rows)
     if not rows:
         return {"views": 0}
-    keys = [k for k in ("psnr", "depth_l1_cm", "coverage", "psnr_covered", "psnr_depth_masked", "kf_seen",
+    keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized", "coverage", "psnr_covered", "psnr_depth_masked", "kf_seen",
                         "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered

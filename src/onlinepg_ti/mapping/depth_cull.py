@@ -1,0 +1,66 @@
+"""Sensor-depth culling of a view's Gaussians before it is optimised (``mapping.depth_cull``).
+
+A keyframe's depth says where its rays stop. A Gaussian lying wholly behind the observed surface, with room
+to spare, is one the sensor could not see from there: it belongs to another room or the far side of an
+object. Rendered anyway, it costs compositing work wherever the surface in front is not yet opaque (in a
+1000-frame apartment most of what a late view touches sits behind walls, and nearly all of it is reached by
+the walk through not-quite-saturated walls), and it lets the loss explain a view's colour with what is
+behind its surfaces. Leaving it out of that view's renders makes the per-view load follow what the view
+observes instead of how much map lies behind it, and the see-through shows up in the loss, which then asks
+for more opaque surfaces. The test is conservative, since a wrong cull hides a visible Gaussian:
+
+- the Gaussian's centre must project inside the image, in front of the camera;
+- its footprint (3 sigma of its largest axis, in pixels) must fit in the test window; larger ones are kept;
+- the observed depth is the *largest* valid one over a ``window`` x ``window`` box around that pixel; the
+  centre pixel and at least ``min_valid`` of the box must have valid depth, or the box makes no claim (a hole
+  in the depth may be a surface too far or too dark for the sensor, behind which nothing is known; isolated
+  dropouts, 1-3 % of the pixels of our synthetic and Redwood frames at half resolution, must not veto every
+  box, which they would if any invalid pixel did);
+- its near side (centre depth minus 3 sigma) must lie behind that depth by more than
+  max(``margin``, ``margin_rel`` x depth).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .rasterizer import Camera, GaussianParams
+
+
+@dataclass
+class DepthCullConfig:
+    margin: float = 0.10  # metres behind the observed surface ...
+    margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
+    window: int = 9  # pixels (at the optimisation resolution): the box whose farthest depth is the test's
+    min_valid: float = 0.5  # share of the box that must have valid depth for it to make a claim
+
+
+def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
+                          cfg: DepthCullConfig = DepthCullConfig()) -> np.ndarray:
+    """Bool (N,): the Gaussians lying wholly behind the surface ``depth`` (H, W, metres, 0 = invalid) shows at
+    ``cam`` (the rules in the module docstring)."""
+    import cv2
+
+    n = len(g)
+    if n == 0:
+        return np.zeros(0, bool)
+    valid = (depth > 0) & np.isfinite(depth)
+    box = (cfg.window, cfg.window)
+    far = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), np.ones(box, np.uint8),
+                     borderType=cv2.BORDER_REPLICATE)
+    share = cv2.blur(valid.astype(np.float32), box, borderType=cv2.BORDER_REPLICATE)
+    far = np.where(valid & (share >= cfg.min_valid - 1e-6), far, np.inf)
+    R, t = cam.world_to_camera()
+    pc = g.means.astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
+    z = pc[:, 2]
+    front = z > cam.near
+    zs = np.where(front, z, 1.0)
+    u = np.round(pc[:, 0] / zs * cam.fx + cam.cx)
+    v = np.round(pc[:, 1] / zs * cam.fy + cam.cy)
+    ext = 3.0 * np.exp(g.log_scales.astype(np.float64).max(axis=1))
+    small = ext * 0.5 * (cam.fx + cam.fy) / zs <= cfg.window // 2
+    ok = front & small & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    d = np.full(n, np.inf)
+    d[ok] = far[v[ok].astype(np.int64), u[ok].astype(np.int64)]
+    return ok & np.isfinite(d) & (z - ext > d + np.maximum(cfg.margin, cfg.margin_rel * d))
