@@ -18,3 +18,23 @@ def test_depth_edges_marks_jumps_not_slopes():
     want[:, 4:8] = True  # the two columns of the jump, widened by one
     np.testing.assert_array_equal(got, want)
     assert not depth_edges(np.full((5, 5), 3.0)).any()
+
+
+def test_keyframe_cost_fit_recovers_a_known_law():
+    """Per-keyframe rows made from ms per render = 4 + 40 pairs/1e5 + 3 G/1e5 (plus noise): the fit finds the
+    law, and keyframes with fewer renders (a short history) stay out of it."""
+    from make_results import keyframe_cost_fit
+
+    rng = np.random.default_rng()
+    per = []
+    for k in range(40):
+        g = 5e4 + 8e3 * k
+        pairs = 1.5e5 + 0.3 * g + rng.uniform(-3e4, 3e4)
+        ms = 4 + 40 * pairs / 1e5 + 3 * g / 1e5 + rng.normal(0, 0.1)
+        per.append({"gaussians": g, "pairs_per_render": pairs, "renders": 120, "optimize_s": ms * 120 / 1000})
+    per.insert(0, {"gaussians": 1e4, "pairs_per_render": 9e5, "renders": 20, "optimize_s": 99.0})
+    fit = keyframe_cost_fit(per)
+    assert fit["keyframes"] == 40 and fit["renders"] == 120
+    assert abs(fit["ms_per_1e5_pairs"] - 40) < 1 and abs(fit["ms_per_1e5_gaussians"] - 3) < 1
+    assert abs(fit["a_ms"] - 4) < 2 and fit["residual_ms"] < 0.2
+    assert abs(fit["pairs_per_1e5_gaussians"] - 3e4) < 1e4 and abs(fit["opt_s_per_1e5_gaussians"] - 1.8) < 0.6  # (40 x 0.3 + 3) ms x 120

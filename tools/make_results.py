@@ -163,19 +163,35 @@ def _mapping_run(src: Path, run: Path, *extra) -> dict:
 
 
 def depth_edges(depth, margin: int = 2):
-    """Pixels within ``margin`` pixels of a depth discontinuity (a 4-neighbour farther than max(5 cm, 3 %))."""
-    import numpy as np
+    """Pixels within ``margin`` pixels of a depth discontinuity (a 4-neighbour farther than max(5 cm, 3 %):
+    ``insertion.depth_jumps``, the test edge-aware insertion uses)."""
     from scipy.ndimage import binary_dilation
 
-    thr = lambda a, b: np.abs(a - b) > np.maximum(0.05, 0.03 * np.minimum(a, b))
-    jump = np.zeros(depth.shape, bool)
-    across = thr(depth[:, 1:], depth[:, :-1])  # between columns j and j + 1
-    jump[:, 1:] |= across
-    jump[:, :-1] |= across
-    down = thr(depth[1:], depth[:-1])  # between rows i and i + 1
-    jump[1:] |= down
-    jump[:-1] |= down
-    return binary_dilation(jump, iterations=margin)
+    from onlinepg_ti.mapping.insertion import depth_jumps
+
+    return binary_dilation(depth_jumps(depth), iterations=margin)
+
+
+def keyframe_cost_fit(per: list) -> dict:
+    """How a keyframe's optimisation time depends on its views' load and on the map's size, over the keyframes
+    with a full history (the most renders): least squares ms per render = a + b pairs/1e5 + c Gaussians/1e5,
+    and the straight-line slopes of optimise s per keyframe and pairs per render against the map size."""
+    import numpy as np
+
+    full = max(r["renders"] for r in per)
+    rs = [r for r in per if r["renders"] == full and r["pairs_per_render"] >= 0]
+    G = np.array([r["gaussians"] for r in rs], np.float64) / 1e5
+    P = np.array([r["pairs_per_render"] for r in rs], np.float64) / 1e5
+    ms = np.array([1000 * r["optimize_s"] / r["renders"] for r in rs])
+    X = np.stack([np.ones_like(G), P, G], 1)
+    coef, *_ = np.linalg.lstsq(X, ms, rcond=None)
+    opt = np.array([r["optimize_s"] for r in rs])
+    slope = lambda y: float(np.polyfit(G, y, 1)[0])
+    return {"keyframes": len(rs), "renders": full, "a_ms": float(coef[0]), "ms_per_1e5_pairs": float(coef[1]),
+            "ms_per_1e5_gaussians": float(coef[2]), "residual_ms": float(np.std(ms - X @ coef)),
+            "ms_min": float(ms.min()), "ms_max": float(ms.max()), "gaussians_min": float(G.min() * 1e5),
+            "gaussians_max": float(G.max() * 1e5), "opt_s_per_1e5_gaussians": slope(opt),
+            "pairs_per_1e5_gaussians": slope(P * 1e5), "pairs_corr": float(np.corrcoef(G, P)[0, 1])}
 
 
 def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
@@ -186,9 +202,10 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
     import numpy as np
 
     from onlinepg_ti import backend
+    from onlinepg_ti.config import load_run_config
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
-    from onlinepg_ti.mapping.rasterizer import Camera, Rasterizer
+    from onlinepg_ti.mapping.rasterizer import Camera, Rasterizer, rendered_depth
     from onlinepg_ti.synth.render import raycast
     from onlinepg_ti.synth.scene import build_scene
 
@@ -198,6 +215,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
     seq = open_sequence(scene)
     g = read_gaussian_ply(run / "map.ply")
     ras = Rasterizer()
+    mcfg = load_run_config(run / "config.yaml")[0].mapping  # the depth the run's loss read
     out = {}
     for view in ("keyframes", "non_keyframes"):
         floor, err, edge_share, err_edge, err_flat, signed_flat, tz_flat = [], [], [], [], [], [], []
@@ -206,7 +224,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
             clean = raycast(f.pose, f.intrinsics, prims)[0]
             valid = f.depth > 0
             out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics))
-            rendered = out_r.depth
+            rendered = rendered_depth(out_r, mcfg.depth_render, mcfg.depth_alpha_floor)
             e = np.abs(rendered - clean) * 100
             edge = depth_edges(clean)
             floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
@@ -238,13 +256,20 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                     "mapping.quality_views=0"], check=True, stdout=subprocess.DEVNULL)
     rows["profile"] = json.loads(prof_json.read_text())
     rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
+    # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
+    rows["room_expected"] = _mapping_run(room, work / "runs" / "mapping_room_expected", "--set",
+                                         "mapping.depth_render=expected")
+    rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
+                                           "mapping.insert_edge_aware=true")
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
     if red.is_dir():
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
     apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
     if fresh or not (apt / "scene.json").exists():
         cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
-    rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment", "--set", "mapping.quality_views=0")
+    rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment")
+    rows["apartment_no_depth_cull"] = _mapping_run(apt, work / "runs" / "mapping_apartment_no_depth_cull", "--set",
+                                                   "mapping.depth_cull=false")
 
     lines = ["## 3DGS mapping (issue 4)", "",
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
@@ -265,18 +290,26 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "follow it report PSNR; it differs from the headline only where depth is missing. *PSNR if seen "
              "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
              "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
-             "inserts only at keyframes, from their depth, can reach.", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | coverage | seen by a keyframe | PSNR covered (dB) | "
-             "PSNR, SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    names = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
-    for key in ("room", "redwood"):
+             "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the loss "
+             "compares (`mapping.depth_render`, default `normalized`: the depth sum w_i z_i over max(silhouette, "
+             "0.5)); *expected depth read* is the same map read as SplaTAM and MonoGS render depth, the sum "
+             "w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
+             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, expected depth read (cm) | coverage | "
+             "seen by a keyframe | PSNR covered (dB) | PSNR, SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    names = {"room": "room (synthetic, realistic priors, seed 0)",
+             "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
+             "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+             "redwood": "redwood-livingroom1-micro (real)", "apartment": "apartment (synthetic, 1000 frames)",
+             "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
+    for key in names:
         if key not in rows:
             continue
         for view in ("keyframes", "non_keyframes"):
             q = rows[key]["quality"][view]
             lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
-                         f"{q['depth_l1_cm']:.2f} | {100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
+                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_expected']:.2f} | "
+                         f"{100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
                          f"{q['psnr_covered']:.2f} | {q['psnr_depth_masked']:.2f} | "
                          f"{q['psnr_seen_exact']:.2f} |")
     c = rows["room"]["clean"]
@@ -285,10 +318,10 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
               "tools/make_results.py), on the same views and pixels, and split at the depth edges of the "
               "noise-free depth (pixels within 2 px of a jump larger than max(5 cm, 3 %), `depth_edges`), where "
-              "a splat blends the near and the far surface. *signed* = mean (rendered - noise-free); *T x depth* "
-              "= mean of the transmittance left after compositing times the depth: the rendered depth is the "
-              "expected depth sum w_i z_i (as SplaTAM and MonoGS render it), which falls short of the surface by "
-              "about that much where the Gaussians do not saturate the pixel:", "",
+              "a splat blends the near and the far surface. The map's depth is read as its loss reads it "
+              "(`mapping.depth_render`). *signed* = mean (rendered - noise-free); *T x depth* = mean of the "
+              "transmittance left after compositing times the depth: how far the expected depth sum w_i z_i "
+              "would fall short of the surface (the bias the normalized reading removes):", "",
               "| room views | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 vs observed (cm) | "
               "map depth L1 vs noise-free (cm) | pixels near a depth edge | vs noise-free near edges (cm) | "
               "vs noise-free elsewhere (cm) | elsewhere, signed (cm) | elsewhere, T x depth (cm) |",
@@ -305,7 +338,10 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | s per keyframe (optimise) | peak RSS (MB) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
-              "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)"}
+              "room_expected": "room, `mapping.depth_render=expected`",
+              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+              "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)",
+              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
     for key, label in labels.items():
         if key not in rows:
             continue
@@ -329,23 +365,39 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     lines += ["", f"The compositing forward and backward alone take {raster_s:.1f} s: even with every other stage "
               f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
               "machine."]
-    per = rows["apartment"]["timings"]["per_keyframe"]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes). *touching* = Gaussians touching one of the keyframe's views; *optimised* = those "
-              "its iterations stepped after the first (reached by a pixel of some view, "
-              "`mapping.occlusion_cull`); *pairs per render* = tile-Gaussian pairs of one of its renders (each "
-              "view renders what it reached itself), the compositing load; *ns per pair* = optimise time / "
-              "(renders x pairs per render):", "",
-              "| keyframes | Gaussians at the end of the block | touching / keyframe | optimised / keyframe | "
-              "pairs per render | optimise s / keyframe | ns per pair | insert s / keyframe |",
-              "|---|---|---|---|---|---|---|---|"]
-    for a in range(0, len(per), 10):
-        blk = per[a:a + 10]
-        m = lambda key: sum(r[key] for r in blk) / len(blk)
-        ns = sum(r["optimize_s"] for r in blk) / sum(r["renders"] * r["pairs_per_render"] for r in blk) * 1e9
-        lines.append(f"| {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('touching'):.0f} | "
-                     f"{m('optimised'):.0f} | {m('pairs_per_render'):.0f} | {m('optimize_s'):.2f} | {ns:.0f} | "
-                     f"{m('insert_s'):.3f} |")
+              "10 keyframes), with the default `mapping.depth_cull` and without it. *touching* = Gaussians "
+              "touching one of the keyframe's views; *behind / view* = those a view leaves out as lying wholly "
+              "behind its observed depth (`mapping.depth_cull`, mean over the 6 views); *optimised* = those its "
+              "iterations stepped after the first (reached by a pixel of some view, `mapping.occlusion_cull`); "
+              "*pairs per render* = tile-Gaussian pairs of one of its renders, the compositing load; *ns per "
+              "pair* = optimise time / (renders x pairs per render):", "",
+              "| run | keyframes | Gaussians at the end of the block | touching / keyframe | behind / view | "
+              "optimised / keyframe | pairs per render | optimise s / keyframe | ns per pair | insert s / keyframe |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    fits = []
+    for key, label in (("apartment", "depth cull (default)"), ("apartment_no_depth_cull", "no depth cull")):
+        per = rows[key]["timings"]["per_keyframe"]
+        for a in range(0, len(per), 10):
+            blk = per[a:a + 10]
+            m = lambda k: sum(r[k] for r in blk) / len(blk)
+            ns = sum(r["optimize_s"] for r in blk) / sum(r["renders"] * r["pairs_per_render"] for r in blk) * 1e9
+            lines.append(f"| {label} | {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('touching'):.0f} | "
+                         f"{m('behind'):.0f} | {m('optimised'):.0f} | {m('pairs_per_render'):.0f} | "
+                         f"{m('optimize_s'):.2f} | {ns:.0f} | {m('insert_s'):.3f} |")
+        fits.append((label, rows[key].setdefault("cost_fit", keyframe_cost_fit(per))))
+    f0 = fits[0][1]
+    lines += ["", f"What the time follows (`keyframe_cost_fit`: least squares over the {f0['keyframes']} keyframes "
+              f"with a full history, {f0['renders']} renders each: ms per render = a + b x (pairs per render / "
+              "100k) + c x (map Gaussians / 100k); and straight-line slopes against the map size):", "",
+              "| run | map (Gaussians) | a (ms) | b: ms per 100k pairs | c: ms per 100k Gaussians | residual std (ms) "
+              "| ms per render (min - max) | pairs per render per 100k Gaussians (correlation) | optimise s per "
+              "keyframe per 100k Gaussians |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, f in fits:
+        lines.append(f"| {label} | {f['gaussians_min']:.0f} - {f['gaussians_max']:.0f} | {f['a_ms']:.1f} | "
+                     f"{f['ms_per_1e5_pairs']:.1f} | {f['ms_per_1e5_gaussians']:.1f} | {f['residual_ms']:.1f} | "
+                     f"{f['ms_min']:.0f} - {f['ms_max']:.0f} | {f['pairs_per_1e5_gaussians']:.0f} "
+                     f"({f['pairs_corr']:.2f}) | {f['opt_s_per_1e5_gaussians']:.2f} |")
     lines.append("")
     return "\n".join(lines), rows
 
