@@ -364,6 +364,17 @@ def test_view_quality_seen_exact_ceiling():
     assert abs(q["psnr_seen_exact"] + 10 * np.log10(err[4:].sum() / err.size)) < 1e-3 and q["kf_seen"] == 0.5
 
 
+def optimise_from(m, state, **settings):
+    """Restore ``state``, set the mapping ``settings``, optimise once: (a copy of the stats, the store's state)."""
+    import copy
+
+    m.store.restore(state)
+    for key, value in settings.items():
+        setattr(m.cfg, key, value)
+    m.optimize()
+    return copy.deepcopy(m.stats), m.store.state_dict()
+
+
 def test_occlusion_cull_renders_each_view_with_what_it_reached():
     """Two views of an opaque wall from either side, an opaque sheet behind it for the first: both views
     reach something, so nearly every Gaussian keeps being optimised, but the first view stops rendering the
@@ -385,14 +396,9 @@ def test_occlusion_cull_renders_each_view_with_what_it_reached():
     col_b, d_b = rgb / 255.0, np.full((K.height, K.width), 1.9, np.float32)
     m.keyframes.append(KeyframeView(1, "1", col_b.astype(np.float32), d_b, back))
     before = m.store.state_dict()
-    results = {}
-    for cull in (False, True):
-        m.store.restore(before)
-        m.cfg.occlusion_cull = cull
-        m.optimize()
-        results[cull] = (m.stats.touching, m.stats.optimised, m.stats.pairs_per_render, m.store.params().means.copy())
-    t_off, o_off, p_off, means_off = results[False]
-    t_on, o_on, p_on, means_on = results[True]
+    (off, s_off), (on, s_on) = (optimise_from(m, before, occlusion_cull=c) for c in (False, True))
+    t_off, o_off, p_off, means_off = off.touching, off.optimised, off.pairs_per_render, s_off["p/means"]
+    t_on, o_on, p_on, means_on = on.touching, on.optimised, on.pairs_per_render, s_on["p/means"]
     assert t_on == t_off == n_wall + k and o_off == n_wall + k
     assert o_on > 0.8 * (n_wall + k)  # each side is seen by one view: little is dropped for good
     assert p_on < 0.9 * p_off, (p_on, p_off)
@@ -457,10 +463,8 @@ def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():
     before = m.store.state_dict()
     runs = {}
     for on in (True, False):
-        m.store.restore(before)
-        m.cfg.depth_cull = on
-        m.optimize()
-        runs[on] = (m.stats.behind, m.stats.optimised, m.stats.pairs_per_render, m.store.state_dict())
+        st, state = optimise_from(m, before, depth_cull=on)
+        runs[on] = (st.behind, st.optimised, st.pairs_per_render, state)
     behind, optimised, pairs, after = runs[True]
     assert behind == k and optimised <= n_wall
     for key in before:
