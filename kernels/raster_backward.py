@@ -181,9 +181,10 @@ def backward_rows_kernel(
     pixel, the four sums S, S_D enter dL/dalpha only as X = dL/dC . S + dL/dD S_D, so a pixel replays two
     numbers, not five: dL/dalpha_i = T_i (dL/dC . c_i + dL/dD z_i) - X / (1 - alpha_i). The silhouette's
     term dL/dA T_final / (1 - alpha_i) has X's form with a constant numerator, so X simply starts at
-    T_final (dL/dC . background - dL/dA). State, inputs and the slot's gradient sums live in BIN-wide vector scratch rows (written as whole vectors, which LLVM's
-    vectoriser turns into SIMD code; register-carried vector sums were left half scalar). Same slots and
-    terms as the per-pixel kernels; only the summation order differs.
+    T_final (dL/dC . background - dL/dA). State, inputs and the slot's gradient sums live in BIN-wide
+    vector scratch rows (written as whole vectors, which LLVM's vectoriser turns into SIMD code;
+    register-carried vector sums were left half scalar). Same slots and terms as the per-pixel kernels; only
+    the summation order differs.
     """
     H, W = final_T.shape[0], final_T.shape[1]
     for t in range(tiles_x * tiles_y):

@@ -239,7 +239,8 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
         out[view] = {"noise_floor_cm": float(np.mean(floor)), "depth_l1_clean_cm": float(np.mean(err)),
                      "edge_share": float(np.mean(edge_share)), "depth_l1_clean_edge_cm": float(np.nanmean(err_edge)),
                      "depth_l1_clean_off_edge_cm": float(np.mean(err_flat)),
-                     "signed_clean_off_edge_cm": float(np.mean(signed_flat)), "residual_Tz_off_edge_cm": float(np.mean(tz_flat))}
+                     "signed_clean_off_edge_cm": float(np.mean(signed_flat)),
+                     "residual_Tz_off_edge_cm": float(np.mean(tz_flat))}
     return out
 
 

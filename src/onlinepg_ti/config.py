@@ -59,14 +59,14 @@ class MappingConfig:
     # true (with batch = all): after the first iteration, only the Gaussians some pixel of the views reached
     # (not those behind the surfaces they show) take the remaining steps (mapping/mapper.py)
     occlusion_cull: bool = True
-    # the depth eq. 2 compares and quality.json measures (mapping.rasterizer.rendered_depth): "normalized", the
-    # sum w_i z_i / max(silhouette, depth_alpha_floor) (2DGS), or "expected", the sum itself (SplaTAM, MonoGS;
-    # short by T_final x depth where a pixel is not saturated). The paper does not say; docs/mapping.md
     # true: each view renders none of the Gaussians lying wholly behind its observed depth (mapping/depth_cull.py)
     depth_cull: bool = True
     depth_cull_margin: float = 0.10  # metres behind the observed surface ...
     depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
     depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
+    # the depth eq. 2 compares and quality.json measures (mapping.rasterizer.rendered_depth): "normalized", the
+    # sum w_i z_i / max(silhouette, depth_alpha_floor) (2DGS), or "expected", the sum itself (SplaTAM, MonoGS;
+    # short by T_final x depth where a pixel is not saturated). The paper does not say; docs/mapping.md
     depth_render: str = "normalized"
     depth_alpha_floor: float = 0.5
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json

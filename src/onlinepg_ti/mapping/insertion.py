@@ -15,7 +15,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from .rasterizer import GaussianParams, RenderOutput
+from .rasterizer import GaussianParams, RenderOutput, rendered_depth
 
 INIT_OPACITY = 0.5  # SplaTAM
 EDGE_ABS = 0.05  # metres: neighbouring depths further apart than max(EDGE_ABS, EDGE_REL x depth) are an edge
@@ -55,8 +55,9 @@ def unexplained_pixels(depth: np.ndarray, rendered: Optional[RenderOutput], cfg:
     if rendered is None:
         return valid
     sil = rendered.alpha
-    # expected depth normalised by the silhouette: the depth of the surface the map shows at this pixel
-    rdepth = np.where(sil > 1e-6, rendered.depth / np.maximum(sil, 1e-6), 0.0)
+    # the expected depth normalised by the silhouette: the depth of the surface the map shows at this pixel
+    # (only pixels with sil >= cfg.silhouette use it: the others are unexplained anyway)
+    rdepth = rendered_depth(rendered, "normalized", 1e-6)
     err = np.abs(rdepth - depth)
     covered = valid & (sil >= cfg.silhouette)
     med = float(np.median(err[covered])) if covered.any() else 0.0

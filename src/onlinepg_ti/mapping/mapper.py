@@ -38,8 +38,8 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ..config import MappingConfig
-from .gaussians import AdamConfig, GaussianStore
 from .depth_cull import DepthCullConfig, behind_observed_depth
+from .gaussians import AdamConfig, GaussianStore
 from .insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
 from .rasterizer import Camera, GaussianParams, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 

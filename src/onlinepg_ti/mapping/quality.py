@@ -5,7 +5,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .rasterizer import Camera, RenderOutput, rendered_depth
+from .rasterizer import DEPTH_RENDERS, Camera, RenderOutput, rendered_depth
 
 SEEN_TOLERANCE_M = 0.05  # a keyframe saw a point if its depth there agrees within max(5 cm, 3 % of the depth)
 SEEN_TOLERANCE_REL = 0.03
@@ -83,10 +83,11 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Op
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
-    q = {"psnr": psnr(out.color, col),
-         "depth_l1_cm": depth_l1_cm(rendered_depth(out, depth_render, alpha_floor), depth),
-         "depth_l1_cm_expected": depth_l1_cm(out.depth, depth),
-         "depth_l1_cm_normalized": depth_l1_cm(rendered_depth(out, "normalized", alpha_floor), depth),
+    l1 = {mode: depth_l1_cm(rendered_depth(out, mode, alpha_floor), depth) for mode in DEPTH_RENDERS}
+    if depth_render not in l1:
+        rendered_depth(out, depth_render)  # names the valid choices
+    q = {"psnr": psnr(out.color, col), "depth_l1_cm": l1[depth_render],
+         "depth_l1_cm_expected": l1["expected"], "depth_l1_cm_normalized": l1["normalized"],
          "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
          "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan"),
          "psnr_depth_masked": psnr_depth_masked(out.color, col, depth)}
@@ -100,8 +101,8 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     rows: List[Dict[str, float]] = list(rows)
     if not rows:
         return {"views": 0}
-    keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized", "coverage", "psnr_covered", "psnr_depth_masked", "kf_seen",
-                        "psnr_seen_exact") if k in rows[0]]
+    keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized", "coverage",
+                        "psnr_covered", "psnr_depth_masked", "kf_seen", "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered
         v = np.asarray(values, np.float64)
