@@ -30,8 +30,10 @@ mapping:
   depth_cull_margin: 0.10      # ... max(0.10 m,
   depth_cull_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
   depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre
-  depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected (SplaTAM)
+  depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
+                            # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
   depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
+  depth_eval: median     # the depth the map outputs (quality.json's depth_l1_cm, render's PNG); same choices
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05

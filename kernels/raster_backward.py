@@ -18,6 +18,9 @@ gradient is added with a global per-Gaussian atomic. Three schedules fill ``grad
   - ``backward_tiles_kernel``: the same walk pixel by pixel with branches (its scalar cross-check).
   - ``backward_pixels_kernel`` (GPUs): one thread per pixel, float atomics into the slot rows (contention
     only among the pixels of one tile).
+The median depth (``raster_forward``) is the depth of one slot per pixel, so its backward is a separate pass,
+``median_backward_kernel``: dL/dz of the pixel's median slot += dL/dmedian (its alpha, where T crosses, gets
+nothing: the median is piecewise constant in everything but that depth).
 """
 import taichi as ti
 
@@ -324,6 +327,18 @@ def backward_pixels_kernel(
                     for q in ti.static(range(NGRAD)):
                         ti.atomic_add(grad_slot[j, q], g[q])
                 j -= 1
+
+
+@ti.kernel
+def median_backward_kernel(median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                           grad_median: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                           grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    """grad_slot[s, 9] (the slot's dL/dz) += dL/dmedian of every pixel whose median slot is s (-1: none).
+    Pixels of one bin can share a slot, hence the atomic."""
+    for v, u in median_slot:
+        s = median_slot[v, u]
+        if s >= 0:
+            ti.atomic_add(grad_slot[s, 9], grad_median[v, u])
 
 
 @ti.kernel

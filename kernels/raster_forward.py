@@ -3,8 +3,10 @@
 alpha = min(0.99, sigma exp(power)); a Gaussian with power > 0 or alpha < 1/255 is skipped; a pixel stops
 (without adding the Gaussian) once T (1 - alpha) would fall below 1e-4. Outputs colour (+ T * background),
 expected depth D = sum w_i z_i, the final transmittance T (alpha image = 1 - T), the number of list entries
-up to and including the last contributor (where the backward replay starts), and optionally an F-channel
-feature image. No shared memory or block sync, so every backend runs both schedules:
+up to and including the last contributor (where the backward replay starts), the median depth (the depth of
+the Gaussian that takes T across MEDIAN_T; 0 where T stays above) with that Gaussian's list slot (-1; the
+backward of the median depth adds to that slot) when ``with_median``, and optionally an F-channel feature
+image. No shared memory or block sync, so every backend runs both schedules:
 ``raster_forward_kernel`` (one thread per pixel: GPUs) and ``raster_forward_rows_kernel`` (one thread per
 pixel row of a bin, its pixels as vector lanes, branch-free: CPUs).
 
@@ -14,7 +16,7 @@ bin, and the rows kernel keeps a bin row in SIMD registers.
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, T_MIN
+from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, MEDIAN_T, T_MIN
 
 PACK = 13  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255
 TILE_PIXELS = BIN * BIN  # pixels of one list bin
@@ -90,6 +92,9 @@ def raster_forward_kernel(
     out_T: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
     out_last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W)
     out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
+    out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
+    out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
+    with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
 ):
     H, W = out_depth.shape[0], out_depth.shape[1]
     for k in range(tiles_x * tiles_y * TILE_PIXELS):
@@ -101,6 +106,8 @@ def raster_forward_kernel(
             C = ti.Vector([0.0, 0.0, 0.0])
             D = 0.0
             last = 0
+            med = 0.0
+            med_slot = -1
             for f in range(n_feat):
                 out_feat[v, u, f] = 0.0
             j = start
@@ -116,6 +123,10 @@ def raster_forward_kernel(
                         if test_T < T_MIN:
                             break
                         w = alpha * T
+                        if ti.static(with_median):
+                            if T > MEDIAN_T and test_T <= MEDIAN_T:
+                                med = p[9]
+                                med_slot = j
                         C += w * ti.Vector([p[6], p[7], p[8]])
                         D += w * p[9]
                         if n_feat > 0:
@@ -131,6 +142,9 @@ def raster_forward_kernel(
             out_depth[v, u] = D
             out_T[v, u] = T
             out_last[v, u] = last
+            if ti.static(with_median):
+                out_median[v, u] = med
+                out_median_slot[v, u] = med_slot
 
 
 @ti.kernel
@@ -148,6 +162,9 @@ def raster_forward_rows_kernel(
     out_T: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
     out_last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W)
     out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
+    out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
+    out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
+    with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
 ):
     """``raster_forward_kernel``'s compositing, one thread per pixel row of a bin: its BIN pixels are the lanes
     of vectors, and each slot is tested against all of them at once, without branches (the CPU schedule).
@@ -175,6 +192,8 @@ def raster_forward_rows_kernel(
             B = ti.Vector([0.0] * BIN)
             D = ti.Vector([0.0] * BIN)
             last = ti.Vector([0] * BIN)
+            med = ti.Vector([0.0] * BIN)
+            med_slot = ti.Vector([-1] * BIN)
             live = ti.Vector([0] * BIN)  # 1 while the lane's pixel is in the image and has not stopped
             ux = ti.Vector([0.0] * BIN)
             for q in ti.static(range(BIN)):
@@ -207,6 +226,10 @@ def raster_forward_rows_kernel(
                     G[q] += w * p[7]
                     B[q] += w * p[8]
                     D[q] += w * p[9]
+                    if ti.static(with_median):
+                        cross = comp & (T[q] > MEDIAN_T) & (test_T <= MEDIAN_T)
+                        med[q] = ti.select(cross, p[9], med[q])
+                        med_slot[q] = ti.select(cross, j, med_slot[q])
                     T[q] = ti.select(comp, test_T, T[q])
                     last[q] = ti.select(comp, j - start + 1, last[q])
                     live[q] = ti.select(stop, 0, live[q])
@@ -227,3 +250,6 @@ def raster_forward_rows_kernel(
                     out_depth[v, u] = D[q]
                     out_T[v, u] = T[q]
                     out_last[v, u] = last[q]
+                    if ti.static(with_median):
+                        out_median[v, u] = med[q]
+                        out_median_slot[v, u] = med_slot[q]

@@ -63,7 +63,7 @@ def test_store_grows_and_prunes():
     assert len(s) == keep.sum() + 100 and s.capacity >= len(s)
 
 
-@pytest.mark.parametrize("depth_render", ["expected", "normalized"])
+@pytest.mark.parametrize("depth_render", ["expected", "normalized", "median"])
 def test_optimisation_converges(arch, depth_render):
     """Fit perturbed Gaussians to a target rendered from the true ones: loss falls >= 10x in 300 steps."""
     rng = np.random.default_rng(7)
@@ -73,7 +73,7 @@ def test_optimisation_converges(arch, depth_render):
     true = GaussianParams.cast(means, np.log(rng.uniform(0.08, 0.2, (n, 3))), rng.standard_normal((n, 4)),
                                rng.uniform(0.5, 2.5, n), rng.uniform(0, 1, (n, 3)))
     r = Rasterizer()
-    target = r.render(true, cam)
+    target = r.render(true, cam, median=True)
     target_depth = rendered_depth(target, depth_render)
     init = GaussianParams.cast(true.means + rng.normal(0, 0.05, (n, 3)), true.log_scales + np.log(1.4),
                                true.quats + rng.normal(0, 0.3, (n, 4)), np.zeros(n), rng.uniform(0, 1, (n, 3)))
@@ -82,11 +82,11 @@ def test_optimisation_converges(arch, depth_render):
     cfg = AdamConfig(lr_means=0.002, lr_colors=0.01, lr_log_scales=0.01, lr_opacity_logits=0.05, lr_quats=0.01)
     losses = []
     for _ in range(300):
-        out = r.render(store.params(), cam)
-        loss, gc, gd, ga = l1_rgbd_loss(out, target.color, target_depth, 0.9, depth_render)
-        assert (ga is None) == (depth_render == "expected")
+        out = r.render(store.params(), cam, median=depth_render == "median")
+        loss, gc, gd, ga, gm = l1_rgbd_loss(out, target.color, target_depth, 0.9, depth_render)
+        assert (ga is None) == (depth_render == "expected") and (gm is None) == (depth_render != "median")
         losses.append(loss)
-        store.step(r.backward(out, gc, gd, ga), cfg)
+        store.step(r.backward(out, gc, gd, ga, gm), cfg)
     assert store.finite()
     assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
 
@@ -99,8 +99,8 @@ def test_l1_loss_gradient():
     out = RenderOutput(rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W)), np.ones((H, W)))
     rgb, depth = rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W))
     depth[0, :] = 0  # invalid depth: no gradient there
-    loss, gc, gd, ga = l1_rgbd_loss(out, rgb, depth, 0.9)
-    assert ga is None
+    loss, gc, gd, ga, gm = l1_rgbd_loss(out, rgb, depth, 0.9)
+    assert ga is None and gm is None
     eps = 1e-6
     k = (2, 3, 1)
     out.color[k] += eps
@@ -128,7 +128,8 @@ def test_normalized_depth_loss_gradients():
     def loss(n, a):
         return l1_rgbd_loss(RenderOutput(color, n, a), rgb, depth, 0.9, "normalized", floor)
 
-    _, _, gd, ga = loss(N, A)
+    _, _, gd, ga, gm = loss(N, A)
+    assert gm is None
     assert np.allclose(rendered_depth(RenderOutput(color, N, A), "normalized", floor), N / np.maximum(A, floor))
     eps = 1e-7
     for k in np.ndindex(H, W):
@@ -141,4 +142,42 @@ def test_normalized_depth_loss_gradients():
     assert gd[2, 0] == 0 and ga[2, 0] == 0
     assert np.all(ga[A < floor] == 0) and np.all(ga[(A > floor) & (depth > 0)] != 0)
     with pytest.raises(ValueError, match="depth render"):
+        rendered_depth(RenderOutput(color, N, A), "mean")
+    with pytest.raises(ValueError, match="no median"):
         rendered_depth(RenderOutput(color, N, A), "median")
+
+
+def test_median_depth_loss_gradients():
+    """depth_render = median: a pixel with a median reads it (dL/dmedian = the depth L1's subgradient, nothing
+    to the depth sum or the silhouette); one without reads the normalized depth N / max(A, 0.5) with its
+    gradients. Against central differences in float64."""
+    rng = np.random.default_rng()
+    H, W, floor = 6, 7, 0.5
+    N = rng.uniform(0.2, 1.0, (H, W))
+    A = rng.uniform(0.05, 1.0, (H, W))
+    M = np.where(A >= 0.5, rng.uniform(1.0, 3.0, (H, W)), 0.0)  # a median exactly where T crossed 0.5
+    A[0, :3], A[1, :3] = 0.2, 0.9
+    M[0, :3], M[1, :3] = 0.0, 2.0
+    color, rgb = rng.uniform(0, 1, (H, W, 3)), rng.uniform(0, 1, (H, W, 3))
+    depth = rng.uniform(1, 3, (H, W))
+    depth[2, 0] = 0
+
+    def loss(n, a, m):
+        return l1_rgbd_loss(RenderOutput(color, n, a, median=m), rgb, depth, 0.9, "median", floor)
+
+    d = rendered_depth(RenderOutput(color, N, A, median=M), "median", floor)
+    np.testing.assert_allclose(d, np.where(M > 0, M, N / floor))
+    _, _, gd, ga, gm = loss(N, A, M)
+    eps = 1e-7
+    for k in np.ndindex(H, W):
+        for grad, which in ((gd, 0), (ga, 1), (gm, 2)):
+            p, m = [N.copy(), A.copy(), M.copy()], [N.copy(), A.copy(), M.copy()]
+            p[which][k] += eps
+            m[which][k] -= eps
+            if which == 2 and M[k] == 0:
+                continue  # no median: moving 0 is not a depth
+            fd = (loss(*p)[0] - loss(*m)[0]) / (2 * eps)
+            assert fd == pytest.approx(grad[k], rel=1e-3, abs=1e-9), (k, which)
+    has, ok = M > 0, depth > 0
+    assert np.all(gm[~has] == 0) and np.all(gm[has & ok] != 0)
+    assert np.all(gd[has] == 0) and np.all(ga == 0)

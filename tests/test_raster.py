@@ -56,11 +56,36 @@ def test_forward_matches_reference(arch, trial, forward):
     # look_at gives z up; this scene is laid out along +z: any rigid pose is a fair test
     cam = small_camera(W=61, H=45, pose=pose)  # not a whole number of 8x8 bins
     ref = render_reference(*as64(g), cam)
-    out = Rasterizer(RasterConfig(forward=forward)).render(g, cam)
+    out = Rasterizer(RasterConfig(forward=forward)).render(g, cam, median=True)
     assert ref["alpha"].max() > 0.5  # the view really sees the Gaussians
     assert_images_close(out.color, ref["color"], 2e-4)
     assert_images_close(out.depth, ref["depth"], 8e-4, scale=5.0)
     assert_images_close(out.alpha, ref["alpha"], 2e-4)
+    # the median depth: the same Gaussian takes T across 0.5 (bar a pixel whose T sits within rounding of 0.5)
+    has = ref["median_id"] >= 0
+    assert has.mean() > 0.2
+    slot = out.ctx["median_slot"]
+    got_id = np.where(slot >= 0, out.ctx["gauss_ids"][np.maximum(slot, 0)], -1)
+    assert np.mean(got_id == ref["median_id"]) >= 0.999
+    same = got_id == ref["median_id"]
+    np.testing.assert_allclose(out.median[same], ref["median"][same], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("forward", ["rows", "pixels"])
+def test_median_is_optional_and_changes_nothing_else(arch, forward):
+    """render(median=False) (the optimiser's default) gives no median and the same other images, bit for bit."""
+    rng = np.random.default_rng()
+    g = random_gaussians(rng, 150)
+    cam = small_camera(W=61, H=45, pose=look_at(np.array([0.1, -0.2, -0.2]), np.array([0, 0, 3.0])))
+    r = Rasterizer(RasterConfig(forward=forward))
+    plain, with_median = r.render(g, cam), r.render(g, cam, median=True)
+    assert plain.median is None and with_median.median is not None and (with_median.median > 0).any()
+    for k in ("color", "depth", "alpha"):
+        np.testing.assert_array_equal(getattr(plain, k), getattr(with_median, k))
+    np.testing.assert_array_equal(plain.ctx["last"], with_median.ctx["last"])
+    with pytest.raises(ValueError, match="median"):
+        r.backward(plain, np.zeros((45, 61, 3), np.float32), np.zeros((45, 61), np.float32), None,
+                   np.zeros((45, 61), np.float32))
 
 
 def test_projection_matches_reference(arch):
@@ -124,18 +149,22 @@ def test_binning_vs_numpy(arch, sort):
 
 
 def linear_functional(rng, H, W):
-    """L = sum(Wc * color) + sum(Wd * depth) + sum(Wa * alpha): smooth, so finite differences are exact up to
-    O(eps^2). Returns (Wc, (Wd, Wa)): the weights of the depth and of the silhouette travel together."""
-    return rng.standard_normal((H, W, 3)), (rng.standard_normal((H, W)) * 0.3, rng.standard_normal((H, W)) * 0.5)
+    """L = sum(Wc * color) + sum(Wd * depth) + sum(Wa * alpha) + sum(Wm * median): smooth (the median depth
+    wherever the Gaussian that takes T across 0.5 stays the same, which a +-1e-6 step almost never changes),
+    so finite differences are exact up to O(eps^2). Returns (Wc, (Wd, Wa, Wm)): the weights of the depth
+    images and of the silhouette travel together."""
+    return rng.standard_normal((H, W, 3)), (rng.standard_normal((H, W)) * 0.3, rng.standard_normal((H, W)) * 0.5,
+                                            rng.standard_normal((H, W)) * 0.3)
 
 
 def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0):
     """Central difference (side 0), or one-sided towards +eps (side 1) or -eps (side -1)."""
-    Wd, Wa = Wd
+    Wd, Wa, Wm = Wd
 
     def L(p):
         r = render_reference(*p, cam)
-        return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum() + (r["alpha"] * Wa).sum())
+        return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum() + (r["alpha"] * Wa).sum()
+                     + (r["median"] * Wm).sum())
 
     plus = [a.copy() for a in params64]
     minus = [a.copy() for a in params64]
@@ -189,8 +218,9 @@ def test_gradients_match_finite_differences(arch, trial, schedule, seed=None):
     cam.fx = cam.fy = 30.0
     Wc, Wd = linear_functional(rng, cam.height, cam.width)
     r = Rasterizer(RasterConfig(schedule=schedule))
-    out = r.render(g, cam)
-    grads = r.backward(out, Wc.astype(np.float32), Wd[0].astype(np.float32), Wd[1].astype(np.float32))
+    out = r.render(g, cam, median=True)
+    grads = r.backward(out, Wc.astype(np.float32), *(w.astype(np.float32) for w in Wd))
+    assert (out.median > 0).sum() >= 10  # the median term is exercised (22 pixels at least over 300 seeds)
     p64 = as64(g)
     fd = fd_grads(p64, cam, Wc, Wd)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]

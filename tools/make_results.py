@@ -194,11 +194,12 @@ def keyframe_cost_fit(per: list) -> dict:
             "pairs_per_1e5_gaussians": slope(P * 1e5), "pairs_corr": float(np.corrcoef(G, P)[0, 1])}
 
 
-def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
+def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median", "normalized")) -> dict:
     """Synthetic scenes: on the quality views, the sensor's noise floor (mean |observed - noise-free depth|)
-    and the map's depth L1 against the noise-free depth, over the pixels with valid observed depth (those the
-    headline depth L1 averages), also split into pixels near a depth edge of the noise-free depth
-    (``depth_edges``) and the rest. The noise-free depth is ray cast again from the scene's generator."""
+    and the map's depth L1 against the observed and the noise-free depth, over the pixels with valid observed
+    depth (those the headline depth L1 averages), also split into pixels near a depth edge of the noise-free
+    depth (``depth_edges``) and the rest, for each of ``readings`` of the map's depth (``rendered_depth``).
+    The noise-free depth is ray cast again from the scene's generator."""
     import numpy as np
 
     from onlinepg_ti import backend
@@ -215,32 +216,39 @@ def clean_depth_check(scene: Path, run: Path, quality: dict) -> dict:
     seq = open_sequence(scene)
     g = read_gaussian_ply(run / "map.ply")
     ras = Rasterizer()
-    mcfg = load_run_config(run / "config.yaml")[0].mapping  # the depth the run's loss read
+    floor_of = load_run_config(run / "config.yaml")[0].mapping.depth_alpha_floor
     out = {}
     for view in ("keyframes", "non_keyframes"):
-        floor, err, edge_share, err_edge, err_flat, signed_flat, tz_flat = [], [], [], [], [], [], []
+        acc = {mode: {k: [] for k in ("obs", "err", "edge", "flat", "signed", "tz")} for mode in readings}
+        floor, edge_share = [], []
         for r in quality[view]["frames"]:
             f = seq.load(r["frame"])
             clean = raycast(f.pose, f.intrinsics, prims)[0]
             valid = f.depth > 0
-            out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics))
-            rendered = rendered_depth(out_r, mcfg.depth_render, mcfg.depth_alpha_floor)
-            e = np.abs(rendered - clean) * 100
+            out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True)
             edge = depth_edges(clean)
-            floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
-            err.append(e[valid].mean())
-            edge_share.append((valid & edge).sum() / valid.sum())
-            err_edge.append(e[valid & edge].mean() if (valid & edge).any() else np.nan)
             flat = valid & ~edge
-            err_flat.append(e[flat].mean())
-            signed_flat.append((rendered - clean)[flat].mean() * 100)
-            # the expected depth sum w_i z_i falls short of the surface by about T z where T is left over
-            tz_flat.append(((1.0 - out_r.alpha) * clean)[flat].mean() * 100)
-        out[view] = {"noise_floor_cm": float(np.mean(floor)), "depth_l1_clean_cm": float(np.mean(err)),
-                     "edge_share": float(np.mean(edge_share)), "depth_l1_clean_edge_cm": float(np.nanmean(err_edge)),
-                     "depth_l1_clean_off_edge_cm": float(np.mean(err_flat)),
-                     "signed_clean_off_edge_cm": float(np.mean(signed_flat)),
-                     "residual_Tz_off_edge_cm": float(np.mean(tz_flat))}
+            floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
+            edge_share.append((valid & edge).sum() / valid.sum())
+            for mode in readings:
+                rendered = rendered_depth(out_r, mode, floor_of)
+                e = np.abs(rendered - clean) * 100
+                a = acc[mode]
+                a["obs"].append(np.abs(rendered - f.depth)[valid].mean() * 100)
+                a["err"].append(e[valid].mean())
+                a["edge"].append(e[valid & edge].mean() if (valid & edge).any() else np.nan)
+                a["flat"].append(e[flat].mean())
+                a["signed"].append((rendered - clean)[flat].mean() * 100)
+                # the expected depth sum w_i z_i falls short of the surface by about T z where T is left over
+                a["tz"].append(((1.0 - out_r.alpha) * clean)[flat].mean() * 100)
+        out[view] = {"noise_floor_cm": float(np.mean(floor)), "edge_share": float(np.mean(edge_share)),
+                     "readings": {mode: {"depth_l1_cm": float(np.mean(a["obs"])),
+                                         "depth_l1_clean_cm": float(np.mean(a["err"])),
+                                         "depth_l1_clean_edge_cm": float(np.nanmean(a["edge"])),
+                                         "depth_l1_clean_off_edge_cm": float(np.mean(a["flat"])),
+                                         "signed_clean_off_edge_cm": float(np.mean(a["signed"])),
+                                         "residual_Tz_off_edge_cm": float(np.mean(a["tz"]))}
+                                  for mode, a in acc.items()}}
     return out
 
 
@@ -260,6 +268,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
     rows["room_expected"] = _mapping_run(room, work / "runs" / "mapping_room_expected", "--set",
                                          "mapping.depth_render=expected")
+    # and the median depth the map outputs, as the loss's depth too
+    rows["room_median_loss"] = _mapping_run(room, work / "runs" / "mapping_room_median_loss", "--set",
+                                            "mapping.depth_render=median")
     rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
                                            "mapping.insert_edge_aware=true")
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
@@ -291,15 +302,19 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "follow it report PSNR; it differs from the headline only where depth is missing. *PSNR if seen "
              "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
              "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
-             "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the loss "
-             "compares (`mapping.depth_render`, default `normalized`: the depth sum w_i z_i over max(silhouette, "
-             "0.5)); *expected depth read* is the same map read as SplaTAM and MonoGS render depth, the sum "
-             "w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, expected depth read (cm) | coverage | "
-             "seen by a keyframe | PSNR covered (dB) | PSNR, SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the map "
+             "outputs (`mapping.depth_eval`, default `median`: the depth of the Gaussian that takes a pixel's "
+             "transmittance across 0.5; where the silhouette stays below 0.5, the normalized reading); "
+             "*normalized read* is the same map read as its loss reads it by default (`mapping.depth_render`: "
+             "the depth sum w_i z_i over max(silhouette, 0.5)), *expected read* as SplaTAM and MonoGS render "
+             "depth, the sum w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
+             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, normalized read (cm) | depth L1, expected "
+             "read (cm) | coverage | seen by a keyframe | PSNR covered (dB) | PSNR, SplaTAM protocol (dB) | PSNR if "
+             "seen exact (dB) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     names = {"room": "room (synthetic, realistic priors, seed 0)",
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
+             "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
              "redwood": "redwood-livingroom1-micro (real)", "apartment": "apartment (synthetic, 1000 frames)",
              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
@@ -309,7 +324,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         for view in ("keyframes", "non_keyframes"):
             q = rows[key]["quality"][view]
             lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
-                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_expected']:.2f} | "
+                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_normalized']:.2f} | "
+                         f"{q['depth_l1_cm_expected']:.2f} | "
                          f"{100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
                          f"{q['psnr_covered']:.2f} | {q['psnr_depth_masked']:.2f} | "
                          f"{q['psnr_seen_exact']:.2f} |")
@@ -319,20 +335,21 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
               "tools/make_results.py), on the same views and pixels, and split at the depth edges of the "
               "noise-free depth (pixels within 2 px of a jump larger than max(5 cm, 3 %), `depth_edges`), where "
-              "a splat blends the near and the far surface. The map's depth is read as its loss reads it "
-              "(`mapping.depth_render`). *signed* = mean (rendered - noise-free); *T x depth* = mean of the "
-              "transmittance left after compositing times the depth: how far the expected depth sum w_i z_i "
-              "would fall short of the surface (the bias the normalized reading removes):", "",
-              "| room views | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 vs observed (cm) | "
-              "map depth L1 vs noise-free (cm) | pixels near a depth edge | vs noise-free near edges (cm) | "
-              "vs noise-free elsewhere (cm) | elsewhere, signed (cm) | elsewhere, T x depth (cm) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "a splat blends the near and the far surface; the default room map read both ways. *signed* = mean "
+              "(rendered - noise-free); *T x depth* = mean of the transmittance left after compositing times the "
+              "depth: how far the expected depth sum w_i z_i would fall short of the surface (the bias the "
+              "normalized reading removes):", "",
+              "| room views | depth read | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 "
+              "vs observed (cm) | map depth L1 vs noise-free (cm) | pixels near a depth edge | vs noise-free near "
+              "edges (cm) | vs noise-free elsewhere (cm) | elsewhere, signed (cm) | elsewhere, T x depth (cm) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for view in ("keyframes", "non_keyframes"):
-        lines.append(f"| {view.replace('_', '-')} | {c[view]['noise_floor_cm']:.2f} | "
-                     f"{rows['room']['quality'][view]['depth_l1_cm']:.2f} | {c[view]['depth_l1_clean_cm']:.2f} | "
-                     f"{100 * c[view]['edge_share']:.1f}% | {c[view]['depth_l1_clean_edge_cm']:.2f} | "
-                     f"{c[view]['depth_l1_clean_off_edge_cm']:.2f} | {c[view]['signed_clean_off_edge_cm']:.2f} | "
-                     f"{c[view]['residual_Tz_off_edge_cm']:.2f} |")
+        for mode, r in c[view]["readings"].items():
+            lines.append(f"| {view.replace('_', '-')} | {mode} | {c[view]['noise_floor_cm']:.2f} | "
+                         f"{r['depth_l1_cm']:.2f} | {r['depth_l1_clean_cm']:.2f} | "
+                         f"{100 * c[view]['edge_share']:.1f}% | {r['depth_l1_clean_edge_cm']:.2f} | "
+                         f"{r['depth_l1_clean_off_edge_cm']:.2f} | {r['signed_clean_off_edge_cm']:.2f} | "
+                         f"{r['residual_Tz_off_edge_cm']:.2f} |")
     lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
               "the paper's per-stage split:", "",
               "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
@@ -340,6 +357,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
               "room_expected": "room, `mapping.depth_render=expected`",
+              "room_median_loss": "room, `mapping.depth_render=median`",
               "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
               "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)",
               "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}

@@ -64,11 +64,14 @@ class MappingConfig:
     depth_cull_margin: float = 0.10  # metres behind the observed surface ...
     depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
     depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
-    # the depth eq. 2 compares and quality.json measures (mapping.rasterizer.rendered_depth): "normalized", the
-    # sum w_i z_i / max(silhouette, depth_alpha_floor) (2DGS), or "expected", the sum itself (SplaTAM, MonoGS;
-    # short by T_final x depth where a pixel is not saturated). The paper does not say; docs/mapping.md
+    # the depth eq. 2 compares (mapping.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
+    # max(silhouette, depth_alpha_floor) (2DGS), "expected", the sum itself (SplaTAM, MonoGS; short by
+    # T_final x depth where a pixel is not saturated), or "median", the depth where T crosses 0.5. The paper
+    # does not say; docs/mapping.md
     depth_render: str = "normalized"
     depth_alpha_floor: float = 0.5
+    # the depth the map outputs: quality.json's depth_l1_cm and `onlinepg-ti render`'s depth PNG (same choices)
+    depth_eval: str = "median"
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05
@@ -175,7 +178,8 @@ _CHOICES = {
     ("fusion", "split_instances"): {"none", "class"},
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
-    ("mapping", "depth_render"): {"expected", "normalized"},
+    ("mapping", "depth_render"): {"expected", "normalized", "median"},
+    ("mapping", "depth_eval"): {"expected", "normalized", "median"},
     ("raster", "forward"): {"auto", "rows", "pixels"},
     ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
     ("raster", "sort"): {"auto", "ordered", "heap"},

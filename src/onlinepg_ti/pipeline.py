@@ -170,7 +170,7 @@ def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
                 continue
             cam = Camera.from_intrinsics(f.pose, f.intrinsics)
             seen = keyframe_seen(f.depth, cam, [(k.depth, k.camera) for k in mapper.keyframes])
-            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen, cfg.mapping.depth_render,
+            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen, cfg.mapping.depth_eval,
                              cfg.mapping.depth_alpha_floor)
             rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
         result[name] = {**summarize_views(rows), "frames": rows}

@@ -59,10 +59,10 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
             raise DataError(Path(data), f"frame {i} out of range: the sequence has {len(seq)} frames "
                                         f"(stride {cfg.input.stride}, max_frames {cfg.input.max_frames})")
         f = seq.load(i)
-        o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics))
-        m = cfg.mapping  # the depth as the run's loss read it
-        files = write_render_pngs(out_dir, f.stem, o.color, rendered_depth(o, m.depth_render, m.depth_alpha_floor),
+        o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True)
+        m = cfg.mapping  # the depth the run's map outputs
+        files = write_render_pngs(out_dir, f.stem, o.color, rendered_depth(o, m.depth_eval, m.depth_alpha_floor),
                                   o.alpha)
-        q = view_quality(o, f.rgb, f.depth, depth_render=m.depth_render, alpha_floor=m.depth_alpha_floor)
+        q = view_quality(o, f.rgb, f.depth, depth_read=m.depth_eval, alpha_floor=m.depth_alpha_floor)
         rows.append({"frame": i, "stem": f.stem, **q, "files": files})
     return rows

@@ -186,16 +186,16 @@ class GaussianMapper:
         params = (self.store if store is None else store).params()
         if rows is not None:
             params = GaussianParams(*(getattr(params, k)[rows] for k in _PARAMS))
-        out = self.rasterizer.render(params, view.camera)
+        out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median")
         self._pairs += out.ctx["pairs"]
         self._renders += 1
         reached = None
         if want_reached:
             w = self.rasterizer.walked(out)
             reached = np.nonzero(w)[0] if rows is None else rows[w]
-        loss, g_rgb, g_d, g_a = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth_render,
-                                             self.cfg.depth_alpha_floor)
-        g = self.rasterizer.backward(out, g_rgb, g_d, g_a)
+        loss, *image_grads = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth_render,
+                                          self.cfg.depth_alpha_floor)
+        g = self.rasterizer.backward(out, *image_grads)
         return loss, _accumulate(total, g, weight, rows, len(self.store if store is None else store)), reached
 
     def optimize(self) -> float:
@@ -287,8 +287,9 @@ class GaussianMapper:
         return removed
 
     # -- use -----------------------------------------------------------------------------------------------
-    def render(self, cam: Camera) -> RenderOutput:
-        return self.rasterizer.render(self.store.params(), cam)
+    def render(self, cam: Camera, median: bool = True) -> RenderOutput:
+        """The map at ``cam``, with its median depth unless ``median`` is False."""
+        return self.rasterizer.render(self.store.params(), cam, median=median)
 
     def state_dict(self) -> Dict[str, np.ndarray]:
         d = {f"store/{k}": v for k, v in self.store.state_dict().items()}

@@ -69,7 +69,7 @@ def keyframe_seen(depth: np.ndarray, cam: Camera, keyframes: Sequence[Tuple[np.n
 
 
 def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Optional[np.ndarray] = None,
-                 depth_render: str = "expected", alpha_floor: float = 0.5) -> Dict[str, float]:
+                 depth_read: str = "expected", alpha_floor: float = 0.5) -> Dict[str, float]:
     """PSNR and depth L1 over the whole view (the headline numbers), plus diagnostics that separate
     "the map is wrong" from "the map never saw it": ``coverage``, the fraction of valid-depth pixels whose
     silhouette is >= 0.5, ``psnr_covered``, the PSNR over the pixels with silhouette >= 0.5,
@@ -78,16 +78,18 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Op
     ``psnr_seen_exact``, the PSNR of the rendering with every seen pixel replaced by the truth: what a map
     perfect wherever a keyframe looked would score, its other pixels as they are (a map can cover a few
     unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it).
-    ``depth_l1_cm`` reads the depth the map's loss reads (``rendered_depth(out, depth_render, alpha_floor)``);
-    ``depth_l1_cm_expected`` and ``depth_l1_cm_normalized`` give both readings, whichever the map used."""
+    ``depth_l1_cm`` reads the depth the map outputs (``rendered_depth(out, depth_read, alpha_floor)``, the
+    run's ``mapping.depth_eval``); ``depth_l1_cm_expected``, ``_normalized`` and ``_median`` give each reading
+    (the median where the render has one)."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
-    l1 = {mode: depth_l1_cm(rendered_depth(out, mode, alpha_floor), depth) for mode in DEPTH_RENDERS}
-    if depth_render not in l1:
-        rendered_depth(out, depth_render)  # names the valid choices
-    q = {"psnr": psnr(out.color, col), "depth_l1_cm": l1[depth_render],
-         "depth_l1_cm_expected": l1["expected"], "depth_l1_cm_normalized": l1["normalized"],
+    modes = [m for m in DEPTH_RENDERS if m != "median" or out.median is not None]
+    l1 = {mode: depth_l1_cm(rendered_depth(out, mode, alpha_floor), depth) for mode in modes}
+    if depth_read not in l1:
+        rendered_depth(out, depth_read)  # names the valid choices, or says the render has no median
+    q = {"psnr": psnr(out.color, col), "depth_l1_cm": l1[depth_read],
+         **{f"depth_l1_cm_{mode}": l1[mode] for mode in modes},
          "coverage": float(cov[valid].mean()) if valid.any() else float("nan"),
          "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan"),
          "psnr_depth_masked": psnr_depth_masked(out.color, col, depth)}
@@ -101,7 +103,8 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     rows: List[Dict[str, float]] = list(rows)
     if not rows:
         return {"views": 0}
-    keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized", "coverage",
+    keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized",
+                        "depth_l1_cm_median", "coverage",
                         "psnr_covered", "psnr_depth_masked", "kf_seen", "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered

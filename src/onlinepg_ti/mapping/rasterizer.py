@@ -1,8 +1,8 @@
 """The thin Python side of the Gaussian splat rasterizer: owns the scratch buffers, calls the kernels.
 
-    out = rasterizer.render(gaussians, camera)                 # colour, depth, alpha (+ features)
-    loss, g_color, g_depth = l1_rgbd_loss(out, rgb, depth, 0.9) # eq. 2 and its image gradients
-    grads = rasterizer.backward(out, g_color, g_depth)           # per-parameter gradients
+    out = rasterizer.render(gaussians, camera)                 # colour, depth, alpha, median (+ features)
+    loss, *image_grads = l1_rgbd_loss(out, rgb, depth, 0.9)    # eq. 2 and its image gradients
+    grads = rasterizer.backward(out, *image_grads)             # per-parameter gradients
 
 Stages, one kernel module each (``onlinepg_ti.kernels``): project -> binning (count, prefix sum on the host,
 fill, per-tile depth sort) -> raster_forward; backward: raster_backward -> project_backward. The float64
@@ -93,6 +93,7 @@ class RenderOutput:
     depth: np.ndarray  # (H, W) expected depth sum w_i z_i
     alpha: np.ndarray  # (H, W) 1 - final T
     features: Optional[np.ndarray] = None  # (H, W, F)
+    median: Optional[np.ndarray] = None  # (H, W) depth of the Gaussian taking T across MEDIAN_T; 0 = none
     # saved for backward
     ctx: dict = field(default_factory=dict, repr=False)
 
@@ -215,7 +216,10 @@ class Rasterizer:
         walked[c["gauss_ids"][:c["pairs"]][rank < bin_last[slot_bin]]] = True
         return walked
 
-    def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None) -> RenderOutput:
+    def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None,
+               median: bool = False) -> RenderOutput:
+        """Colour, expected depth, silhouette, ``features`` (N, F) composited if given, and with ``median``
+        the median depth (``RenderOutput.median``; None otherwise: it slows the CPU forward by about a fifth)."""
         from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
 
         n = len(g)
@@ -240,22 +244,27 @@ class Rasterizer:
         T = np.empty((H, W), np.float32)
         last = np.empty((H, W), np.int32)
         fimg = np.empty((H, W, max(nf, 1)), np.float32)
+        mshape = (H, W) if median else (1, 1)
+        median_img = np.empty(mshape, np.float32)
+        median_slot = np.full(mshape, -1, np.int32)
         bg = self.config.background
         forward = raster_forward_rows_kernel if self.config.resolved_forward() == "rows" else raster_forward_kernel
         forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
-                bg[0], bg[1], bg[2], color, dimg, T, last, fimg)
+                bg[0], bg[1], bg[2], color, dimg, T, last, fimg, median_img, median_slot, bool(median))
         ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
                    tile_count=tile_count, gauss_ids=gauss_ids, tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last,
-                   pairs=pairs, pair_slot=pair_slot, offset_end=offset_end)
-        return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, ctx)
+                   pairs=pairs, pair_slot=pair_slot, offset_end=offset_end, median_slot=median_slot)
+        return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, median_img if median else None,
+                            ctx)
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray,
-                 grad_alpha: Optional[np.ndarray] = None) -> Gradients:
+                 grad_alpha: Optional[np.ndarray] = None, grad_median: Optional[np.ndarray] = None) -> Gradients:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3), dL/ddepth (H, W) and, optionally, dL/dalpha
-        (H, W; the silhouette 1 - T_final) of ``out``."""
+        (H, W; the silhouette 1 - T_final) and dL/dmedian (H, W; the median depth) of ``out``."""
         from onlinepg_ti.kernels.project_backward import NGEO, project_backward_kernel
         from onlinepg_ti.kernels.raster_backward import (NGRAD, NROW, backward_pixels_kernel, backward_rows_kernel,
-                                                         backward_tiles_kernel, reduce_kernel)
+                                                         backward_tiles_kernel, median_backward_kernel,
+                                                         reduce_kernel)
 
         c = out.ctx
         g: GaussianParams = c["g"]
@@ -284,6 +293,10 @@ class Rasterizer:
                 backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
             else:
                 backward_pixels_kernel(*args, grad_slot)
+            if grad_median is not None:
+                if out.median is None:
+                    raise ValueError("grad_median given for a render without its median (render(..., median=True))")
+                median_backward_kernel(c["median_slot"], np.ascontiguousarray(grad_median, np.float32), grad_slot)
             reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_screen)
         g_geo = (np.empty if n else np.zeros)((nb, NGEO), np.float32)  # mean 0:3, log-scale 3:6, quaternion 6:10
         if n:
@@ -294,7 +307,7 @@ class Rasterizer:
                          g_screen[:, 0:2])
 
 
-DEPTH_RENDERS = ("expected", "normalized")
+DEPTH_RENDERS = ("expected", "normalized", "median")
 
 
 def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float = 0.5) -> np.ndarray:
@@ -305,31 +318,42 @@ def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float
     max(silhouette, alpha_floor), the weighted mean depth of what the pixel composites (as 2DGS renders it),
     unbiased wherever the silhouette reaches alpha_floor; below it the division stops growing, so a hole's
     depth still reads short and its loss still asks for more opacity (and the gradient stays bounded).
+    ``median``: the depth of the Gaussian that takes the pixel's transmittance across MEDIAN_T = 0.5 (2DGS's
+    and RaDe-GS's median depth), so a pixel that blends a near and a far surface at a depth edge reads one
+    of them rather than a depth between the two that neither has; where the silhouette stays below 0.5 the
+    pixel has no median and reads ``normalized`` (our choice: the hole's loss then still asks for opacity).
     """
     if mode == "expected":
         return out.depth
-    if mode != "normalized":
+    if mode not in DEPTH_RENDERS:
         raise ValueError(f"depth render must be one of {DEPTH_RENDERS}, got {mode!r}")
-    return out.depth / np.maximum(out.alpha, alpha_floor)
+    normalized = out.depth / np.maximum(out.alpha, alpha_floor)
+    if mode == "normalized":
+        return normalized
+    if out.median is None:
+        raise ValueError("this render has no median depth (RenderOutput.median is None: render(..., median=True))")
+    return np.where(out.median > 0, out.median, normalized)
 
 
 def loss_and_backward(rasterizer: "Rasterizer", out: RenderOutput, rgb: np.ndarray, depth: np.ndarray,
                       alpha: float = 0.9, depth_render: str = "expected",
                       alpha_floor: float = 0.5) -> Tuple[float, Gradients]:
     """Eq. 2 on a rendered view and the gradients of every parameter group: (loss, gradients)."""
-    loss, g_color, g_depth, g_alpha = l1_rgbd_loss(out, rgb, depth, alpha, depth_render, alpha_floor)
-    return loss, rasterizer.backward(out, g_color, g_depth, g_alpha)
+    loss, *image_grads = l1_rgbd_loss(out, rgb, depth, alpha, depth_render, alpha_floor)
+    return loss, rasterizer.backward(out, *image_grads)
 
 
 def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: float = 0.9,
                  depth_render: str = "expected", alpha_floor: float = 0.5):
     """Eq. 2, L = alpha * L1(colour) + (1 - alpha) * L1(depth), and its gradients w.r.t. the rendered images:
-    (loss, dL/dcolor, dL/ddepth, dL/dalpha), the last None unless the depth read depends on the silhouette.
+    (loss, dL/dcolor, dL/ddepth, dL/dalpha, dL/dmedian), the last two None where the depth read does not
+    depend on the silhouette or the median (``Rasterizer.backward`` takes the four in this order).
 
     Colour L1 is the mean over H x W x 3; depth L1 the mean over pixels whose observed depth is valid (> 0),
     so invalid depth never pulls the geometry. The L1 subgradient at 0 is taken as 0. The rendered depth is
     ``rendered_depth(out, depth_render, alpha_floor)``; for "normalized", D = N / max(A, floor) with N the
-    depth sum and A the silhouette, so dL/dN = dL/dD / max(A, floor) and dL/dA = -dL/dD D / A where A > floor.
+    depth sum and A the silhouette, so dL/dN = dL/dD / max(A, floor) and dL/dA = -dL/dD D / A where A > floor;
+    for "median", dL/dmedian = dL/dD where the pixel has a median and the normalized terms elsewhere.
     """
     dc = out.color - rgb
     valid = depth > 0
@@ -340,7 +364,12 @@ def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: f
     g_color = ((alpha / dc.size) * np.sign(dc)).astype(np.float32)
     g_d = ((1 - alpha) / nv) * np.sign(dd)
     if depth_render == "expected":
-        return loss, g_color, g_d.astype(np.float32), None
+        return loss, g_color, g_d.astype(np.float32), None, None
+    g_median = None
+    if depth_render == "median":
+        has = out.median > 0
+        g_median = np.where(has, g_d, 0.0).astype(np.float32)
+        g_d = np.where(has, 0.0, g_d)
     den = np.maximum(out.alpha, alpha_floor)
     g_alpha = np.where(out.alpha > alpha_floor, -g_d * d / den, 0.0)
-    return loss, g_color, (g_d / den).astype(np.float32), g_alpha.astype(np.float32)
+    return loss, g_color, (g_d / den).astype(np.float32), g_alpha.astype(np.float32), g_median

@@ -28,6 +28,9 @@ TILE = 16
 BIN = 8
 FOV_CLAMP = 1.3
 LAMBDA_FLOOR = 0.1
+# The median depth of a pixel is the depth of the Gaussian whose compositing takes its transmittance from
+# above MEDIAN_T to MEDIAN_T or below (the surface the pixel "stops on", as 2DGS and RaDe-GS read depth).
+MEDIAN_T = 0.5
 
 
 @dataclass
@@ -117,7 +120,9 @@ def sigmoid(x):
 def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Camera,
                      features: Optional[np.ndarray] = None, background: Optional[np.ndarray] = None) -> dict:
     """Brute-force front-to-back compositing. Returns ``color`` (H, W, 3), ``depth`` (H, W) = sum w_i z_i,
-    ``alpha`` (H, W), ``T`` (final transmittance), ``n_contrib`` (H, W), and ``features`` (H, W, F) if given."""
+    ``alpha`` (H, W), ``T`` (final transmittance), ``n_contrib`` (H, W), ``median`` (H, W), the depth of
+    the Gaussian that takes T across MEDIAN_T (0 where T stays above it), ``median_id`` (H, W) that
+    Gaussian's index (-1), and ``features`` (H, W, F) if given."""
     pr = project_reference(means, log_scales, quats, cam)
     H, W = cam.height, cam.width
     vv, uu = np.mgrid[0:H, 0:W]
@@ -132,6 +137,8 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
     T = np.ones((H, W))
     done = np.zeros((H, W), bool)
     n_contrib = np.zeros((H, W), np.int64)
+    median = np.zeros((H, W))
+    median_id = np.full((H, W), -1, np.int64)
     order = np.nonzero(pr["visible"])[0]
     order = order[np.argsort(pr["depth"][order], kind="stable")]
     for g in order:
@@ -154,13 +161,17 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
         d[stop] = True
         done[idx] = d
         w = np.where(add, alpha * Tm, 0.0)
+        cross = add & (Tm > MEDIAN_T) & (test_T <= MEDIAN_T)
+        median[idx[0][cross], idx[1][cross]] = pr["depth"][g]
+        median_id[idx[0][cross], idx[1][cross]] = g
         out[idx] += w[:, None] * vals[g]
         T[idx] = np.where(add, test_T, Tm)
         n_contrib[idx] += add
     color = out[..., :3]
     if background is not None:
         color = color + T[..., None] * np.asarray(background, np.float64)
-    res = dict(color=color, depth=out[..., 3], alpha=1 - T, T=T, n_contrib=n_contrib)
+    res = dict(color=color, depth=out[..., 3], alpha=1 - T, T=T, n_contrib=n_contrib, median=median,
+               median_id=median_id)
     if features is not None:
         res["features"] = out[..., 4:]
     return res
