@@ -73,6 +73,48 @@ def test_edge_aware_insertion_narrows_footprints_at_depth_edges():
     np.testing.assert_array_equal(aware.means, plain.means)
 
 
+def test_hole_fill_depth_takes_the_far_side_of_each_hole():
+    """Each hole gets the farthest valid depth on its border, its own: a hole straddling a depth step reads
+    the far side, one inside a surface that surface; beyond max_depth or with no border it stays 0."""
+    from onlinepg_ti.mapping.insertion import hole_fill_depth
+
+    rng = np.random.default_rng()
+    depth = np.full((30, 40), 2.0, np.float32) + rng.uniform(0, 0.01, (30, 40)).astype(np.float32)
+    depth[:, 20:] = 1.0  # a box 1 m nearer on the right
+    depth[10:14, 17:24] = 0  # straddles the step
+    depth[20:23, 30:33] = 0  # inside the box
+    depth[2:4, 2:4] = 0  # inside the wall
+    filled = hole_fill_depth(depth)
+    valid = depth > 0
+    np.testing.assert_array_equal(filled[valid], depth[valid])
+    ring = lambda sl: depth[sl][depth[sl] > 0].max()
+    assert np.all(filled[10:14, 17:24] == ring((slice(9, 15), slice(16, 25)))) and filled[10, 17] > 1.9
+    assert np.all(filled[20:23, 30:33] == ring((slice(19, 24), slice(29, 34)))) and filled[20, 30] < 1.01
+    assert np.all(filled[2:4, 2:4] == ring((slice(1, 5), slice(1, 5))))
+    assert np.all(hole_fill_depth(depth, max_depth=1.5)[10:14, 17:24] == 0)  # its far side is too far
+    assert np.all(hole_fill_depth(depth, max_depth=1.5)[20:23, 30:33] > 0)
+    assert not hole_fill_depth(np.zeros((5, 6), np.float32)).any()
+    np.testing.assert_array_equal(hole_fill_depth(np.ones((5, 6), np.float32)), np.ones((5, 6)))
+
+
+def test_fill_holes_inserts_a_backdrop_where_depth_is_missing():
+    """insert_fill_holes: a keyframe whose depth has a hole gets Gaussians there too, at the hole's filled
+    depth; without it the hole gets none. The keyframe's own depth (the loss's) keeps its hole."""
+    rng = np.random.default_rng()
+    rgb, depth, pose = wall_frame(rng)
+    depth[16:32, 20:44] = 0
+    counts = {}
+    for fill in (False, True):
+        m = GaussianMapper(MappingConfig(iterations=0, insert_fill_holes=fill))
+        counts[fill] = m.add_keyframe(0, "0", rgb, depth, pose, K)
+        assert (m.keyframes[0].depth == 0).any()
+        R, t = pose[:3, :3].T, -pose[:3, :3].T @ pose[:3, 3]
+        z = (m.store.params().means.astype(np.float64) @ R.T + t)[:, 2]
+        assert np.allclose(z, 2.0, atol=1e-4)  # the hole's border is the wall
+    hole_grid = int((depth[2::4, 2::4] == 0).sum())
+    assert hole_grid > 0 and counts[True] == counts[False] + hole_grid
+
+
 def test_unexplained_pixels_rule():
     H, W = 10, 12
     depth = np.full((H, W), 2.0, np.float32)
@@ -310,6 +352,32 @@ def test_psnr_protocols_on_hand_made_images():
     assert abs(psnr(rendered, target) - (-10 * np.log10((err_valid + err_invalid) / n))) < 1e-3
     # all-valid depth makes the two protocols one, clipping included
     assert psnr_depth_masked(rendered + 2.0, target, np.ones((H, W))) == psnr(rendered + 2.0, target)
+
+
+def test_view_quality_reads_the_depth_asked_for():
+    """view_quality's headline depth L1 is the reading ``depth_read`` names; each reading is reported, the
+    median only for a render that has one (a pixel without a median reads the normalized depth)."""
+    from onlinepg_ti.mapping.quality import view_quality
+
+    rng = np.random.default_rng()
+    H, W = 8, 9
+    depth = rng.uniform(1, 3, (H, W)).astype(np.float32)
+    alpha = np.full((H, W), 0.8, np.float32)
+    alpha[0] = 0.3  # no median on the first row
+    median = np.where(alpha >= 0.5, depth + 0.01, 0.0).astype(np.float32)  # 1 cm off where it exists
+    summed = (depth + 0.05) * alpha  # the normalized reading is 5 cm off
+    out = RenderOutput(rng.uniform(0, 1, (H, W, 3)).astype(np.float32), summed, alpha, median=median)
+    rgb = rng.uniform(0, 1, (H, W, 3)).astype(np.float32)
+    q = view_quality(out, rgb, depth, depth_read="median")
+    first_row = np.abs(summed[0] / 0.5 - depth[0]).sum()  # normalized with the floor 0.5
+    want = (first_row + 0.01 * (H - 1) * W) / (H * W) * 100
+    assert q["depth_l1_cm"] == pytest.approx(q["depth_l1_cm_median"]) == pytest.approx(want, rel=1e-4)
+    assert q["depth_l1_cm_normalized"] > q["depth_l1_cm_median"]
+    assert view_quality(out, rgb, depth, depth_read="normalized")["depth_l1_cm"] == q["depth_l1_cm_normalized"]
+    plain = RenderOutput(out.color, summed, alpha)
+    assert "depth_l1_cm_median" not in view_quality(plain, rgb, depth, depth_read="normalized")
+    with pytest.raises(ValueError, match="median"):
+        view_quality(plain, rgb, depth, depth_read="median")
 
 
 def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():

@@ -276,6 +276,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
     if red.is_dir():
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
+        rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
+                                               "mapping.insert_fill_holes=false")
     apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
     if fresh or not (apt / "scene.json").exists():
         cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
@@ -287,7 +289,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
              "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
              "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
-             "(320x240), insertion at every 4th depth pixel the map does not explain, each keyframe's iterations "
+             "(320x240), insertion at every 4th depth pixel the map does not explain (and, where the sensor "
+             "returned no depth, at the farthest depth around the hole: `mapping.insert_fill_holes`), each "
+             "keyframe's iterations "
              "on the Gaussians its views touch and, after the first step, reach (`mapping.visible_only`, "
              "`mapping.occlusion_cull`). The runs are the whole "
              "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
@@ -316,7 +320,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
-             "redwood": "redwood-livingroom1-micro (real)", "apartment": "apartment (synthetic, 1000 frames)",
+             "redwood": "redwood-livingroom1-micro (real)",
+             "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+             "apartment": "apartment (synthetic, 1000 frames)",
              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
     for key in names:
         if key not in rows:
@@ -359,7 +365,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "room_expected": "room, `mapping.depth_render=expected`",
               "room_median_loss": "room, `mapping.depth_render=median`",
               "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
-              "redwood": "redwood-livingroom1-micro", "apartment": "apartment (1000 frames)",
+              "redwood": "redwood-livingroom1-micro",
+              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+              "apartment": "apartment (1000 frames)",
               "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
     for key, label in labels.items():
         if key not in rows:

@@ -51,6 +51,9 @@ class MappingConfig:
     insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
     # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
     insert_edge_aware: bool = False
+    # true: pixels without depth that the map does not cover get Gaussians too, at the farthest valid depth
+    # around their hole (insertion.hole_fill_depth); they never enter the depth loss
+    insert_fill_holes: bool = True
     prune_opacity: float = 0.005
     prune_scale: float = 0.5  # metres: larger Gaussians are removed
     # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;

@@ -38,6 +38,30 @@ def depth_jumps(depth: np.ndarray) -> np.ndarray:
     return jump
 
 
+def hole_fill_depth(depth: np.ndarray, max_depth: float = np.inf) -> np.ndarray:
+    """A depth for the pixels without one (0): each connected hole (8-connected) gets the farthest valid
+    depth on its one-pixel border, since what a depth sensor misses mostly lies behind what surrounds it
+    (a projector's shadow beside an object, the view out of a window past the sensor's range). Holes with no
+    valid border, or whose border is farther than ``max_depth``, stay 0; valid pixels are returned unchanged.
+    Only for placing Gaussians where the images show something the depth does not: the guessed depths never
+    enter a loss (the depth L1 skips invalid pixels)."""
+    from scipy import ndimage
+
+    d = np.asarray(depth, np.float32)
+    hole = ~(d > 0)
+    out = np.where(hole, 0.0, d).astype(np.float32)
+    if not hole.any() or hole.all():
+        return out
+    label, n = ndimage.label(hole, structure=np.ones((3, 3), bool))
+    ring = ~hole & ndimage.binary_dilation(hole, structure=np.ones((3, 3), bool))
+    near = ndimage.grey_dilation(label, size=(3, 3))[ring]  # a hole the ring pixel touches (the largest label)
+    far = np.zeros(n + 1, np.float32)
+    np.maximum.at(far, near, d[ring])
+    far[far > max_depth] = 0.0
+    out[hole] = far[label[hole]]
+    return out
+
+
 @dataclass
 class InsertionConfig:
     stride: int = 4  # keep every n-th depth pixel (in x and y) as a candidate

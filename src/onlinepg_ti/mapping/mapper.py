@@ -40,7 +40,7 @@ import numpy as np
 from ..config import MappingConfig
 from .depth_cull import DepthCullConfig, behind_observed_depth
 from .gaussians import AdamConfig, GaussianStore
-from .insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
+from .insertion import InsertionConfig, gaussians_from_depth, hole_fill_depth, unexplained_pixels
 from .rasterizer import Camera, GaussianParams, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 
 log = logging.getLogger("onlinepg_ti")
@@ -161,6 +161,12 @@ class GaussianMapper:
                 out = RenderOutput(out.color, up(out.depth), up(out.alpha))
             rendered = out
         where = unexplained_pixels(depth, rendered, self.insertion)
+        if self.cfg.insert_fill_holes:  # a backdrop where the image shows what the depth missed (insertion.py)
+            filled = hole_fill_depth(depth, self.insertion.max_depth)
+            holes = ~(depth > 0) & (filled > 0)
+            if rendered is not None:
+                holes &= rendered.alpha < self.insertion.silhouette
+            where, depth = where | holes, np.where(holes, filled, depth)
         params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
                                                self.cfg.insert_stride, masks, self.cfg.insert_edge_aware)
         kf_number = len(self.keyframes)
