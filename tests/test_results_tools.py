@@ -38,3 +38,19 @@ def test_keyframe_cost_fit_recovers_a_known_law():
     assert abs(fit["ms_per_1e5_pairs"] - 40) < 1 and abs(fit["ms_per_1e5_gaussians"] - 3) < 1
     assert abs(fit["a_ms"] - 4) < 2 and fit["residual_ms"] < 0.2
     assert abs(fit["pairs_per_1e5_gaussians"] - 3e4) < 1e4 and abs(fit["opt_s_per_1e5_gaussians"] - 1.8) < 0.6  # (40 x 0.3 + 3) ms x 120
+
+
+def test_arch_gaps_compare_each_arch_with_the_cpu_map():
+    from make_results import arch_gaps
+
+    def run(kf_psnr, nkf_psnr, kf_cm, nkf_cm, n):
+        return {"quality": {"keyframes": {"psnr": kf_psnr, "depth_l1_cm": kf_cm},
+                            "non_keyframes": {"psnr": nkf_psnr, "depth_l1_cm": nkf_cm}},
+                "timings": {"gaussians": n}}
+
+    rows = {"room/cpu": run(34.0, 19.0, 2.0, 20.0, 1000), "room/vulkan": run(34.1, 18.7, 2.05, 19.9, 996),
+            "redwood/vulkan": run(26.0, 25.0, 1.9, 2.1, 50)}  # no cpu run of redwood: nothing to compare with
+    gaps = arch_gaps(rows)
+    assert list(gaps) == [("room", "vulkan")]
+    g = gaps[("room", "vulkan")]
+    assert abs(g["psnr_db"] - 0.3) < 1e-9 and abs(g["depth_cm"] - 0.1) < 1e-9 and g["gaussians"] == -4

@@ -6,7 +6,8 @@
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 80 minutes
 on 2 CPU cores with the defaults (the mapping section alone about 30, most of it the 1000-frame apartment; the
-panoptic section, the full system and its ablations, about 25).
+panoptic section, the full system and its ablations, about 25), and about 50 more for the archs section, whose
+Vulkan runs go through Mesa's software driver where no GPU is present.
 """
 from __future__ import annotations
 
@@ -429,6 +430,77 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
+ARCH_SCENES = (("room", "room (synthetic, realistic priors, seed 0)"),
+               ("redwood", "redwood-livingroom1-micro (real)"))
+
+
+def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4's first criterion: the same ``onlinepg-ti run`` on every Taichi arch this machine has, room and
+    Redwood, each arch's map measured as the mapping section measures it."""
+    from onlinepg_ti import backend
+
+    archs = [a for a in ("cpu", "vulkan", "cuda") if a in backend.available()]
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    sources = {"room": room, "redwood": red}
+    rows = {}
+    for arch in archs:  # the cpu runs first: their times are not shared with a slow software-Vulkan run
+        for key, _ in ARCH_SCENES:
+            if not sources[key].is_dir():
+                continue
+            rows[f"{key}/{arch}"] = _mapping_run(sources[key], work / "runs" / f"archs_{key}_{arch}", "--arch", arch)
+    lines = ["## 3DGS mapping on each backend (issue 4)", "",
+             f"The mapping section's default run (`onlinepg-ti run DATASET --set mapping.render_scale=0.5`), once per "
+             f"Taichi arch this machine has ({', '.join(archs)}) with `--arch`, quality measured the same way (full "
+             "640x480, 10 keyframes and 10 frames half-way between keyframes; depth L1 = the median reading). The "
+             "archs run different kernel schedules (`raster.*=auto`; cpu: row-vectorised forward and backward, "
+             "ordered binning; vulkan and cuda: a thread per pixel, heap binning, float atomics) and so sum floats "
+             "in a different order: the maps are not bit-identical, only equally good. Vulkan here is Mesa's lavapipe, "
+             "a CPU software driver: its times say nothing about a GPU.", "",
+             "| scene | arch | keyframes | Gaussians | keyframe PSNR (dB) | keyframe depth L1 (cm) | non-keyframe "
+             "PSNR (dB) | non-keyframe depth L1 (cm) | wall (s) | FPS | #2 optimise (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, label in ARCH_SCENES:
+        for arch in archs:
+            r = rows.get(f"{key}/{arch}")
+            if r is None:
+                continue
+            t, q = r["timings"], r["quality"]
+            k, n = q["keyframes"], q["non_keyframes"]
+            lines.append(f"| {label} | {arch} | {t['keyframes']} | {t['gaussians']} | {k['psnr']:.2f} | "
+                         f"{k['depth_l1_cm']:.2f} | {n['psnr']:.2f} | {n['depth_l1_cm']:.2f} | {t['wall_s']:.1f} | "
+                         f"{t['fps']:.2f} | {t['stages_s']['optimize']:.1f} |")
+    gaps = arch_gaps(rows)
+    if gaps:
+        lines += ["", "Largest difference from the cpu map (|arch - cpu| over the four quality figures): " + "; ".join(
+            f"{ARCH_LABELS.get(key, key)} on {arch}: {g['psnr_db']:.3f} dB, {g['depth_cm']:.3f} cm, "
+            f"{g['gaussians']} Gaussians" for (key, arch), g in gaps.items()) + "."]
+    if "cuda" not in archs:
+        lines += ["", "No CUDA device on this machine: the cuda row is missing, not skipped silently."]
+    lines.append("")
+    return "\n".join(lines), rows
+
+
+ARCH_LABELS = {"room": "room", "redwood": "Redwood"}
+
+
+def arch_gaps(rows: dict) -> dict:
+    """Per (scene, arch other than cpu) with a cpu run of the same scene: the largest |arch - cpu| PSNR (dB) and
+    depth L1 (cm) over keyframes and non-keyframes, and the difference in map size (Gaussians)."""
+    gaps = {}
+    for name, r in rows.items():
+        key, arch = name.split("/")
+        ref = rows.get(f"{key}/cpu")
+        if arch == "cpu" or ref is None:
+            continue
+        d = lambda view, m: abs(r["quality"][view][m] - ref["quality"][view][m])
+        views = ("keyframes", "non_keyframes")
+        gaps[(key, arch)] = {"psnr_db": max(d(v, "psnr") for v in views),
+                             "depth_cm": max(d(v, "depth_l1_cm") for v in views),
+                             "gaussians": r["timings"]["gaussians"] - ref["timings"]["gaussians"]}
+    return gaps
+
+
 def _window_means(run: Path) -> dict:
     w = json.loads((run / "windows.json").read_text())
     mean = lambda key, f: sum(r[key][f] for r in w) / len(w)
@@ -633,7 +705,7 @@ def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "clustering", "panoptic", "fusion", "query")
+SECTIONS = ("reference", "real", "raster", "mapping", "archs", "clustering", "panoptic", "fusion", "query")
 
 
 def main() -> int:
@@ -657,6 +729,8 @@ def main() -> int:
             md, rows = real_data_section(work)
         elif name == "mapping":
             md, rows = mapping_section(work, args.dim, args.fresh)
+        elif name == "archs":
+            md, rows = archs_section(work, args.dim, args.fresh)
         elif name == "clustering":
             md, rows = clustering_section(work, args.dim, args.seeds, args.fresh)
         elif name == "panoptic":
