@@ -30,7 +30,8 @@ mapping:
   depth_cull: true      # each view leaves out the Gaussians wholly behind its observed depth by more than
   depth_cull_margin: 0.10      # ... max(0.10 m,
   depth_cull_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
-  depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre
+  depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre,
+  depth_cull_max_window: 33    # ... or 17 x 17 or 33 x 33 for wider footprints (the narrowest that holds it)
   depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
                             # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
   depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing

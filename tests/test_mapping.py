@@ -506,10 +506,98 @@ def test_behind_observed_depth_on_hand_made_cases():
     means = np.array([c[0] for c in cases])
     g = GaussianParams.cast(means, np.log(np.array([c[1] for c in cases]))[:, None].repeat(3, 1),
                             np.tile([1.0, 0, 0, 0], (len(cases), 1)), np.zeros(len(cases)), np.zeros((len(cases), 3)))
-    got = behind_observed_depth(g, cam, depth, DepthCullConfig(margin=0.10, margin_rel=0.05, window=9))
+    got = behind_observed_depth(g, cam, depth, DepthCullConfig(margin=0.10, margin_rel=0.05, window=9,
+                                                               max_window=9))  # one fixed box
     assert got.tolist() == [c[2] for c in cases]
     assert behind_observed_depth(GaussianParams.cast(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
                                                      np.zeros(0), np.zeros((0, 3))), cam, depth).shape == (0,)
+
+
+def _behind_brute_force(g, cam, depth, cfg):
+    """behind_observed_depth's rule, one Gaussian at a time with explicit loops over its box."""
+    R, t = cam.world_to_camera()
+    out = []
+    for mean, ls in zip(g.means.astype(np.float64), g.log_scales.astype(np.float64)):
+        p = np.asarray(R, np.float64) @ mean + np.asarray(t, np.float64)
+        z = p[2]
+        ext = 3.0 * np.exp(ls.max())
+        if z <= cam.near:
+            out.append(False)
+            continue
+        u, v = int(np.round(p[0] / z * cam.fx + cam.cx)), int(np.round(p[1] / z * cam.fy + cam.cy))
+        r = ext * 0.5 * (cam.fx + cam.fy) / z
+        half = cfg.window // 2
+        while r > half and 2 * max(2 * half, half + 1) + 1 <= cfg.max_window:
+            half = max(2 * half, half + 1)
+        if not (0 <= u < cam.width and 0 <= v < cam.height) or r > half or not depth[v, u] > 0:
+            out.append(False)
+            continue
+        n_valid, far = 0, 0.0
+        for y in range(v - half, v + half + 1):
+            for x in range(u - half, u + half + 1):
+                yy, xx = min(max(y, 0), cam.height - 1), min(max(x, 0), cam.width - 1)  # replicated border
+                if depth[yy, xx] > 0:
+                    n_valid += 1
+                    far = max(far, float(depth[yy, xx]))
+        if n_valid < cfg.min_valid * (2 * half + 1) ** 2 - 1e-6:
+            out.append(False)
+            continue
+        out.append(bool(z - ext > far + max(cfg.margin, cfg.margin_rel * far)))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("window,max_window", [(9, 9), (9, 33), (3, 17)])
+def test_behind_observed_depth_matches_a_brute_force_loop(window, max_window):
+    """Random depth (surfaces, jumps, holes) and Gaussians of every footprint, in front of and behind it: the
+    vectorised test agrees with the per-Gaussian loop, fixed box and growing boxes alike."""
+    from onlinepg_ti.mapping.depth_cull import DepthCullConfig, behind_observed_depth
+
+    rng = np.random.default_rng()
+    cam = Camera.from_intrinsics(np.eye(4), K)
+    depth = np.full((K.height, K.width), rng.uniform(1.5, 2.5), np.float32)
+    for _ in range(4):  # boxes of other depths and holes
+        y, x = rng.integers(0, K.height - 4), rng.integers(0, K.width - 4)
+        h, w = rng.integers(3, 20, 2)
+        depth[y:y + h, x:x + w] = 0.0 if rng.uniform() < 0.3 else rng.uniform(0.8, 4.0)
+    depth[rng.uniform(size=depth.shape) < 0.05] = 0.0  # dropouts
+    n = 400
+    u, v = rng.uniform(-5, K.width + 5, n), rng.uniform(-5, K.height + 5, n)
+    z = rng.uniform(0.5, 6.0, n)
+    means = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], 1)
+    log_scales = np.log(rng.uniform(0.002, 0.3, n))[:, None] + rng.normal(0, 0.3, (n, 3))
+    g = GaussianParams.cast(means, log_scales, np.tile([1.0, 0, 0, 0], (n, 1)), np.zeros(n), np.zeros((n, 3)))
+    cfg = DepthCullConfig(margin=0.10, margin_rel=0.05, window=window, max_window=max_window)
+    got = behind_observed_depth(g, cam, depth, cfg)
+    want = _behind_brute_force(g, cam, depth, cfg)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(got, want)
+
+
+def test_wider_boxes_cull_wide_gaussians_behind_a_wall_but_not_beside_a_far_surface():
+    """A Gaussian too wide for the 9-pixel box is tested in a 17-pixel one: culled behind a wall, kept where
+    that box reaches a farther surface."""
+    from onlinepg_ti.mapping.depth_cull import DepthCullConfig, behind_observed_depth
+
+    cam = Camera.from_intrinsics(np.eye(4), K)
+    depth = np.full((K.height, K.width), 2.0, np.float32)
+    depth[:, 56:] = 4.0  # a far strip on the right
+    px = lambda u, v, z: [(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z]
+    z = 3.0
+    sigma = 6.0 * z / (3.0 * 0.5 * (K.fx + K.fy))  # a 3-sigma footprint of 6 px: > 4 (box 9), <= 8 (box 17)
+    centres = [px(30, 24, z), px(50, 24, z)]  # 26 px and 6 px left of the strip
+    g = GaussianParams.cast(np.array(centres), np.full((2, 3), np.log(sigma)), np.tile([1.0, 0, 0, 0], (2, 1)),
+                            np.zeros(2), np.zeros((2, 3)))
+    fixed = behind_observed_depth(g, cam, depth, DepthCullConfig(window=9, max_window=9))
+    grown = behind_observed_depth(g, cam, depth, DepthCullConfig(window=9, max_window=33))
+    assert fixed.tolist() == [False, False]
+    assert grown.tolist() == [True, False]
+
+
+def test_depth_cull_box_sizes():
+    from onlinepg_ti.mapping.depth_cull import box_sizes
+
+    assert box_sizes(9, 33) == [9, 17, 33] and box_sizes(9, 9) == [9] and box_sizes(9, 20) == [9, 17]
+    assert box_sizes(1, 9) == [1, 3, 5, 9]
 
 
 def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():

@@ -5,7 +5,7 @@
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 80 minutes
-on 2 CPU cores with the defaults (the mapping section alone about 30, most of it the 1000-frame apartment; the
+on 2 CPU cores with the defaults (the mapping section alone about 40, most of it the 1000-frame apartment; the
 panoptic section, the full system and its ablations, about 25), and about 50 more for the archs section, whose
 Vulkan runs go through Mesa's software driver where no GPU is present.
 """
@@ -283,6 +283,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     if fresh or not (apt / "scene.json").exists():
         cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
     rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment")
+    # the depth cull with one fixed 9-px box (the default before the growing boxes): what they change
+    rows["apartment_fixed_box"] = _mapping_run(apt, work / "runs" / "mapping_apartment_fixed_box", "--set",
+                                               "mapping.depth_cull_max_window=9")
     rows["apartment_no_depth_cull"] = _mapping_run(apt, work / "runs" / "mapping_apartment_no_depth_cull", "--set",
                                                    "mapping.depth_cull=false")
 
@@ -324,6 +327,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "redwood": "redwood-livingroom1-micro (real)",
              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
              "apartment": "apartment (synthetic, 1000 frames)",
+             "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
     for key in names:
         if key not in rows:
@@ -369,6 +373,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "redwood": "redwood-livingroom1-micro",
               "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
               "apartment": "apartment (1000 frames)",
+              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
               "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
     for key, label in labels.items():
         if key not in rows:
@@ -394,7 +399,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
               "machine."]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes), with the default `mapping.depth_cull` and without it. *touching* = Gaussians "
+              "10 keyframes), with the default `mapping.depth_cull`, with its previous single 9-px box "
+              "(`mapping.depth_cull_max_window=9`) and without it. *touching* = Gaussians "
               "touching one of the keyframe's views; *behind / view* = those a view leaves out as lying wholly "
               "behind its observed depth (`mapping.depth_cull`, mean over the 6 views); *optimised* = those its "
               "iterations stepped after the first (reached by a pixel of some view, `mapping.occlusion_cull`); "
@@ -404,7 +410,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "optimised / keyframe | pairs per render | optimise s / keyframe | ns per pair | insert s / keyframe |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     fits = []
-    for key, label in (("apartment", "depth cull (default)"), ("apartment_no_depth_cull", "no depth cull")):
+    for key, label in (("apartment", "depth cull (default)"), ("apartment_fixed_box", "depth cull, one 9-px box"),
+                       ("apartment_no_depth_cull", "no depth cull")):
         per = rows[key]["timings"]["per_keyframe"]
         for a in range(0, len(per), 10):
             blk = per[a:a + 10]

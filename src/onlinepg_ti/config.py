@@ -67,6 +67,7 @@ class MappingConfig:
     depth_cull_margin: float = 0.10  # metres behind the observed surface ...
     depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
     depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
+    depth_cull_max_window: int = 33  # wider footprints get wider boxes (doubling half-widths) up to this one
     # the depth eq. 2 compares (mapping.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
     # max(silhouette, depth_alpha_floor) (2DGS), "expected", the sum itself (SplaTAM, MonoGS; short by
     # T_final x depth where a pixel is not saturated), or "median", the depth where T crosses 0.5. The paper
@@ -305,6 +306,8 @@ def validate(cfg: Config) -> None:
          "mapping.depth_cull_margin and depth_cull_margin_rel must be >= 0"),
         (cfg.mapping.depth_cull_window >= 1 and cfg.mapping.depth_cull_window % 2 == 1,
          "mapping.depth_cull_window must be an odd number >= 1"),
+        (cfg.mapping.depth_cull_max_window >= cfg.mapping.depth_cull_window,
+         "mapping.depth_cull_max_window must be >= mapping.depth_cull_window"),
         (cfg.mapping.quality_views >= 0, "mapping.quality_views must be >= 0"),
         (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
         (cfg.raster.near > 0, "raster.near must be > 0"),

@@ -10,8 +10,11 @@ observes instead of how much map lies behind it, and the see-through shows up in
 for more opaque surfaces. The test is conservative, since a wrong cull hides a visible Gaussian:
 
 - the Gaussian's centre must project inside the image, in front of the camera;
-- its footprint (3 sigma of its largest axis, in pixels) must fit in the test window; larger ones are kept;
-- the observed depth is the *largest* valid one over a ``window`` x ``window`` box around that pixel; the
+- its footprint (3 sigma of its largest axis, in pixels) must fit in a test box: the smallest of the boxes
+  ``window``, then half-widths doubling (9, 17, 33), up to ``max_window`` pixels wide, whose half-width covers
+  it (a fixed box would leave out every Gaussian a little wider than it, and those are most of what a late
+  view walks through behind its walls); larger ones are kept;
+- the observed depth is the *largest* valid one over that box around that pixel; the
   centre pixel and at least ``min_valid`` of the box must have valid depth, or the box makes no claim (a hole
   in the depth may be a surface too far or too dark for the sensor, behind which nothing is known; isolated
   dropouts, 1-3 % of the pixels of our synthetic and Redwood frames at half resolution, must not veto every
@@ -32,8 +35,20 @@ from .rasterizer import Camera, GaussianParams
 class DepthCullConfig:
     margin: float = 0.10  # metres behind the observed surface ...
     margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
-    window: int = 9  # pixels (at the optimisation resolution): the box whose farthest depth is the test's
+    window: int = 9  # pixels (at the optimisation resolution): the smallest box whose farthest depth is tested
     min_valid: float = 0.5  # share of the box that must have valid depth for it to make a claim
+    max_window: int = 33  # the widest box (the boxes double from ``window``); = window: one fixed box
+
+
+def box_sizes(window: int, max_window: int) -> list:
+    """The test boxes, narrowest first: half-widths doubling from window's (9, 17, 33, ...; 1, 3, 5, 9, ...)
+    while the box is no wider than max_window."""
+    half = int(window) // 2
+    sizes = [2 * half + 1]
+    while 2 * max(2 * half, half + 1) + 1 <= max_window:
+        half = max(2 * half, half + 1)
+        sizes.append(2 * half + 1)
+    return sizes
 
 
 def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
@@ -46,11 +61,7 @@ def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
     if n == 0:
         return np.zeros(0, bool)
     valid = (depth > 0) & np.isfinite(depth)
-    box = (cfg.window, cfg.window)
-    far = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), np.ones(box, np.uint8),
-                     borderType=cv2.BORDER_REPLICATE)
-    share = cv2.blur(valid.astype(np.float32), box, borderType=cv2.BORDER_REPLICATE)
-    far = np.where(valid & (share >= cfg.min_valid - 1e-6), far, np.inf)
+    observed = np.where(valid, depth, 0).astype(np.float32)
     R, t = cam.world_to_camera()
     pc = g.means.astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
     z = pc[:, 2]
@@ -59,8 +70,17 @@ def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
     u = np.round(pc[:, 0] / zs * cam.fx + cam.cx)
     v = np.round(pc[:, 1] / zs * cam.fy + cam.cy)
     ext = 3.0 * np.exp(g.log_scales.astype(np.float64).max(axis=1))
-    small = ext * 0.5 * (cam.fx + cam.fy) / zs <= cfg.window // 2
-    ok = front & small & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    ext_px = ext * 0.5 * (cam.fx + cam.fy) / zs
+    on = front & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     d = np.full(n, np.inf)
-    d[ok] = far[v[ok].astype(np.int64), u[ok].astype(np.int64)]
-    return ok & np.isfinite(d) & (z - ext > d + np.maximum(cfg.margin, cfg.margin_rel * d))
+    todo = on.copy()
+    for w in box_sizes(cfg.window, cfg.max_window):  # each Gaussian tested once, in the narrowest box it fits
+        sel = todo & (ext_px <= w // 2)
+        if not sel.any():
+            continue
+        todo &= ~sel
+        far = cv2.dilate(observed, np.ones((w, w), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        share = cv2.blur(valid.astype(np.float32), (w, w), borderType=cv2.BORDER_REPLICATE)
+        far = np.where(valid & (share >= cfg.min_valid - 1e-6), far, np.inf)
+        d[sel] = far[v[sel].astype(np.int64), u[sel].astype(np.int64)]
+    return np.isfinite(d) & (z - ext > d + np.maximum(cfg.margin, cfg.margin_rel * d))

@@ -135,7 +135,8 @@ class GaussianMapper:
         self.rasterizer = Rasterizer(raster or RasterConfig())
         self.adam = AdamConfig.from_mapping(cfg)
         self.insertion = InsertionConfig(cfg.insert_stride, cfg.insert_silhouette, cfg.insert_depth_error, max_depth)
-        self.depth_cull = DepthCullConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel, cfg.depth_cull_window)
+        self.depth_cull = DepthCullConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel, cfg.depth_cull_window,
+                                          max_window=cfg.depth_cull_max_window)
         self.keyframes: List[KeyframeView] = []
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
