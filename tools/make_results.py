@@ -4,7 +4,7 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 80 minutes
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 90 minutes
 on 2 CPU cores with the defaults (the mapping section alone about 40, most of it the 1000-frame apartment; the
 panoptic section, the full system and its ablations, about 25), and about 50 more for the archs section, whose
 Vulkan runs go through Mesa's software driver where no GPU is present.
