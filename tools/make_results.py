@@ -253,6 +253,10 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
     return out
 
 
+# the two scenes issue 4's quality targets name, as the mapping and archs tables label them
+SCENE_NAMES = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
+
+
 def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
     rows = {}
@@ -320,11 +324,11 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "read (cm) | coverage | seen by a keyframe | PSNR covered (dB) | PSNR, SplaTAM protocol (dB) | PSNR if "
              "seen exact (dB) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    names = {"room": "room (synthetic, realistic priors, seed 0)",
+    names = {"room": SCENE_NAMES["room"],
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
-             "redwood": "redwood-livingroom1-micro (real)",
+             "redwood": SCENE_NAMES["redwood"],
              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
              "apartment": "apartment (synthetic, 1000 frames)",
              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
@@ -437,8 +441,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-ARCH_SCENES = (("room", "room (synthetic, realistic priors, seed 0)"),
-               ("redwood", "redwood-livingroom1-micro (real)"))
+ARCH_SCENES = tuple(SCENE_NAMES.items())
 
 
 def archs_section(work: Path, dim: int, fresh: bool) -> tuple:

@@ -62,6 +62,7 @@ def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
         return np.zeros(0, bool)
     valid = (depth > 0) & np.isfinite(depth)
     observed = np.where(valid, depth, 0).astype(np.float32)
+    valid_f = valid.astype(np.float32)
     R, t = cam.world_to_camera()
     pc = g.means.astype(np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64)
     z = pc[:, 2]
@@ -80,7 +81,7 @@ def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
             continue
         todo &= ~sel
         far = cv2.dilate(observed, np.ones((w, w), np.uint8), borderType=cv2.BORDER_REPLICATE)
-        share = cv2.blur(valid.astype(np.float32), (w, w), borderType=cv2.BORDER_REPLICATE)
+        share = cv2.blur(valid_f, (w, w), borderType=cv2.BORDER_REPLICATE)
         far = np.where(valid & (share >= cfg.min_valid - 1e-6), far, np.inf)
         d[sel] = far[v[sel].astype(np.int64), u[sel].astype(np.int64)]
     return np.isfinite(d) & (z - ext > d + np.maximum(cfg.margin, cfg.margin_rel * d))
