@@ -27,6 +27,46 @@ def test_adam_kernel_matches_numpy(arch):
     np.testing.assert_allclose(v, vr, rtol=1e-3, atol=1e-9)  # float32 moments
 
 
+def test_scatter_add_rows_kernel_matches_numpy(arch):
+    from onlinepg_ti.kernels.scatter import scatter_add_rows_kernel
+
+    rng = np.random.default_rng()
+    n, m, c = 500, 200, 10
+    dst = rng.standard_normal((n, c)).astype(np.float32)
+    ref = dst.astype(np.float64)
+    for w in (1.0 / 6, -2.5):
+        rows = rng.choice(n, m, replace=False).astype(np.int32)  # distinct, unsorted
+        src = rng.standard_normal((m, c)).astype(np.float32)
+        scatter_add_rows_kernel(src, rows, w, dst)
+        for i, r in enumerate(rows):  # the obvious loop
+            ref[r] += w * src[i].astype(np.float64)
+    np.testing.assert_allclose(dst, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_accumulate_sums_views_into_their_rows(arch):
+    """The mapper's gradient total: views over different Gaussian subsets land in their own rows, weighted."""
+    from onlinepg_ti.mapping.mapper import _accumulate, _take
+
+    rng = np.random.default_rng()
+    n = 300
+    fields = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
+    want = {k: np.zeros((n,) + s, np.float64) for k, s in zip(fields, ((3,), (3,), (4,), (), (3,), (2,)))}
+    total = None
+    for rows in (None, rng.choice(n, 120, replace=False), np.array([], np.int64), rng.choice(n, 40, replace=False)):
+        m = n if rows is None else len(rows)
+        g = Gradients.from_packed(rng.standard_normal((m, 10)).astype(np.float32),
+                                  rng.standard_normal((m, 10)).astype(np.float32))
+        total = _accumulate(total, g, 0.25, rows, n)
+        for k in fields:
+            want[k][slice(None) if rows is None else rows] += 0.25 * getattr(g, k)
+    for k in fields:
+        np.testing.assert_allclose(getattr(total, k), want[k], rtol=1e-5, atol=1e-6)
+    idx = np.sort(rng.choice(n, 50, replace=False))
+    part = _take(total, idx)
+    np.testing.assert_array_equal(part.colors, total.colors[idx])
+    assert part.packed is not None and len(part.packed[0]) == 50
+
+
 def test_paper_learning_rates():
     c = AdamConfig()
     assert (c.lr_means, c.lr_opacity_logits, c.lr_log_scales, c.lr_colors, c.lr_quats) == (0.00015, 0.05, 0.001, 0.001, 0.01)

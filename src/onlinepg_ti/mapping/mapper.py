@@ -103,20 +103,31 @@ _PARAMS = ("means", "log_scales", "quats", "opacity_logits", "colors")
 
 def _accumulate(total: Optional[Gradients], g: Gradients, w: float, rows: Optional[np.ndarray] = None,
                 n: int = 0) -> Gradients:
-    """total += w * g, where g holds the Gaussians ``rows`` of a store of ``n`` (all of them if None)."""
-    if rows is None and total is None:
-        return Gradients(*(getattr(g, k) * w for k in _GRADS))
+    """total += w * g, where g holds the Gaussians ``rows`` (distinct) of a store of ``n`` (all if None).
+
+    The total is kept packed (``Gradients.packed``), so a view's rows are added in two scatters of whole
+    rows (``kernels/scatter.py``) instead of a gather, add and scatter per field."""
+    if g.packed is None:
+        raise ValueError("_accumulate needs the packed gradients Rasterizer.backward returns")
     if total is None:
-        total = Gradients(*(np.zeros((n,) + getattr(g, k).shape[1:], np.float32) for k in _GRADS))
-    for k in _GRADS:
         if rows is None:
-            getattr(total, k).__iadd__(getattr(g, k) * w)
-        else:
-            getattr(total, k)[rows] += getattr(g, k) * w  # rows are distinct
+            return Gradients.from_packed(*(a * np.float32(w) for a in g.packed))
+        total = Gradients.from_packed(*(np.zeros((n, a.shape[1]), np.float32) for a in g.packed))
+    if rows is None:
+        for t, a in zip(total.packed, g.packed):
+            t += a * np.float32(w)
+    elif len(rows):
+        from onlinepg_ti.kernels.scatter import scatter_add_rows_kernel
+
+        r = np.ascontiguousarray(rows, np.int32)
+        for t, a in zip(total.packed, g.packed):
+            scatter_add_rows_kernel(np.ascontiguousarray(a), r, float(w), t)
     return total
 
 
 def _take(g: Gradients, idx: np.ndarray) -> Gradients:
+    if g.packed is not None:
+        return Gradients.from_packed(*(a[idx] for a in g.packed))
     return Gradients(*(getattr(g, k)[idx] for k in _GRADS))
 
 

@@ -106,6 +106,16 @@ class Gradients:
     opacity_logits: np.ndarray
     colors: np.ndarray
     mean2d: np.ndarray  # screen-space, for densification heuristics
+    # the (N, NGEO) and (N, NGRAD) arrays the fields above are column views of, when they are (``packed``)
+    packed: Optional[Tuple[np.ndarray, np.ndarray]] = field(default=None, repr=False)
+
+    @staticmethod
+    def from_packed(g_geo: np.ndarray, g_screen: np.ndarray) -> "Gradients":
+        """Fields as views of the projection backward's (N, NGEO) geometry gradients (mean 0:3, log-scale 3:6,
+        quaternion 6:10) and the compositing's (N, NGRAD) screen gradients (mean2d 0:2, conic 2:5, logit 5,
+        colour 6:9, z 9), which it keeps as ``packed`` (for a scatter-add of whole rows)."""
+        return Gradients(g_geo[:, 0:3], g_geo[:, 3:6], g_geo[:, 6:10], g_screen[:, 5], g_screen[:, 6:9],
+                         g_screen[:, 0:2], (g_geo, g_screen))
 
 
 def _w2c(cam: Camera) -> np.ndarray:
@@ -302,9 +312,7 @@ class Rasterizer:
         if n:
             project_backward_kernel(g.means, g.log_scales, g.quats, c["w2c"], cam.fx, cam.fy, cam.width,
                                     cam.height, n, c["radius"], c["conic"], g_screen, g_geo)
-        g_geo, g_screen = g_geo[:n], g_screen[:n]
-        return Gradients(g_geo[:, 0:3], g_geo[:, 3:6], g_geo[:, 6:10], g_screen[:, 5], g_screen[:, 6:9],
-                         g_screen[:, 0:2])
+        return Gradients.from_packed(g_geo[:n], g_screen[:n])
 
 
 DEPTH_RENDERS = ("expected", "normalized", "median")
