@@ -278,11 +278,16 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                                             "mapping.depth_render=median")
     rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
                                            "mapping.insert_edge_aware=true")
+    # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
+    rows["room_full_res"] = _mapping_run(room, work / "runs" / "mapping_room_full_res", "--set",
+                                         "mapping.render_scale=1.0")
     red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
     if red.is_dir():
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
         rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
                                                "mapping.insert_fill_holes=false")
+        rows["redwood_full_res"] = _mapping_run(red, work / "runs" / "mapping_redwood_full_res", "--set",
+                                                "mapping.render_scale=1.0")
     apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
     if fresh or not (apt / "scene.json").exists():
         cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
@@ -328,8 +333,10 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+             "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "redwood": SCENE_NAMES["redwood"],
              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+             "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "apartment": "apartment (synthetic, 1000 frames)",
              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
@@ -374,8 +381,10 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "room_expected": "room, `mapping.depth_render=expected`",
               "room_median_loss": "room, `mapping.depth_render=median`",
               "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+              "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "redwood": "redwood-livingroom1-micro",
               "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+              "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "apartment": "apartment (1000 frames)",
               "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
               "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
