@@ -52,7 +52,15 @@ def test_raycast_matches_reference(arch, trial):
     assert near.sum() > 0.3 * p.size
     rel = np.abs(d[near] - d_ref[near]) / d_ref[near]
     assert np.quantile(rel, 0.999) < 3e-4 and rel.max() < 2e-3, (np.quantile(rel, 0.999), rel.max(), seed)
-    nerr = np.abs(n[hit] - n_ref[hit]).max(1)
+    # A ray that meets a box or cylinder on an edge between two faces (side and cap) hits both at one depth,
+    # and float32 may pick the other face's normal (seen in CI: seed 647372887, a cylinder rim, depths equal to
+    # 6e-6, normals -z against horizontal). Such face ties are excluded like primitive ties above, and must be
+    # as rare: a wrong normal formula fails on whole faces, not on a pixel or two.
+    nerr_all = np.abs(n - n_ref).max(-1)
+    rel_all = np.abs(d - d_ref) / np.maximum(d_ref, 1e-6)
+    face_tie = hit & (nerr_all > 2e-3) & (rel_all < 1e-4)
+    assert face_tie.sum() <= max(2, 0.005 * hit.sum()), f"{face_tie.sum()} pixels with another face's normal ({seed})"
+    nerr = nerr_all[hit & ~face_tie]
     assert np.quantile(nerr, 0.999) < 2e-3 and nerr.max() < 5e-2, (np.quantile(nerr, 0.999), nerr.max(), seed)
     assert np.all(d[p < 0] >= NO_HIT * 0.99)
 
