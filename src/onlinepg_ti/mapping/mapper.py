@@ -97,7 +97,6 @@ class MapperStats:
     behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
 
 
-_GRADS = ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d")
 _PARAMS = ("means", "log_scales", "quats", "opacity_logits", "colors")
 
 
@@ -126,9 +125,8 @@ def _accumulate(total: Optional[Gradients], g: Gradients, w: float, rows: Option
 
 
 def _take(g: Gradients, idx: np.ndarray) -> Gradients:
-    if g.packed is not None:
-        return Gradients.from_packed(*(a[idx] for a in g.packed))
-    return Gradients(*(getattr(g, k)[idx] for k in _GRADS))
+    """The rows ``idx`` of a total built by ``_accumulate`` (always packed)."""
+    return Gradients.from_packed(*(a[idx] for a in g.packed))
 
 
 def _finite(g: Gradients) -> bool:
