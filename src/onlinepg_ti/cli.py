@@ -127,15 +127,24 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, arch=False)
     p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
                        description="Time Taichi kernels and their numpy references side by side in one run.")
-    p.add_argument("what", choices=["raster", "cluster", "fuse"],
+    p.add_argument("what", choices=["raster", "cluster", "fuse", "keyframe"],
                    help="raster: Gaussian splat forward and forward+backward; cluster: one window's clustering "
                         "and local grids, and the overlap kernel against numpy (needs --scene); fuse: the "
-                        "local-to-global fusion per window, and its update against numpy (needs --scene)")
-    p.add_argument("--scene", help="cluster, fuse: a scene with priors (e.g. one made by `onlinepg-ti synth`)")
-    p.add_argument("--archs", nargs="+", default=None, help="archs to time (default: every one available here)")
+                        "local-to-global fusion per window, and its update against numpy (needs --scene); "
+                        "keyframe: one keyframe's insertion and optimisation at probe keyframes through the "
+                        "stream, replayed alternately, on the full map and on the map cut to what its views "
+                        "touch (needs --scene; any dataset layout, priors not needed)")
+    p.add_argument("--scene", help="cluster, fuse: a scene with priors (e.g. one made by `onlinepg-ti synth`); "
+                                   "keyframe: any dataset")
+    p.add_argument("--archs", nargs="+", default=None,
+                   help="archs to time (default: every one available here; keyframe: cpu)")
     p.add_argument("--sizes", nargs="+", default=["640x480", "320x240"], help="image sizes WxH")
     p.add_argument("--gaussians", nargs="+", type=int, default=[10000, 100000, 300000])
-    p.add_argument("--repeat", type=int, default=5, help="timed runs per case (median reported)")
+    p.add_argument("--repeat", type=int, default=None,
+                   help="timed runs per case, median reported (default 5; keyframe: rounds of replays, 3)")
+    p.add_argument("--probes", type=int, default=5,
+                   help="keyframe: probe keyframes, evenly spaced from the first with a full history to the last")
+    p.add_argument("--at", type=int, nargs="+", metavar="K", help="keyframe: probe these keyframe numbers instead")
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference (it is slow)")
     p.add_argument("--forward", nargs="+", default=["auto"], choices=["auto", "rows", "pixels"],
                    help="raster: forward schedules to time on each arch (default: each arch's own)")
@@ -356,15 +365,30 @@ def cmd_bench(args, cfg: Config) -> int:
     from .bench import RASTER_HEADER, bench_raster
     from .io.outputs import write_json
 
-    archs = args.archs or backend.available()
+    if args.dump_config:
+        dump_config(cfg, args.dump_config)
+    archs = args.archs or (["cpu"] if args.what == "keyframe" else backend.available())
     for a in archs:
         backend.init(a)  # an unavailable arch is an error here too
+    repeat = args.repeat if args.repeat is not None else (3 if args.what == "keyframe" else 5)
+    if repeat < 1:
+        raise OnlinePGError("--repeat must be >= 1")
+    if args.what == "keyframe":
+        from .bench_keyframe import bench_keyframe
+
+        if not args.scene:
+            raise OnlinePGError("bench keyframe needs --scene DIR (any dataset `onlinepg-ti run` reads)")
+        rows = bench_keyframe(args.scene, cfg, archs, probes=args.probes, rounds=repeat, at=args.at,
+                              log=lambda s: print(s, flush=True))
+        if args.json:
+            write_json(args.json, rows)
+        return 0
     if args.what == "cluster":
         from .bench import bench_cluster
 
         if not args.scene:
             raise OnlinePGError("bench cluster needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
-        rows = bench_cluster(args.scene, archs, repeat=args.repeat)
+        rows = bench_cluster(args.scene, archs, repeat=repeat)
         if args.json:
             write_json(args.json, rows)
         return 0
@@ -373,7 +397,7 @@ def cmd_bench(args, cfg: Config) -> int:
 
         if not args.scene:
             raise OnlinePGError("bench fuse needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
-        rows = bench_fuse(args.scene, archs, repeat=max(1, min(args.repeat, 3)))
+        rows = bench_fuse(args.scene, archs, repeat=max(1, min(repeat, 3)))
         if args.json:
             write_json(args.json, rows)
         return 0
@@ -382,12 +406,10 @@ def cmd_bench(args, cfg: Config) -> int:
     except ValueError:
         raise OnlinePGError(f"--sizes takes WxH, e.g. 640x480; got {args.sizes}") from None
     print(RASTER_HEADER)
-    rows = bench_raster(archs, sizes, args.gaussians, repeat=args.repeat, with_numpy=not args.no_numpy,
+    rows = bench_raster(archs, sizes, args.gaussians, repeat=repeat, with_numpy=not args.no_numpy,
                         forwards=args.forward, backwards=args.backward)
     if args.json:
         write_json(args.json, rows)
-    if args.dump_config:
-        dump_config(cfg, args.dump_config)
     return 0
 
 

@@ -32,6 +32,7 @@ A step whose gradients or result are not finite is undone and counted, so NaN or
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional
 
@@ -95,6 +96,7 @@ class MapperStats:
     pairs_per_render: float = 0.0  # mean tile-Gaussian pairs of the last keyframe's renders (their compositing load)
     renders: int = 0  # renders (each with its backward) of the last keyframe's iterations
     behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
+    map_wide_s: float = 0.0  # seconds of the last optimize() in the steps that walk the whole map (see optimize)
 
 
 _PARAMS = ("means", "log_scales", "quats", "opacity_logits", "colors")
@@ -215,9 +217,13 @@ class GaussianMapper:
         return loss, _accumulate(total, g, weight, rows, len(self.store if store is None else store)), reached
 
     def optimize(self) -> float:
-        """Optimise the newest keyframe with its history (eq. 2, Adam); returns the last iteration's loss."""
+        """Optimise the newest keyframe with its history (eq. 2, Adam); returns the last iteration's loss.
+
+        ``stats.map_wide_s`` times the steps whose work grows with the whole map rather than with what the
+        views see: selecting the Gaussians that touch the views, writing them back, pruning."""
         if not self.keyframes or not len(self.store):
             return float("nan")
+        t_select = time.perf_counter()
         newest = len(self.keyframes) - 1
         hist = self.history_for(newest)
         self.stats.history = hist
@@ -231,6 +237,7 @@ class GaussianMapper:
             if not seen.all():
                 idx = np.nonzero(seen)[0]
                 store = self.store.subset(idx)
+        map_wide = time.perf_counter() - t_select
         self.stats.optimised = self.stats.touching = len(store)
         self._pairs, self._renders = 0, 0
         loss = float("nan")
@@ -267,11 +274,13 @@ class GaussianMapper:
             self._safe_step(total, loss, store)
         if inner_idx is not None:
             outer.assign(inner_idx, store)
+        t_back = time.perf_counter()
         if idx is not None:
             self.store.assign(idx, outer)
         self.stats.pairs_per_render = self._pairs / max(self._renders, 1)
         self.stats.renders = self._renders
         self.prune()
+        self.stats.map_wide_s = map_wide + time.perf_counter() - t_back
         self.stats.last_loss = loss
         return loss
 

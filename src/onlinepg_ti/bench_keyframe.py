@@ -1,0 +1,171 @@
+"""``onlinepg-ti bench keyframe``: what one keyframe costs as the map grows, measured so that drift cancels.
+
+Timing every keyframe of one run, as ``timings.json`` does, cannot tell a slow growth from this VM's
+speed drifting during the run (10-50 % between two runs of the same map). So this benchmark maps the scene
+once (the mapper alone: no clustering or fusion), keeps the mapper's state just before each *probe*
+keyframe, and then replays every probe from its state in turn, ``rounds`` times, in an order that rotates
+each round. Each figure is a median over the rounds, and a change in the machine's speed hits every probe
+alike.
+
+Each probe keyframe is replayed in two variants:
+
+- *full*: insertion and the 20 iterations on the map as it stood (what the run does);
+- *cut*: the same insertion, then the 20 iterations on the map cut to the Gaussians that touch one of the
+  keyframe's 6 views (``Rasterizer.touches``). With ``mapping.visible_only`` (default) the optimisation
+  is the same one: the other Gaussians get no gradients and are left alone. The benchmark reports whether
+  the last loss is bit-identical (on the CPU it is; a GPU's atomics may sum in another order). So
+  *full - cut* is what the rest of the map costs the keyframe: the part of the per-keyframe time that grows
+  with the map and not with what the keyframe sees.
+
+On this 2-core VM one replay of the same work varies by 10-25 %, more than *full - cut*. So the benchmark
+also reports the mapper's own timer of the steps that walk the whole map (``MapperStats.map_wide_s``:
+selecting what touches the views, writing it back, pruning), whose difference between the two variants
+is that same cost, timed directly.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+VARIANTS = ("full", "cut")
+
+
+@dataclass
+class _Probe:
+    number: int  # keyframe number (mapped keyframes before it)
+    frame: object  # the keyframe's Frame record
+    state: Dict[str, np.ndarray]  # the store just before it
+    keyframes: list  # the mapper's keyframe views just before it
+
+
+def probe_numbers(n_keyframes: int, history: int, probes: int) -> List[int]:
+    """``probes`` keyframe numbers evenly spaced from the first with a full history to the last."""
+    first = min(history, n_keyframes - 1)
+    return sorted(set(np.linspace(first, n_keyframes - 1, max(1, probes)).round().astype(int).tolist()))
+
+
+def _restore(mapper, probe: _Probe) -> None:
+    from .mapping.gaussians import GaussianStore
+
+    mapper.store = GaussianStore.from_state(probe.state)
+    mapper.keyframes = list(probe.keyframes)
+
+
+def _cut_to_views(mapper) -> int:
+    """Cut the map to the Gaussians touching the newest keyframe's views and its history; returns how many."""
+    newest = len(mapper.keyframes) - 1
+    views = [mapper.keyframes[newest]] + [mapper.keyframes[i] for i in mapper.history_for(newest)]
+    p = mapper.store.params()
+    seen = np.zeros(len(mapper.store), bool)
+    for v in views:
+        seen |= mapper.rasterizer.touches(p, v.camera)
+    mapper.store = mapper.store.subset(np.nonzero(seen)[0])
+    return int(seen.sum())
+
+
+def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int = 5, rounds: int = 3,
+                   at: Optional[Sequence[int]] = None, log: Callable[[str], None] = print) -> List[dict]:
+    """Per arch and probe keyframe: median insertion and optimisation seconds over ``rounds`` alternated
+    replays, on the full map and on the map cut to what the keyframe's views touch (see the module)."""
+    from . import backend
+    from .io.detect import open_sequence
+    from .errors import DataError
+    from .mapping.mapper import GaussianMapper
+    from .mapping.rasterizer import RasterConfig
+
+    seq = open_sequence(scene, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
+    kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
+    if at:
+        bad = [k for k in at if not 0 <= k < len(kf_idx)]
+        if bad:
+            raise DataError(scene, f"has {len(kf_idx)} keyframes; --at {bad} is out of range")
+        wanted = sorted(set(int(k) for k in at))
+    else:
+        wanted = probe_numbers(len(kf_idx), cfg.mapping.history_keyframes, probes)
+    rows: List[dict] = []
+    for arch in archs:
+        backend.init(arch)
+        mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, raster=RasterConfig.from_settings(cfg.raster),
+                                max_depth=cfg.grid.max_depth)
+        kept: List[_Probe] = []
+        t_map = time.perf_counter()
+        for i in kf_idx:  # the run's mapping loop, up to the last probe (unreadable or depthless frames skipped)
+            if len(mapper.keyframes) > wanted[-1]:
+                break
+            try:
+                f = seq.load(i)
+            except DataError as exc:
+                log(f"skipping keyframe {seq.refs[i].stem}: {exc}")
+                continue
+            if not np.any(f.depth > 0):
+                continue
+            if len(mapper.keyframes) in wanted:
+                kept.append(_Probe(len(mapper.keyframes), f, mapper.store.state_dict(), list(mapper.keyframes)))
+            mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
+            mapper.optimize()
+        log(f"{arch}: mapped {len(mapper.keyframes)} keyframes in {time.perf_counter() - t_map:.0f} s; "
+            f"replaying {len(kept)} probes x {len(VARIANTS)} variants x {rounds} rounds")
+        times = {(p.number, v): {"insert_s": [], "optimize_s": [], "map_wide_s": []} for p in kept for v in VARIANTS}
+        info: Dict[tuple, dict] = {}
+        for r in range(rounds):
+            order = kept[r % len(kept):] + kept[:r % len(kept)]
+            for p in order:
+                for v in (VARIANTS if r % 2 == 0 else VARIANTS[::-1]):
+                    _restore(mapper, p)
+                    f = p.frame
+                    t0 = time.perf_counter()
+                    mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
+                    t1 = time.perf_counter()
+                    before = len(mapper.store)
+                    cut = _cut_to_views(mapper) if v == "cut" else before
+                    t2 = time.perf_counter()
+                    loss = mapper.optimize()
+                    t3 = time.perf_counter()
+                    times[(p.number, v)]["insert_s"].append(t1 - t0)
+                    times[(p.number, v)]["optimize_s"].append(t3 - t2)
+                    s = mapper.stats
+                    times[(p.number, v)]["map_wide_s"].append(s.map_wide_s)
+                    info.setdefault((p.number, v), dict(map=before, optimised_on=cut, touching=s.touching,
+                                                        optimised=s.optimised, renders=s.renders,
+                                                        pairs_per_render=s.pairs_per_render, loss=loss))
+        for p in kept:
+            full, cut = info[(p.number, "full")], info[(p.number, "cut")]
+            tf, tc = times[(p.number, "full")], times[(p.number, "cut")]
+            row = dict(arch=arch, keyframe=p.number, frame=int(p.frame.index), map_gaussians=full["map"],
+                       touching=full["touching"], optimised=full["optimised"], renders=full["renders"],
+                       pairs_per_render=full["pairs_per_render"], rounds=rounds,
+                       insert_s=float(np.median(tf["insert_s"])),
+                       optimize_full_s=float(np.median(tf["optimize_s"])),
+                       optimize_cut_s=float(np.median(tc["optimize_s"])),
+                       map_wide_full_s=float(np.median(tf["map_wide_s"])),
+                       map_wide_cut_s=float(np.median(tc["map_wide_s"])),
+                       optimize_full_all_s=tf["optimize_s"], optimize_cut_all_s=tc["optimize_s"],
+                       loss_full=full["loss"], loss_cut=cut["loss"],
+                       same_loss=bool(full["loss"] == cut["loss"] or (np.isnan(full["loss"]) and np.isnan(cut["loss"]))))
+            row["map_overhead_s"] = row["optimize_full_s"] - row["optimize_cut_s"]
+            row["ns_per_pair"] = row["optimize_cut_s"] / max(row["renders"] * row["pairs_per_render"], 1) * 1e9
+            rows.append(row)
+        base = [r for r in rows if r["arch"] == arch][0]
+        log(KEYFRAME_HEADER)
+        for r in rows:
+            if r["arch"] == arch:
+                r["full_vs_first"] = r["optimize_full_s"] / base["optimize_full_s"]
+                log(format_keyframe_row(r))
+    backend.init("cpu")
+    return rows
+
+
+KEYFRAME_HEADER = (f"{'arch':<7}{'kf':>4}{'map':>9}{'touching':>9}{'stepped':>8}{'pairs/rnd':>10}{'insert s':>9}"
+                   f"{'opt full':>9}{'opt cut':>8}{'full-cut':>9}{'wide full':>10}{'wide cut':>9}{'ns/pair':>8}"
+                   f"{'x first':>8}  same loss")
+
+
+def format_keyframe_row(r: dict) -> str:
+    return (f"{r['arch']:<7}{r['keyframe']:>4}{r['map_gaussians']:>9}{r['touching']:>9}{r['optimised']:>8}"
+            f"{r['pairs_per_render']:>10.0f}{r['insert_s']:>9.3f}{r['optimize_full_s']:>9.2f}{r['optimize_cut_s']:>8.2f}"
+            f"{r['map_overhead_s']:>9.2f}{r['map_wide_full_s']:>10.3f}{r['map_wide_cut_s']:>9.3f}"
+            f"{r['ns_per_pair']:>8.0f}{r['full_vs_first']:>8.2f}  "
+            + ("yes" if r["same_loss"] else f"no ({r['loss_full']:.6g} vs {r['loss_cut']:.6g})"))

@@ -1,0 +1,79 @@
+"""``onlinepg-ti bench keyframe``: the probe choice, the cut map's equivalence, the benchmark end to end."""
+import json
+
+import numpy as np
+import pytest
+
+from fixtures import run_cli
+from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, probe_numbers
+from onlinepg_ti.config import load_config
+from onlinepg_ti.mapping.gaussians import GaussianStore
+from onlinepg_ti.mapping.rasterizer import GaussianParams
+from test_mapping import small_mapper
+
+TINY = ["mapping.keyframe_every=8", "mapping.iterations=2", "mapping.render_scale=0.25", "mapping.insert_stride=8",
+        "mapping.history_keyframes=2", "mapping.quality_views=0"]
+
+
+def test_probe_numbers_span_the_full_history_keyframes():
+    assert probe_numbers(50, 5, 5) == [5, 16, 27, 38, 49]
+    assert probe_numbers(50, 5, 1) == [5]
+    assert probe_numbers(4, 5, 3) == [3]  # fewer keyframes than a full history: the last one
+    assert probe_numbers(10, 5, 20) == [5, 6, 7, 8, 9]  # no repeats
+
+
+def test_cut_map_optimises_exactly_as_the_full_map():
+    """The benchmark's premise: with visible_only, iterations on the map cut to what the views touch give
+    the touched Gaussians bit-identical parameters and moments, and the same loss."""
+    rng = np.random.default_rng()
+    m, *_ = small_mapper(rng, iterations=4)
+    m.optimize()
+    n_seen = len(m)
+    k = int(rng.integers(5, 50))
+    far = GaussianParams.cast(rng.uniform(-40, 40, (k, 3)) + np.array([0.0, -60.0, 0.0]),  # behind the camera
+                              np.full((k, 3), -3.0), np.tile([1.0, 0, 0, 0], (k, 1)), np.zeros(k),
+                              rng.uniform(0, 1, (k, 3)))
+    m.store.append(far)
+    state = m.store.state_dict()
+    loss_full = m.optimize()
+    full = m.store.state_dict()
+    m.store = GaussianStore.from_state(state)
+    assert _cut_to_views(m) == n_seen and len(m) == n_seen
+    loss_cut = m.optimize()
+    cut = m.store.state_dict(with_tags=False)
+    assert loss_cut == loss_full
+    for key in cut:
+        if key != "step_count":
+            assert np.array_equal(cut[key], full[key][:n_seen]), key
+    assert np.array_equal(full["p/means"][n_seen:], state["p/means"][n_seen:])  # the rest untouched
+
+
+def test_bench_keyframe_replays_each_probe(realistic_small):
+    cfg = load_config([], TINY)
+    lines = []
+    rows = bench_keyframe(str(realistic_small), cfg, ["cpu"], probes=2, rounds=2, log=lines.append)
+    assert [r["keyframe"] for r in rows] == [2, 4]  # 5 keyframes, a full history of 2 from keyframe 2
+    for r in rows:
+        assert r["same_loss"] and r["rounds"] == 2 and len(r["optimize_full_all_s"]) == 2
+        assert 0 < r["touching"] <= r["map_gaussians"] and 0 < r["optimised"] <= r["touching"]
+        assert r["optimize_full_s"] > 0 and r["optimize_cut_s"] > 0 and r["insert_s"] > 0
+        assert r["renders"] == 2 * 3  # 2 iterations x (the keyframe + 2 history keyframes)
+        assert r["map_wide_full_s"] > 0 and r["map_wide_cut_s"] > 0
+    assert rows[1]["map_gaussians"] > rows[0]["map_gaussians"]  # the later probe sees a bigger map
+    assert rows[0]["full_vs_first"] == 1.0
+    assert any("opt full" in s for s in lines) and sum(s.startswith("cpu ") for s in lines) == 2
+
+
+def test_bench_keyframe_cli(realistic_small, tmp_path, capsys):
+    args = ["bench", "keyframe", "--scene", realistic_small, "--at", 3, "--repeat", 1, "--json", tmp_path / "k.json"]
+    for s in TINY:
+        args += ["--set", s]
+    code, text, err = run_cli(args, capsys)
+    assert code == 0, err
+    rows = json.loads((tmp_path / "k.json").read_text())
+    assert [r["keyframe"] for r in rows] == [3] and rows[0]["arch"] == "cpu"  # cpu unless --archs says otherwise
+    assert "full-cut" in text
+    code, _, err = run_cli(["bench", "keyframe", "--at", 1], capsys)
+    assert code == 2 and "--scene" in err
+    code, _, err = run_cli(args[:4] + ["--at", 99] + args[6:], capsys)
+    assert code == 2 and str(realistic_small) in err and "99" in err
