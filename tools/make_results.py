@@ -4,9 +4,10 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 90 minutes
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 105 minutes
 on 2 CPU cores with the defaults (the mapping section alone about 40, most of it the 1000-frame apartment; the
-panoptic section, the full system and its ablations, about 25), and about 50 more for the archs section, whose
+keyframe-cost benchmark on that apartment about 15; the panoptic section, the full system and its ablations,
+about 25), and about 50 more for the archs section, whose
 Vulkan runs go through Mesa's software driver where no GPU is present.
 """
 from __future__ import annotations
@@ -257,6 +258,14 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
 SCENE_NAMES = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
 
 
+def ensure_apartment(work: Path, dim: int, fresh: bool) -> Path:
+    """The 1000-frame apartment (50 keyframes) the per-keyframe cost is measured on."""
+    apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
+    if fresh or not (apt / "scene.json").exists():
+        cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
+    return apt
+
+
 def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
     rows = {}
@@ -288,9 +297,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                                                "mapping.insert_fill_holes=false")
         rows["redwood_full_res"] = _mapping_run(red, work / "runs" / "mapping_redwood_full_res", "--set",
                                                 "mapping.render_scale=1.0")
-    apt = work / "scenes" / f"apartment_realistic_s0_d{dim}_f1000"
-    if fresh or not (apt / "scene.json").exists():
-        cli("synth", apt, "--scene", "apartment", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1000)
+    apt = ensure_apartment(work, dim, fresh)
     rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment")
     # the depth cull with one fixed 9-px box (the default before the growing boxes): what they change
     rows["apartment_fixed_box"] = _mapping_run(apt, work / "runs" / "mapping_apartment_fixed_box", "--set",
@@ -447,6 +454,51 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                      f"{f['ms_min']:.0f} - {f['ms_max']:.0f} | {f['pairs_per_1e5_gaussians']:.0f} "
                      f"({f['pairs_corr']:.2f}) | {f['opt_s_per_1e5_gaussians']:.2f} |")
     lines.append("")
+    return "\n".join(lines), rows
+
+
+def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4's flat cost per keyframe, as a benchmark: ``onlinepg-ti bench keyframe`` on the apartment."""
+    apt = ensure_apartment(work, dim, fresh)
+    out = work / "runs" / "bench_keyframe.json"
+    probes, rounds = 5, 5
+    cli("bench", "keyframe", "--scene", apt, *MAPPING_SPEED, "--probes", probes, "--repeat", rounds, "--json", out)
+    rows = json.loads(out.read_text())
+    first, last = rows[0], rows[-1]
+    lines = ["## Cost per keyframe as the map grows (issue 4)", "",
+             f"`onlinepg-ti bench keyframe --scene <apartment, 1000 frames> --set mapping.render_scale=0.5 --probes "
+             f"{probes} --repeat {rounds}` (CPU arch): the mapper maps the stream once, keeping its state just "
+             f"before {probes} probe keyframes; then each probe's insertion and 20 iterations are replayed from "
+             f"that state, in {rounds} rounds in rotating order, so a "
+             "drift of this VM's speed hits all probes alike (medians over the rounds; min - max in brackets). "
+             "*full* = on the map as it stood; *cut* = the same keyframe on the map cut to the Gaussians touching "
+             "one of its 6 views, which optimises the same Gaussians the same way (*same loss*: the last loss is "
+             "bit-identical), so *full - cut* is what the rest of the map costs the keyframe. Replays of the same "
+             "work vary by 10-25 % here, more than that difference; *map-wide steps* is therefore also timed "
+             "directly, by the mapper (`MapperStats.map_wide_s`: selecting the Gaussians that touch the views, "
+             "writing them back, pruning; on the full map / on the cut one). *stepped* = Gaussians its iterations "
+             "stepped after the first; *ns per pair* = cut time / (renders x pairs per render).", "",
+             "| keyframe | map Gaussians | touching | stepped | pairs per render | insert (s) | optimise, full (s) | "
+             "optimise, cut (s) | full - cut (s) | map-wide steps, full / cut (s) | ns per pair | full / first probe "
+             "| same loss |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rng = lambda v: f"{min(v):.2f} - {max(v):.2f}"
+    for r in rows:
+        lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {r['touching']} | {r['optimised']} | "
+                     f"{r['pairs_per_render']:.0f} | {r['insert_s']:.3f} | {r['optimize_full_s']:.2f} "
+                     f"({rng(r['optimize_full_all_s'])}) | {r['optimize_cut_s']:.2f} ({rng(r['optimize_cut_all_s'])}) | "
+                     f"{r['map_overhead_s']:.2f} | {r['map_wide_full_s']:.3f} / {r['map_wide_cut_s']:.3f} | "
+                     f"{r['ns_per_pair']:.0f} | {r['full_vs_first']:.2f} | {'yes' if r['same_loss'] else 'no'} |")
+    grow = lambda k: last[k] / first[k]
+    wide = last["map_wide_full_s"] - last["map_wide_cut_s"]
+    lines += ["", f"From keyframe {first['keyframe']} to {last['keyframe']} the map grows x{grow('map_gaussians'):.2f}; "
+              f"the optimise time x{grow('optimize_full_s'):.2f} on the full map and x{grow('optimize_cut_s'):.2f} on "
+              f"the cut one, the pairs per render x{grow('pairs_per_render'):.2f}, the stepped Gaussians "
+              f"x{grow('optimised'):.2f}. At the last probe the map-wide steps take {last['map_wide_full_s']:.2f} s of "
+              f"{last['optimize_full_s']:.2f} ({100 * last['map_wide_full_s'] / last['optimize_full_s']:.0f} %); the "
+              f"Gaussians its views do not touch add {wide:.2f} s of that (timed directly), "
+              f"{last['map_overhead_s']:.2f} s end to end (full - cut), where replays of that same work spread over "
+              f"{max(last['optimize_full_all_s']) - min(last['optimize_full_all_s']):.2f} s.", ""]
     return "\n".join(lines), rows
 
 
@@ -724,7 +776,7 @@ def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "archs", "clustering", "panoptic", "fusion", "query")
+SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "archs", "clustering", "panoptic", "fusion", "query")
 
 
 def main() -> int:
@@ -748,6 +800,8 @@ def main() -> int:
             md, rows = real_data_section(work)
         elif name == "mapping":
             md, rows = mapping_section(work, args.dim, args.fresh)
+        elif name == "keyframe":
+            md, rows = keyframe_section(work, args.dim, args.fresh)
         elif name == "archs":
             md, rows = archs_section(work, args.dim, args.fresh)
         elif name == "clustering":
