@@ -22,9 +22,10 @@ def test_probe_numbers_span_the_full_history_keyframes():
     assert probe_numbers(10, 5, 20) == [5, 6, 7, 8, 9]  # no repeats
 
 
-def test_cut_map_optimises_exactly_as_the_full_map():
+def test_cut_map_optimises_exactly_as_the_full_map(arch):
     """The benchmark's premise: with visible_only, iterations on the map cut to what the views touch give
-    the touched Gaussians bit-identical parameters and moments, and the same loss."""
+    the touched Gaussians bit-identical parameters and moments, and the same loss (on every arch: the cut
+    changes no kernel's inputs, only which Gaussians sit outside the copy it optimises)."""
     rng = np.random.default_rng()
     m, *_ = small_mapper(rng, iterations=4)
     m.optimize()

@@ -13,7 +13,7 @@ Each probe keyframe is replayed in two variants:
 - *cut*: the same insertion, then the 20 iterations on the map cut to the Gaussians that touch one of the
   keyframe's 6 views (``Rasterizer.touches``). With ``mapping.visible_only`` (default) the optimisation
   is the same one: the other Gaussians get no gradients and are left alone. The benchmark reports whether
-  the last loss is bit-identical (on the CPU it is; a GPU's atomics may sum in another order). So
+  the last loss is bit-identical (it is on cpu and vulkan here; the cut changes no kernel's inputs). So
   *full - cut* is what the rest of the map costs the keyframe: the part of the per-keyframe time that grows
   with the map and not with what the keyframe sees.
 
