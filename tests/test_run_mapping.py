@@ -48,6 +48,7 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert q["keyframes"]["depth_l1_cm_median"] < q["keyframes"]["depth_l1_cm_normalized"]
     assert all(f["depth_l1_cm_expected"] >= f["depth_l1_cm_normalized"] - 1.0 for f in q["keyframes"]["frames"])
     assert all(r["behind"] >= 0 for r in per)
+    assert all(0 < r["map_wide_s"] < r["optimize_s"] for r in per), per
     # a keyframe view is seen by its own keyframe; the map cannot cover much more than the keyframes saw
     assert q["keyframes"]["kf_seen"] > 0.99
     assert 0 < q["non_keyframes"]["kf_seen"] <= 1 and q["non_keyframes"]["coverage"] <= q["non_keyframes"]["kf_seen"] + 0.05

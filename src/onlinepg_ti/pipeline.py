@@ -38,7 +38,7 @@ from .reference.fusion import ReferenceFusion
 log = logging.getLogger("onlinepg_ti")
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
 CHECKPOINT = "checkpoint.npz"
-KF_TIME_COLUMNS = 9  # _Loop.kf_times row width
+KF_TIME_COLUMNS = 10  # _Loop.kf_times row width
 
 
 @dataclass
@@ -87,7 +87,8 @@ class _Loop:
     stages: Dict[str, float] = field(default_factory=lambda: {s: 0.0 for s in STAGES})
     warnings: List[str] = field(default_factory=list)
     # per keyframe: index, insert s, optimise s, Gaussians, Gaussians touching its views, Gaussians optimised,
-    # tile-Gaussian pairs per render, renders, Gaussians behind a view's observed depth (mean over its views)
+    # tile-Gaussian pairs per render, renders, Gaussians behind a view's observed depth (mean over its views),
+    # seconds of the optimisation in its map-wide steps (MapperStats.map_wide_s)
     kf_times: List[List[float]] = field(default_factory=list)
 
 
@@ -299,7 +300,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                 loop.kf_times.append([float(i), t1 - t_ins, t2 - t1, float(len(mapper)), float(mapper.stats.touching),
                                       float(mapper.stats.optimised),
                                       mapper.stats.pairs_per_render, float(mapper.stats.renders),
-                                      float(mapper.stats.behind)])
+                                      float(mapper.stats.behind), mapper.stats.map_wide_s])
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
         loop.next_step = step + 1
@@ -362,10 +363,12 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         # touching: Gaussians touching one of the keyframe's views; optimised: those its iterations after the
         # first worked on (mapping.occlusion_cull); pairs_per_render: the mean tile-Gaussian pairs of its renders
         # (the compositing load); renders: how many; behind: Gaussians a view left out as hidden behind its
-        # observed depth (mapping.depth_cull; mean over the keyframe's views)
+        # observed depth (mapping.depth_cull; mean over the keyframe's views); map_wide_s: the seconds of its
+        # optimisation in the steps that walk the whole map (selection, write-back, pruning; -1 if unknown)
         timings["per_keyframe"] = [{"frame": int(r[0]), "insert_s": round(r[1], 4), "optimize_s": round(r[2], 4),
                                     "gaussians": int(r[3]), "touching": int(r[4]), "optimised": int(r[5]),
-                                    "pairs_per_render": round(r[6]), "renders": int(r[7]), "behind": int(r[8])}
+                                    "pairs_per_render": round(r[6]), "renders": int(r[7]), "behind": int(r[8]),
+                                    "map_wide_s": round(r[9], 4)}
                                    for r in loop.kf_times]
     write_json(out_dir / "timings.json", timings)
     result = RunResult(out_dir, int(frames_done), n_kf, n_kf_priors, len(grid.coords),

@@ -221,6 +221,7 @@ class GaussianMapper:
 
         ``stats.map_wide_s`` times the steps whose work grows with the whole map rather than with what the
         views see: selecting the Gaussians that touch the views, writing them back, pruning."""
+        self.stats.map_wide_s = 0.0
         if not self.keyframes or not len(self.store):
             return float("nan")
         t_select = time.perf_counter()
