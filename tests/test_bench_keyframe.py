@@ -78,3 +78,19 @@ def test_bench_keyframe_cli(realistic_small, tmp_path, capsys):
     assert code == 2 and "--scene" in err
     code, _, err = run_cli(args[:4] + ["--at", 99] + args[6:], capsys)
     assert code == 2 and str(realistic_small) in err and "99" in err
+
+
+def test_bench_keyframe_skips_a_broken_keyframe_and_says_which_probes_it_missed(realistic_small, tmp_path):
+    import shutil
+
+    scene = tmp_path / "scene"
+    shutil.copytree(realistic_small, scene)
+    (scene / "depth" / "8.png").write_bytes(b"not a png")  # keyframe 1 of 0, 8, 16, 24, 32
+    lines = []
+    rows = bench_keyframe(str(scene), load_config([], TINY), ["cpu"], probes=2, rounds=1, log=lines.append)
+    assert [r["keyframe"] for r in rows] == [2]  # keyframe number 4 never comes: 4 keyframes are mapped
+    assert any("8.png" in s for s in lines) and any("probes [4] not reached" in s for s in lines), lines
+    (scene / "depth" / "16.png").write_bytes(b"")
+    (scene / "depth" / "24.png").write_bytes(b"")  # 2 keyframes left
+    with pytest.raises(Exception, match="no probe keyframe"):
+        bench_keyframe(str(scene), load_config([], TINY), ["cpu"], probes=1, at=[4], rounds=1, log=lines.append)

@@ -101,11 +101,22 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                 log(f"skipping keyframe {seq.refs[i].stem}: {exc}")
                 continue
             if not np.any(f.depth > 0):
+                log(f"skipping keyframe {f.stem}: no valid depth")
                 continue
-            if len(mapper.keyframes) in wanted:
-                kept.append(_Probe(len(mapper.keyframes), f, mapper.store.state_dict(), list(mapper.keyframes)))
+            k = len(mapper.keyframes)
+            if k in wanted:
+                kept.append(_Probe(k, f, mapper.store.state_dict(), list(mapper.keyframes)))
             mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
             mapper.optimize()
+            if k in wanted or (k + 1) % 10 == 0:  # progress: the mapping pass is most of the benchmark's time
+                log(f"{arch}: keyframe {k + 1}/{wanted[-1] + 1} mapped ({len(mapper)} Gaussians, "
+                    f"{time.perf_counter() - t_map:.0f} s)")
+        missed = [k for k in wanted if k not in {p.number for p in kept}]
+        if not kept:
+            raise DataError(scene, f"only {len(mapper.keyframes)} keyframes could be mapped: no probe keyframe "
+                                   f"({wanted}) was reached")
+        if missed:
+            log(f"{arch}: probes {missed} not reached (skipped frames left {len(mapper.keyframes)} keyframes)")
         log(f"{arch}: mapped {len(mapper.keyframes)} keyframes in {time.perf_counter() - t_map:.0f} s; "
             f"replaying {len(kept)} probes x {len(VARIANTS)} variants x {rounds} rounds")
         times = {(p.number, v): {"insert_s": [], "optimize_s": [], "map_wide_s": []} for p in kept for v in VARIANTS}
