@@ -143,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeat", type=int, default=None,
                    help="timed runs per case, median reported (default 5; keyframe: rounds of replays, 3)")
     p.add_argument("--probes", type=int, default=5,
-                   help="keyframe: probe keyframes, evenly spaced from the first with a full history to the last")
+                   help="keyframe: probe keyframes, evenly spaced from the first with a full history to the last "
+                        "(default 5)")
     p.add_argument("--at", type=int, nargs="+", metavar="K", help="keyframe: probe these keyframe numbers instead")
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference (it is slow)")
     p.add_argument("--forward", nargs="+", default=["auto"], choices=["auto", "rows", "pixels"],
