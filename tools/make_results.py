@@ -4,9 +4,10 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 105 minutes
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 2 hours
 on 2 CPU cores with the defaults (the mapping section alone about 40, most of it the 1000-frame apartment; the
-keyframe-cost benchmark on that apartment about 15; the panoptic section, the full system and its ablations,
+keyframe-cost benchmark on that apartment about 15; the insertion-density runs about 15; the panoptic section,
+the full system and its ablations,
 about 25), and about 50 more for the archs section, whose
 Vulkan runs go through Mesa's software driver where no GPU is present.
 """
@@ -502,6 +503,40 @@ def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
+STRIDES = (4, 3, 2)  # mapping.insert_stride: the default, then denser
+
+
+def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4's depth targets against the insertion density: room and Redwood at each ``STRIDES``, in one run."""
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    sources = [("room", room)] + ([("redwood", red)] if red.is_dir() else [])
+    rows = {}
+    for key, src in sources:
+        for k in STRIDES:
+            rows[f"{key}/{k}"] = _mapping_run(src, work / "runs" / f"stride_{key}_{k}", "--set",
+                                              f"mapping.insert_stride={k}")
+    lines = ["## Insertion density against the depth targets (issue 4)", "",
+             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule; default "
+             f"`mapping.insert_stride` = {STRIDES[0]}), with a Gaussian inserted at every k-th unexplained depth "
+             "pixel in x and y (`--set mapping.insert_stride=k`; sigma = k x depth / f, so denser insertion also "
+             "means smaller Gaussians). All runs of a scene in this one section, so their speeds compare. Quality "
+             "at the full 640x480 on 10 keyframes and 10 frames between keyframes; the targets are PSNR >= 25 / 22 "
+             "dB, depth L1 <= 2 cm, >= 2 FPS on the room.", "",
+             "| scene | insert_stride | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
+             "| non-keyframes depth L1 (cm) | FPS | optimise s per keyframe |", "|---|---|---|---|---|---|---|---|---|"]
+    for key, _ in sources:
+        for k in STRIDES:
+            r = rows[f"{key}/{k}"]
+            t, q = r["timings"], r["quality"]
+            kf, nk = q["keyframes"], q["non_keyframes"]
+            lines.append(f"| {SCENE_NAMES[key]} | {k}{' (default)' if k == STRIDES[0] else ''} | {t['gaussians']} | "
+                         f"{kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | {nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | "
+                         f"{t['fps']:.2f} | {t['stages_s']['optimize'] / max(t['keyframes'], 1):.2f} |")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
 ARCH_SCENES = tuple(SCENE_NAMES.items())
 
 
@@ -776,7 +811,7 @@ def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "archs", "clustering", "panoptic", "fusion", "query")
+SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "stride", "archs", "clustering", "panoptic", "fusion", "query")
 
 
 def main() -> int:
@@ -802,6 +837,8 @@ def main() -> int:
             md, rows = mapping_section(work, args.dim, args.fresh)
         elif name == "keyframe":
             md, rows = keyframe_section(work, args.dim, args.fresh)
+        elif name == "stride":
+            md, rows = stride_section(work, args.dim, args.fresh)
         elif name == "archs":
             md, rows = archs_section(work, args.dim, args.fresh)
         elif name == "clustering":
