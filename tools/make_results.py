@@ -7,9 +7,8 @@ It synthesises the benchmark scenes (reusing ones already rendered with the same
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 2 hours
 on 2 CPU cores with the defaults (the mapping section alone about 40, most of it the 1000-frame apartment; the
 keyframe-cost benchmark on that apartment about 15; the insertion-density runs about 15; the panoptic section,
-the full system and its ablations,
-about 25), and about 50 more for the archs section, whose
-Vulkan runs go through Mesa's software driver where no GPU is present.
+the full system and its ablations, about 25), and about 50 more for the archs section, whose Vulkan runs go
+through Mesa's software driver where no GPU is present.
 """
 from __future__ import annotations
 

@@ -56,12 +56,7 @@ def _restore(mapper, probe: _Probe) -> None:
 
 def _cut_to_views(mapper) -> int:
     """Cut the map to the Gaussians touching the newest keyframe's views and its history; returns how many."""
-    newest = len(mapper.keyframes) - 1
-    views = [mapper.keyframes[newest]] + [mapper.keyframes[i] for i in mapper.history_for(newest)]
-    p = mapper.store.params()
-    seen = np.zeros(len(mapper.store), bool)
-    for v in views:
-        seen |= mapper.rasterizer.touches(p, v.camera)
+    seen = mapper.touching(mapper.views_for(len(mapper.keyframes) - 1))
     mapper.store = mapper.store.subset(np.nonzero(seen)[0])
     return int(seen.sum())
 
@@ -131,7 +126,8 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                     mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
                     t1 = time.perf_counter()
                     before = len(mapper.store)
-                    cut = _cut_to_views(mapper) if v == "cut" else before
+                    if v == "cut":
+                        _cut_to_views(mapper)
                     t2 = time.perf_counter()
                     loss = mapper.optimize()
                     t3 = time.perf_counter()
@@ -139,7 +135,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                     times[(p.number, v)]["optimize_s"].append(t3 - t2)
                     s = mapper.stats
                     times[(p.number, v)]["map_wide_s"].append(s.map_wide_s)
-                    info.setdefault((p.number, v), dict(map=before, optimised_on=cut, touching=s.touching,
+                    info.setdefault((p.number, v), dict(map=before, touching=s.touching,
                                                         optimised=s.optimised, renders=s.renders,
                                                         pairs_per_render=s.pairs_per_render, loss=loss))
         for p in kept:

@@ -196,6 +196,21 @@ class GaussianMapper:
         rng = np.random.default_rng([self.seed, kf_number])
         return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
 
+    def views_for(self, kf_number: int) -> List[KeyframeView]:
+        """Keyframe ``kf_number`` and its history keyframes: the views its iterations render (sets
+        ``stats.history``)."""
+        hist = self.history_for(kf_number)
+        self.stats.history = hist
+        return [self.keyframes[kf_number]] + [self.keyframes[i] for i in hist]
+
+    def touching(self, views: List[KeyframeView]) -> np.ndarray:
+        """Which Gaussians of the store cover a tile of one of ``views`` (``Rasterizer.touches``)."""
+        p = self.store.params()
+        seen = np.zeros(len(self.store), bool)
+        for v in views:
+            seen |= self.rasterizer.touches(p, v.camera)
+        return seen
+
     def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
                   store: Optional[GaussianStore] = None, rows: Optional[np.ndarray] = None, want_reached: bool = False):
         """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``rows`` (indices into the
@@ -226,15 +241,10 @@ class GaussianMapper:
             return float("nan")
         t_select = time.perf_counter()
         newest = len(self.keyframes) - 1
-        hist = self.history_for(newest)
-        self.stats.history = hist
-        views = [self.keyframes[newest]] + [self.keyframes[i] for i in hist]
+        views = self.views_for(newest)
         store, idx = self.store, None
         if self.cfg.visible_only and self.cfg.iterations > 0:
-            p = self.store.params()
-            seen = np.zeros(len(self.store), bool)
-            for v in views:
-                seen |= self.rasterizer.touches(p, v.camera)
+            seen = self.touching(views)
             if not seen.all():
                 idx = np.nonzero(seen)[0]
                 store = self.store.subset(idx)
