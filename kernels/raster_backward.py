@@ -26,7 +26,7 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
 
-from .raster_forward import TILE_PIXELS, Row, exp_neg, tile_pixel
+from .raster_forward import TILE_PIXELS, Row, exp_neg, gaussian_power, tile_pixel
 
 NGRAD = 10
 # vector elements, addressed once each (see raster_forward.Row)
@@ -44,7 +44,7 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT):
     dx = u - p[0]
     dy = v - p[1]
     a, b, c = p[2], p[3], p[4]
-    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+    power = gaussian_power(a * dx * dx, b * dx, c, dy)
     if power <= 0.0 and power >= p[10]:
         op = p[5]
         G = exp_neg(power)  # the forward's exp, so both agree on the thresholds
@@ -245,8 +245,8 @@ def backward_rows_kernel(
                 dop = op * (1.0 - op)  # d sigma / d logit
                 fj = ti.cast(jj, ti.f32)
                 dx = ux - mx
-                hx = -0.5 * a * dx * dx  # the row-invariant parts of power and of its derivatives
-                adx = a * dx
+                adx = a * dx  # the row-invariant parts of power and of its derivatives
+                adx2 = adx * dx
                 bdx = b * dx
                 dx2 = dx * dx
                 for k in ti.static(range(NGRAD)):
@@ -258,7 +258,7 @@ def backward_rows_kernel(
                     T, X, gr, gg, gb, gd, lst = (rows[row, 0], rows[row, 1], rows[row, 2], rows[row, 3], rows[row, 4],
                                                  rows[row, 5], rows[row, 6])
                     dy = ti.cast(v, ti.f32) - my
-                    power = hx - dy * (bdx + 0.5 * c * dy)
+                    power = gaussian_power(adx2, bdx, c, dy)  # the forward's rounding, bit for bit
                     cdot = gr * cr + gg * cg + gb * cb + gd * z
                     d_power = ti.Vector([0.0] * BIN)
                     g_op = ti.Vector([0.0] * BIN)

@@ -70,6 +70,16 @@ def exp_neg(x):
 
 
 @ti.func
+def gaussian_power(a_dx_dx, b_dx, c, dy):
+    """The exponent -1/2 d^T Q d (Q the conic [[a, b], [b, c]], d = (dx, dy)) from its x-only parts
+    a dx dx and b dx, which the per-bin backward computes once per bin row. Every compositing kernel, forward
+    and backward, evaluates power through this one expression, in this order: an algebraically equal
+    rearrangement rounds differently, and a pair within an ulp of alpha = 1/255 then counts in the forward
+    and not in the backward (seen on 1 random room in 30: a 0.3 % error in one Gaussian's gradient)."""
+    return -0.5 * (a_dx_dx + c * dy * dy) - b_dx * dy
+
+
+@ti.func
 def tile_pixel(k, tiles_x):
     """k-th pixel in tile-major order -> (tile, u, v)."""
     t = k // TILE_PIXELS
@@ -115,7 +125,7 @@ def raster_forward_kernel(
                 p = packed[j]
                 dx = u - p[0]
                 dy = v - p[1]
-                power = -0.5 * (p[2] * dx * dx + p[4] * dy * dy) - p[3] * dx * dy
+                power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
                 if power <= 0.0 and power >= p[10]:
                     alpha = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
                     if alpha >= ALPHA_MIN:
@@ -212,7 +222,7 @@ def raster_forward_rows_kernel(
                     j += 1
                     continue
                 dx = ux - p[0]
-                power = -0.5 * (p[2] * dx * dx + p[4] * dy * dy) - p[3] * dx * dy
+                power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
                 wv = ti.Vector([0.0] * BIN)
                 for q in ti.static(range(BIN)):
                     a = ti.min(ALPHA_MAX, p[5] * exp_neg(power[q]))

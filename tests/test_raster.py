@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer
-from onlinepg_ti.reference.raster import BIN, project_reference, render_reference
+from onlinepg_ti.reference.raster import ALPHA_MIN, BIN, project_reference, render_reference
 from onlinepg_ti.synth.trajectory import look_at
 
 
@@ -274,6 +274,91 @@ def test_backward_schedules_agree_on_a_room(arch):
             assert np.linalg.norm(x - y) <= 1e-4 * np.linalg.norm(y) + 1e-7, (sch, name, arch)
 
 
+def threshold_tie_bins(rng, bins_x=24, bins_y=20):
+    """Packed slot rows with one Gaussian per bin whose alpha at one pixel of the bin is 1/255 to float64
+    precision, so float32 puts that pixel within an ulp or two of the threshold: kernels that round power in
+    a different order disagree there about whether the slot reaches the pixel."""
+    from onlinepg_ti.kernels.raster_forward import PACK
+
+    n = bins_x * bins_y
+    t = np.arange(n)
+    mx = ((t % bins_x) * BIN + 3.5 + rng.uniform(-0.5, 0.5, n)).astype(np.float32)
+    my = ((t // bins_x) * BIN + 3.5 + rng.uniform(-0.5, 0.5, n)).astype(np.float32)
+    th = rng.uniform(0, np.pi, n)
+    s1, s2 = rng.uniform(1.5, 3.0, n), rng.uniform(1.5, 3.0, n)
+    cs, sn = np.cos(th), np.sin(th)
+    a = (cs ** 2 / s1 ** 2 + sn ** 2 / s2 ** 2).astype(np.float32)
+    b = (cs * sn * (1 / s1 ** 2 - 1 / s2 ** 2)).astype(np.float32)
+    c = (sn ** 2 / s1 ** 2 + cs ** 2 / s2 ** 2).astype(np.float32)
+    # the tie pixel: 2-3 px off the centre, inside the bin
+    u = np.floor(mx).astype(np.int64) + rng.choice([-3, -2, 2, 3], n)
+    v = np.floor(my).astype(np.int64) + rng.choice([-3, -2, 2, 3], n)
+    dx, dy = u - mx.astype(np.float64), v - my.astype(np.float64)
+    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+    op = (ALPHA_MIN * np.exp(-power)).astype(np.float32)
+    packed = np.zeros((n, PACK), np.float32)
+    det = a.astype(np.float64) * c - b.astype(np.float64) ** 2
+    thr = np.log(ALPHA_MIN / op.astype(np.float64))
+    rgb = rng.uniform(0, 1, (n, 3))
+    packed[:] = np.column_stack([mx, my, a, b, c, op, rgb, rng.uniform(1, 3, n), thr.astype(np.float32),
+                                 np.sqrt(-2 * thr * c / det) + 1.5, np.sqrt(-2 * thr * a / det) + 1.5])
+    return packed
+
+
+def test_backward_takes_the_forwards_threshold_decisions(arch):
+    """At pixels within an ulp of alpha = 1/255, the three backward schedules count a slot at exactly the same
+    pixels, and where the forward composited it. With one Gaussian per bin and dL/dC = (1, 0, 0), a slot's
+    red gradient is the sum of its weights, which the forward's alpha image holds: a pixel counted by one side
+    only moves that sum by 1/255 (2 to 30 % of it), far above float32 summation error.
+
+    On Vulkan (and, we expect, CUDA) the kernels round power and alpha alike and must agree everywhere. On
+    the CPU, Taichi's fast math lets LLVM reassociate the same expression differently in the forward and the
+    backward kernels (with fast_math=False they agree, at 1.2-1.6x the backward's time), so there a slot may
+    differ from the forward, but only by the one tie pixel: the difference is then exactly its weight, 1/255."""
+    from onlinepg_ti.kernels import raster_backward as rb
+    from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
+
+    rng = np.random.default_rng()
+    bx, by = 24, 20
+    packed = threshold_tie_bins(rng, bx, by)
+    n = len(packed)
+    H, W = by * BIN, bx * BIN
+    tile_start = np.arange(n, dtype=np.int32)
+    tile_count = np.ones(n, np.int32)
+    gc = np.zeros((H, W, 3), np.float32)
+    gc[..., 0] = 1
+    zeros = np.zeros((H, W), np.float32)
+    for forward in (raster_forward_rows_kernel, raster_forward_kernel):
+        color, depth, T = np.empty((H, W, 3), np.float32), np.empty((H, W), np.float32), np.empty((H, W), np.float32)
+        last = np.empty((H, W), np.int32)
+        forward(packed, tile_start, np.zeros((1, 1), np.float32), 0, tile_start, tile_count, bx, by, 0.0, 0.0, 0.0,
+                color, depth, T, last, np.empty((H, W, 1), np.float32), np.empty((1, 1), np.float32),
+                np.full((1, 1), -1, np.int32), False)
+        weight_sum = (1.0 - T.astype(np.float64)).reshape(by, BIN, bx, BIN).sum(axis=(1, 3)).ravel()
+        assert weight_sum.min() > 0.01  # every slot composites a few pixels (a flip moves this by 0.0039)
+        args = (packed, tile_start, bx, by, 0.0, 0.0, 0.0, T, last, gc, zeros, zeros)
+        red = {}
+        for schedule in ("rows", "tiles", "pixels"):
+            grad = np.zeros((n, rb.NGRAD), np.float32)
+            if schedule == "rows":
+                rb.backward_rows_kernel(*args, np.empty((n * BIN, rb.NROW, BIN), np.float32),
+                                        np.empty(n * BIN, np.int32), np.empty((n, rb.NGRAD, BIN), np.float32), grad)
+            elif schedule == "tiles":
+                rb.backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad)
+            else:
+                rb.backward_pixels_kernel(*args, grad)
+            red[schedule] = grad[:, 6].astype(np.float64)
+        for schedule in ("rows", "tiles"):
+            bad = np.abs(red[schedule] - red["pixels"]) > 1e-4 * weight_sum
+            assert not bad.any(), f"{bad.sum()} of {n} slots: the {schedule} and pixels backwards disagree ({arch})"
+        err = np.abs(red["pixels"] - weight_sum)
+        bad = err > 1e-4 * weight_sum
+        if arch == "cpu":  # only at the tie pixel, the backward missing its weight (its replay starts at `last`)
+            bad &= np.abs(err - ALPHA_MIN) > 1e-5
+        assert not bad.any(), (f"{bad.sum()} of {n} slots: the backward and {forward.__name__} disagree on which "
+                               f"pixels they reach ({arch})")
+
+
 @pytest.mark.parametrize("schedule", ["rows", "tiles"])
 def test_per_bin_backward_writes_every_slot(arch, schedule):
     """The per-bin kernels never read grad_slot, so (on Vulkan) they must write all of it, the slots behind
@@ -394,3 +479,17 @@ def test_walked_gaussians_carry_every_gradient(arch):
         x = getattr(full, name)
         assert (x[~walked] == 0).all(), name
         np.testing.assert_allclose(getattr(part, name), x[walked], atol=1e-3 * np.abs(x).max(), err_msg=name)
+
+
+def test_ordered_binning_is_refused_where_it_breaks(arch):
+    """raster.sort=ordered on Vulkan is a ConfigError (its bin count loses atomic increments there); the
+    other archs take it, and auto picks ordered on cpu only."""
+    from onlinepg_ti.config import RasterSettings
+    from onlinepg_ti.errors import ConfigError
+
+    if arch == "vulkan":
+        with pytest.raises(ConfigError, match="sort=ordered is for CPUs"):
+            RasterConfig.from_settings(RasterSettings(sort="ordered"))
+    else:
+        assert RasterConfig.from_settings(RasterSettings(sort="ordered")).resolved_sort() == "ordered"
+    assert RasterConfig.from_settings(RasterSettings()).resolved_sort() == ("ordered" if arch == "cpu" else "heap")

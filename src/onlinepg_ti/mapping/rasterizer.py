@@ -15,6 +15,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..reference.raster import BIN, Camera
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
@@ -54,15 +55,26 @@ class RasterConfig:
 
     @staticmethod
     def from_settings(settings) -> "RasterConfig":
-        """From the run config's ``raster`` section (``config.RasterSettings``)."""
-        return RasterConfig(near=settings.near, forward=settings.forward, schedule=settings.backward,
-                            sort=settings.sort)
+        """From the run config's ``raster`` section (``config.RasterSettings``); a sort the running arch cannot
+        do is a ConfigError here, before a run has done any work."""
+        config = RasterConfig(near=settings.near, forward=settings.forward, schedule=settings.backward,
+                              sort=settings.sort)
+        config.resolved_sort()
+        return config
 
     def resolved_forward(self) -> str:
         return self._resolve("forward", ("rows", "pixels"))
 
     def resolved_sort(self) -> str:
-        return self._resolve("sort", ("ordered", "heap"))
+        from onlinepg_ti import backend
+
+        sort = self._resolve("sort", ("ordered", "heap"))
+        if sort == "ordered" and backend.current() == "vulkan":
+            # seen on lavapipe with Taichi 1.7.4: tile lists with missing entries and garbage indices
+            raise ConfigError("raster.sort=ordered is for CPUs: on Vulkan the integer atomics of its bin count "
+                              "(inside loops with data-dependent bounds) lose increments and the tile lists come "
+                              "out wrong; use sort=heap or auto")
+        return sort
 
     def resolved_schedule(self) -> str:
         return self._resolve("schedule", ("rows", "pixels", "tiles"))
