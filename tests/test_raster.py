@@ -275,34 +275,30 @@ def test_backward_schedules_agree_on_a_room(arch):
 
 
 def threshold_tie_bins(rng, bins_x=24, bins_y=20):
-    """Packed slot rows with one Gaussian per bin whose alpha at one pixel of the bin is 1/255 to float64
-    precision, so float32 puts that pixel within an ulp or two of the threshold: kernels that round power in
-    a different order disagree there about whether the slot reaches the pixel."""
-    from onlinepg_ti.kernels.raster_forward import PACK
+    """Packed slot rows (``pack_gauss_kernel``) with one Gaussian per bin whose alpha at one pixel of the bin
+    is 1/255 to float64 precision, so float32 puts that pixel within an ulp or two of the threshold: kernels
+    that round power in a different order disagree there about whether the slot reaches the pixel."""
+    from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel
 
     n = bins_x * bins_y
     t = np.arange(n)
-    mx = ((t % bins_x) * BIN + 3.5 + rng.uniform(-0.5, 0.5, n)).astype(np.float32)
-    my = ((t // bins_x) * BIN + 3.5 + rng.uniform(-0.5, 0.5, n)).astype(np.float32)
+    mean2d = np.column_stack([(t % bins_x) * BIN, (t // bins_x) * BIN]) + 3.5 + rng.uniform(-0.5, 0.5, (n, 2))
+    mean2d = mean2d.astype(np.float32)
     th = rng.uniform(0, np.pi, n)
-    s1, s2 = rng.uniform(1.5, 3.0, n), rng.uniform(1.5, 3.0, n)
+    s1, s2 = rng.uniform(2.0, 3.5, n), rng.uniform(2.0, 3.5, n)  # wide enough that the tie's opacity is < 0.2
     cs, sn = np.cos(th), np.sin(th)
-    a = (cs ** 2 / s1 ** 2 + sn ** 2 / s2 ** 2).astype(np.float32)
-    b = (cs * sn * (1 / s1 ** 2 - 1 / s2 ** 2)).astype(np.float32)
-    c = (sn ** 2 / s1 ** 2 + cs ** 2 / s2 ** 2).astype(np.float32)
+    conic = np.column_stack([cs ** 2 / s1 ** 2 + sn ** 2 / s2 ** 2, cs * sn * (1 / s1 ** 2 - 1 / s2 ** 2),
+                             sn ** 2 / s1 ** 2 + cs ** 2 / s2 ** 2]).astype(np.float32)
     # the tie pixel: 2-3 px off the centre, inside the bin
-    u = np.floor(mx).astype(np.int64) + rng.choice([-3, -2, 2, 3], n)
-    v = np.floor(my).astype(np.int64) + rng.choice([-3, -2, 2, 3], n)
-    dx, dy = u - mx.astype(np.float64), v - my.astype(np.float64)
-    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-    op = (ALPHA_MIN * np.exp(-power)).astype(np.float32)
-    packed = np.zeros((n, PACK), np.float32)
-    det = a.astype(np.float64) * c - b.astype(np.float64) ** 2
-    thr = np.log(ALPHA_MIN / op.astype(np.float64))
-    rgb = rng.uniform(0, 1, (n, 3))
-    packed[:] = np.column_stack([mx, my, a, b, c, op, rgb, rng.uniform(1, 3, n), thr.astype(np.float32),
-                                 np.sqrt(-2 * thr * c / det) + 1.5, np.sqrt(-2 * thr * a / det) + 1.5])
-    return packed
+    d = np.floor(mean2d) + rng.choice([-3, -2, 2, 3], (n, 2)) - mean2d.astype(np.float64)
+    a, b, c = conic.astype(np.float64).T
+    power = -0.5 * (a * d[:, 0] ** 2 + c * d[:, 1] ** 2) - b * d[:, 0] * d[:, 1]
+    op = ALPHA_MIN * np.exp(-power)
+    assert op.max() < 0.2
+    rows = np.empty((n, PACK), np.float32)
+    pack_gauss_kernel(n, mean2d, conic, rng.uniform(1, 3, n).astype(np.float32),
+                      np.log(op / (1 - op)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32), rows)
+    return rows
 
 
 def test_backward_takes_the_forwards_threshold_decisions(arch):
