@@ -27,9 +27,11 @@ if ! ls .whl/*.whl >/dev/null 2>&1; then
   echo "no .whl/*.whl: run bash tools/device_wheels.sh here first and carry .whl" | tee -a "$OUT/steps.log"
   exit 2
 fi
+# the checkout is built offline by the setuptools just put into $SITE (hence PYTHONPATH), not the image's
 "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl \
-  && "$PY" -m pip install -q --no-index --no-deps --no-build-isolation --no-compile --no-cache-dir --upgrade \
-       --target "$SITE" . >>"$OUT/steps.log" 2>&1 || { log "install failed (steps.log)"; exit 2; }
+  && PYTHONPATH="$SITE" "$PY" -m pip install -q --no-index --no-deps --no-build-isolation --no-compile \
+       --no-cache-dir --upgrade --target "$SITE" . >>"$OUT/steps.log" 2>&1 \
+  || { log "install failed (steps.log)"; exit 2; }
 export PYTHONPATH="$SITE"
 export PATH="$SITE/bin:$PATH"
 (nvidia-smi || true) >>"$OUT/steps.log" 2>&1

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Fetch, here, the wheels a GPU machine lent through the device tool lacks (it has no internet): Taichi and
-# the two small packages it and we need that its image does not hold. They go to .whl/ (git-ignored; about
-# 57 MB, under the tool's 64 MiB carry limit). Then run tools/device_check.sh there with carry [".whl"].
+# Fetch, here, the wheels a GPU machine lent through the device tool lacks (it has no internet): Taichi,
+# the two small packages it and we need that its image does not hold, and a setuptools new enough to build
+# this checkout (pyproject.toml's SPDX license string needs >= 77; the image's may be older). They go to
+# .whl/ (git-ignored; about 58 MB, under the tool's 64 MiB carry limit). Then run tools/device_check.sh
+# there with carry [".whl"].
 #
 #   bash tools/device_wheels.sh [PYTHON_VERSION]    # default 3.12, the GPU image's python3
 set -euo pipefail
@@ -15,6 +17,6 @@ for p in manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 manyl
 done
 # versions pinned to the ones CI tests (pyproject.toml allows taichi 1.7.x)
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$py" --implementation cp "${platforms[@]}" \
-  -d .whl taichi==1.7.4 dill==0.4.1 plyfile==1.1.5
+  -d .whl taichi==1.7.4 dill==0.4.1 plyfile==1.1.5 setuptools==84.2.1
 ls -l .whl
 du -ch .whl/*.whl | tail -1
