@@ -23,6 +23,7 @@ mapping:
   insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
   insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole
   insert_fill_holes: true   # Gaussians also where depth is missing, at the farthest valid depth around the hole
+  insert_shape: surface     # new Gaussians flat on the plane fitted around their pixel | isotropic (SplaTAM)
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
   visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)

@@ -73,6 +73,124 @@ def test_edge_aware_insertion_narrows_footprints_at_depth_edges():
     np.testing.assert_array_equal(aware.means, plain.means)
 
 
+def test_rotmat_to_quat_inverts_the_references_quat_to_rotmat():
+    """Random rotations, and rotations by nearly 180 degrees about each axis (each branch of the conversion)."""
+    from onlinepg_ti.mapping.insertion import rotmat_to_quat
+    from onlinepg_ti.reference.raster import quat_to_rotmat
+
+    rng = np.random.default_rng()
+    q = rng.normal(size=(500, 4))
+    near_pi = np.concatenate([np.c_[rng.uniform(-1e-3, 1e-3, (20, 1)), np.eye(3)[i] + rng.normal(0, 1e-2, (20, 3))]
+                              for i in range(3)])
+    q = np.concatenate([q, near_pi])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    R = quat_to_rotmat(q)
+    got = rotmat_to_quat(R)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    assert (got[:, 0] >= 0).all()
+    np.testing.assert_allclose(got, q * np.sign(q[:, :1]), atol=1e-9)  # q and -q are the same rotation
+    np.testing.assert_allclose(quat_to_rotmat(got), R, atol=1e-9)
+
+
+def tilted_plane_depth(n_cam: np.ndarray, offset: float, k=K) -> np.ndarray:
+    """Depth image of the plane n . p = offset (camera coordinates, n towards the camera)."""
+    v, u = np.mgrid[:k.height, :k.width]
+    ray = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones(u.shape)], -1)
+    return (offset / (ray @ n_cam)).astype(np.float64)
+
+
+def test_surface_frames_fit_the_plane_each_pixel_lies_on():
+    """A tilted plane: every pixel's frame is orthonormal and right-handed, its normal the plane's (towards
+    the camera), its first axis the ray's direction within the plane, cos the angle between normal and ray;
+    with sensor noise the normals stay within a few degrees. Beside a depth step a pixel fits its own side;
+    an isolated pixel, with too few neighbours on its surface, gets no frame."""
+    from onlinepg_ti.mapping.insertion import surface_frames
+
+    rng = np.random.default_rng()
+    n = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), -1.0])
+    n /= np.linalg.norm(n)
+    depth = tilted_plane_depth(n, -2.0)
+    assert (depth > 0).all()
+    v, u = rng.integers(0, K.height, 40), rng.integers(0, K.width, 40)
+    frames, cos, ok = surface_frames(depth, v, u, K.fx, K.fy, K.cx, K.cy, 4)
+    assert ok.all()
+    np.testing.assert_allclose(np.einsum("nki,nkj->nij", frames, frames), np.broadcast_to(np.eye(3), frames.shape),
+                               atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(frames), 1.0, atol=1e-9)
+    np.testing.assert_allclose(frames[:, :, 2], np.broadcast_to(n, (40, 3)), atol=1e-6)
+    ray = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(40)], 1)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    np.testing.assert_allclose(cos, -(ray @ n), atol=1e-6)
+    in_plane = ray - (ray @ n)[:, None] * n
+    in_plane /= np.linalg.norm(in_plane, axis=1, keepdims=True)
+    np.testing.assert_allclose(frames[:, :, 0], in_plane, atol=1e-6)
+
+    noisy = depth * (1 + rng.normal(0, 0.002, depth.shape))  # 4 mm at 2 m
+    frames, _, ok = surface_frames(noisy, v, u, K.fx, K.fy, K.cx, K.cy, 4)
+    assert ok.all() and np.degrees(np.arccos(np.clip(frames[:, :, 2] @ n, -1, 1))).max() < 10
+
+    step = depth.copy()
+    step[:, 32:] = tilted_plane_depth(n, -1.0)[:, 32:]  # a parallel plane 1 m nearer on the right
+    step[10, 5] = 0.9 * step[10, 5] - 0.5  # a lone pixel far in front of its neighbours
+    vs, us = np.array([20, 20, 10]), np.array([31, 32, 5])
+    frames, _, ok = surface_frames(step, vs, us, K.fx, K.fy, K.cx, K.cy, 4)
+    assert ok.tolist() == [True, True, False]
+    np.testing.assert_allclose(frames[:2, :, 2], np.broadcast_to(n, (2, 3)), atol=1e-6)  # the same orientation
+
+
+def keyframe_footprints(g: GaussianParams, pose: np.ndarray, k=K) -> np.ndarray:
+    """(N, 2) sigmas in pixels (ascending) of each Gaussian's EWA footprint J W Sigma W^T J^T at ``pose``."""
+    from onlinepg_ti.reference.raster import quat_to_rotmat
+
+    R = quat_to_rotmat(g.quats.astype(np.float64))
+    s = np.exp(g.log_scales.astype(np.float64))
+    W = pose[:3, :3].T
+    p = (g.means.astype(np.float64) - pose[:3, 3]) @ W.T
+    cov = np.einsum("nij,nj,nkj->nik", R, s ** 2, R)
+    J = np.zeros((len(p), 2, 3))
+    J[:, 0, 0], J[:, 0, 2] = k.fx / p[:, 2], -k.fx * p[:, 0] / p[:, 2] ** 2
+    J[:, 1, 1], J[:, 1, 2] = k.fy / p[:, 2], -k.fy * p[:, 1] / p[:, 2] ** 2
+    T = J @ W
+    return np.sqrt(np.linalg.eigvalsh(T @ cov @ np.transpose(T, (0, 2, 1))))
+
+
+def test_surface_insertion_lays_gaussians_flat_with_the_isotropic_footprint(monkeypatch):
+    """shape="surface" on a tilted plane: the means and colours are those of shape="isotropic"; each
+    Gaussian's shortest axis is the plane's normal, SURFACE_THICKNESS of its in-plane sigma, and its in-plane
+    axis along the tilt is stretched by 1 / cos(tilt). Why the stretch: in the keyframe's image a flat
+    Gaussian then has exactly the isotropic one's footprint (the pixels it stands for; checked with a
+    vanishing thickness), and its thickness widens that by at most the share SURFACE_THICKNESS."""
+    from onlinepg_ti.mapping import insertion
+
+    rng = np.random.default_rng()
+    n = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -1.0])
+    n /= np.linalg.norm(n)
+    depth = tilted_plane_depth(n, -2.0).astype(np.float32)
+    pose = look_at(np.array([0.3, -2.0, 1.2]), np.array([0.0, 0.0, 1.0]))
+    rgb = (rng.random((K.height, K.width, 3)) * 255).astype(np.uint8)
+    where = depth > 0
+    iso, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4)
+    flat, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
+    np.testing.assert_array_equal(flat.means, iso.means)
+    np.testing.assert_array_equal(flat.colors, iso.colors)
+    from onlinepg_ti.reference.raster import quat_to_rotmat
+
+    R = quat_to_rotmat(flat.quats.astype(np.float64))
+    s = np.exp(flat.log_scales.astype(np.float64))
+    sigma = np.exp(iso.log_scales[:, 0].astype(np.float64))
+    np.testing.assert_allclose(R[:, :, 2], np.broadcast_to(pose[:3, :3] @ n, R[:, :, 2].shape), atol=1e-4)
+    t = insertion.SURFACE_THICKNESS
+    np.testing.assert_allclose(s[:, 2], t * sigma, rtol=1e-4)
+    np.testing.assert_allclose(s[:, 1], sigma, rtol=1e-4)
+    assert (s[:, 0] > sigma * 1.01).any() and (s[:, 0] >= sigma * (1 - 1e-4)).all()
+    px_iso, px = keyframe_footprints(iso, pose), keyframe_footprints(flat, pose)
+    assert (px >= px_iso * (1 - 1e-4)).all()
+    assert (px ** 2 <= px_iso ** 2 + t ** 2 * px_iso[:, 1:] ** 2 + 1e-4).all()
+    monkeypatch.setattr(insertion, "SURFACE_THICKNESS", 1e-6)
+    thin, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
+    np.testing.assert_allclose(keyframe_footprints(thin, pose), px_iso, rtol=1e-4)
+
+
 def test_hole_fill_depth_takes_the_far_side_of_each_hole():
     """Each hole gets the farthest valid depth on its border, its own: a hole straddling a depth step reads
     the far side, one inside a surface that surface; beyond max_depth or with no border it stays 0."""

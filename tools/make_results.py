@@ -287,6 +287,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                                             "mapping.depth_render=median")
     rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
                                            "mapping.insert_edge_aware=true")
+    # the (and SplaTAM's) isotropic new Gaussians, against the default's surface-aligned ones
+    rows["room_isotropic"] = _mapping_run(room, work / "runs" / "mapping_room_isotropic", "--set",
+                                          "mapping.insert_shape=isotropic")
     # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
     rows["room_full_res"] = _mapping_run(room, work / "runs" / "mapping_room_full_res", "--set",
                                          "mapping.render_scale=1.0")
@@ -295,6 +298,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
         rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
                                                "mapping.insert_fill_holes=false")
+        rows["redwood_isotropic"] = _mapping_run(red, work / "runs" / "mapping_redwood_isotropic", "--set",
+                                                 "mapping.insert_shape=isotropic")
         rows["redwood_full_res"] = _mapping_run(red, work / "runs" / "mapping_redwood_full_res", "--set",
                                                 "mapping.render_scale=1.0")
     apt = ensure_apartment(work, dim, fresh)
@@ -309,7 +314,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
              "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
              "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
-             "(320x240), insertion at every 4th depth pixel the map does not explain (and, where the sensor "
+             "(320x240), insertion at every 4th depth pixel the map does not explain, each new Gaussian laid flat "
+             "on the plane fitted to the depth around its pixel (`mapping.insert_shape=surface`; and, where the sensor "
              "returned no depth, at the farthest depth around the hole: `mapping.insert_fill_holes`), each "
              "keyframe's iterations "
              "on the Gaussians its views touch and, after the first step, reach (`mapping.visible_only`, "
@@ -340,9 +346,11 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+             "room_isotropic": "room, isotropic new Gaussians (`mapping.insert_shape=isotropic`)",
              "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "redwood": SCENE_NAMES["redwood"],
              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+             "redwood_isotropic": "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert_shape=isotropic`)",
              "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "apartment": "apartment (synthetic, 1000 frames)",
              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
@@ -388,9 +396,11 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "room_expected": "room, `mapping.depth_render=expected`",
               "room_median_loss": "room, `mapping.depth_render=median`",
               "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
+              "room_isotropic": "room, `mapping.insert_shape=isotropic`",
               "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "redwood": "redwood-livingroom1-micro",
               "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
+              "redwood_isotropic": "redwood-livingroom1-micro, `mapping.insert_shape=isotropic`",
               "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "apartment": "apartment (1000 frames)",
               "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",

@@ -54,6 +54,9 @@ class MappingConfig:
     # true: pixels without depth that the map does not cover get Gaussians too, at the farthest valid depth
     # around their hole (insertion.hole_fill_depth); they never enter the depth loss
     insert_fill_holes: bool = True
+    # new Gaussians: "surface", flat on the plane fitted to the depth around their pixel (our choice), or
+    # "isotropic" (SplaTAM; the wording); mapping/insertion.py, docs/mapping.md
+    insert_shape: str = "surface"
     prune_opacity: float = 0.005
     prune_scale: float = 0.5  # metres: larger Gaussians are removed
     # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
@@ -184,6 +187,7 @@ _CHOICES = {
     ("mapping", "batch"): {"all", "one"},
     ("mapping", "depth_render"): {"expected", "normalized", "median"},
     ("mapping", "depth_eval"): {"expected", "normalized", "median"},
+    ("mapping", "insert_shape"): {"surface", "isotropic"},
     ("raster", "forward"): {"auto", "rows", "pixels"},
     ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
     ("raster", "sort"): {"auto", "ordered", "heap"},

@@ -5,8 +5,13 @@ where the map's rendered silhouette is below 0.5, or where the observed surface 
 rendered one by more than ``depth_error_factor`` x the median depth error (new geometry in front of the
 map). The issue's wording ("rendered depth in front of the observed depth") reads the other way round;
 we keep SplaTAM's test, because a Gaussian inserted *behind* a rendered surface would never be seen.
-New Gaussians are isotropic with sigma = stride * depth / f (the footprint of the pixels they stand for;
-``edge_aware``: narrower next to depth edges), opacity 0.5 and the pixel's colour.
+New Gaussians get sigma = stride * depth / f (the footprint of the pixels they stand for; ``edge_aware``:
+narrower next to depth edges), opacity 0.5 and the pixel's colour. ``shape``: "isotropic" (SplaTAM, and
+the issue's wording) or "surface" (our default): laid flat on the plane fitted to the depth around the
+pixel (``surface_frames``), SURFACE_THICKNESS thick, and stretched along the view's tilt so that the
+keyframe sees the same footprint. A sphere on a surface sticks out of it by its radius wherever that
+surface is seen at an angle, at every silhouette and in every later view from the side; a flat one does not
+(docs/mapping.md has the measured difference: on the real Redwood frames keyframe depth 1.89 -> 1.45 cm).
 """
 from __future__ import annotations
 
@@ -89,10 +94,93 @@ def unexplained_pixels(depth: np.ndarray, rendered: Optional[RenderOutput], cfg:
     return valid & ((sil < cfg.silhouette) | in_front)
 
 
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) proper rotations -> (N, 4) unit quaternions (w, x, y, z), by the largest-component branch."""
+    R = np.asarray(R, np.float64)
+    tr = np.trace(R, axis1=1, axis2=2)
+    cand = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
+    k = np.argmax(cand, 1)
+    q = np.zeros((len(R), 4))
+    for b in range(4):
+        m = k == b
+        if not m.any():
+            continue
+        r = R[m]
+        if b == 0:
+            w = 0.5 * np.sqrt(1.0 + tr[m])
+            q[m] = np.stack([w, (r[:, 2, 1] - r[:, 1, 2]) / (4 * w), (r[:, 0, 2] - r[:, 2, 0]) / (4 * w),
+                             (r[:, 1, 0] - r[:, 0, 1]) / (4 * w)], 1)
+        else:
+            i, j, l = b - 1, b % 3, (b + 1) % 3
+            x = 0.5 * np.sqrt(1.0 + r[:, i, i] - r[:, j, j] - r[:, l, l])
+            qq = np.zeros((len(r), 4))
+            qq[:, 0] = (r[:, l, j] - r[:, j, l]) / (4 * x)
+            qq[:, 1 + i] = x
+            qq[:, 1 + j] = (r[:, j, i] + r[:, i, j]) / (4 * x)
+            qq[:, 1 + l] = (r[:, l, i] + r[:, i, l]) / (4 * x)
+            q[m] = qq
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+INSERT_SHAPES = ("surface", "isotropic")  # gaussians_from_depth's shapes
+SURFACE_THICKNESS = 0.3  # a surface Gaussian's normal axis, as a share of its in-plane sigma
+MAX_TILT_STRETCH = 3.0  # its in-plane axis along the view's tilt is stretched by 1 / cos(tilt), at most this
+MIN_PLANE_PIXELS = 6  # a surface_frames fit needs this many box pixels on the surface ...
+MAX_PLANE_THICKNESS = 0.5  # ... and its thinnest variance below this share of the next
+
+
+def surface_frames(depth: np.ndarray, v: np.ndarray, u: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                   radius: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel (v, u): a plane fitted by least squares (PCA) to the back-projected pixels of its
+    (2 radius + 1)^2 box that lie on its own surface (depth within max(EDGE_ABS, EDGE_REL x depth) of the
+    pixel's: ``depth_jumps``' test). Returns (frames (N, 3, 3): camera-space columns [the ray's direction
+    within the plane, across it, the normal towards the camera]; cos (N,) of the angle between the normal
+    and the pixel's ray; ok (N,)). ``ok`` is False where fewer than MIN_PLANE_PIXELS pixels are on the
+    surface, or where the fit is not thin (its thinnest spread at least MAX_PLANE_THICKNESS of the next):
+    the sensor's noise swamps a small box at long range, and there the normal would be noise."""
+    d = np.asarray(depth, np.float32)
+    n = len(v)
+    r = np.arange(-radius, radius + 1)
+    pad = np.pad(d, radius)  # 0 = invalid outside the image
+    z = pad[(v + radius)[:, None, None] + r[None, :, None], (u + radius)[:, None, None] + r[None, None, :]]
+    z = z.reshape(n, -1)
+    z0 = d[v, u][:, None]
+    w = ((z > 0) & (np.abs(z - z0) <= np.maximum(EDGE_ABS, EDGE_REL * z0))).astype(np.float32)
+    # camera coordinates of the box pixels, relative to the centre pixel's ray offsets (float32: 81 x N)
+    ox = np.broadcast_to(np.tile(r, len(r)).astype(np.float32) / fx, z.shape)
+    oy = np.broadcast_to(np.repeat(r, len(r)).astype(np.float32) / fy, z.shape)
+    x = (((u - cx) / fx).astype(np.float32)[:, None] + ox) * z
+    y = (((v - cy) / fy).astype(np.float32)[:, None] + oy) * z
+    cnt = w.sum(1)
+    inv = 1.0 / np.maximum(cnt, 1.0)
+    cols = (x, y, z)
+    mean = [(c * w).sum(1) * inv for c in cols]
+    dev = [(c - m[:, None]) * w for c, m in zip(cols, mean)]
+    cov = np.empty((n, 3, 3), np.float64)
+    for i in range(3):
+        for j in range(i, 3):
+            cov[:, i, j] = cov[:, j, i] = np.einsum("nk,nk->n", dev[i], dev[j]) * inv
+    evals, evecs = np.linalg.eigh(cov)
+    normal = evecs[:, :, 0]
+    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones(n)], 1)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    normal *= np.where((normal * ray).sum(1) > 0, -1.0, 1.0)[:, None]  # towards the camera
+    cos = np.clip(-(normal * ray).sum(1), 0.0, 1.0)
+    ok = (cnt >= MIN_PLANE_PIXELS) & (evals[:, 0] < MAX_PLANE_THICKNESS * evals[:, 1])
+    along = ray - (ray * normal).sum(1, keepdims=True) * normal  # the ray's component within the plane
+    norm = np.linalg.norm(along, axis=1, keepdims=True)
+    other = np.cross(normal, np.where(np.abs(normal[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+    other /= np.linalg.norm(other, axis=1, keepdims=True)
+    along = np.where(norm > 1e-6, along / np.maximum(norm, 1e-12), other)  # facing the ray: any in-plane axis
+    across = np.cross(normal, along)
+    return np.stack([along, across, normal], 2), cos, ok
+
+
 def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, fx: float, fy: float, cx: float,
                          cy: float, where: np.ndarray, stride: int,
                          masks: Optional[np.ndarray] = None,
-                         edge_aware: bool = False) -> Tuple[GaussianParams, np.ndarray]:
+                         edge_aware: bool = False, shape: str = "isotropic") -> Tuple[GaussianParams, np.ndarray]:
     """New Gaussians at the stride-subsampled pixels of ``where``; returns (params, 2D mask id per Gaussian).
 
     rgb uint8 or float in [0, 1] (H, W, 3); depth metres; pose camera-to-world (OpenCV axes); ``masks`` the
@@ -100,8 +188,12 @@ def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, f
     sigma = footprint x depth / f with a footprint of ``stride`` pixels (the pixels the Gaussian stands for);
     ``edge_aware``: no more than the pixel distance to the nearest depth edge (``depth_jumps``) or invalid
     pixel, and 1 at least, so that a Gaussian next to a depth discontinuity does not spill over onto the
-    surface on its other side, where its depth is wrong by the jump.
+    surface on its other side, where its depth is wrong by the jump. ``shape``: see the module; a "surface"
+    Gaussian whose pixel has no plane (``surface_frames``' ok) stays isotropic. Its frame is fitted in a box
+    of radius max(stride, 2) px (9 x 9 at the default stride).
     """
+    if shape not in INSERT_SHAPES:
+        raise ValueError(f"insertion shape must be one of {', '.join(INSERT_SHAPES)}, got {shape!r}")
     sub = np.zeros_like(where)
     sub[stride // 2::stride, stride // 2::stride] = True
     v, u = np.nonzero(where & sub)
@@ -122,6 +214,14 @@ def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, f
     n = len(z)
     log_scales = np.repeat(np.log(np.maximum(sigma, 1e-6))[:, None], 3, 1)
     quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, 1))
+    if shape == "surface" and n:
+        frames, cos, ok = surface_frames(depth, v, u, fx, fy, cx, cy, max(stride, 2))
+        stretch = np.minimum(1.0 / np.maximum(cos, 1e-6), MAX_TILT_STRETCH)
+        world_frames = np.einsum("ij,njk->nik", pose[:3, :3], frames)
+        quats[ok] = rotmat_to_quat(world_frames[ok])
+        ls = np.log(np.maximum(sigma, 1e-6))
+        log_scales[ok, 0] = ls[ok] + np.log(stretch[ok])
+        log_scales[ok, 2] = ls[ok] + np.log(SURFACE_THICKNESS)
     logit = np.full(n, np.log(INIT_OPACITY / (1 - INIT_OPACITY)))
     mask_id = masks[v, u].astype(np.int32) if masks is not None else np.full(n, -1, np.int32)
     return GaussianParams.cast(world, log_scales, quats, logit, col), mask_id

@@ -180,7 +180,8 @@ class GaussianMapper:
                 holes &= rendered.alpha < self.insertion.silhouette
             where, depth = where | holes, np.where(holes, filled, depth)
         params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
-                                               self.cfg.insert_stride, masks, self.cfg.insert_edge_aware)
+                                               self.cfg.insert_stride, masks, self.cfg.insert_edge_aware,
+                                               self.cfg.insert_shape)
         kf_number = len(self.keyframes)
         self.store.append(params, keyframe=kf_number, mask_id=mask_id)
         self.keyframes.append(kv)
