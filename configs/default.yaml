@@ -24,6 +24,7 @@ mapping:
   insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole
   insert_fill_holes: true   # Gaussians also where depth is missing, at the farthest valid depth around the hole
   insert_shape: surface     # new Gaussians flat on the plane fitted around their pixel | isotropic (SplaTAM)
+  insert_stretch_clearance: 2.0  # surface: stretched along the tilt only while 2 sigmas stay clear of depth edges
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
   visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)

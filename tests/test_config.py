@@ -39,6 +39,7 @@ def test_packaged_configs_resolve_by_name():
     ("grid.voxel_size=-1", "voxel_size must be > 0"),
     ("raster.backward=bins", "must be one of"),
     ("mapping.insert_shape=sphere", "insert_shape must be one of"),
+    ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
     ("raster.near=0", "raster.near must be > 0"),
     ("novalue", "expected key=value"),
 ])

@@ -122,8 +122,10 @@ def test_surface_frames_fit_the_plane_each_pixel_lies_on():
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     np.testing.assert_allclose(cos, -(ray @ n), atol=1e-6)
     in_plane = ray - (ray @ n)[:, None] * n
-    in_plane /= np.linalg.norm(in_plane, axis=1, keepdims=True)
-    np.testing.assert_allclose(frames[:, :, 0], in_plane, atol=1e-6)
+    length = np.linalg.norm(in_plane, axis=1, keepdims=True)
+    # the fit runs in float32: its normal is good to ~1e-7, and the direction of the ray's in-plane component,
+    # of length sin(tilt), to that over sin(tilt) (a view facing the plane has almost none)
+    assert (np.abs(frames[:, :, 0] - in_plane / length) <= 1e-6 / np.maximum(length, 1e-3)).all()
 
     noisy = depth * (1 + rng.normal(0, 0.002, depth.shape))  # 4 mm at 2 m
     frames, _, ok = surface_frames(noisy, v, u, K.fx, K.fy, K.cx, K.cy, 4)
@@ -189,6 +191,66 @@ def test_surface_insertion_lays_gaussians_flat_with_the_isotropic_footprint(monk
     monkeypatch.setattr(insertion, "SURFACE_THICKNESS", 1e-6)
     thin, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
     np.testing.assert_allclose(keyframe_footprints(thin, pose), px_iso, rtol=1e-4)
+
+
+def test_stretch_clearance_keeps_stretched_gaussians_on_their_surface():
+    """A tilted wall that ends at a depth edge (a far wall behind its right part). Unbounded, Gaussians near
+    the edge are stretched along the wall's plane past its end, where the keyframe sees the far wall; with
+    stretch_clearance c, the points c sigmas out along each Gaussian's stretched axis all land on pixels
+    whose observed depth is theirs (within 3 %), every stretch is between 1 and the unbounded one, and away
+    from the edge it is the unbounded one."""
+    from onlinepg_ti.mapping import insertion
+
+    k = Intrinsics(120.0, 124.0, 63.5, 47.5, 128, 96)
+    rng = np.random.default_rng()
+    tilt = rng.uniform(0.9, 1.2)  # the wall's normal 52-69 degrees off the optical axis, towards -x
+    n = np.array([-np.sin(tilt), rng.uniform(-0.1, 0.1), -np.cos(tilt)])
+    n /= np.linalg.norm(n)
+    depth = tilted_plane_depth(n, -1.0, k)
+    end = int(rng.integers(72, 88))
+    depth[:, end:] = tilted_plane_depth(n, -2.5, k)[:, end:]  # a parallel wall behind, seen past the wall's end
+    depth = depth.astype(np.float32)
+    pose = np.eye(4)
+    rgb = np.full((k.height, k.width, 3), 128, np.uint8)
+    where = depth > 0
+    c = 2.0
+
+    def stretched_ends(g):
+        R = insertion_rot(g)
+        s = np.exp(g.log_scales[:, 0].astype(np.float64))
+        out = []
+        for sign in (-1.0, 1.0):
+            p = g.means.astype(np.float64) + sign * c * s[:, None] * R[:, :, 0]
+            u = np.rint(p[:, 0] / p[:, 2] * k.fx + k.cx).astype(int)
+            v = np.rint(p[:, 1] / p[:, 2] * k.fy + k.cy).astype(int)
+            inside = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+            seen = depth[np.clip(v, 0, k.height - 1), np.clip(u, 0, k.width - 1)]
+            out.append(~inside | (np.abs(seen - p[:, 2]) <= 0.03 * p[:, 2]))
+        return out[0] & out[1]
+
+    free, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4, shape="surface")
+    kept, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4, shape="surface",
+                                   stretch_clearance=c)
+    np.testing.assert_array_equal(kept.means, free.means)
+    assert not stretched_ends(free).all()  # unbounded, some reach past the wall's end
+    stretched = np.exp(kept.log_scales[:, 0]) > np.exp(kept.log_scales[:, 1]) * (1 + 1e-4)
+    assert stretched.any()
+    assert stretched_ends(kept)[stretched].all()  # (where even an unstretched one spills over, it is left alone)
+    s_free = np.exp(free.log_scales[:, 0].astype(np.float64))
+    s_kept = np.exp(kept.log_scales[:, 0].astype(np.float64))
+    sigma = np.exp(kept.log_scales[:, 1].astype(np.float64))
+    assert (s_kept <= s_free * (1 + 1e-5)).all() and (s_kept >= sigma * (1 - 1e-5)).all()
+    far = insertion.edge_distance(depth)[np.rint(kept.means[:, 1] / kept.means[:, 2] * k.fy + k.cy).astype(int),
+                                         np.rint(kept.means[:, 0] / kept.means[:, 2] * k.fx + k.cx).astype(int)]
+    far = far > 1.5 * c * 4 * insertion.MAX_TILT_STRETCH
+    assert far.any()
+    np.testing.assert_allclose(s_kept[far], s_free[far], rtol=1e-5)
+
+
+def insertion_rot(g: GaussianParams) -> np.ndarray:
+    from onlinepg_ti.reference.raster import quat_to_rotmat
+
+    return quat_to_rotmat(g.quats.astype(np.float64))
 
 
 def test_hole_fill_depth_takes_the_far_side_of_each_hole():

@@ -57,6 +57,9 @@ class MappingConfig:
     # new Gaussians: "surface", flat on the plane fitted to the depth around their pixel (our choice), or
     # "isotropic" (SplaTAM; the wording); mapping/insertion.py, docs/mapping.md
     insert_shape: str = "surface"
+    # > 0: a surface Gaussian's stretch along the view's tilt keeps this many sigmas of it clear of the nearest
+    # depth edge or hole in its keyframe (insertion.tilt_stretch; our choice); 0: unbounded (up to 3x)
+    insert_stretch_clearance: float = 2.0
     prune_opacity: float = 0.005
     prune_scale: float = 0.5  # metres: larger Gaussians are removed
     # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
@@ -304,6 +307,7 @@ def validate(cfg: Config) -> None:
         (0.05 <= cfg.mapping.render_scale <= 1.0, "mapping.render_scale must be in [0.05, 1]"),
         (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
         (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
+        (cfg.mapping.insert_stretch_clearance >= 0, "mapping.insert_stretch_clearance must be >= 0"),
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
         (0.0 < cfg.mapping.depth_alpha_floor <= 1.0, "mapping.depth_alpha_floor must be in (0, 1]"),
         (cfg.mapping.depth_cull_margin >= 0 and cfg.mapping.depth_cull_margin_rel >= 0,

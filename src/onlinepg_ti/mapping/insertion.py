@@ -95,30 +95,14 @@ def unexplained_pixels(depth: np.ndarray, rendered: Optional[RenderOutput], cfg:
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) proper rotations -> (N, 4) unit quaternions (w, x, y, z), by the largest-component branch."""
+    """(N, 3, 3) proper rotations -> (N, 4) unit quaternions (w, x, y, z), w >= 0 (scipy's conversion)."""
+    from scipy.spatial.transform import Rotation
+
     R = np.asarray(R, np.float64)
-    tr = np.trace(R, axis1=1, axis2=2)
-    cand = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], 1)
-    k = np.argmax(cand, 1)
-    q = np.zeros((len(R), 4))
-    for b in range(4):
-        m = k == b
-        if not m.any():
-            continue
-        r = R[m]
-        if b == 0:
-            w = 0.5 * np.sqrt(1.0 + tr[m])
-            q[m] = np.stack([w, (r[:, 2, 1] - r[:, 1, 2]) / (4 * w), (r[:, 0, 2] - r[:, 2, 0]) / (4 * w),
-                             (r[:, 1, 0] - r[:, 0, 1]) / (4 * w)], 1)
-        else:
-            i, j, l = b - 1, b % 3, (b + 1) % 3
-            x = 0.5 * np.sqrt(1.0 + r[:, i, i] - r[:, j, j] - r[:, l, l])
-            qq = np.zeros((len(r), 4))
-            qq[:, 0] = (r[:, l, j] - r[:, j, l]) / (4 * x)
-            qq[:, 1 + i] = x
-            qq[:, 1 + j] = (r[:, j, i] + r[:, i, j]) / (4 * x)
-            qq[:, 1 + l] = (r[:, l, i] + r[:, i, l]) / (4 * x)
-            q[m] = qq
+    if not len(R):
+        return np.zeros((0, 4))
+    xyzw = Rotation.from_matrix(R).as_quat()
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], 1)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
@@ -177,10 +161,43 @@ def surface_frames(depth: np.ndarray, v: np.ndarray, u: np.ndarray, fx: float, f
     return np.stack([along, across, normal], 2), cos, ok
 
 
+def edge_distance(depth: np.ndarray) -> np.ndarray:
+    """Per pixel, its distance in pixels to the nearest depth edge (``depth_jumps``) or pixel without depth."""
+    import cv2
+
+    free = ~(depth_jumps(depth) | ~(depth > 0))
+    return cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def tilt_stretch(cos: np.ndarray, sigma: np.ndarray, cam: Optional[np.ndarray] = None,
+                 along: Optional[np.ndarray] = None, fx: float = 1.0, fy: float = 1.0,
+                 edge_dist: Optional[np.ndarray] = None, clearance: float = 0.0) -> np.ndarray:
+    """How much a surface Gaussian's in-plane axis along the view's tilt is stretched: 1 / cos(tilt), so that
+    its keyframe sees the isotropic footprint, at most MAX_TILT_STRETCH.
+
+    ``clearance`` > 0: also no more than keeps the points ``clearance`` sigmas out along that axis (``along``,
+    camera frame, from the mean ``cam``) within ``edge_dist`` pixels of the Gaussian's own pixel in the
+    keyframe, its distance to the nearest depth edge or hole; 1 at least. Exact under perspective: the point
+    t out towards the camera projects B t / (z (z - t |a_z|)) pixels away, B = |(fx (a_x z - a_z x),
+    fy (a_y z - a_z y))|, which is edge_dist at t = edge_dist z^2 / (B + edge_dist z |a_z|). Why: a wall seen
+    at a grazing angle ends at a depth edge; past it, a stretched Gaussian lies on the wall's plane extended,
+    far behind in depth, where every later view through the opening sees it (docs/mapping.md, the apartment).
+    """
+    stretch = np.minimum(1.0 / np.maximum(cos, 1e-6), MAX_TILT_STRETCH)
+    if clearance > 0 and edge_dist is not None:
+        x, y, z = cam[:, 0], cam[:, 1], cam[:, 2]
+        ax, ay, az = along[:, 0], along[:, 1], along[:, 2]
+        b = np.hypot(fx * (ax * z - az * x), fy * (ay * z - az * y))
+        t = edge_dist * z ** 2 / np.maximum(b + edge_dist * z * np.abs(az), 1e-12)
+        stretch = np.minimum(stretch, np.maximum(t / (clearance * np.maximum(sigma, 1e-12)), 1.0))
+    return stretch
+
+
 def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, fx: float, fy: float, cx: float,
                          cy: float, where: np.ndarray, stride: int,
                          masks: Optional[np.ndarray] = None,
-                         edge_aware: bool = False, shape: str = "isotropic") -> Tuple[GaussianParams, np.ndarray]:
+                         edge_aware: bool = False, shape: str = "isotropic",
+                         stretch_clearance: float = 0.0) -> Tuple[GaussianParams, np.ndarray]:
     """New Gaussians at the stride-subsampled pixels of ``where``; returns (params, 2D mask id per Gaussian).
 
     rgb uint8 or float in [0, 1] (H, W, 3); depth metres; pose camera-to-world (OpenCV axes); ``masks`` the
@@ -190,7 +207,8 @@ def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, f
     pixel, and 1 at least, so that a Gaussian next to a depth discontinuity does not spill over onto the
     surface on its other side, where its depth is wrong by the jump. ``shape``: see the module; a "surface"
     Gaussian whose pixel has no plane (``surface_frames``' ok) stays isotropic. Its frame is fitted in a box
-    of radius max(stride, 2) px (9 x 9 at the default stride).
+    of radius max(stride, 2) px (9 x 9 at the default stride). ``stretch_clearance`` > 0: see
+    ``tilt_stretch``.
     """
     if shape not in INSERT_SHAPES:
         raise ValueError(f"insertion shape must be one of {', '.join(INSERT_SHAPES)}, got {shape!r}")
@@ -204,19 +222,18 @@ def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, f
     if rgb.dtype == np.uint8:
         col /= 255.0
     footprint = np.full(len(z), float(stride))
+    edge_dist = None
+    if edge_aware or (shape == "surface" and stretch_clearance > 0):
+        edge_dist = edge_distance(depth)[v, u]
     if edge_aware:  # no wider than the distance to the nearest depth edge or hole, one pixel at least
-        import cv2
-
-        free = ~(depth_jumps(depth) | ~(depth > 0))
-        dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        footprint = np.clip(dist[v, u], 1.0, float(stride))
+        footprint = np.clip(edge_dist, 1.0, float(stride))
     sigma = footprint * z / (0.5 * (fx + fy))
     n = len(z)
     log_scales = np.repeat(np.log(np.maximum(sigma, 1e-6))[:, None], 3, 1)
     quats = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (n, 1))
     if shape == "surface" and n:
         frames, cos, ok = surface_frames(depth, v, u, fx, fy, cx, cy, max(stride, 2))
-        stretch = np.minimum(1.0 / np.maximum(cos, 1e-6), MAX_TILT_STRETCH)
+        stretch = tilt_stretch(cos, sigma, cam, frames[:, :, 0], fx, fy, edge_dist, stretch_clearance)
         world_frames = np.einsum("ij,njk->nik", pose[:3, :3], frames)
         quats[ok] = rotmat_to_quat(world_frames[ok])
         ls = np.log(np.maximum(sigma, 1e-6))
