@@ -9,7 +9,7 @@ New Gaussians get sigma = stride * depth / f (the footprint of the pixels they s
 narrower next to depth edges), opacity 0.5 and the pixel's colour. ``shape``: "isotropic" (SplaTAM, and
 the issue's wording) or "surface" (our default): laid flat on the plane fitted to the depth around the
 pixel (``surface_frames``), SURFACE_THICKNESS thick, and stretched along the view's tilt so that the
-keyframe sees the same footprint. A sphere on a surface sticks out of it by its radius wherever that
+keyframe sees the same footprint, but no further than its surface reaches in the keyframe (``tilt_stretch``). A sphere on a surface sticks out of it by its radius wherever that
 surface is seen at an angle, at every silhouette and in every later view from the side; a flat one does not
 (docs/mapping.md has the measured difference: on the real Redwood frames keyframe depth 1.89 -> 1.45 cm).
 """
