@@ -200,6 +200,7 @@ def test_stretch_clearance_keeps_stretched_gaussians_on_their_surface():
     whose observed depth is theirs (within 3 %), every stretch is between 1 and the unbounded one, and away
     from the edge it is the unbounded one."""
     from onlinepg_ti.mapping import insertion
+    from onlinepg_ti.reference.raster import quat_to_rotmat
 
     k = Intrinsics(120.0, 124.0, 63.5, 47.5, 128, 96)
     rng = np.random.default_rng()
@@ -216,7 +217,7 @@ def test_stretch_clearance_keeps_stretched_gaussians_on_their_surface():
     c = 2.0
 
     def stretched_ends(g):
-        R = insertion_rot(g)
+        R = quat_to_rotmat(g.quats.astype(np.float64))
         s = np.exp(g.log_scales[:, 0].astype(np.float64))
         out = []
         for sign in (-1.0, 1.0):
@@ -245,12 +246,6 @@ def test_stretch_clearance_keeps_stretched_gaussians_on_their_surface():
     far = far > 1.5 * c * 4 * insertion.MAX_TILT_STRETCH
     assert far.any()
     np.testing.assert_allclose(s_kept[far], s_free[far], rtol=1e-5)
-
-
-def insertion_rot(g: GaussianParams) -> np.ndarray:
-    from onlinepg_ti.reference.raster import quat_to_rotmat
-
-    return quat_to_rotmat(g.quats.astype(np.float64))
 
 
 def test_hole_fill_depth_takes_the_far_side_of_each_hole():

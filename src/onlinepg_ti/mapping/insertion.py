@@ -9,9 +9,10 @@ New Gaussians get sigma = stride * depth / f (the footprint of the pixels they s
 narrower next to depth edges), opacity 0.5 and the pixel's colour. ``shape``: "isotropic" (SplaTAM, and
 the issue's wording) or "surface" (our default): laid flat on the plane fitted to the depth around the
 pixel (``surface_frames``), SURFACE_THICKNESS thick, and stretched along the view's tilt so that the
-keyframe sees the same footprint, but no further than its surface reaches in the keyframe (``tilt_stretch``). A sphere on a surface sticks out of it by its radius wherever that
-surface is seen at an angle, at every silhouette and in every later view from the side; a flat one does not
-(docs/mapping.md has the measured difference: on the real Redwood frames keyframe depth 1.89 -> 1.45 cm).
+keyframe sees the same footprint, but no further than its surface reaches there (``tilt_stretch``). A
+sphere on a surface sticks out of it by its radius wherever that surface is seen at an angle, at every
+silhouette and in every later view from the side; a flat one does not (docs/mapping.md has the measured
+difference: on the real Redwood frames keyframe depth 1.89 -> 1.47 cm).
 """
 from __future__ import annotations
 
@@ -169,9 +170,8 @@ def edge_distance(depth: np.ndarray) -> np.ndarray:
     return cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
 
 
-def tilt_stretch(cos: np.ndarray, sigma: np.ndarray, cam: Optional[np.ndarray] = None,
-                 along: Optional[np.ndarray] = None, fx: float = 1.0, fy: float = 1.0,
-                 edge_dist: Optional[np.ndarray] = None, clearance: float = 0.0) -> np.ndarray:
+def tilt_stretch(cos: np.ndarray, sigma: np.ndarray, cam: np.ndarray, along: np.ndarray, fx: float, fy: float,
+                 edge_dist: Optional[np.ndarray], clearance: float) -> np.ndarray:
     """How much a surface Gaussian's in-plane axis along the view's tilt is stretched: 1 / cos(tilt), so that
     its keyframe sees the isotropic footprint, at most MAX_TILT_STRETCH.
 
