@@ -52,6 +52,7 @@ raster:                 # the rasterizer (docs/rasterizer.md); auto = each arch'
   forward: auto         # auto | rows | pixels (rows on cpu, pixels elsewhere)
   backward: auto        # auto | rows | tiles | pixels (rows on cpu, pixels elsewhere)
   sort: auto            # auto | ordered | heap (ordered on cpu, heap elsewhere)
+  splat_depth: centre   # centre | affine: a Gaussian's depth at a pixel, its centre's z or z + slope . offset
 window:
   size: 12              # keyframes in the sliding window
   step: 7               # keyframes between two window moves

@@ -1,7 +1,8 @@
 """Stage 1 of the rasterizer: EWA projection of 3D Gaussians to screen space, one thread per Gaussian.
 
 Sigma' = J W Sigma W^T J^T + eps2d I, conic = Sigma'^-1, radius = ceil(3 sqrt(lambda_max)), and the rectangle
-of 16x16 tiles the footprint touches. Culled Gaussians (z < near, degenerate, off-screen) get radius 0 and
+of 16x16 tiles the footprint touches, and the depth slope g = Sigma'^-1 J Sigma_c e_z of splat_depth="affine"
+(``reference.raster.depth_slope``). Culled Gaussians (z < near, degenerate, off-screen) get radius 0 and
 an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` (the float64 oracle).
 """
 import taichi as ti
@@ -42,6 +43,7 @@ def project_kernel(
     depth: ti.types.ndarray(dtype=ti.f32, ndim=1),  # out (N,)
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # out (N,)
     rect: ti.types.ndarray(dtype=Rect, ndim=1),  # out (N, 4) bin x0 y0 x1 y1 (exclusive): the list bins
+    slope: ti.types.ndarray(dtype=Vec2, ndim=1),  # out (N, 2) d(depth)/d(pixel) of E[z | pixel]
 ):
     """Every output row is written once, as a whole vector (culled Gaussians get zeros), after the inputs
     are read as whole rows: a scalar ndarray access reloads the array's address after any store."""
@@ -58,6 +60,7 @@ def project_kernel(
         box = ti.Vector([0, 0, 0, 0])
         m2 = ti.Vector([0.0, 0.0])
         cn = ti.Vector([0.0, 0.0, 0.0])
+        sl = ti.Vector([0.0, 0.0])
         if z > near:
             q = quats[i]
             ls = log_scales[i]
@@ -106,8 +109,12 @@ def project_kernel(
                                              ti.cast(by1, ti.i32)])
                     m2 = ti.Vector([mx, my])
                     cn = ti.Vector([c / det, -b / det, a / det])
+                    # Cov(u, z) = T Sigma w_z = TM (M^T w_z), w_z the rotation's last row
+                    cuz = TM @ (M.transpose() @ ti.Vector([W[2, 0], W[2, 1], W[2, 2]]))
+                    sl = ti.Vector([cn[0] * cuz[0] + cn[1] * cuz[1], cn[1] * cuz[0] + cn[2] * cuz[1]])
         radius[i] = rad
         rect[i] = box
         mean2d[i] = m2
         depth[i] = z
         conic[i] = cn
+        slope[i] = sl

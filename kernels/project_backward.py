@@ -4,7 +4,10 @@ From dL/d(2D mean), dL/d(conic) and dL/dz (the depth channel) to the 3D mean, th
 quaternion. Conic = Sigma'^-1 gives dL/dSigma' = -Q G_Q Q; Sigma' = T Sigma T^T (T = J W) gives
 dL/dSigma = T^T G T and dL/dT = 2 G T Sigma; J depends on the camera-space mean (with the 1.3 tan(fov/2)
 clamp of x/z, y/z, whose clamped branch has no x or y derivative); Sigma = (R S)(R S)^T gives the scale and
-rotation terms, and the quaternion's normalisation is differentiated too.
+rotation terms, and the quaternion's normalisation is differentiated too. With splat_depth = "affine" the
+depth slope g = Q s (s = T Sigma w_z, ``reference.raster.depth_slope``) adds dL/dQ = dL/dg s^T (to Sigma'
+through the same -Q . Q, symmetrised), dL/ds = Q dL/dg (to T and Sigma), and the -g dL/dz that the per-pixel
+depth z + g . (pixel - mean2d) puts on the 2D mean.
 
 Rows are read and written as whole vector elements (one address computation each; see raster_forward.Row),
 and each Gaussian's output row is stored once.
@@ -29,8 +32,9 @@ def project_backward_kernel(
     n: ti.i32,
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),
     conic: ti.types.ndarray(dtype=Vec3, ndim=1),
-    g_screen: ti.types.ndarray(dtype=Grad, ndim=1),  # reduce_kernel's rows: mean2d 0:2, conic 2:5, z 9
+    g_screen: ti.types.ndarray(dtype=Grad, ndim=1),  # reduce_kernel's rows: mean2d 0:2, conic 2:5, z 9, slope 10:12
     g_geo: ti.types.ndarray(dtype=Geo, ndim=1),  # out (N,): mean 0:3, log-scale 3:6, quaternion 6:10
+    affine: ti.template(),  # splat_depth = "affine": the slope's terms are compiled in
 ):
     lim_x = FOV_CLAMP * 0.5 * width / fx
     lim_y = FOV_CLAMP * 0.5 * height / fy
@@ -63,14 +67,29 @@ def project_backward_kernel(
             # conic -> 2D covariance
             Q = ti.Matrix([[cn[0], cn[1]], [cn[1], cn[2]]])
             GQ = ti.Matrix([[gs_[2], 0.5 * gs_[3]], [0.5 * gs_[3], gs_[4]]])
+            gm2x, gm2y = gs_[0], gs_[1]
+            w_z = ti.Vector([W[2, 0], W[2, 1], W[2, 2]])
+            Sw = Sigma @ w_z
+            h = ti.Vector([0.0, 0.0])
+            if ti.static(affine):
+                gg = ti.Vector([gs_[10], gs_[11]])
+                s_uz = T @ Sw  # Cov(u, z); the slope is Q s_uz
+                sl = Q @ s_uz
+                GQ += 0.5 * (gg.outer_product(s_uz) + s_uz.outer_product(gg))
+                h = Q @ gg  # dL/ds_uz
+                gm2x -= sl[0] * gs_[9]
+                gm2y -= sl[1] * gs_[9]
             G2 = -(Q @ GQ @ Q)
             # 2D covariance -> 3D covariance and T
             G3 = T.transpose() @ G2 @ T
             GT = 2.0 * (G2 @ T @ Sigma)
+            if ti.static(affine):
+                Th = T.transpose() @ h
+                G3 += 0.5 * (Th.outer_product(w_z) + w_z.outer_product(Th))
+                GT += h.outer_product(Sw)
             GJ = GT @ W.transpose()
 
             # camera-space mean: 2D mean, depth and J
-            gm2x, gm2y = gs_[0], gs_[1]
             gp = ti.Vector([0.0, 0.0, 0.0])
             gp[0] += gm2x * fx / z
             gp[1] += gm2y * fy / z

@@ -9,8 +9,11 @@ composited behind Gaussian i, including T_final * background:
                   + dL/dA T_final / (1 - alpha_i)               (the silhouette A = 1 - T_final)
 
 and alpha = sigma exp(power) (when not clamped at 0.99) carries dL/dalpha to the opacity logit (through the
-sigmoid), the 2D mean and the conic. Gradients go to one row per list *slot* (``grad_slot``, 10 numbers:
-mean2d x y, conic a b c, logit, colour r g b, z); ``reduce_kernel`` then sums each Gaussian's slots, so no
+sigmoid), the 2D mean and the conic. With splat_depth = "affine" (``affine``, compiled in only then) z_i is
+the Gaussian's depth at the pixel, z + g . d, and its slope g gets dL/dg = sum over pixels of dL/dz_i d (the
+z + g . d term's pull on the 2D mean, -g dL/dz, is added by ``project_backward``). Gradients go to one row
+per list *slot* (``grad_slot``, 12 numbers: mean2d x y, conic a b c, logit, colour r g b, z, slope x y; the
+last two stay 0 for the centre depth); ``reduce_kernel`` then sums each Gaussian's slots, so no
 gradient is added with a global per-Gaussian atomic. Three schedules fill ``grad_slot`` (RasterConfig.schedule):
   - ``backward_rows_kernel`` (CPUs): one thread per bin walks the list once, back to front, and replays the
     bin rows of each Gaussian's alpha >= 1/255 box with the row's pixels as vector lanes, branch-free; no
@@ -20,7 +23,8 @@ gradient is added with a global per-Gaussian atomic. Three schedules fill ``grad
     only among the pixels of one tile).
 The median depth (``raster_forward``) is the depth of one slot per pixel, so its backward is a separate pass,
 ``median_backward_kernel``: dL/dz of the pixel's median slot += dL/dmedian (its alpha, where T crosses, gets
-nothing: the median is piecewise constant in everything but that depth).
+nothing: the median is piecewise constant in everything but that depth; with ``affine`` its slope gets
+dL/dmedian d).
 """
 import taichi as ti
 
@@ -28,7 +32,8 @@ from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
 
 from .raster_forward import TILE_PIXELS, Row, exp_neg, gaussian_power, tile_pixel
 
-NGRAD = 10
+NGRAD = 12
+NGRAD_CENTRE = 10  # the columns a centre-depth render fills (the slope's two stay 0)
 # vector elements, addressed once each (see raster_forward.Row)
 Grad = ti.types.vector(NGRAD, ti.f32)
 State = ti.types.vector(5, ti.f32)  # a pixel's replay state: T, S r g b, S_D
@@ -36,8 +41,8 @@ Vec3 = ti.types.vector(3, ti.f32)
 
 
 @ti.func
-def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT):
-    """Replay the slot whose packed row is p at pixel (u, v): returns (hit, T before it, S, SD, grads[10]) with
+def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT, affine: ti.template()):
+    """Replay the slot whose packed row is p at pixel (u, v): returns (hit, T before it, S, SD, grads[12]) with
     S, SD updated; gAT = dL/dA x T_final, the pixel's silhouette term (constant over its replay)."""
     g = ti.Vector.zero(ti.f32, NGRAD)
     hit = False
@@ -55,6 +60,10 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT):
             w = alpha * T
             col = ti.Vector([p[6], p[7], p[8]])
             z = p[9]
+            if ti.static(affine):
+                z += p[13] * dx + p[14] * dy
+                g[10] = w * gD * dx
+                g[11] = w * gD * dy
             inv = 1.0 / (1.0 - alpha)
             d_alpha = (gC * (T * col - S * inv)).sum() + gD * (T * z - SD * inv) + gAT * inv
             S += w * col
@@ -114,6 +123,7 @@ def backward_tiles_kernel(
     grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     state: ti.types.ndarray(dtype=State, ndim=2),  # scratch (H, W): T, S r g b, S_D
     grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
+    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
 ):
     H, W = final_T.shape[0], final_T.shape[1]
     for t in range(tiles_x * tiles_y):
@@ -143,7 +153,7 @@ def backward_tiles_kernel(
                             st = state[v, u]
                             hit, T, S, SD, g = _slot_terms(p, u, v, st[0], ti.Vector([st[1], st[2], st[3]]), st[4],
                                                            grad_color_img[v, u], grad_depth_img[v, u],
-                                                           grad_alpha_img[v, u] * final_T[v, u])
+                                                           grad_alpha_img[v, u] * final_T[v, u], affine)
                             if hit:
                                 acc += g
                                 state[v, u] = State(T, S[0], S[1], S[2], SD)
@@ -172,6 +182,7 @@ def backward_rows_kernel(
     row_last: ti.types.ndarray(dtype=ti.i32, ndim=1),  # scratch (tiles * BIN,): a bin row's largest `last`
     accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles, NGRAD)
     grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
+    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
 ):
     """``backward_tiles_kernel``'s replay with each bin row's BIN pixels as vector lanes, branch-free (CPUs).
 
@@ -249,7 +260,7 @@ def backward_rows_kernel(
                 adx2 = adx * dx
                 bdx = b * dx
                 dx2 = dx * dx
-                for k in ti.static(range(NGRAD)):
+                for k in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
                     accs[t, k] = ti.Vector([0.0] * BIN)
                 for v in range(bv0, bv1):
                     row = t * BIN + v - y0
@@ -259,7 +270,10 @@ def backward_rows_kernel(
                                                  rows[row, 5], rows[row, 6])
                     dy = ti.cast(v, ti.f32) - my
                     power = gaussian_power(adx2, bdx, c, dy)  # the forward's rounding, bit for bit
-                    cdot = gr * cr + gg * cg + gb * cb + gd * z
+                    zl = ti.Vector([z] * BIN)  # the slot's depth at each lane's pixel
+                    if ti.static(affine):
+                        zl = z + p[13] * dx + p[14] * dy
+                    cdot = gr * cr + gg * cg + gb * cb + gd * zl
                     d_power = ti.Vector([0.0] * BIN)
                     g_op = ti.Vector([0.0] * BIN)
                     w = ti.Vector([0.0] * BIN)
@@ -286,11 +300,17 @@ def backward_rows_kernel(
                     accs[t, 7] += w * gg
                     accs[t, 8] += w * gb
                     accs[t, 9] += w * gd
+                    if ti.static(affine):
+                        accs[t, 10] += w * gd * dx
+                        accs[t, 11] += w * gd * dy
                     rows[row, 0] = T
                     rows[row, 1] = X + w * cdot
                 acc = ti.Vector([accs[t, 0].sum(), accs[t, 1].sum(), -0.5 * accs[t, 2].sum(), -accs[t, 3].sum(),
                                  -0.5 * accs[t, 4].sum(), dop * accs[t, 5].sum(), accs[t, 6].sum(), accs[t, 7].sum(),
-                                 accs[t, 8].sum(), accs[t, 9].sum()])
+                                 accs[t, 8].sum(), accs[t, 9].sum(), 0.0, 0.0])
+                if ti.static(affine):
+                    acc[10] = accs[t, 10].sum()
+                    acc[11] = accs[t, 11].sum()
             grad_slot[j] = acc
             jj -= 1
         _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
@@ -307,7 +327,8 @@ def backward_pixels_kernel(
     grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
     grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
     grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, 10), zeroed by the caller
+    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, NGRAD), zeroed by the caller
+    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
 ):
     H, W = final_T.shape[0], final_T.shape[1]
     for k in range(tiles_x * tiles_y * TILE_PIXELS):
@@ -322,9 +343,9 @@ def backward_pixels_kernel(
             gAT = grad_alpha_img[v, u] * T
             j = start + last[v, u] - 1
             while j >= start:
-                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD, gAT)
+                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD, gAT, affine)
                 if hit:
-                    for q in ti.static(range(NGRAD)):
+                    for q in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
                         ti.atomic_add(grad_slot[j, q], g[q])
                 j -= 1
 
@@ -332,13 +353,20 @@ def backward_pixels_kernel(
 @ti.kernel
 def median_backward_kernel(median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),
                            grad_median: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                           grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-    """grad_slot[s, 9] (the slot's dL/dz) += dL/dmedian of every pixel whose median slot is s (-1: none).
-    Pixels of one bin can share a slot, hence the atomic."""
+                           packed: ti.types.ndarray(dtype=Row, ndim=1),
+                           grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2), affine: ti.template()):
+    """grad_slot[s, 9] (the slot's dL/dz) += dL/dmedian of every pixel whose median slot is s (-1: none), and
+    with ``affine`` its slope's columns 10:12 += dL/dmedian d. Pixels of one bin can share a slot, hence the
+    atomic."""
     for v, u in median_slot:
         s = median_slot[v, u]
         if s >= 0:
-            ti.atomic_add(grad_slot[s, 9], grad_median[v, u])
+            gm = grad_median[v, u]
+            ti.atomic_add(grad_slot[s, 9], gm)
+            if ti.static(affine):
+                p = packed[s]
+                ti.atomic_add(grad_slot[s, 10], gm * (u - p[0]))
+                ti.atomic_add(grad_slot[s, 11], gm * (v - p[1]))
 
 
 @ti.kernel
@@ -346,7 +374,7 @@ def reduce_kernel(n: ti.i32, offset_end: ti.types.ndarray(dtype=ti.i32, ndim=1),
                   pair_slot: ti.types.ndarray(dtype=ti.i32, ndim=1), grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),
                   g_screen: ti.types.ndarray(dtype=Grad, ndim=1)):
     """Sum each Gaussian's slot rows (its pairs are contiguous: offset_end[i-1] .. offset_end[i]) into its
-    row of g_screen (N, NGRAD: mean2d x y, conic a b c, logit, colour r g b, z), every row written."""
+    row of g_screen (N, NGRAD: mean2d x y, conic a b c, logit, colour r g b, z, slope x y), every row written."""
     for i in range(n):
         begin = 0
         if i > 0:

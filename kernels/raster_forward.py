@@ -6,7 +6,9 @@ expected depth D = sum w_i z_i, the final transmittance T (alpha image = 1 - T),
 up to and including the last contributor (where the backward replay starts), the median depth (the depth of
 the Gaussian that takes T across MEDIAN_T; 0 where T stays above) with that Gaussian's list slot (-1; the
 backward of the median depth adds to that slot) when ``with_median``, and optionally an F-channel feature
-image. No shared memory or block sync, so every backend runs both schedules:
+image. With ``affine`` (RasterConfig.splat_depth = "affine") a Gaussian's depth at a pixel is z + g . d (d the
+pixel's offset from its 2D mean, g its depth slope from the projection) instead of its centre's z: compiled
+in only then, so the centre depth's kernels are unchanged. No shared memory or block sync, so every backend runs both schedules:
 ``raster_forward_kernel`` (one thread per pixel: GPUs) and ``raster_forward_rows_kernel`` (one thread per
 pixel row of a bin, its pixels as vector lanes, branch-free: CPUs).
 
@@ -18,7 +20,8 @@ import taichi as ti
 
 from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, MEDIAN_T, T_MIN
 
-PACK = 13  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255
+PACK = 15  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255,
+#           depth slope gx, gy
 TILE_PIXELS = BIN * BIN  # pixels of one list bin
 # A row is one vector element: the CPU backend addresses it once, instead of once per number (a scalar
 # ndarray access reloads the array's address after any store); a few per cent on `bench raster`.
@@ -29,7 +32,8 @@ Row = ti.types.vector(PACK, ti.f32)
 def pack_gauss_kernel(n: ti.i32, mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
                       conic: ti.types.ndarray(dtype=ti.f32, ndim=2), depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
                       opacity_logits: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                      colors: ti.types.ndarray(dtype=ti.f32, ndim=2), rows: ti.types.ndarray(dtype=Row, ndim=1)):
+                      colors: ti.types.ndarray(dtype=ti.f32, ndim=2), slope: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                      rows: ti.types.ndarray(dtype=Row, ndim=1)):
     """One row of PACK numbers per Gaussian (the exp, log and sqrt once per Gaussian, not once per slot)."""
     for g in range(n):
         op = 1.0 / (1.0 + ti.exp(-opacity_logits[g]))
@@ -44,7 +48,7 @@ def pack_gauss_kernel(n: ti.i32, mean2d: ti.types.ndarray(dtype=ti.f32, ndim=2),
             ex = ti.sqrt(-2.0 * thr * c / det) + 1.0
             ey = ti.sqrt(-2.0 * thr * a / det) + 1.0
         rows[g] = Row(mean2d[g, 0], mean2d[g, 1], a, b, c, op, colors[g, 0], colors[g, 1], colors[g, 2], depth[g], thr,
-                      ex, ey)
+                      ex, ey, slope[g, 0], slope[g, 1])
 
 
 @ti.kernel
@@ -105,6 +109,7 @@ def raster_forward_kernel(
     out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
     out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
     with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
+    affine: ti.template(),  # splat_depth = "affine": z + g . d at each pixel (slope in packed[13:15])
 ):
     H, W = out_depth.shape[0], out_depth.shape[1]
     for k in range(tiles_x * tiles_y * TILE_PIXELS):
@@ -133,12 +138,15 @@ def raster_forward_kernel(
                         if test_T < T_MIN:
                             break
                         w = alpha * T
+                        z = p[9]
+                        if ti.static(affine):
+                            z += p[13] * dx + p[14] * dy
                         if ti.static(with_median):
                             if T > MEDIAN_T and test_T <= MEDIAN_T:
-                                med = p[9]
+                                med = z
                                 med_slot = j
                         C += w * ti.Vector([p[6], p[7], p[8]])
-                        D += w * p[9]
+                        D += w * z
                         if n_feat > 0:
                             g = gauss_ids[j]
                             for f in range(n_feat):
@@ -175,6 +183,7 @@ def raster_forward_rows_kernel(
     out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
     out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
     with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
+    affine: ti.template(),  # splat_depth = "affine": z + g . d at each pixel (slope in packed[13:15])
 ):
     """``raster_forward_kernel``'s compositing, one thread per pixel row of a bin: its BIN pixels are the lanes
     of vectors, and each slot is tested against all of them at once, without branches (the CPU schedule).
@@ -227,6 +236,9 @@ def raster_forward_rows_kernel(
                     continue
                 dx = ux - p[0]
                 power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
+                zl = ti.Vector([p[9]] * BIN)  # the slot's depth at each lane's pixel
+                if ti.static(affine):
+                    zl = p[9] + p[13] * dx + p[14] * dy
                 wv = ti.Vector([0.0] * BIN)
                 for q in ti.static(range(BIN)):
                     a = ti.min(ALPHA_MAX, p[5] * exp_neg(power[q]))
@@ -239,10 +251,10 @@ def raster_forward_rows_kernel(
                     R[q] += w * p[6]
                     G[q] += w * p[7]
                     B[q] += w * p[8]
-                    D[q] += w * p[9]
+                    D[q] += w * zl[q]
                     if ti.static(with_median):
                         cross = comp & (T[q] > MEDIAN_T) & (test_T <= MEDIAN_T)
-                        med[q] = ti.select(cross, p[9], med[q])
+                        med[q] = ti.select(cross, zl[q], med[q])
                         med_slot[q] = ti.select(cross, j, med_slot[q])
                     T[q] = ti.select(comp, test_T, T[q])
                     last[q] = ti.select(comp, j - start + 1, last[q])

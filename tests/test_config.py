@@ -41,6 +41,7 @@ def test_packaged_configs_resolve_by_name():
     ("mapping.insert_shape=sphere", "insert_shape must be one of"),
     ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
     ("raster.near=0", "raster.near must be > 0"),
+    ("raster.splat_depth=plane", "must be one of"),
     ("novalue", "expected key=value"),
 ])
 def test_bad_overrides_are_clear(bad, words):
@@ -92,3 +93,7 @@ def test_raster_section_reaches_the_rasterizer():
     assert (r.schedule, r.near, r.forward, r.sort) == ("tiles", 0.05, "auto", "auto")
     assert r.resolved_schedule() == "tiles"
     assert RasterConfig.from_settings(load_config().raster) == RasterConfig()
+    assert RasterConfig.from_settings(load_config([], ["raster.splat_depth=affine"]).raster).affine
+    assert not RasterConfig().affine  # the centre depth is the default
+    with pytest.raises(ValueError, match="splat_depth"):
+        RasterConfig(splat_depth="plane")

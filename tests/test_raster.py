@@ -47,16 +47,17 @@ def as64(g):
     return [np.asarray(a, np.float64) for a in (g.means, g.log_scales, g.quats, g.opacity_logits, g.colors)]
 
 
+@pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("forward", ["rows", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_forward_matches_reference(arch, trial, forward):
+def test_forward_matches_reference(arch, trial, forward, splat_depth):
     rng = np.random.default_rng()
     g = random_gaussians(rng, 150)
     pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
     # look_at gives z up; this scene is laid out along +z: any rigid pose is a fair test
     cam = small_camera(W=61, H=45, pose=pose)  # not a whole number of 8x8 bins
-    ref = render_reference(*as64(g), cam)
-    out = Rasterizer(RasterConfig(forward=forward)).render(g, cam, median=True)
+    ref = render_reference(*as64(g), cam, splat_depth=splat_depth)
+    out = Rasterizer(RasterConfig(forward=forward, splat_depth=splat_depth)).render(g, cam, median=True)
     assert ref["alpha"].max() > 0.5  # the view really sees the Gaussians
     assert_images_close(out.color, ref["color"], 2e-4)
     assert_images_close(out.depth, ref["depth"], 8e-4, scale=5.0)
@@ -98,10 +99,10 @@ def test_projection_matches_reference(arch):
     ref = project_reference(g.means, g.log_scales, g.quats, cam)
     n = len(g)
     outs = [np.full((n, 2), np.nan, np.float32), np.full((n, 3), np.nan, np.float32), np.full(n, np.nan, np.float32),
-            np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32)]
+            np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32), np.full((n, 2), np.nan, np.float32)]
     project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                    cam.near, n, *outs)
-    mean2d, conic, depth, radius, rect = outs
+    mean2d, conic, depth, radius, rect, slope = outs
     vis = ref["visible"]
     assert 20 < vis.sum() < n
     assert np.array_equal(radius > 0, vis)
@@ -109,6 +110,10 @@ def test_projection_matches_reference(arch):
     np.testing.assert_allclose(mean2d[vis], ref["mean2d"][vis], rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(conic[vis], ref["conic"][vis], rtol=2e-3, atol=1e-5)
     np.testing.assert_allclose(depth, ref["depth"], rtol=1e-5, atol=1e-5)
+    big = np.abs(ref["slope"][vis]).max()
+    assert big > 1e-3  # random shapes and rotations: the slopes are far from 0
+    np.testing.assert_allclose(slope[vis], ref["slope"][vis], rtol=5e-3, atol=1e-5 * big)
+    assert np.all(slope[~vis] == 0)
     # list bins (8x8) lie inside the 16x16 tile rectangle that decides which pixels see a Gaussian
     sub = 2
     r16 = ref["rect"][vis]
@@ -157,14 +162,21 @@ def linear_functional(rng, H, W):
                                             rng.standard_normal((H, W)) * 0.3)
 
 
-def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0):
-    """Central difference (side 0), or one-sided towards +eps (side 1) or -eps (side -1)."""
+def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0, splat_depth="centre"):
+    """Central difference (side 0), or one-sided towards +eps (side 1) or -eps (side -1). ``splat_depth``
+    "affine-centre" differentiates the affine render's functional minus the centre render's: what the depth
+    slope alone adds (the colour and silhouette cancel exactly)."""
     Wd, Wa, Wm = Wd
 
-    def L(p):
-        r = render_reference(*p, cam)
+    def L1(p, mode):
+        r = render_reference(*p, cam, splat_depth=mode)
         return float((r["color"] * Wc).sum() + (r["depth"] * Wd).sum() + (r["alpha"] * Wa).sum()
                      + (r["median"] * Wm).sum())
+
+    def L(p):
+        if splat_depth == "affine-centre":
+            return L1(p, "affine") - L1(p, "centre")
+        return L1(p, splat_depth)
 
     plus = [a.copy() for a in params64]
     minus = [a.copy() for a in params64]
@@ -173,17 +185,17 @@ def _fd_entry(params64, cam, Wc, Wd, k, idx, eps, side=0):
     return (L(plus) - L(minus)) / (eps if side else 2 * eps)
 
 
-def fd_grads(params64, cam, Wc, Wd, eps=1e-6):
+def fd_grads(params64, cam, Wc, Wd, eps=1e-6, splat_depth="centre"):
     out = []
     for k, arr in enumerate(params64):
         g = np.zeros_like(arr)
         for idx in np.ndindex(arr.shape):
-            g[idx] = _fd_entry(params64, cam, Wc, Wd, k, idx, eps)
+            g[idx] = _fd_entry(params64, cam, Wc, Wd, k, idx, eps, splat_depth=splat_depth)
         out.append(g)
     return out
 
 
-def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
+def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2, splat_depth="centre"):
     """The render is only piecewise smooth (the 1/255 alpha cut, the 3-sigma footprint): a central difference
     whose +-1e-6 step straddles a cut is wrong, not the gradient. Entries that disagree are recomputed with
     steps of 1e-7 and 1e-8, central first, then one-sided on either side (a cut closer than 1e-7 lies on one
@@ -196,8 +208,8 @@ def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
         scale = max(np.abs(f).max(), 1e-8)
         for idx in zip(*np.nonzero(np.abs(g - f) > tol * scale)):
             for side in (0, 1, -1):
-                a = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-7, side)
-                b = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-8, side)
+                a = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-7, side, splat_depth)
+                b = _fd_entry(params64, cam, Wc, Wd, k, idx, 1e-8, side, splat_depth)
                 if abs(a - b) <= 1e-3 * max(abs(a), 1.0):
                     refined[k][idx] = a
                     rows.add(int(idx[0]))
@@ -205,9 +217,10 @@ def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2):
     return refined, len(rows)
 
 
+@pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("schedule", ["rows", "tiles", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_gradients_match_finite_differences(arch, trial, schedule, seed=None):
+def test_gradients_match_finite_differences(arch, trial, schedule, splat_depth, seed=None):
     seed = np.random.SeedSequence().entropy if seed is None else seed  # fresh each run, named on failure
     rng = np.random.default_rng(seed)
     n = 10
@@ -217,20 +230,96 @@ def test_gradients_match_finite_differences(arch, trial, schedule, seed=None):
     cam = small_camera(W=32, H=24)
     cam.fx = cam.fy = 30.0
     Wc, Wd = linear_functional(rng, cam.height, cam.width)
-    r = Rasterizer(RasterConfig(schedule=schedule))
+    r = Rasterizer(RasterConfig(schedule=schedule, splat_depth=splat_depth))
     out = r.render(g, cam, median=True)
     grads = r.backward(out, Wc.astype(np.float32), *(w.astype(np.float32) for w in Wd))
     assert (out.median > 0).sum() >= 10  # the median term is exercised (22 pixels at least over 300 seeds)
     p64 = as64(g)
-    fd = fd_grads(p64, cam, Wc, Wd)
+    fd = fd_grads(p64, cam, Wc, Wd, splat_depth=splat_depth)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
     fd, n_refined = refine_at_discontinuities(fd, [getattr(grads, k).astype(np.float64) for k in names], p64, cam,
-                                              Wc, Wd)
+                                              Wc, Wd, splat_depth=splat_depth)
     assert n_refined <= 2, f"{n_refined} Gaussians needed a smaller finite-difference step (seed {seed})"
     for name, want in zip(names, fd):
         got = getattr(grads, name).astype(np.float64)
         rel = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-8)
         assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch} (seed {seed})"
+
+
+@pytest.mark.parametrize("schedule", ["rows", "tiles", "pixels"])
+def test_depth_slope_gradients_match_finite_differences(arch, schedule, seed=None):
+    """The gradients the affine depth adds (affine minus centre, kernels and finite differences alike), on flat
+    Gaussians seen at an angle, where the slope terms are the whole difference rather than a few per cent of
+    a gradient that colour dominates."""
+    seed = np.random.SeedSequence().entropy if seed is None else seed
+    rng = np.random.default_rng(seed)
+    n = 10
+    means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
+    log_scales = np.log(rng.uniform(0.08, 0.2, (n, 3)))
+    log_scales[:, 2] = np.log(0.01)  # flat: the slope is the tilted plane's
+    g = GaussianParams.cast(means, log_scales, rng.standard_normal((n, 4)), rng.uniform(-1.5, 1.5, n),
+                            rng.uniform(0, 1, (n, 3)))
+    cam = small_camera(W=32, H=24)
+    cam.fx = cam.fy = 30.0
+    Wc, Wd = linear_functional(rng, cam.height, cam.width)
+    grads = {}
+    for mode in ("affine", "centre"):
+        r = Rasterizer(RasterConfig(schedule=schedule, splat_depth=mode))
+        out = r.render(g, cam, median=True)
+        grads[mode] = r.backward(out, Wc.astype(np.float32), *(w.astype(np.float32) for w in Wd))
+    p64 = as64(g)
+    names = ["means", "log_scales", "quats"]
+    got = [getattr(grads["affine"], k).astype(np.float64) - getattr(grads["centre"], k) for k in names]
+    fd = fd_grads(p64, cam, Wc, Wd, splat_depth="affine-centre")[:3]
+    fd, n_refined = refine_at_discontinuities(fd, got, p64, cam, Wc, Wd, splat_depth="affine-centre")
+    assert n_refined <= 2, f"{n_refined} Gaussians needed a smaller finite-difference step (seed {seed})"
+    for name, want, x in zip(names, fd, got):
+        assert np.linalg.norm(want) > 1e-2, name  # the slope really moves this group
+        rel = np.linalg.norm(x - want) / np.linalg.norm(want)
+        assert rel < 1e-2, f"{name}: relative error {rel:.2e} on {arch} (seed {seed})"
+
+
+def tilted_plane(k, rng, spacing=0.05, extent=0.7):
+    """Flat Gaussians (1 - 2 mm thick, opacity 0.95) tiling the plane z = 2 + k x, jittered, and the exact depth
+    of that plane at the pixels of ``small_camera``-like cameras: (params, depth_at(cam))."""
+    xs = np.arange(-extent, extent + 1e-9, spacing)
+    X, Y = (a.ravel() + rng.uniform(-0.3, 0.3, a.size) * spacing for a in np.meshgrid(xs, xs * 0.75))
+    n = np.array([-k, 0.0, 1.0]) / np.hypot(k, 1.0)
+    axis = np.cross([0, 0, 1.0], n)  # the rotation turning e_z (the thin axis) onto the plane's normal
+    half = 0.5 * np.arccos(n[2])
+    q = np.r_[np.cos(half), axis / np.linalg.norm(axis) * np.sin(half)]
+    N = len(X)
+    g = GaussianParams.cast(np.column_stack([X, Y, 2.0 + k * X]),
+                            np.log(np.tile([spacing, spacing * 0.75, rng.uniform(0.001, 0.002)], (N, 1))),
+                            np.tile(q, (N, 1)), np.full(N, 3.0), np.full((N, 3), 0.5))
+
+    def depth_at(cam):
+        u = np.arange(cam.width)[None, :] + np.zeros((cam.height, 1))
+        return 2.0 / (1.0 - k * (u - cam.cx) / cam.fx)  # the ray t (rx, ry, 1) meets the plane at t
+
+    return g, depth_at
+
+
+@pytest.mark.parametrize("k", [0.5, 1.0])
+def test_affine_depth_reads_a_tilted_surface(arch, k):
+    """On a tilted plane tiled with flat Gaussians, the centre depth is off by the slope times each pixel's
+    offset from the centres that cover it; the affine depth follows the plane. What it leaves (0.4 cm at
+    k = 0.5 against 2.9) is mostly eps2d, which flattens the slope by ~12 % at these 1.5-pixel splats."""
+    rng = np.random.default_rng()
+    g, depth_at = tilted_plane(k, rng)
+    cam = small_camera(64, 48)
+    cam.fx = cam.fy = 60.0
+    exact = depth_at(cam)
+    err = {}
+    for mode in ("centre", "affine"):
+        out = Rasterizer(RasterConfig(splat_depth=mode)).render(g, cam, median=True)
+        covered = out.alpha > 0.95
+        assert covered.mean() > 0.4
+        err[mode] = (np.abs(out.depth / np.maximum(out.alpha, 1e-6) - exact)[covered].mean(),
+                     np.abs(out.median - exact)[covered & (out.median > 0)].mean())
+    for i, name in enumerate(("normalized", "median")):
+        assert err["centre"][i] > 0.02, name  # the centre depth really is off here (2.9-4.5 cm)
+        assert err["affine"][i] < 0.3 * err["centre"][i], (name, err)
 
 
 def test_numpy_tile_rasterizer_agrees():
@@ -297,7 +386,8 @@ def threshold_tie_bins(rng, bins_x=24, bins_y=20):
     assert op.max() < 0.2
     rows = np.empty((n, PACK), np.float32)
     pack_gauss_kernel(n, mean2d, conic, rng.uniform(1, 3, n).astype(np.float32),
-                      np.log(op / (1 - op)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32), rows)
+                      np.log(op / (1 - op)).astype(np.float32), rng.uniform(0, 1, (n, 3)).astype(np.float32),
+                      np.zeros((n, 2), np.float32), rows)
     return rows
 
 
@@ -329,7 +419,7 @@ def test_backward_takes_the_forwards_threshold_decisions(arch):
         last = np.empty((H, W), np.int32)
         forward(packed, tile_start, np.zeros((1, 1), np.float32), 0, tile_start, tile_count, bx, by, 0.0, 0.0, 0.0,
                 color, depth, T, last, np.empty((H, W, 1), np.float32), np.empty((1, 1), np.float32),
-                np.full((1, 1), -1, np.int32), False)
+                np.full((1, 1), -1, np.int32), False, False)
         weight_sum = (1.0 - T.astype(np.float64)).reshape(by, BIN, bx, BIN).sum(axis=(1, 3)).ravel()
         assert weight_sum.min() > 0.01  # every slot composites a few pixels (a flip moves this by 0.0039)
         args = (packed, tile_start, bx, by, 0.0, 0.0, 0.0, T, last, gc, zeros, zeros)
@@ -338,11 +428,12 @@ def test_backward_takes_the_forwards_threshold_decisions(arch):
             grad = np.zeros((n, rb.NGRAD), np.float32)
             if schedule == "rows":
                 rb.backward_rows_kernel(*args, np.empty((n * BIN, rb.NROW, BIN), np.float32),
-                                        np.empty(n * BIN, np.int32), np.empty((n, rb.NGRAD, BIN), np.float32), grad)
+                                        np.empty(n * BIN, np.int32), np.empty((n, rb.NGRAD, BIN), np.float32), grad,
+                                        False)
             elif schedule == "tiles":
-                rb.backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad)
+                rb.backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad, False)
             else:
-                rb.backward_pixels_kernel(*args, grad)
+                rb.backward_pixels_kernel(*args, grad, False)
             red[schedule] = grad[:, 6].astype(np.float64)
         for schedule in ("rows", "tiles"):
             bad = np.abs(red[schedule] - red["pixels"]) > 1e-4 * weight_sum
@@ -355,30 +446,34 @@ def test_backward_takes_the_forwards_threshold_decisions(arch):
                                f"pixels they reach ({arch})")
 
 
+@pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("schedule", ["rows", "tiles"])
-def test_per_bin_backward_writes_every_slot(arch, schedule):
+def test_per_bin_backward_writes_every_slot(arch, schedule, splat_depth):
     """The per-bin kernels never read grad_slot, so (on Vulkan) they must write all of it, the slots behind
     every pixel's last contributor included: a poisoned output comes back equal to the atomics kernel's."""
     from onlinepg_ti.kernels import raster_backward as rb
 
     rng = np.random.default_rng()
     g, cam = anisotropic_room(3000, 70, 52, int(rng.integers(100)), rng)
-    out = Rasterizer().render(g, cam)
+    affine = splat_depth == "affine"
+    out = Rasterizer(RasterConfig(splat_depth=splat_depth)).render(g, cam)
     c = out.ctx
     gc = rng.standard_normal((52, 70, 3)).astype(np.float32)
     gd = rng.standard_normal((52, 70)).astype(np.float32)
     gs = rng.standard_normal((52, 70)).astype(np.float32)
     args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], 0.2, 0.3, 0.4, c["T"], c["last"], gc, gd, gs)
     want = np.zeros((c["pairs"], rb.NGRAD), np.float32)
-    rb.backward_pixels_kernel(*args, want)
+    rb.backward_pixels_kernel(*args, want, affine)
     n_bins = c["tiles_x"] * c["tiles_y"]
     got = np.full((c["pairs"], rb.NGRAD), np.nan, np.float32)
     if schedule == "rows":
         rb.backward_rows_kernel(*args, np.empty((n_bins * BIN, rb.NROW, BIN), np.float32),
-                                np.empty(n_bins * BIN, np.int32), np.empty((n_bins, rb.NGRAD, BIN), np.float32), got)
+                                np.empty(n_bins * BIN, np.int32), np.empty((n_bins, rb.NGRAD, BIN), np.float32), got,
+                                affine)
     else:
-        rb.backward_tiles_kernel(*args, np.empty((52, 70, 5), np.float32), got)
+        rb.backward_tiles_kernel(*args, np.empty((52, 70, 5), np.float32), got, affine)
     assert (want == 0).all(axis=1).sum() > 100  # there are slots no pixel reaches
+    assert (np.abs(want[:, 10:]).max() > 0) == affine  # the slope's columns: filled for affine only
     np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())
 
 

@@ -48,7 +48,7 @@ def main() -> int:
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
     from onlinepg_ti.mapping.insertion import surface_frames
-    from onlinepg_ti.mapping.rasterizer import Camera, Rasterizer, rendered_depth
+    from onlinepg_ti.mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
     from onlinepg_ti.synth.render import raycast
     from onlinepg_ti.synth.scene import build_scene
 
@@ -62,9 +62,10 @@ def main() -> int:
     opts = json.loads(meta.read_text())["summary"]["options"]
     prims = build_scene(opts["scene"], opts["seed"]).arrays()
     seq = open_sequence(args.scene)
-    mcfg = load_run_config(args.run / "config.yaml")[0].mapping
+    run_cfg = load_run_config(args.run / "config.yaml")[0]
+    mcfg = run_cfg.mapping
     g = read_gaussian_ply(args.run / "map.ply")
-    ras = Rasterizer()
+    ras = Rasterizer(RasterConfig.from_settings(run_cfg.raster))  # the run's splat depth
     rng = np.random.default_rng(0)
     z_all, map_err, obs_err, noise, cos_all, cos_err, cos_obs = [], [], [], [], [], [], []
     pixels = 0

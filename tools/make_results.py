@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -209,19 +210,21 @@ def keyframe_cost_fit(per: list) -> dict:
             "pairs_per_1e5_gaussians": slope(P * 1e5), "pairs_corr": float(np.corrcoef(G, P)[0, 1])}
 
 
-def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median", "normalized")) -> dict:
+def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median", "normalized"),
+                      splat_depth: Optional[str] = None) -> dict:
     """Synthetic scenes: on the quality views, the sensor's noise floor (mean |observed - noise-free depth|)
     and the map's depth L1 against the observed and the noise-free depth, over the pixels with valid observed
     depth (those the headline depth L1 averages), also split into pixels near a depth edge of the noise-free
     depth (``depth_edges``) and the rest, for each of ``readings`` of the map's depth (``rendered_depth``).
-    The noise-free depth is ray cast again from the scene's generator."""
+    The noise-free depth is ray cast again from the scene's generator. The map is rendered with the run's
+    ``raster`` settings, or with ``splat_depth`` in place of the run's where given."""
     import numpy as np
 
     from onlinepg_ti import backend
     from onlinepg_ti.config import load_run_config
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
-    from onlinepg_ti.mapping.rasterizer import Camera, Rasterizer, rendered_depth
+    from onlinepg_ti.mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
     from onlinepg_ti.synth.render import raycast
     from onlinepg_ti.synth.scene import build_scene
 
@@ -230,8 +233,11 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
     prims = build_scene(opts["scene"], opts["seed"]).arrays()
     seq = open_sequence(scene)
     g = read_gaussian_ply(run / "map.ply")
-    ras = Rasterizer()
-    floor_of = load_run_config(run / "config.yaml")[0].mapping.depth_alpha_floor
+    run_cfg = load_run_config(run / "config.yaml")[0]
+    if splat_depth is not None:
+        run_cfg.raster.splat_depth = splat_depth
+    ras = Rasterizer(RasterConfig.from_settings(run_cfg.raster))  # the run's splat depth (or the one asked)
+    floor_of = run_cfg.mapping.depth_alpha_floor
     out = {}
     for view in ("keyframes", "non_keyframes"):
         acc = {mode: {k: [] for k in ("obs", "err", "edge", "flat", "signed", "tz")} for mode in readings}
@@ -886,6 +892,55 @@ def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
 
 
 FREE_SPACE_MODES = ("own", "none", "batch")  # mapping.free_space_prune: the default first
+SPLAT_DEPTHS = ("centre", "affine")  # raster.splat_depth: the default first
+
+
+def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """The per-pixel depth of a splat (``raster.splat_depth``, docs/rasterizer.md) on the room and Redwood, both
+    settings of each scene in this one run, and on the room where the depth error sits against the noise-free
+    depth, for each map and for the centre-trained map read with the affine depth."""
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    sources = [("room", room)] + ([("redwood", red)] if red.is_dir() else [])
+    rows = {}
+    for key, src in sources:
+        for mode in SPLAT_DEPTHS:
+            run = work / "runs" / f"splatdepth_{key}_{mode}"
+            rows[f"{key}/{mode}"] = _mapping_run(src, run, "--set", f"raster.splat_depth={mode}")
+            if key == "room":
+                rows[f"{key}/{mode}"]["clean"] = clean_depth_check(room, run, rows[f"{key}/{mode}"]["quality"],
+                                                                   ("median",))
+    rows["room/centre"]["clean_read_affine"] = clean_depth_check(
+        room, work / "runs" / "splatdepth_room_centre", rows["room/centre"]["quality"], ("median",), "affine")
+    lines = ["## The depth a splat gives a pixel: centre or affine (issue 4)", "",
+             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
+             "`--set raster.splat_depth=mode`: `centre`, each Gaussian's centre depth at every pixel it covers (the "
+             "default), or `affine`, its depth z + g . (pixel - mean2d) with g its depth slope under the EWA "
+             "linearisation, in the loss and in the outputs alike (docs/rasterizer.md). All runs in this one "
+             "section, so their speeds compare within a scene. Quality at the full 640x480 on 10 keyframes and "
+             "10 frames between keyframes, depth L1 = the median reading.", "",
+             "| scene | splat depth | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes "
+             "PSNR (dB) | non-keyframes depth L1 (cm) | FPS |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        key, mode = name.split("/")
+        setting = mode + (" (default)" if mode == SPLAT_DEPTHS[0] else "")
+        lines.append(f"| {SCENE_NAMES[key]} | {setting} | {r['timings']['gaussians']} | {quality_cells(r)} |")
+    lines += ["", "The room's keyframes against the noise-free depth (as in the mapping section; median reading; "
+              "*off edges* = the pixels more than 2 px from a depth jump, *signed* = mean rendered - noise-free "
+              "there). The last row renders the centre-trained map with the affine depth: what its splats' "
+              "orientations say about the surface.", "",
+              "| map | read as | vs observed (cm) | vs noise-free (cm) | near edges (cm) | off edges (cm) | "
+              "signed off edges (cm) |", "|---|---|---|---|---|---|---|"]
+    for label, read, c in (("centre-trained", "centre", rows["room/centre"]["clean"]),
+                           ("affine-trained", "affine", rows["room/affine"]["clean"]),
+                           ("centre-trained", "affine", rows["room/centre"]["clean_read_affine"])):
+        m = c["keyframes"]["readings"]["median"]
+        lines.append(f"| {label} | {read} | {m['depth_l1_cm']:.2f} | {m['depth_l1_clean_cm']:.2f} | "
+                     f"{m['depth_l1_clean_edge_cm']:.2f} | {m['depth_l1_clean_off_edge_cm']:.2f} | "
+                     f"{m['signed_clean_off_edge_cm']:+.2f} |")
+    lines += ["", f"Sensor noise floor on these keyframes: {rows['room/centre']['clean']['keyframes']['noise_floor_cm']:.2f} "
+              "cm.", ""]
+    return "\n".join(lines), rows
 
 
 def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
@@ -922,7 +977,8 @@ def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "stride", "stretch", "freespace", "archs",
+SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "stride", "stretch", "freespace", "splatdepth",
+            "archs",
             "clustering", "panoptic", "fusion", "query")
 
 
@@ -956,6 +1012,8 @@ def main() -> int:
             md, rows = stretch_section(work, args.dim, args.fresh)
         elif name == "freespace":
             md, rows = free_space_section(work, args.dim, args.fresh)
+        elif name == "splatdepth":
+            md, rows = splat_depth_section(work, args.dim, args.fresh)
         elif name == "archs":
             md, rows = archs_section(work, args.dim, args.fresh)
         elif name == "clustering":

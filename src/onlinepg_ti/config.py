@@ -107,12 +107,17 @@ class RasterSettings:
     """The Gaussian rasterizer's schedules (``mapping.rasterizer.RasterConfig``, docs/rasterizer.md). "auto" takes
     each arch's own: rows / rows / ordered on cpu, pixels / pixels / heap elsewhere. Same images and gradients
     up to float rounding whichever is chosen (which, at a pixel within an ulp of a compositing threshold,
-    can take or skip one slot there; docs/rasterizer.md); only the speed differs."""
+    can take or skip one slot there; docs/rasterizer.md); only the speed differs. ``splat_depth`` is the one
+    setting here that changes the images."""
 
     near: float = 0.01  # metres: Gaussians nearer the camera plane are culled
     forward: str = "auto"  # auto | rows | pixels
     backward: str = "auto"  # auto | rows | tiles | pixels (RasterConfig.schedule)
     sort: str = "auto"  # auto | ordered | heap: how each bin's list is put in depth order
+    # centre | affine: the depth a Gaussian gives each pixel it covers, its centre's z (graphdeco, SplaTAM) or
+    # z + g . (pixel - mean2d), its E[z | pixel] under the EWA linearisation (RasterConfig.splat_depth). Not a
+    # schedule: it changes the rendered depth, the loss's and the outputs'.
+    splat_depth: str = "centre"
 
 
 @dataclass
@@ -209,6 +214,7 @@ _CHOICES = {
     ("raster", "forward"): {"auto", "rows", "pixels"},
     ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
     ("raster", "sort"): {"auto", "ordered", "heap"},
+    ("raster", "splat_depth"): {"centre", "affine"},
 }
 
 

@@ -16,7 +16,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..errors import ConfigError
-from ..reference.raster import BIN, Camera
+from ..reference.raster import BIN, SPLAT_DEPTHS, Camera
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
            "loss_and_backward"]
@@ -41,6 +41,19 @@ class RasterConfig:
     # CPUs), "pixels" (one thread per pixel: GPUs), or "auto" (rows on cpu, pixels elsewhere). Same images
     # up to float rounding (a pixel on a threshold may take or skip a slot: docs/rasterizer.md).
     forward: str = "auto"
+    # the depth a Gaussian gives the pixels it covers: "centre" (its centre's camera z everywhere: graphdeco,
+    # SplaTAM) or "affine" (E[z | pixel] = z + g . (pixel - mean2d) under the EWA linearisation, g its depth
+    # slope: reference.raster.depth_slope), so a flat splat on a tilted surface reads that surface's depth
+    # across its footprint instead of its centre's. Unlike the schedules, it changes the images.
+    splat_depth: str = "centre"
+
+    def __post_init__(self):
+        if self.splat_depth not in SPLAT_DEPTHS:
+            raise ValueError(f"RasterConfig.splat_depth must be one of {SPLAT_DEPTHS}, got {self.splat_depth!r}")
+
+    @property
+    def affine(self) -> bool:
+        return self.splat_depth == "affine"
 
     def _resolve(self, field: str, choices: Tuple[str, ...]) -> str:
         """``field``'s value, with "auto" meaning choices[0] on the cpu arch and choices[1] elsewhere."""
@@ -59,7 +72,7 @@ class RasterConfig:
         """From the run config's ``raster`` section (``config.RasterSettings``); a sort the running arch cannot
         do is a ConfigError here, before a run has done any work."""
         config = RasterConfig(near=settings.near, forward=settings.forward, schedule=settings.backward,
-                              sort=settings.sort)
+                              sort=settings.sort, splat_depth=settings.splat_depth)
         config.resolved_sort()
         return config
 
@@ -193,7 +206,8 @@ class Rasterizer:
         self.config = config or RasterConfig()
 
     def _project(self, g: GaussianParams, cam: Camera, w2c: np.ndarray):
-        """Stage 1 (``kernels/project.py``): mean2d, conic, depth, radius, rect, with one row at least."""
+        """Stage 1 (``kernels/project.py``): mean2d, conic, depth, radius, rect, depth slope, with one row at
+        least."""
         from onlinepg_ti.kernels.project import project_kernel
 
         n = len(g)
@@ -204,10 +218,11 @@ class Rasterizer:
         depth = alloc(nb, np.float32)
         radius = alloc(nb, np.int32)
         rect = alloc((nb, 4), np.int32)
+        slope = alloc((nb, 2), np.float32)
         if n:
             project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy,
-                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect)
-        return mean2d, conic, depth, radius, rect
+                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect, slope)
+        return mean2d, conic, depth, radius, rect, slope
 
     def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
         """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): exactly the
@@ -250,7 +265,7 @@ class Rasterizer:
         tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN  # list bins
         nb = max(n, 1)
         w2c = _w2c(cam)
-        mean2d, conic, depth, radius, rect = self._project(g, cam, w2c)
+        mean2d, conic, depth, radius, rect, slope = self._project(g, cam, w2c)
         tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
             rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort())
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
@@ -258,7 +273,7 @@ class Rasterizer:
         packed = np.zeros((max(pairs, 1), PACK), np.float32)
         if pairs:
             rows = np.empty((nb, PACK), np.float32)
-            pack_gauss_kernel(n, mean2d, conic, depth, g.opacity_logits, g.colors, rows)
+            pack_gauss_kernel(n, mean2d, conic, depth, g.opacity_logits, g.colors, slope, rows)
             pack_kernel(pairs, gauss_ids, rows, packed)
         nf = 0 if features is None else features.shape[1]
         feats = np.ascontiguousarray(features, np.float32) if nf else np.zeros((1, 1), np.float32)
@@ -273,7 +288,8 @@ class Rasterizer:
         bg = self.config.background
         forward = raster_forward_rows_kernel if self.config.resolved_forward() == "rows" else raster_forward_kernel
         forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
-                bg[0], bg[1], bg[2], color, dimg, T, last, fimg, median_img, median_slot, bool(median))
+                bg[0], bg[1], bg[2], color, dimg, T, last, fimg, median_img, median_slot, bool(median),
+                self.config.affine)
         ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
                    tile_count=tile_count, gauss_ids=gauss_ids, tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last,
                    pairs=pairs, pair_slot=pair_slot, offset_end=offset_end, median_slot=median_slot)
@@ -296,7 +312,8 @@ class Rasterizer:
         nb = max(n, 1)
         bg = self.config.background
         schedule = self.config.resolved_schedule()
-        # mean2d 0:2, conic 2:5, logit 5, colour 6:9, z 9; reduce_kernel writes every row
+        affine = self.config.affine
+        # mean2d 0:2, conic 2:5, logit 5, colour 6:9, z 9, slope 10:12; reduce_kernel writes every row
         g_screen = (np.empty if c["pairs"] else np.zeros)((nb, NGRAD), np.float32)
         if c["pairs"]:
             H, W = cam.height, cam.width
@@ -311,20 +328,21 @@ class Rasterizer:
             if schedule == "rows":
                 n_rows = c["tiles_x"] * c["tiles_y"] * BIN
                 backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32), np.empty(n_rows, np.int32),
-                                     np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot)
+                                     np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot, affine)
             elif schedule == "tiles":
-                backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot)
+                backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot, affine)
             else:
-                backward_pixels_kernel(*args, grad_slot)
+                backward_pixels_kernel(*args, grad_slot, affine)
             if grad_median is not None:
                 if out.median is None:
                     raise ValueError("grad_median given for a render without its median (render(..., median=True))")
-                median_backward_kernel(c["median_slot"], np.ascontiguousarray(grad_median, np.float32), grad_slot)
+                median_backward_kernel(c["median_slot"], np.ascontiguousarray(grad_median, np.float32), c["packed"],
+                                       grad_slot, affine)
             reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_screen)
         g_geo = (np.empty if n else np.zeros)((nb, NGEO), np.float32)  # mean 0:3, log-scale 3:6, quaternion 6:10
         if n:
             project_backward_kernel(g.means, g.log_scales, g.quats, c["w2c"], cam.fx, cam.fy, cam.width,
-                                    cam.height, n, c["radius"], c["conic"], g_screen, g_geo)
+                                    cam.height, n, c["radius"], c["conic"], g_screen, g_geo, affine)
         return Gradients.from_packed(g_geo[:n], g_screen[:n])
 
 

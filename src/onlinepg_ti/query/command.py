@@ -80,9 +80,10 @@ def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers
     rgb, depth = f.rgb.astype(np.float32) / 255.0, f.depth
     if (run / "map.ply").exists():
         from ..io.gaussian_ply import read_gaussian_ply
-        from ..mapping.rasterizer import Camera, Rasterizer
+        from ..mapping.rasterizer import Camera, RasterConfig, Rasterizer
 
-        o = Rasterizer().render(read_gaussian_ply(run / "map.ply"), Camera.from_intrinsics(f.pose, f.intrinsics))
+        ras = Rasterizer(RasterConfig.from_settings(cfg.raster))  # the run's splat depth
+        o = ras.render(read_gaussian_ply(run / "map.ply"), Camera.from_intrinsics(f.pose, f.intrinsics))
         rgb, depth, base = np.clip(o.color, 0, 1), np.where(o.alpha > 0.5, o.depth, f.depth), "map"
     H, W = depth.shape
     _, u, v, z = _visible(centers, f.pose, f.intrinsics, depth, voxel_size)

@@ -31,6 +31,10 @@ LAMBDA_FLOOR = 0.1
 # The median depth of a pixel is the depth of the Gaussian whose compositing takes its transmittance from
 # above MEDIAN_T to MEDIAN_T or below (the surface the pixel "stops on", as 2DGS and RaDe-GS read depth).
 MEDIAN_T = 0.5
+# What depth a Gaussian contributes at a pixel (RasterConfig.splat_depth): "centre", its centre's camera z at
+# every pixel it covers (graphdeco, SplaTAM), or "affine", z + g . (pixel - mean2d) with g its depth slope
+# (``depth_slope``), so a splat lying on a tilted surface reads that surface's depth across its footprint.
+SPLAT_DEPTHS = ("centre", "affine")
 
 
 @dataclass
@@ -68,7 +72,8 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
 
 
 def project_reference(means, log_scales, quats, cam: Camera) -> dict:
-    """EWA projection: 2D means, conics (a, b, c), depths, radii, tile rectangles, visibility."""
+    """EWA projection: 2D means, conics (a, b, c), depths, radii, tile rectangles, visibility, and each
+    Gaussian's depth slope (``depth_slope``, for splat_depth="affine")."""
     means = np.asarray(means, np.float64)
     R, t = cam.world_to_camera()
     p = means @ R.T + t
@@ -110,7 +115,26 @@ def project_reference(means, log_scales, quats, cam: Camera) -> dict:
     ], 1).astype(np.int64)
     visible = (z > cam.near) & (det > 0) & (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
     radius = np.where(visible, radius, 0)
-    return dict(mean2d=mean2d, conic=conic, depth=z, radius=radius.astype(np.int64), rect=rect, visible=visible)
+    slope = depth_slope(conic, T, cov3, R[2])
+    return dict(mean2d=mean2d, conic=conic, depth=z, radius=radius.astype(np.int64), rect=rect, visible=visible,
+                slope=slope)
+
+
+def depth_slope(conic: np.ndarray, T: np.ndarray, cov3: np.ndarray, w_z: np.ndarray) -> np.ndarray:
+    """(N, 2) screen-space depth slopes g: E[z | pixel] = z + g . (pixel - mean2d) under the EWA linearisation.
+
+    The camera-space Gaussian pushed through the local affine projection u = J p is jointly Gaussian in (u, z)
+    with Cov(u) = Sigma' (the 2D covariance) and Cov(u, z) = J Sigma_c e_z = T Sigma w_z (T = J W, w_z the
+    world-to-camera rotation's last row), so the conditional mean's slope is g = Sigma'^-1 T Sigma w_z (the
+    conic times that). Our choice: Sigma' includes eps2d, as the conic the pixels are weighted with does, which
+    flattens the slope of a splat thinner than a pixel and bounds it for one seen edge-on: at a pixel where
+    the conic's power is P, |g . d| <= sqrt(-2 P) sigma_z (Cauchy-Schwarz and the Schur complement), so at most
+    3.33 sigma_z wherever alpha >= 1/255. For a flat Gaussian on a plane this is
+    the plane's depth to first order (exact at the centre, a ray-plane intersection in the linearised camera).
+    """
+    s = np.einsum("nij,njk,k->ni", T, cov3, w_z)
+    a, b, c = conic[:, 0], conic[:, 1], conic[:, 2]
+    return np.stack([a * s[:, 0] + b * s[:, 1], b * s[:, 0] + c * s[:, 1]], 1)
 
 
 def sigmoid(x):
@@ -118,12 +142,17 @@ def sigmoid(x):
 
 
 def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Camera,
-                     features: Optional[np.ndarray] = None, background: Optional[np.ndarray] = None) -> dict:
-    """Brute-force front-to-back compositing. Returns ``color`` (H, W, 3), ``depth`` (H, W) = sum w_i z_i,
+                     features: Optional[np.ndarray] = None, background: Optional[np.ndarray] = None,
+                     splat_depth: str = "centre") -> dict:
+    """Brute-force front-to-back compositing. Returns ``color`` (H, W, 3), ``depth`` (H, W) = sum w_i z_i
+    (z_i the Gaussian's depth at the pixel: its centre's, or with ``splat_depth="affine"`` z + g . d),
     ``alpha`` (H, W), ``T`` (final transmittance), ``n_contrib`` (H, W), ``median`` (H, W), the depth of
     the Gaussian that takes T across MEDIAN_T (0 where T stays above it), ``median_id`` (H, W) that
     Gaussian's index (-1), and ``features`` (H, W, F) if given."""
+    if splat_depth not in SPLAT_DEPTHS:
+        raise ValueError(f"splat_depth must be one of {SPLAT_DEPTHS}, got {splat_depth!r}")
     pr = project_reference(means, log_scales, quats, cam)
+    slope = pr["slope"] if splat_depth == "affine" else np.zeros((len(pr["depth"]), 2))
     H, W = cam.height, cam.width
     vv, uu = np.mgrid[0:H, 0:W]
     tile_x, tile_y = uu // TILE, vv // TILE
@@ -162,9 +191,12 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
         done[idx] = d
         w = np.where(add, alpha * Tm, 0.0)
         cross = add & (Tm > MEDIAN_T) & (test_T <= MEDIAN_T)
-        median[idx[0][cross], idx[1][cross]] = pr["depth"][g]
+        z_px = pr["depth"][g] + slope[g, 0] * dx + slope[g, 1] * dy
+        median[idx[0][cross], idx[1][cross]] = z_px[cross]
         median_id[idx[0][cross], idx[1][cross]] = g
-        out[idx] += w[:, None] * vals[g]
+        vals_px = np.repeat(vals[g][None], len(dx), 0)
+        vals_px[:, 3] = z_px
+        out[idx] += w[:, None] * vals_px
         T[idx] = np.where(add, test_T, Tm)
         n_contrib[idx] += add
     color = out[..., :3]
