@@ -67,29 +67,30 @@ def project_backward_kernel(
             # conic -> 2D covariance
             Q = ti.Matrix([[cn[0], cn[1]], [cn[1], cn[2]]])
             GQ = ti.Matrix([[gs_[2], 0.5 * gs_[3]], [0.5 * gs_[3], gs_[4]]])
-            gm2x, gm2y = gs_[0], gs_[1]
-            w_z = ti.Vector([W[2, 0], W[2, 1], W[2, 2]])
-            Sw = Sigma @ w_z
-            h = ti.Vector([0.0, 0.0])
-            if ti.static(affine):
+            # (the slope's terms are separate blocks, so the centre depth compiles exactly as before: sharing
+            # expressions lets fast math reorder them)
+            if ti.static(affine):  # the slope Q s, s = Cov(u, z) = T Sigma w_z: dL/dQ = dL/dg s^T
+                s_uz = T @ (Sigma @ ti.Vector([W[2, 0], W[2, 1], W[2, 2]]))
                 gg = ti.Vector([gs_[10], gs_[11]])
-                s_uz = T @ Sw  # Cov(u, z); the slope is Q s_uz
-                sl = Q @ s_uz
                 GQ += 0.5 * (gg.outer_product(s_uz) + s_uz.outer_product(gg))
-                h = Q @ gg  # dL/ds_uz
-                gm2x -= sl[0] * gs_[9]
-                gm2y -= sl[1] * gs_[9]
             G2 = -(Q @ GQ @ Q)
             # 2D covariance -> 3D covariance and T
             G3 = T.transpose() @ G2 @ T
             GT = 2.0 * (G2 @ T @ Sigma)
-            if ti.static(affine):
+            if ti.static(affine):  # dL/ds = Q dL/dg, to T and Sigma
+                w_z = ti.Vector([W[2, 0], W[2, 1], W[2, 2]])
+                h = Q @ ti.Vector([gs_[10], gs_[11]])
                 Th = T.transpose() @ h
                 G3 += 0.5 * (Th.outer_product(w_z) + w_z.outer_product(Th))
-                GT += h.outer_product(Sw)
+                GT += h.outer_product(Sigma @ w_z)
             GJ = GT @ W.transpose()
 
             # camera-space mean: 2D mean, depth and J
+            gm2x, gm2y = gs_[0], gs_[1]
+            if ti.static(affine):  # z + g . (pixel - mean2d): -g dL/dz on the 2D mean
+                sl = Q @ (T @ (Sigma @ ti.Vector([W[2, 0], W[2, 1], W[2, 2]])))
+                gm2x -= sl[0] * gs_[9]
+                gm2y -= sl[1] * gs_[9]
             gp = ti.Vector([0.0, 0.0, 0.0])
             gp[0] += gm2x * fx / z
             gp[1] += gm2y * fy / z

@@ -90,7 +90,7 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
 
 
 def test_projection_matches_reference(arch):
-    from onlinepg_ti.kernels.project import project_kernel
+    from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
     from onlinepg_ti.mapping.rasterizer import _w2c
 
     rng = np.random.default_rng()
@@ -99,10 +99,13 @@ def test_projection_matches_reference(arch):
     ref = project_reference(g.means, g.log_scales, g.quats, cam)
     n = len(g)
     outs = [np.full((n, 2), np.nan, np.float32), np.full((n, 3), np.nan, np.float32), np.full(n, np.nan, np.float32),
-            np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32), np.full((n, 2), np.nan, np.float32)]
+            np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32)]
     project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                    cam.near, n, *outs)
-    mean2d, conic, depth, radius, rect, slope = outs
+    mean2d, conic, depth, radius, rect = outs
+    slope = np.full((n, 2), np.nan, np.float32)
+    depth_slope_kernel(g.means, g.log_scales, g.quats, _w2c(cam), cam.fx, cam.fy, cam.width, cam.height, n, radius,
+                       conic, slope)
     vis = ref["visible"]
     assert 20 < vis.sum() < n
     assert np.array_equal(radius > 0, vis)

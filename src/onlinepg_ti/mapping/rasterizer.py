@@ -208,7 +208,7 @@ class Rasterizer:
     def _project(self, g: GaussianParams, cam: Camera, w2c: np.ndarray):
         """Stage 1 (``kernels/project.py``): mean2d, conic, depth, radius, rect, depth slope, with one row at
         least."""
-        from onlinepg_ti.kernels.project import project_kernel
+        from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
 
         n = len(g)
         nb = max(n, 1)
@@ -218,10 +218,13 @@ class Rasterizer:
         depth = alloc(nb, np.float32)
         radius = alloc(nb, np.int32)
         rect = alloc((nb, 4), np.int32)
-        slope = alloc((nb, 2), np.float32)
+        slope = (alloc if self.config.affine else np.zeros)((nb, 2), np.float32)  # read only where affine
         if n:
             project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy,
-                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect, slope)
+                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect)
+            if self.config.affine:
+                depth_slope_kernel(g.means, g.log_scales, g.quats, w2c, cam.fx, cam.fy, cam.width, cam.height, n,
+                                   radius, conic, slope)
         return mean2d, conic, depth, radius, rect, slope
 
     def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
