@@ -285,6 +285,16 @@ def ensure_apartment(work: Path, dim: int, fresh: bool) -> Path:
     return apt
 
 
+REDWOOD = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"  # the real frames issue 4 names
+
+
+def room_and_redwood(work: Path, dim: int, fresh: bool) -> list:
+    """[("room", its scene), ("redwood", the real frames)], the second only where ../shared has them: the two
+    scenes the settings sections run each setting on."""
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    return [("room", room)] + ([("redwood", REDWOOD)] if REDWOOD.is_dir() else [])
+
+
 def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
     rows = {}
@@ -315,7 +325,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
     rows["room_full_res"] = _mapping_run(room, work / "runs" / "mapping_room_full_res", "--set",
                                          "mapping.render_scale=1.0")
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    red = REDWOOD
     if red.is_dir():
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
         rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
@@ -548,9 +558,7 @@ STRIDES = (4, 3, 2)  # mapping.insert_stride: the default, then denser
 
 def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4's depth targets against the insertion density: room and Redwood at each ``STRIDES``, in one run."""
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
-    sources = [("room", room)] + ([("redwood", red)] if red.is_dir() else [])
+    sources = room_and_redwood(work, dim, fresh)
     rows = {}
     for key, src in sources:
         for k in STRIDES:
@@ -585,7 +593,7 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4's open choices in one run: the stretch bound's clearance (``CLEARANCES``) on the room, Redwood
     and the apartment (where the bound was found), and the loss's depth reading ``expected`` on Redwood."""
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    red = REDWOOD
     apt = ensure_apartment(work, dim, fresh)
     sources = [("room", room, CLEARANCES)] + ([("redwood", red, CLEARANCES)] if red.is_dir() else [])
     # the apartment's 1000 frames take ~10 min a run: the default and its two neighbours only (0 = the unbounded
@@ -627,7 +635,7 @@ def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
 
     archs = [a for a in ("cpu", "vulkan", "cuda") if a in backend.available()]
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
+    red = REDWOOD
     sources = {"room": room, "redwood": red}
     rows = {}
     for arch in archs:  # the cpu runs first: their times are not shared with a slow software-Vulkan run
@@ -899,9 +907,8 @@ def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
     """The per-pixel depth of a splat (``raster.splat_depth``, docs/rasterizer.md) on the room and Redwood, both
     settings of each scene in this one run, and on the room where the depth error sits against the noise-free
     depth, for each map and for the centre-trained map read with the affine depth."""
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
-    sources = [("room", room)] + ([("redwood", red)] if red.is_dir() else [])
+    sources = room_and_redwood(work, dim, fresh)
+    room = sources[0][1]
     rows = {}
     for key, src in sources:
         for mode in SPLAT_DEPTHS:
@@ -946,10 +953,7 @@ def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
 def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Free-space pruning (``mapping.free_space_prune``, mapping/free_space.py) on the room, Redwood and the
     apartment, whose depth ghosts it is for: every mode of each scene in this one run."""
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"
-    apt = ensure_apartment(work, dim, fresh)
-    sources = [("room", room)] + ([("redwood", red)] if red.is_dir() else []) + [("apartment", apt)]
+    sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh))]
     rows = {}
     for key, src in sources:
         for mode in FREE_SPACE_MODES:
