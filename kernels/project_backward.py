@@ -67,28 +67,30 @@ def project_backward_kernel(
             # conic -> 2D covariance
             Q = ti.Matrix([[cn[0], cn[1]], [cn[1], cn[2]]])
             GQ = ti.Matrix([[gs_[2], 0.5 * gs_[3]], [0.5 * gs_[3], gs_[4]]])
-            # (the slope's terms are separate blocks, so the centre depth compiles exactly as before: sharing
-            # expressions lets fast math reorder them)
-            if ti.static(affine):  # the slope Q s, s = Cov(u, z) = T Sigma w_z: dL/dQ = dL/dg s^T
-                s_uz = T @ (Sigma @ ti.Vector([W[2, 0], W[2, 1], W[2, 2]]))
-                gg = ti.Vector([gs_[10], gs_[11]])
-                GQ += 0.5 * (gg.outer_product(s_uz) + s_uz.outer_product(gg))
             G2 = -(Q @ GQ @ Q)
             # 2D covariance -> 3D covariance and T
             G3 = T.transpose() @ G2 @ T
             GT = 2.0 * (G2 @ T @ Sigma)
-            if ti.static(affine):  # dL/ds = Q dL/dg, to T and Sigma
-                w_z = ti.Vector([W[2, 0], W[2, 1], W[2, 2]])
-                h = Q @ ti.Vector([gs_[10], gs_[11]])
-                Th = T.transpose() @ h
-                G3 += 0.5 * (Th.outer_product(w_z) + w_z.outer_product(Th))
-                GT += h.outer_product(Sigma @ w_z)
             GJ = GT @ W.transpose()
 
             # camera-space mean: 2D mean, depth and J
             gm2x, gm2y = gs_[0], gs_[1]
-            if ti.static(affine):  # z + g . (pixel - mean2d): -g dL/dz on the 2D mean
-                sl = Q @ (T @ (Sigma @ ti.Vector([W[2, 0], W[2, 1], W[2, 2]])))
+            # The slope's terms, in one block after the centre depth's (left as they were, so the centre depth
+            # compiles exactly as before: sharing expressions lets fast math reorder them). g = Q s with
+            # s = Cov(u, z) = T Sigma w_z: dL/dQ = dL/dg s^T goes to Sigma' as the conic's gradient does
+            # (-Q . Q, then T^T . T to Sigma and 2 . T Sigma to T); dL/ds = Q dL/dg to T and Sigma; and the
+            # pixel depth z + g . (pixel - mean2d) puts -g dL/dz on the 2D mean.
+            if ti.static(affine):
+                w_z = ti.Vector([W[2, 0], W[2, 1], W[2, 2]])
+                Sw = Sigma @ w_z
+                s_uz = T @ Sw
+                gg = ti.Vector([gs_[10], gs_[11]])
+                G2s = -(Q @ (0.5 * (gg.outer_product(s_uz) + s_uz.outer_product(gg))) @ Q)
+                h = Q @ gg
+                Th = T.transpose() @ h
+                G3 += T.transpose() @ G2s @ T + 0.5 * (Th.outer_product(w_z) + w_z.outer_product(Th))
+                GJ += (2.0 * (G2s @ T @ Sigma) + h.outer_product(Sw)) @ W.transpose()
+                sl = Q @ s_uz
                 gm2x -= sl[0] * gs_[9]
                 gm2y -= sl[1] * gs_[9]
             gp = ti.Vector([0.0, 0.0, 0.0])
