@@ -40,7 +40,9 @@ mapping:
   depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
                             # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
   depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
-  depth_eval: median     # the depth the map outputs (quality.json's depth_l1_cm, render's PNG); same choices
+  depth_eval: surface    # the depth the map outputs (quality.json's depth_l1_cm, render's PNG): as above, or surface,
+  depth_surface_band: 0.10      # ... the mean depth of the Gaussians within max(0.10 m,
+  depth_surface_band_rel: 0.05  # ... 5 % of it) of the median depth
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
   lr_position: 0.00015
   lr_opacity: 0.05

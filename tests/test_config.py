@@ -42,6 +42,8 @@ def test_packaged_configs_resolve_by_name():
     ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
     ("raster.near=0", "raster.near must be > 0"),
     ("raster.splat_depth=plane", "must be one of"),
+    ("mapping.depth_render=surface", "must be one of"),  # an output reading only: it has no backward
+    ("mapping.depth_surface_band=-0.1", "depth_surface_band and depth_surface_band_rel must be >= 0"),
     ("novalue", "expected key=value"),
 ])
 def test_bad_overrides_are_clear(bad, words):

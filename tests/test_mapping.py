@@ -622,6 +622,13 @@ def test_view_quality_reads_the_depth_asked_for():
     assert q["depth_l1_cm"] == pytest.approx(q["depth_l1_cm_median"]) == pytest.approx(want, rel=1e-4)
     assert q["depth_l1_cm_normalized"] > q["depth_l1_cm_median"]
     assert view_quality(out, rgb, depth, depth_read="normalized")["depth_l1_cm"] == q["depth_l1_cm_normalized"]
+    assert "depth_l1_cm_surface" not in q  # a render without its surface depth
+    surface = np.where(median > 0, depth - 0.02, 0.0).astype(np.float32)  # 2 cm off where there is a median
+    q_s = view_quality(RenderOutput(out.color, summed, alpha, median=median, surface=surface), rgb, depth,
+                       depth_read="surface")
+    assert q_s["depth_l1_cm"] == q_s["depth_l1_cm_surface"] == pytest.approx((first_row + 0.02 * (H - 1) * W)
+                                                                             / (H * W) * 100, rel=1e-4)
+    assert q_s["depth_l1_cm_median"] == q["depth_l1_cm_median"]
     plain = RenderOutput(out.color, summed, alpha)
     assert "depth_l1_cm_median" not in view_quality(plain, rgb, depth, depth_read="normalized")
     with pytest.raises(ValueError, match="median"):

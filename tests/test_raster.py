@@ -89,6 +89,80 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
                    np.zeros((45, 61), np.float32))
 
 
+@pytest.mark.parametrize("splat_depth", ["centre", "affine"])
+@pytest.mark.parametrize("forward", ["rows", "pixels"])
+def test_surface_depth_matches_reference(arch, forward, splat_depth):
+    """The surface depth (mean depth of the composited Gaussians within a band of the median depth) against
+    the float64 reference, for a band that takes in most of a pixel's Gaussians and one that leaves most out."""
+    rng = np.random.default_rng()
+    g = random_gaussians(rng, 150)
+    pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
+    cam = small_camera(W=61, H=45, pose=pose)
+    r = Rasterizer(RasterConfig(forward=forward, splat_depth=splat_depth))
+    for band in ((0.3, 0.0), (0.02, 0.01)):
+        ref = render_reference(*as64(g), cam, splat_depth=splat_depth, surface_band=band)
+        out = r.render(g, cam, median=True, surface=band)
+        has = ref["median_id"] >= 0
+        assert has.mean() > 0.2
+        slot = out.ctx["median_slot"]
+        same = np.where(slot >= 0, out.ctx["gauss_ids"][np.maximum(slot, 0)], -1) == ref["median_id"]
+        assert same.mean() >= 0.999
+        np.testing.assert_array_equal(out.surface[~has & same], 0.0)  # no median, no surface
+        np.testing.assert_allclose(out.surface[same], ref["surface"][same], rtol=2e-5, atol=2e-6)
+        # the band really does leave Gaussians out of some pixels, and keeps more than the median in others
+        normalized = ref["depth"] / np.maximum(ref["alpha"], 1e-12)
+        assert np.mean(np.abs(ref["surface"] - normalized)[has] > 1e-3) > 0.1
+        assert np.mean(np.abs(ref["surface"] - ref["median"])[has] > 1e-4) > 0.1
+
+
+def test_surface_depth_reads_the_near_surface_at_an_edge(arch):
+    """A near layer of flat Gaussians (noisy depths around 1 m) half over a far one (2 m): where a pixel blends
+    the two, the surface depth is the near layer's weighted mean depth, and the normalized reading lies between
+    the layers."""
+    from onlinepg_ti.mapping.rasterizer import rendered_depth
+
+    rng = np.random.default_rng()
+    cam = small_camera(64, 48)
+    layers = []
+    for z0, noise, xs, logit in ((1.0, 0.01, np.linspace(-0.3, 0.0, 13), 0.0), (2.0, 0.0, np.linspace(-0.8, 0.8, 33), 3.0)):
+        X, Y = (a.ravel() for a in np.meshgrid(xs, np.linspace(-0.6, 0.6, 25) * z0 / 2))
+        n = len(X)
+        z = z0 + rng.normal(0, noise, n) if noise else np.full(n, z0)
+        layers.append((np.column_stack([X * z0 / 2, Y, z]), np.log(np.tile([0.03, 0.03, 0.002], (n, 1)) * z0),
+                       np.tile([1.0, 0, 0, 0], (n, 1)), np.full(n, logit), rng.uniform(0, 1, (n, 3))))
+    g = GaussianParams.cast(*(np.concatenate(parts) for parts in zip(*layers)))
+    out = Rasterizer().render(g, cam, median=True, surface=(0.10, 0.05))
+    near_T = render_reference(*(np.asarray(a, np.float64)[:len(layers[0][0])] for a in as64(g)), cam)
+    blend = (near_T["alpha"] > 0.6) & (near_T["alpha"] < 0.99)  # the near layer alone leaves T for the far one
+    assert blend.sum() > 50
+    surf = rendered_depth(out, "surface")
+    near_mean = near_T["depth"] / np.maximum(near_T["alpha"], 1e-12)  # the near layer's own weighted mean depth
+    np.testing.assert_allclose(surf[blend], near_mean[blend], atol=1e-5)
+    normalized = rendered_depth(out, "normalized")
+    assert (normalized[blend] > near_mean[blend] + 0.01).mean() > 0.9  # pulled towards the far layer
+
+
+def test_surface_depth_needs_the_median(arch):
+    from onlinepg_ti.mapping.rasterizer import l1_rgbd_loss, rendered_depth
+
+    g = random_gaussians(np.random.default_rng(), 50)
+    cam = small_camera()
+    r = Rasterizer()
+    with pytest.raises(ValueError, match="median"):
+        r.render(g, cam, surface=(0.1, 0.05))
+    plain = r.render(g, cam, median=True)
+    with pytest.raises(ValueError, match="surface depth"):
+        rendered_depth(plain, "surface")
+    with pytest.raises(ValueError, match="median"):
+        r.surface_depth(r.render(g, cam))
+    with pytest.raises(ValueError, match="loss can read"):  # no backward: outputs only
+        l1_rgbd_loss(plain, np.zeros((48, 64, 3)), np.ones((48, 64)), depth_render="surface")
+    r.surface_depth(plain)
+    hole = plain.median <= 0
+    assert hole.any() and (~hole).any()
+    np.testing.assert_array_equal(rendered_depth(plain, "surface")[hole], rendered_depth(plain, "normalized")[hole])
+
+
 def test_projection_matches_reference(arch):
     from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
     from onlinepg_ti.mapping.rasterizer import _w2c

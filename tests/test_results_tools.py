@@ -46,8 +46,8 @@ def test_arch_gaps_compare_each_arch_with_the_cpu_map():
     from make_results import arch_gaps
 
     def run(kf_psnr, nkf_psnr, kf_cm, nkf_cm, n):
-        return {"quality": {"keyframes": {"psnr": kf_psnr, "depth_l1_cm": kf_cm},
-                            "non_keyframes": {"psnr": nkf_psnr, "depth_l1_cm": nkf_cm}},
+        return {"quality": {"keyframes": {"psnr": kf_psnr, "depth_l1_cm_median": kf_cm},
+                            "non_keyframes": {"psnr": nkf_psnr, "depth_l1_cm_median": nkf_cm}},
                 "timings": {"gaussians": n}}
 
     rows = {"room/cpu": run(34.0, 19.0, 2.0, 20.0, 1000), "room/vulkan": run(34.1, 18.7, 2.05, 19.9, 996),

@@ -42,10 +42,12 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
     # even this short schedule at a quarter resolution reproduces the views it mapped
     assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
-    # the headline depth L1 reads the depth the map outputs (mapping.depth_eval, default median); every
-    # reading is there, and the median does not blend across depth edges as the normalized reading does
-    assert q["keyframes"]["depth_l1_cm"] == q["keyframes"]["depth_l1_cm_median"]
+    # the headline depth L1 reads the depth the map outputs (mapping.depth_eval, default surface); every
+    # reading is there, and neither the median nor the surface depth blends across depth edges as the
+    # normalized reading does
+    assert q["keyframes"]["depth_l1_cm"] == q["keyframes"]["depth_l1_cm_surface"]
     assert q["keyframes"]["depth_l1_cm_median"] < q["keyframes"]["depth_l1_cm_normalized"]
+    assert 0 < q["keyframes"]["depth_l1_cm_surface"] < q["keyframes"]["depth_l1_cm_normalized"]
     assert all(f["depth_l1_cm_expected"] >= f["depth_l1_cm_normalized"] - 1.0 for f in q["keyframes"]["frames"])
     assert all(r["behind"] >= 0 for r in per)
     assert all(0 < r["map_wide_s"] < r["optimize_s"] for r in per), per

@@ -74,7 +74,8 @@ def main() -> int:
         f = seq.load(r["frame"])
         clean = raycast(f.pose, f.intrinsics, prims)[0]
         valid = f.depth > 0
-        out = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True)
+        out = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True,
+                         surface=(mcfg.depth_surface_band, mcfg.depth_surface_band_rel))
         d = rendered_depth(out, mcfg.depth_eval, mcfg.depth_alpha_floor)
         flat = valid & ~depth_edges(clean)
         pixels += valid.sum()

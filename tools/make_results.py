@@ -170,11 +170,16 @@ def _mapping_run(src: Path, run: Path, *extra) -> dict:
     return {"timings": t, "quality": q}
 
 
+SETTINGS_DEPTH = "depth_l1_cm_median"  # the reading the settings sections compare (the default output until
+#                                       the surface depth became it; the mapping section has every reading)
+
+
 def quality_cells(run: dict) -> str:
-    """A run's keyframes PSNR | depth L1 | non-keyframes PSNR | depth L1 | FPS, as the settings tables print them."""
+    """A run's keyframes PSNR | depth L1 | non-keyframes PSNR | depth L1 | FPS, as the settings tables print them
+    (depth L1: the median reading, ``SETTINGS_DEPTH``)."""
     t, q = run["timings"], run["quality"]
     kf, nk = q["keyframes"], q["non_keyframes"]
-    return (f"{kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | {nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | "
+    return (f"{kf['psnr']:.2f} | {kf[SETTINGS_DEPTH]:.2f} | {nk['psnr']:.2f} | {nk[SETTINGS_DEPTH]:.2f} | "
             f"{t['fps']:.2f}")
 
 
@@ -238,6 +243,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
         run_cfg.raster.splat_depth = splat_depth
     ras = Rasterizer(RasterConfig.from_settings(run_cfg.raster))  # the run's splat depth (or the one asked)
     floor_of = run_cfg.mapping.depth_alpha_floor
+    band = (run_cfg.mapping.depth_surface_band, run_cfg.mapping.depth_surface_band_rel)
     out = {}
     for view in ("keyframes", "non_keyframes"):
         acc = {mode: {k: [] for k in ("obs", "err", "edge", "flat", "signed", "tz")} for mode in readings}
@@ -246,7 +252,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
             f = seq.load(r["frame"])
             clean = raycast(f.pose, f.intrinsics, prims)[0]
             valid = f.depth > 0
-            out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True)
+            out_r = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True, surface=band)
             edge = depth_edges(clean)
             flat = valid & ~edge
             floor.append(np.abs(f.depth[valid] - clean[valid]).mean() * 100)
@@ -300,7 +306,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     rows = {}
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
     rows["room"] = _mapping_run(room, work / "runs" / "mapping_room")
-    rows["room"]["clean"] = clean_depth_check(room, work / "runs" / "mapping_room", rows["room"]["quality"])
+    rows["room"]["clean"] = clean_depth_check(room, work / "runs" / "mapping_room", rows["room"]["quality"],
+                                              ("surface", "median", "normalized"))
     prof_json = work / "runs" / "profile_room.json"
     print("$ python tools/profile_kernels.py --json", prof_json, "-- run", room, "...", flush=True)
     subprocess.run([sys.executable, str(ROOT / "tools" / "profile_kernels.py"), "--json", str(prof_json), "--", "run",
@@ -369,15 +376,18 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
              "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
              "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the map "
-             "outputs (`mapping.depth_eval`, default `median`: the depth of the Gaussian that takes a pixel's "
-             "transmittance across 0.5; where the silhouette stays below 0.5, the normalized reading); "
+             "outputs (`mapping.depth_eval`, default `surface`: the weighted mean depth of the Gaussians a pixel "
+             "composites within max(10 cm, 5 %) of its median depth; where the silhouette stays below 0.5, the "
+             "normalized reading); *median read* is the median depth itself, the depth of the Gaussian that takes "
+             "a pixel's transmittance across 0.5 (the default output before the surface depth, and the reading "
+             "the settings sections below compare); "
              "*normalized read* is the same map read as its loss reads it by default (`mapping.depth_render`: "
              "the depth sum w_i z_i over max(silhouette, 0.5)), *expected read* as SplaTAM and MonoGS render "
              "depth, the sum w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, normalized read (cm) | depth L1, expected "
-             "read (cm) | coverage | seen by a keyframe | PSNR covered (dB) | PSNR, SplaTAM protocol (dB) | PSNR if "
-             "seen exact (dB) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, median read (cm) | depth L1, normalized read "
+             "(cm) | depth L1, expected read (cm) | coverage | seen by a keyframe | PSNR covered (dB) | PSNR, "
+             "SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     names = {"room": SCENE_NAMES["room"],
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
@@ -400,7 +410,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         for view in ("keyframes", "non_keyframes"):
             q = rows[key]["quality"][view]
             lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
-                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_normalized']:.2f} | "
+                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_median']:.2f} | {q['depth_l1_cm_normalized']:.2f} | "
                          f"{q['depth_l1_cm_expected']:.2f} | "
                          f"{100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
                          f"{q['psnr_covered']:.2f} | {q['psnr_depth_masked']:.2f} | "
@@ -411,7 +421,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
               "tools/make_results.py), on the same views and pixels, and split at the depth edges of the "
               "noise-free depth (pixels within 2 px of a jump larger than max(5 cm, 3 %), `depth_edges`), where "
-              "a splat blends the near and the far surface; the default room map read both ways. *signed* = mean "
+              "a splat blends the near and the far surface; the default room map read three ways. *signed* = mean "
               "(rendered - noise-free); *T x depth* = mean of the transmittance left after compositing times the "
               "depth: how far the expected depth sum w_i z_i would fall short of the surface (the bias the "
               "normalized reading removes):", "",
@@ -569,8 +579,8 @@ def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
              f"`mapping.insert_stride` = {STRIDES[0]}), with a Gaussian inserted at every k-th unexplained depth "
              "pixel in x and y (`--set mapping.insert_stride=k`; sigma = k x depth / f, so denser insertion also "
              "means smaller Gaussians). All runs of a scene in this one section, so their speeds compare. Quality "
-             "at the full 640x480 on 10 keyframes and 10 frames between keyframes; the targets are PSNR >= 25 / 22 "
-             "dB, depth L1 <= 2 cm, >= 2 FPS on the room.", "",
+             "at the full 640x480 on 10 keyframes and 10 frames between keyframes, depth L1 = the median reading; the "
+             "targets are PSNR >= 25 / 22 dB, depth L1 <= 2 cm, >= 2 FPS on the room.", "",
              "| scene | insert_stride | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
              "| non-keyframes depth L1 (cm) | FPS | optimise s per keyframe |", "|---|---|---|---|---|---|---|---|---|"]
     for key, _ in sources:
@@ -662,7 +672,7 @@ def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
             t, q = r["timings"], r["quality"]
             k, n = q["keyframes"], q["non_keyframes"]
             lines.append(f"| {label} | {arch} | {t['keyframes']} | {t['gaussians']} | {k['psnr']:.2f} | "
-                         f"{k['depth_l1_cm']:.2f} | {n['psnr']:.2f} | {n['depth_l1_cm']:.2f} | {t['wall_s']:.1f} | "
+                         f"{k[SETTINGS_DEPTH]:.2f} | {n['psnr']:.2f} | {n[SETTINGS_DEPTH]:.2f} | {t['wall_s']:.1f} | "
                          f"{t['fps']:.2f} | {t['stages_s']['optimize']:.1f} |")
     gaps = arch_gaps(rows)
     if gaps:
@@ -690,7 +700,7 @@ def arch_gaps(rows: dict) -> dict:
         d = lambda view, m: abs(r["quality"][view][m] - ref["quality"][view][m])
         views = ("keyframes", "non_keyframes")
         gaps[(key, arch)] = {"psnr_db": max(d(v, "psnr") for v in views),
-                             "depth_cm": max(d(v, "depth_l1_cm") for v in views),
+                             "depth_cm": max(d(v, SETTINGS_DEPTH) for v in views),
                              "gaussians": r["timings"]["gaussians"] - ref["timings"]["gaussians"]}
     return gaps
 

@@ -92,8 +92,12 @@ class MappingConfig:
     # does not say; docs/mapping.md
     depth_render: str = "normalized"
     depth_alpha_floor: float = 0.5
-    # the depth the map outputs: quality.json's depth_l1_cm and `onlinepg-ti render`'s depth PNG (same choices)
-    depth_eval: str = "median"
+    # the depth the map outputs: quality.json's depth_l1_cm and `onlinepg-ti render`'s depth PNG (the same
+    # choices, or "surface": the weighted mean depth of the Gaussians within max(depth_surface_band,
+    # depth_surface_band_rel x depth) of the median depth, reference.raster.surface_depth_band)
+    depth_eval: str = "surface"
+    depth_surface_band: float = 0.10
+    depth_surface_band_rel: float = 0.05
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
     lr_position: float = 0.00015
     lr_opacity: float = 0.05
@@ -207,7 +211,7 @@ _CHOICES = {
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
     ("mapping", "depth_render"): {"expected", "normalized", "median"},
-    ("mapping", "depth_eval"): {"expected", "normalized", "median"},
+    ("mapping", "depth_eval"): {"expected", "normalized", "median", "surface"},
     ("mapping", "insert_shape"): {"surface", "isotropic"},
     ("mapping", "insert_depth"): {"pixel", "plane"},
     ("mapping", "free_space_prune"): {"none", "own", "batch"},
@@ -331,6 +335,8 @@ def validate(cfg: Config) -> None:
         (cfg.mapping.insert_stretch_clearance >= 0, "mapping.insert_stretch_clearance must be >= 0"),
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
         (0.0 < cfg.mapping.depth_alpha_floor <= 1.0, "mapping.depth_alpha_floor must be in (0, 1]"),
+        (cfg.mapping.depth_surface_band >= 0 and cfg.mapping.depth_surface_band_rel >= 0,
+         "mapping.depth_surface_band and depth_surface_band_rel must be >= 0"),
         (cfg.mapping.depth_cull_margin >= 0 and cfg.mapping.depth_cull_margin_rel >= 0,
          "mapping.depth_cull_margin and depth_cull_margin_rel must be >= 0"),
         (cfg.mapping.depth_cull_window >= 1 and cfg.mapping.depth_cull_window % 2 == 1,

@@ -59,8 +59,9 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
             raise DataError(Path(data), f"frame {i} out of range: the sequence has {len(seq)} frames "
                                         f"(stride {cfg.input.stride}, max_frames {cfg.input.max_frames})")
         f = seq.load(i)
-        o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True)
         m = cfg.mapping  # the depth the run's map outputs
+        o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True,
+                     surface=(m.depth_surface_band, m.depth_surface_band_rel))
         files = write_render_pngs(out_dir, f.stem, o.color, rendered_depth(o, m.depth_eval, m.depth_alpha_floor),
                                   o.alpha)
         q = view_quality(o, f.rgb, f.depth, depth_read=m.depth_eval, alpha_floor=m.depth_alpha_floor)

@@ -382,8 +382,10 @@ class GaussianMapper:
 
     # -- use -----------------------------------------------------------------------------------------------
     def render(self, cam: Camera, median: bool = True) -> RenderOutput:
-        """The map at ``cam``, with its median depth unless ``median`` is False."""
-        return self.rasterizer.render(self.store.params(), cam, median=median)
+        """The map at ``cam``, with its median and surface depths unless ``median`` is False (the readings of
+        ``mapping.depth_eval``)."""
+        band = (self.cfg.depth_surface_band, self.cfg.depth_surface_band_rel) if median else None
+        return self.rasterizer.render(self.store.params(), cam, median=median, surface=band)
 
     def state_dict(self) -> Dict[str, np.ndarray]:
         d = {f"store/{k}": v for k, v in self.store.state_dict().items()}

@@ -5,7 +5,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .rasterizer import DEPTH_RENDERS, Camera, RenderOutput, rendered_depth
+from .rasterizer import DEPTH_READS, Camera, RenderOutput, rendered_depth
 
 SEEN_TOLERANCE_M = 0.05  # a keyframe saw a point if its depth there agrees within max(5 cm, 3 % of the depth)
 SEEN_TOLERANCE_REL = 0.03
@@ -79,12 +79,13 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Op
     perfect wherever a keyframe looked would score, its other pixels as they are (a map can cover a few
     unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it).
     ``depth_l1_cm`` reads the depth the map outputs (``rendered_depth(out, depth_read, alpha_floor)``, the
-    run's ``mapping.depth_eval``); ``depth_l1_cm_expected``, ``_normalized`` and ``_median`` give each reading
-    (the median where the render has one)."""
+    run's ``mapping.depth_eval``); ``depth_l1_cm_expected``, ``_normalized``, ``_median`` and ``_surface``
+    give each reading (the last two where the render has them)."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5
     valid = depth > 0
-    modes = [m for m in DEPTH_RENDERS if m != "median" or out.median is not None]
+    rendered = {"median": out.median, "surface": out.surface}  # the readings a render has only when asked
+    modes = [m for m in DEPTH_READS if rendered.get(m, True) is not None]
     l1 = {mode: depth_l1_cm(rendered_depth(out, mode, alpha_floor), depth) for mode in modes}
     if depth_read not in l1:
         rendered_depth(out, depth_read)  # names the valid choices, or says the render has no median
@@ -104,7 +105,7 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
     if not rows:
         return {"views": 0}
     keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized",
-                        "depth_l1_cm_median", "coverage",
+                        "depth_l1_cm_median", "depth_l1_cm_surface", "coverage",
                         "psnr_covered", "psnr_depth_masked", "kf_seen", "psnr_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered

@@ -16,7 +16,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..errors import ConfigError
-from ..reference.raster import BIN, SPLAT_DEPTHS, Camera
+from ..reference.raster import BIN, SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL, Camera
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
            "loss_and_backward"]
@@ -120,6 +120,7 @@ class RenderOutput:
     alpha: np.ndarray  # (H, W) 1 - final T
     features: Optional[np.ndarray] = None  # (H, W, F)
     median: Optional[np.ndarray] = None  # (H, W) depth of the Gaussian taking T across MEDIAN_T; 0 = none
+    surface: Optional[np.ndarray] = None  # (H, W) Rasterizer.surface_depth, where asked for; 0 = no median
     # saved for backward
     ctx: dict = field(default_factory=dict, repr=False)
 
@@ -258,9 +259,12 @@ class Rasterizer:
         return walked
 
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None,
-               median: bool = False) -> RenderOutput:
-        """Colour, expected depth, silhouette, ``features`` (N, F) composited if given, and with ``median``
-        the median depth (``RenderOutput.median``; None otherwise: it slows the CPU forward by about a fifth)."""
+               median: bool = False, surface: Optional[Tuple[float, float]] = None) -> RenderOutput:
+        """Colour, expected depth, silhouette, ``features`` (N, F) composited if given, with ``median`` the
+        median depth (``RenderOutput.median``; None otherwise: it slows the CPU forward by about a fifth), and
+        with ``surface`` = (band, band_rel) (which needs ``median``) the surface depth (``surface_depth``)."""
+        if surface is not None and not median:
+            raise ValueError("render(surface=...) needs median=True: the surface depth is found around the median")
         from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
 
         n = len(g)
@@ -296,8 +300,30 @@ class Rasterizer:
         ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
                    tile_count=tile_count, gauss_ids=gauss_ids, tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last,
                    pairs=pairs, pair_slot=pair_slot, offset_end=offset_end, median_slot=median_slot)
-        return RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, median_img if median else None,
-                            ctx)
+        out = RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, median_img if median else None,
+                           ctx=ctx)
+        if surface is not None:
+            self.surface_depth(out, *surface)
+        return out
+
+    def surface_depth(self, out: RenderOutput, band: float = SURFACE_BAND,
+                      band_rel: float = SURFACE_BAND_REL) -> np.ndarray:
+        """The surface depth of a render with its median (``kernels/surface_depth.py``; oracle:
+        ``reference.raster.surface_depth_band``): per pixel, the weighted mean depth of the Gaussians it
+        composites within max(band, band_rel x median) of its median depth; 0 where it has no median. Also
+        kept as ``out.surface``, which ``rendered_depth(out, "surface")`` reads."""
+        from onlinepg_ti.kernels.surface_depth import surface_depth_kernel
+
+        if out.median is None:
+            raise ValueError("the surface depth needs a render with its median depth (render(..., median=True))")
+        c = out.ctx
+        surface = np.zeros(out.median.shape, np.float32)
+        if c["pairs"]:
+            surface_depth_kernel(c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], c["last"],
+                                 np.ascontiguousarray(out.median, np.float32), float(band), float(band_rel), surface,
+                                 self.config.affine)
+        out.surface = surface
+        return surface
 
     def backward(self, out: RenderOutput, grad_color: np.ndarray, grad_depth: np.ndarray,
                  grad_alpha: Optional[np.ndarray] = None, grad_median: Optional[np.ndarray] = None) -> Gradients:
@@ -349,7 +375,8 @@ class Rasterizer:
         return Gradients.from_packed(g_geo[:n], g_screen[:n])
 
 
-DEPTH_RENDERS = ("expected", "normalized", "median")
+DEPTH_RENDERS = ("expected", "normalized", "median")  # the readings a loss can train on
+DEPTH_READS = DEPTH_RENDERS + ("surface",)  # ... and those a map's outputs can give (no backward for surface)
 
 
 def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float = 0.5) -> np.ndarray:
@@ -364,14 +391,22 @@ def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float
     and RaDe-GS's median depth), so a pixel that blends a near and a far surface at a depth edge reads one
     of them rather than a depth between the two that neither has; where the silhouette stays below 0.5 the
     pixel has no median and reads ``normalized`` (our choice: the hole's loss then still asks for opacity).
+    ``surface`` (outputs only): the weighted mean depth of the Gaussians within a band around the median
+    depth (``Rasterizer.surface_depth``, which must have been run on ``out``), ``normalized`` where there is
+    no median: one surface, as the median, with several Gaussians' noise averaged, as the normalized reading.
     """
     if mode == "expected":
         return out.depth
-    if mode not in DEPTH_RENDERS:
-        raise ValueError(f"depth render must be one of {DEPTH_RENDERS}, got {mode!r}")
+    if mode not in DEPTH_READS:
+        raise ValueError(f"depth reading must be one of {DEPTH_READS}, got {mode!r}")
     normalized = out.depth / np.maximum(out.alpha, alpha_floor)
     if mode == "normalized":
         return normalized
+    if mode == "surface":
+        if out.surface is None:
+            raise ValueError("this render has no surface depth (RenderOutput.surface is None: "
+                             "Rasterizer.surface_depth(out) computes it)")
+        return np.where(out.surface > 0, out.surface, normalized)
     if out.median is None:
         raise ValueError("this render has no median depth (RenderOutput.median is None: render(..., median=True))")
     return np.where(out.median > 0, out.median, normalized)
@@ -397,6 +432,8 @@ def l1_rgbd_loss(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, alpha: f
     depth sum and A the silhouette, so dL/dN = dL/dD / max(A, floor) and dL/dA = -dL/dD D / A where A > floor;
     for "median", dL/dmedian = dL/dD where the pixel has a median and the normalized terms elsewhere.
     """
+    if depth_render not in DEPTH_RENDERS:
+        raise ValueError(f"a loss can read the depth as one of {DEPTH_RENDERS}, got {depth_render!r}")
     dc = out.color - rgb
     valid = depth > 0
     nv = max(int(valid.sum()), 1)

@@ -35,6 +35,11 @@ MEDIAN_T = 0.5
 # every pixel it covers (graphdeco, SplaTAM), or "affine", z + g . (pixel - mean2d) with g its depth slope
 # (``depth_slope``), so a splat lying on a tilted surface reads that surface's depth across its footprint.
 SPLAT_DEPTHS = ("centre", "affine")
+# The surface depth of a pixel (``surface_depth_band``): the weighted mean depth of the Gaussians it composites
+# within max(SURFACE_BAND, SURFACE_BAND_REL x the median depth) of its median depth, the surface the median
+# found (the defaults of mapping.depth_surface_band and _rel; the same numbers as the depth cull's margin).
+SURFACE_BAND = 0.10
+SURFACE_BAND_REL = 0.05
 
 
 @dataclass
@@ -141,14 +146,32 @@ def sigmoid(x):
     return 1.0 / (1.0 + np.exp(-x))
 
 
+def surface_depth_band(w: np.ndarray, z: np.ndarray, median: np.ndarray, band: float = SURFACE_BAND,
+                       band_rel: float = SURFACE_BAND_REL) -> np.ndarray:
+    """The depth of the surface a pixel's median depth lies on: sum w_i z_i / sum w_i over the Gaussians i it
+    composites with |z_i - median| <= max(band, band_rel median); 0 where the pixel has no median (0).
+
+    ``w`` (K, P) and ``z`` (K, P): the compositing weights alpha_i T_i and depths of K Gaussians at P pixels (0
+    weight where one is not composited), ``median`` (P,). Not an equation of the paper (it says nothing of
+    how depth is read): our reading. The median picks one surface where a pixel blends two at a depth edge;
+    averaging that surface's Gaussians, not one of them, also averages the noise each carries, as the
+    normalized reading does away from edges, without its blend across them."""
+    lim = np.maximum(band, band_rel * median)[None]
+    on = (w > 0) & (np.abs(z - median[None]) <= lim)
+    sw = np.where(on, w, 0.0).sum(0)
+    sz = np.where(on, w * z, 0.0).sum(0)
+    return np.where((median > 0) & (sw > 0), sz / np.where(sw > 0, sw, 1.0), 0.0)
+
+
 def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Camera,
                      features: Optional[np.ndarray] = None, background: Optional[np.ndarray] = None,
-                     splat_depth: str = "centre") -> dict:
+                     splat_depth: str = "centre", surface_band: Optional[tuple] = None) -> dict:
     """Brute-force front-to-back compositing. Returns ``color`` (H, W, 3), ``depth`` (H, W) = sum w_i z_i
     (z_i the Gaussian's depth at the pixel: its centre's, or with ``splat_depth="affine"`` z + g . d),
     ``alpha`` (H, W), ``T`` (final transmittance), ``n_contrib`` (H, W), ``median`` (H, W), the depth of
     the Gaussian that takes T across MEDIAN_T (0 where T stays above it), ``median_id`` (H, W) that
-    Gaussian's index (-1), and ``features`` (H, W, F) if given."""
+    Gaussian's index (-1), ``features`` (H, W, F) if given, and with ``surface_band`` = (band, band_rel)
+    ``surface`` (H, W), ``surface_depth_band`` of each pixel's composited Gaussians."""
     if splat_depth not in SPLAT_DEPTHS:
         raise ValueError(f"splat_depth must be one of {SPLAT_DEPTHS}, got {splat_depth!r}")
     pr = project_reference(means, log_scales, quats, cam)
@@ -170,6 +193,7 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
     median_id = np.full((H, W), -1, np.int64)
     order = np.nonzero(pr["visible"])[0]
     order = order[np.argsort(pr["depth"][order], kind="stable")]
+    layers = []  # (pixels, w, z) per composited Gaussian, for the surface depth
     for g in order:
         x0, y0, x1, y1 = pr["rect"][g]
         m = (tile_x >= x0) & (tile_x < x1) & (tile_y >= y0) & (tile_y < y1) & ~done
@@ -197,6 +221,8 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
         vals_px = np.repeat(vals[g][None], len(dx), 0)
         vals_px[:, 3] = z_px
         out[idx] += w[:, None] * vals_px
+        if surface_band is not None:
+            layers.append((np.ravel_multi_index(idx, (H, W)), w, z_px))
         T[idx] = np.where(add, test_T, Tm)
         n_contrib[idx] += add
     color = out[..., :3]
@@ -206,4 +232,10 @@ def render_reference(means, log_scales, quats, opacity_logits, colors, cam: Came
                median_id=median_id)
     if features is not None:
         res["features"] = out[..., 4:]
+    if surface_band is not None:
+        wk = np.zeros((max(len(layers), 1), H * W))
+        zk = np.zeros_like(wk)
+        for k, (pix, w, z) in enumerate(layers):
+            wk[k, pix], zk[k, pix] = w, z
+        res["surface"] = surface_depth_band(wk, zk, median.ravel(), *surface_band).reshape(H, W)
     return res
