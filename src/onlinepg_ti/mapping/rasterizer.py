@@ -398,7 +398,7 @@ def rendered_depth(out: RenderOutput, mode: str = "expected", alpha_floor: float
     if mode == "expected":
         return out.depth
     if mode not in DEPTH_READS:
-        raise ValueError(f"depth reading must be one of {DEPTH_READS}, got {mode!r}")
+        raise ValueError(f"depth render must be one of {DEPTH_READS}, got {mode!r}")
     normalized = out.depth / np.maximum(out.alpha, alpha_floor)
     if mode == "normalized":
         return normalized
