@@ -916,7 +916,7 @@ def test_in_observed_free_space_matches_a_loop_on_random_gaussians():
     blocks = rng.uniform(1.5, 4.0, (K.height // 8, K.width // 8))  # surfaces 8 px wide, with depth edges
     depth = np.kron(blocks, np.ones((8, 8))).astype(np.float32)
     depth[rng.uniform(size=depth.shape) < 0.02] = 0.0
-    n = 3000
+    n = 6000  # about 265 in free space (40 seeds: 201 at least); 3000 gave 133 on average, 91 once in CI
     means = np.stack([rng.uniform(-2, 2, n), rng.uniform(-1.8, 2.5, n), rng.uniform(-0.5, 2.5, n)], 1)
     g = GaussianParams.cast(means, np.log(rng.uniform(0.005, 0.2, (n, 3))), rng.standard_normal((n, 4)),
                             np.zeros(n), np.zeros((n, 3)))
