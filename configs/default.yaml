@@ -55,6 +55,7 @@ raster:                 # the rasterizer (docs/rasterizer.md); auto = each arch'
   backward: auto        # auto | rows | tiles | pixels (rows on cpu, pixels elsewhere)
   sort: auto            # auto | ordered | heap (ordered on cpu, heap elsewhere)
   splat_depth: centre   # centre | affine: a Gaussian's depth at a pixel, its centre's z or z + slope . offset
+  bin_cull: ellipse     # ellipse | box: list a Gaussian only in bins its alpha >= 1/255 ellipse reaches, or in all its box meets
 window:
   size: 12              # keyframes in the sliding window
   step: 7               # keyframes between two window moves

@@ -172,6 +172,18 @@ def test_bench_raster_times_each_schedule(tmp_path, capsys):
     assert "pixels" in text and "tiles" in text
 
 
+def test_bench_raster_times_each_bin_cull(tmp_path, capsys):
+    """`bench raster --bin-cull ellipse box`: both in one run, the ellipse's lists shorter."""
+    code, text, err = run_cli(["bench", "raster", "--archs", "cpu", "--sizes", "64x48", "--gaussians", 500,
+                               "--repeat", 1, "--no-numpy", "--bin-cull", "ellipse", "box", "--json",
+                               tmp_path / "b.json"], capsys)
+    assert code == 0, err
+    rows = json.loads((tmp_path / "b.json").read_text())
+    assert [r["bin_cull"] for r in rows] == ["ellipse", "box"]
+    assert 0 < rows[0]["pairs"] < rows[1]["pairs"]
+    assert "ellipse" in text and " box " in text
+
+
 def test_run_keeps_the_map_when_gt_does_not_fit(clean_small, tmp_path, capsys):
     """A GT label missing from the vocabulary: `run` still succeeds (the map is fine), `eval` is the strict one."""
     scene = tmp_path / "scene"

@@ -42,6 +42,7 @@ def test_packaged_configs_resolve_by_name():
     ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
     ("raster.near=0", "raster.near must be > 0"),
     ("raster.splat_depth=plane", "must be one of"),
+    ("raster.bin_cull=circle", "must be one of"),
     ("mapping.depth_render=surface", "must be one of"),  # an output reading only: it has no backward
     ("mapping.depth_surface_band=-0.1", "depth_surface_band and depth_surface_band_rel must be >= 0"),
     ("novalue", "expected key=value"),
@@ -99,3 +100,7 @@ def test_raster_section_reaches_the_rasterizer():
     assert not RasterConfig().affine  # the centre depth is the default
     with pytest.raises(ValueError, match="splat_depth"):
         RasterConfig(splat_depth="plane")
+    assert RasterConfig.from_settings(load_config([], []).raster).bin_cull == "ellipse"  # the default
+    assert RasterConfig.from_settings(load_config([], ["raster.bin_cull=box"]).raster).bin_cull == "box"
+    with pytest.raises(ValueError, match="bin_cull"):
+        RasterConfig(bin_cull="circle")

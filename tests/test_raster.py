@@ -753,3 +753,70 @@ def test_ordered_binning_is_refused_where_it_breaks(arch):
     else:
         assert RasterConfig.from_settings(RasterSettings(sort="ordered")).resolved_sort() == "ordered"
     assert RasterConfig.from_settings(RasterSettings()).resolved_sort() == ("ordered" if arch == "cpu" else "heap")
+
+
+@pytest.mark.parametrize("sort", ["heap", "ordered"])
+def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
+    """raster.bin_cull=ellipse: each bin's list is the box list with entries dropped, in the same order; no
+    bin where some pixel centre lies in a Gaussian's alpha >= 1/255 ellipse (brute force, float64, unwidened
+    threshold) is dropped; pairs and slots stay consistent; and on an anisotropic room a good share goes."""
+    from onlinepg_ti.mapping.rasterizer import bin_gaussians
+    from onlinepg_ti.reference.raster import bin_cull_limit, bins_meeting_ellipse, sigmoid
+
+    if sort == "ordered" and arch != "cpu":
+        pytest.skip("the ordered binning is a serial pass: CPU only")
+    rng = np.random.default_rng()
+    g, cam = anisotropic_room(4000, 131, 96, int(rng.integers(100)), rng)
+    ras = Rasterizer()
+    mean2d, conic, depth, radius, rect, slope = ras._project(g, cam, __import__(
+        "onlinepg_ti.mapping.rasterizer", fromlist=["_w2c"])._w2c(cam))
+    n, tx, ty = len(g), (131 + BIN - 1) // BIN, (96 + BIN - 1) // BIN
+    lim = bin_cull_limit(g.opacity_logits)
+    box = bin_gaussians(rect, depth, n, tx, ty, sort)
+    ell = bin_gaussians(rect, depth, n, tx, ty, sort, (mean2d, conic, lim))
+    kept = set()
+    for t in range(tx * ty):
+        b_ids = box[2][box[0][t]:box[0][t] + box[1][t]]
+        e_ids = ell[2][ell[0][t]:ell[0][t] + ell[1][t]]
+        assert np.array_equal(b_ids[np.isin(b_ids, e_ids)], e_ids), t  # a subsequence, same order
+        kept.update((int(i), t) for i in e_ids)
+    # every box pair, checked by brute force against the threshold itself (no margin)
+    area = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
+    owner = np.repeat(np.arange(n), area)
+    local = np.arange(area.sum()) - np.repeat(np.cumsum(area) - area, area)
+    w = np.maximum(rect[:, 2] - rect[:, 0], 1)[owner]
+    bx, by = rect[owner, 0] + local % w, rect[owner, 1] + local // w
+    exact_lim = (-2.0 * np.log(ALPHA_MIN / sigmoid(g.opacity_logits.astype(np.float64))))
+    need = bins_meeting_ellipse(mean2d, conic, exact_lim, np.stack([owner, bx, by], 1))
+    got = np.array([(int(i), int(y * tx + x)) in kept for i, x, y in zip(owner, bx, by)])
+    assert not (need & ~got).any(), f"{(need & ~got).sum()} bins a pixel needs were dropped"
+    assert ell[3] == got.sum() and got.sum() <= 0.85 * box[3], (ell[3], got.sum(), box[3])
+    counts = np.diff(np.concatenate([[0], ell[5]]))
+    assert np.array_equal(ell[2][ell[4]], np.repeat(np.arange(n), counts))  # pair -> slot holds its Gaussian
+
+
+@pytest.mark.parametrize("forward", ["rows", "pixels"])
+def test_bin_cull_renders_the_same(arch, forward):
+    """Dropping the bins no ellipse reaches changes no image, median or feature, and the gradients only by
+    summation order, for every backward schedule."""
+    rng = np.random.default_rng()
+    g, cam = anisotropic_room(5000, 131, 96, int(rng.integers(100)), rng)
+    feats = rng.standard_normal((len(g), 3)).astype(np.float32)
+    gc = rng.standard_normal((96, 131, 3)).astype(np.float32)
+    gd = rng.standard_normal((96, 131)).astype(np.float32)
+    gs = rng.standard_normal((96, 131)).astype(np.float32)
+    outs, grads = {}, {}
+    for cull in ("box", "ellipse"):
+        for sch in ("rows", "tiles", "pixels"):
+            ras = Rasterizer(RasterConfig(forward=forward, schedule=sch, bin_cull=cull))
+            if sch == "rows":
+                outs[cull] = ras.render(g, cam, features=feats, median=True, surface=(0.1, 0.05))
+            grads[cull, sch] = ras.backward(outs[cull], gc, gd, gs)
+    a, b = outs["box"], outs["ellipse"]
+    assert b.ctx["pairs"] < a.ctx["pairs"]
+    for name in ("color", "depth", "alpha", "features", "median", "surface"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+    for sch in ("rows", "tiles", "pixels"):
+        for name in ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d"):
+            x, y = getattr(grads["ellipse", sch], name), getattr(grads["box", sch], name)
+            assert np.linalg.norm(x - y) <= 1e-5 * np.linalg.norm(y) + 1e-7, (sch, name, arch)

@@ -156,8 +156,22 @@ def raster_section(work: Path) -> tuple:
               "| forward | backward | fwd (ms) | fwd+bwd (ms) |", "|---|---|---|---|"]
     for r in sched:
         lines.append(f"| {r['forward']} | {r['backward']} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} |")
+    # the two bin culls side by side, in the same run (`bench raster --bin-cull ellipse box`)
+    culls = bench_raster(["cpu"], [(640, 480), (320, 240)], [100000, 300000], repeat=5, with_numpy=False,
+                         bin_culls=("ellipse", "box"))
+    lines += ["", "Which bins list a Gaussian (`raster.bin_cull`), CPU arch, in one run (median of 5; `onlinepg-ti "
+                  "bench raster --archs cpu --no-numpy --gaussians 100000 300000 --bin-cull ellipse box`): *ellipse* "
+                  "(the default) lists it only in the bins its alpha >= 1/255 ellipse reaches, *box* in every bin of "
+                  "the box around that ellipse. Same images; these Gaussians are isotropic, so only the box's "
+                  "corners go (a mapped room's flat, tilted splats lose more: docs/rasterizer.md).", "",
+              "| image | Gaussians | pairs, ellipse | pairs, box | fwd ellipse / box (ms) | fwd+bwd ellipse / box (ms) "
+              "| box / ellipse, fwd+bwd |", "|---|---|---|---|---|---|---|"]
+    for e, b in zip(culls[0::2], culls[1::2]):
+        lines.append(f"| {e['width']}x{e['height']} | {e['gaussians']} | {e['pairs']} | {b['pairs']} | "
+                     f"{e['fwd_ms']:.1f} / {b['fwd_ms']:.1f} | {e['fwdbwd_ms']:.1f} / {b['fwdbwd_ms']:.1f} | "
+                     f"{b['fwdbwd_ms'] / e['fwdbwd_ms']:.2f} |")
     lines.append("")
-    return "\n".join(lines), rows + sched
+    return "\n".join(lines), rows + sched + culls
 
 
 MAPPING_SPEED = ["--set", "mapping.render_scale=0.5"]  # the speed setting; the rest is the paper's
@@ -315,6 +329,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                     "mapping.quality_views=0"], check=True, stdout=subprocess.DEVNULL)
     rows["profile"] = json.loads(prof_json.read_text())
     rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
+    # every bin of a Gaussian's box listed (the default until 2026-12-18): the same images, longer lists
+    rows["room_box_cull"] = _mapping_run(room, work / "runs" / "mapping_room_box_cull", "--set", "raster.bin_cull=box")
     # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
     rows["room_expected"] = _mapping_run(room, work / "runs" / "mapping_room_expected", "--set",
                                          "mapping.depth_render=expected")
@@ -335,6 +351,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     red = REDWOOD
     if red.is_dir():
         rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
+        rows["redwood_box_cull"] = _mapping_run(red, work / "runs" / "mapping_redwood_box_cull", "--set",
+                                                "raster.bin_cull=box")
         rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
                                                "mapping.insert_fill_holes=false")
         rows["redwood_isotropic"] = _mapping_run(red, work / "runs" / "mapping_redwood_isotropic", "--set",
@@ -362,7 +380,9 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "returned no depth, at the farthest depth around the hole: `mapping.insert_fill_holes`), each "
              "keyframe's iterations "
              "on the Gaussians its views touch and, after the first step, reach (`mapping.visible_only`, "
-             "`mapping.occlusion_cull`). The runs are the whole "
+             "`mapping.occlusion_cull`), each Gaussian listed only in the 8x8-pixel bins its alpha >= 1/255 "
+             "ellipse reaches (`raster.bin_cull=ellipse`; `box`, every bin of the box around it, gives the same "
+             "images with longer lists). The runs are the whole "
              "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
              "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
              "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
@@ -389,6 +409,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     names = {"room": SCENE_NAMES["room"],
+             "room_box_cull": "room, every bin of a Gaussian's box listed (`raster.bin_cull=box`)",
              "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
              "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
@@ -396,6 +417,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "room_plane_depth": "room, new Gaussians on their fitted plane (`mapping.insert_depth=plane`)",
              "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "redwood": SCENE_NAMES["redwood"],
+             "redwood_box_cull": "redwood-livingroom1-micro, every bin of a Gaussian's box listed "
+                                 "(`raster.bin_cull=box`)",
              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
              "redwood_isotropic": "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert_shape=isotropic`)",
              "redwood_plane_depth": "redwood-livingroom1-micro, new Gaussians on their fitted plane "
@@ -442,6 +465,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | s per keyframe (optimise) | peak RSS (MB) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
+              "room_box_cull": "room, `raster.bin_cull=box`",
               "room_expected": "room, `mapping.depth_render=expected`",
               "room_median_loss": "room, `mapping.depth_render=median`",
               "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
@@ -449,6 +473,7 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "room_plane_depth": "room, `mapping.insert_depth=plane`",
               "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "redwood": "redwood-livingroom1-micro",
+              "redwood_box_cull": "redwood-livingroom1-micro, `raster.bin_cull=box`",
               "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
               "redwood_isotropic": "redwood-livingroom1-micro, `mapping.insert_shape=isotropic`",
               "redwood_plane_depth": "redwood-livingroom1-micro, `mapping.insert_depth=plane`",

@@ -23,10 +23,11 @@ def _median_ms(fn: Callable[[], object], repeat: int) -> float:
 
 def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[int], repeat: int = 5,
                  numpy_repeat: int = 1, with_numpy: bool = True, log: Callable[[str], None] = print,
-                 forwards: Sequence[str] = ("auto",), backwards: Sequence[str] = ("auto",)) -> List[dict]:
-    """Forward and forward+backward milliseconds per (arch, forward schedule, backward schedule, size, count),
-    and the numpy tile rasterizer's. ``forwards`` / ``backwards``: RasterConfig.forward / .schedule values to
-    time on every arch (e.g. rows and pixels)."""
+                 forwards: Sequence[str] = ("auto",), backwards: Sequence[str] = ("auto",),
+                 bin_culls: Sequence[str] = ("ellipse",)) -> List[dict]:
+    """Forward and forward+backward milliseconds per (arch, forward schedule, backward schedule, bin cull, size,
+    count), and the numpy tile rasterizer's. ``forwards`` / ``backwards`` / ``bin_culls``: RasterConfig.forward
+    / .schedule / .bin_cull values to time on every arch (e.g. rows and pixels)."""
     from . import backend
     from .bench_scene import room_gaussians
     from .mapping.rasterizer import RasterConfig, Rasterizer
@@ -48,11 +49,13 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
                 npr = NumpyTileRasterizer()
                 row["numpy_fwd_ms"] = _median_ms(lambda: npr.render(g, cam), numpy_repeat)
                 row["numpy_fwdbwd_ms"] = _median_ms(lambda: npr.backward(npr.render(g, cam), gc, gd), numpy_repeat)
-            for arch, fwd, bwd in ((a, f, b) for a in archs for f in forwards for b in backwards):
+            for arch, fwd, bwd, cull in ((a, f, b, c) for a in archs for f in forwards for b in backwards
+                                         for c in bin_culls):
                 backend.init(arch)
-                r = Rasterizer(RasterConfig(forward=fwd, schedule=bwd))
+                r = Rasterizer(RasterConfig(forward=fwd, schedule=bwd, bin_cull=cull))
                 out = r.render(g, cam)
                 r2 = dict(row, arch=arch, forward=r.config.resolved_forward(), backward=r.config.resolved_schedule(),
+                          bin_cull=cull,
                           pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()),
                           mean_last=float(out.ctx["last"].mean()))
                 r2["fwd_ms"] = _median_ms(lambda: r.render(g, cam), repeat)
@@ -66,13 +69,13 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
     return rows
 
 
-RASTER_HEADER = (f"{'arch':<7}{'forward':>8}{'backward':>9}{'image':>9}{'gaussians':>10}{'pairs':>9}{'fwd ms':>9}{'fwd+bwd':>9}"
+RASTER_HEADER = (f"{'arch':<7}{'forward':>8}{'backward':>9}{'cull':>8}{'image':>9}{'gaussians':>10}{'pairs':>9}{'fwd ms':>9}{'fwd+bwd':>9}"
                  f"{'numpy fwd':>11}{'numpy f+b':>11}{'x fwd':>7}{'x f+b':>7}")
 
 
 def format_raster_row(r: dict) -> str:
     img = f"{r['width']}x{r['height']}"
-    s = f"{r['arch']:<7}{r['forward']:>8}{r['backward']:>9}{img:>9}{r['gaussians']:>10}{r['pairs']:>9}{r['fwd_ms']:>9.1f}{r['fwdbwd_ms']:>9.1f}"
+    s = f"{r['arch']:<7}{r['forward']:>8}{r['backward']:>9}{r['bin_cull']:>8}{img:>9}{r['gaussians']:>10}{r['pairs']:>9}{r['fwd_ms']:>9.1f}{r['fwdbwd_ms']:>9.1f}"
     if "numpy_fwd_ms" in r:
         s += (f"{r['numpy_fwd_ms']:>11.0f}{r['numpy_fwdbwd_ms']:>11.0f}{r['speedup_fwd']:>7.1f}"
               f"{r['speedup_fwdbwd']:>7.1f}")

@@ -151,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="raster: forward schedules to time on each arch (default: each arch's own)")
     p.add_argument("--backward", nargs="+", default=["auto"], choices=["auto", "rows", "tiles", "pixels"],
                    help="raster: backward schedules to time on each arch (default: each arch's own)")
+    p.add_argument("--bin-cull", nargs="+", default=["ellipse"], choices=["ellipse", "box"],
+                   help="raster: which bins list a Gaussian (raster.bin_cull) to time, e.g. ellipse box side by "
+                        "side (default: ellipse)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     _common(p, arch=False)
     return ap
@@ -408,7 +411,7 @@ def cmd_bench(args, cfg: Config) -> int:
         raise OnlinePGError(f"--sizes takes WxH, e.g. 640x480; got {args.sizes}") from None
     print(RASTER_HEADER)
     rows = bench_raster(archs, sizes, args.gaussians, repeat=repeat, with_numpy=not args.no_numpy,
-                        forwards=args.forward, backwards=args.backward)
+                        forwards=args.forward, backwards=args.backward, bin_culls=args.bin_cull)
     if args.json:
         write_json(args.json, rows)
     return 0

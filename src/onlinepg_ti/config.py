@@ -122,6 +122,9 @@ class RasterSettings:
     # z + g . (pixel - mean2d), its E[z | pixel] under the EWA linearisation (RasterConfig.splat_depth). Not a
     # schedule: it changes the rendered depth, the loss's and the outputs'.
     splat_depth: str = "centre"
+    # ellipse | box: list a Gaussian only in the bins its alpha >= 1/255 ellipse reaches, or in every bin the
+    # box around it meets (RasterConfig.bin_cull). The same images; ellipse walks shorter lists.
+    bin_cull: str = "ellipse"
 
 
 @dataclass
@@ -219,6 +222,7 @@ _CHOICES = {
     ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
     ("raster", "sort"): {"auto", "ordered", "heap"},
     ("raster", "splat_depth"): {"centre", "affine"},
+    ("raster", "bin_cull"): {"box", "ellipse"},
 }
 
 

@@ -16,7 +16,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..errors import ConfigError
-from ..reference.raster import BIN, SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL, Camera
+from ..reference.raster import BIN, BIN_CULLS, SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL, Camera, bin_cull_limit
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
            "loss_and_backward"]
@@ -46,10 +46,18 @@ class RasterConfig:
     # slope: reference.raster.depth_slope), so a flat splat on a tilted surface reads that surface's depth
     # across its footprint instead of its centre's. Unlike the schedules, it changes the images.
     splat_depth: str = "centre"
+    # which bins of its rectangle a Gaussian is listed in: "ellipse" (only the bins its alpha >= 1/255 ellipse
+    # can reach, reference.raster.bins_meeting_ellipse) or "box" (every bin the box around that ellipse
+    # overlaps; the default until 2026-12-18). The same pixels composite the same slots, so the images are
+    # the same; "ellipse" drops list entries that add nothing (about 30 % of them on a mapped room), so
+    # compositing walks shorter lists. Gradients differ by summation order only.
+    bin_cull: str = "ellipse"
 
     def __post_init__(self):
         if self.splat_depth not in SPLAT_DEPTHS:
             raise ValueError(f"RasterConfig.splat_depth must be one of {SPLAT_DEPTHS}, got {self.splat_depth!r}")
+        if self.bin_cull not in BIN_CULLS:
+            raise ValueError(f"RasterConfig.bin_cull must be one of {BIN_CULLS}, got {self.bin_cull!r}")
 
     @property
     def affine(self) -> bool:
@@ -72,7 +80,7 @@ class RasterConfig:
         """From the run config's ``raster`` section (``config.RasterSettings``); a sort the running arch cannot
         do is a ConfigError here, before a run has done any work."""
         config = RasterConfig(near=settings.near, forward=settings.forward, schedule=settings.backward,
-                              sort=settings.sort, splat_depth=settings.splat_depth)
+                              sort=settings.sort, splat_depth=settings.splat_depth, bin_cull=settings.bin_cull)
         config.resolved_sort()
         return config
 
@@ -150,15 +158,18 @@ def _w2c(cam: Camera) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([R, t[:, None]], 1), dtype=np.float32)
 
 
-def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int, sort: str = "heap"):
+def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int, sort: str = "heap",
+                  ellipse: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
 
     Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one slot per pair),
     the pair count, and for the backward ``pair_slot`` (slot of each pair; pairs are grouped by Gaussian)
-    and ``offset_end`` (inclusive prefix sum of pairs per Gaussian).
+    and ``offset_end`` (inclusive prefix sum of pairs per Gaussian). With ``ellipse`` = (mean2d, conic, lim)
+    (``RasterConfig.bin_cull = "ellipse"``), a Gaussian gets only the bins of its rectangle where
+    ``bin_meets_ellipse``: the bins the others would list hold no pixel it reaches with alpha >= 1/255.
     """
-    from onlinepg_ti.kernels.binning import (fill_kernel, finish_kernel, pair_count_kernel, pair_tiles_kernel,
-                                             sort_tiles_kernel, tile_count_kernel)
+    from onlinepg_ti.kernels.binning import (bin_cull_kernel, fill_kernel, finish_kernel, pair_count_kernel,
+                                             pair_tiles_kernel, sort_tiles_kernel, tile_count_kernel)
 
     n_tiles = tiles_x * tiles_y
     tile_count = np.zeros(n_tiles, np.int32)
@@ -168,6 +179,16 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
         return empty
     per_gauss = np.empty(n, np.int32)
     pair_count_kernel(rect, n, per_gauss)
+    cull = ellipse is not None
+    box_end, keep = np.zeros(1, np.int32), np.zeros(1, np.int32)  # read only with the cull
+    if cull:
+        box_end = np.cumsum(per_gauss, dtype=np.int64)
+        if box_end[-1] >= 2**31:
+            raise OverflowError(f"{int(box_end[-1])} tile-Gaussian pairs exceed int32 indexing")
+        box_end = box_end.astype(np.int32)
+        keep = np.empty(max(int(box_end[-1]), 1), np.int32)
+        bin_cull_kernel(rect, n, *ellipse, box_end, keep, per_gauss)
+    ell = (box_end, keep)
     offset_end = np.cumsum(per_gauss, dtype=np.int64)
     pairs = int(offset_end[-1])
     if pairs == 0:
@@ -178,17 +199,18 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     if sort == "ordered":
         from onlinepg_ti.kernels.binning import bin_count_kernel, fill_ordered_kernel
 
-        bin_count_kernel(rect, n, tiles_x, tile_count)
+        bin_count_kernel(rect, n, tiles_x, tile_count, cull, *ell)
         tile_start[1:] = np.cumsum(tile_count)[:-1]
         vis = np.nonzero(per_gauss)[0]
         order = vis[np.argsort(depth[vis], kind="stable")].astype(np.int32)
         gauss_ids = np.empty(pairs, np.int32)
         pair_slot = np.empty(pairs, np.int32)
-        fill_ordered_kernel(order, len(order), rect, tiles_x, offset_end, tile_start.copy(), gauss_ids, pair_slot)
+        fill_ordered_kernel(order, len(order), rect, tiles_x, offset_end, tile_start.copy(), gauss_ids, pair_slot,
+                            cull, *ell)
         return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end
     pair_gauss = np.empty(pairs, np.int32)
     pair_tile = np.empty(pairs, np.int32)
-    pair_tiles_kernel(rect, n, tiles_x, offset_end, pair_gauss, pair_tile)
+    pair_tiles_kernel(rect, n, tiles_x, offset_end, pair_gauss, pair_tile, cull, *ell)
     tile_count_kernel(pairs, pair_tile, tile_count)
     tile_start[1:] = np.cumsum(tile_count)[:-1]
     gauss_ids = np.empty(pairs, np.int32)
@@ -229,8 +251,9 @@ class Rasterizer:
         return mean2d, conic, depth, radius, rect, slope
 
     def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
-        """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): exactly the
-        ones a render of ``cam`` composites and sends gradients to."""
+        """Which Gaussians cover at least one tile of ``cam``'s image (the projection stage only): the ones a
+        render of ``cam`` can composite, so every Gaussian it sends a gradient to (with bin_cull=ellipse, one
+        whose ellipse reaches no pixel centre is among them and gets none)."""
         rect = self._project(g, cam, _w2c(cam))[4][:len(g)]
         return (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
 
@@ -273,8 +296,11 @@ class Rasterizer:
         nb = max(n, 1)
         w2c = _w2c(cam)
         mean2d, conic, depth, radius, rect, slope = self._project(g, cam, w2c)
+        ellipse = None
+        if self.config.bin_cull == "ellipse" and n:
+            ellipse = (mean2d, conic, bin_cull_limit(g.opacity_logits))
         tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
-            rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort())
+            rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort(), ellipse)
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
 
         packed = np.zeros((max(pairs, 1), PACK), np.float32)

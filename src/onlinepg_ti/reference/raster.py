@@ -40,6 +40,12 @@ SPLAT_DEPTHS = ("centre", "affine")
 # found (the defaults of mapping.depth_surface_band and _rel; the same numbers as the depth cull's margin).
 SURFACE_BAND = 0.10
 SURFACE_BAND_REL = 0.05
+# Which bins list a Gaussian (RasterConfig.bin_cull): "box", every bin its alpha >= 1/255 box meets, or
+# "ellipse", only those the ellipse d^T Q d <= -2 log(1/(255 sigma)) itself can reach (``bins_meeting_ellipse``).
+# The ellipse test keeps a bin while its least d^T Q d is within the limit widened by BIN_CULL_MARGIN (relative
+# and absolute), so float32 rounding in the kernels can only keep a bin more, never drop one a pixel needs.
+BIN_CULLS = ("box", "ellipse")
+BIN_CULL_MARGIN = 1e-2
 
 
 @dataclass
@@ -144,6 +150,27 @@ def depth_slope(conic: np.ndarray, T: np.ndarray, cov3: np.ndarray, w_z: np.ndar
 
 def sigmoid(x):
     return 1.0 / (1.0 + np.exp(-x))
+
+
+def bin_cull_limit(opacity_logits: np.ndarray) -> np.ndarray:
+    """Per Gaussian, the bound on d^T Q d within which its alpha can reach 1/255, -2 log(1/(255 sigma)), widened
+    by BIN_CULL_MARGIN (float32, for ``bin_meets_ellipse``); -1 where sigma < 1/255 (no pixel at all)."""
+    op = sigmoid(np.asarray(opacity_logits, np.float64))
+    q = -2.0 * np.log(ALPHA_MIN / op)
+    return np.where(q > 0, q * (1.0 + BIN_CULL_MARGIN) + BIN_CULL_MARGIN, -1.0).astype(np.float32)
+
+
+def bins_meeting_ellipse(mean2d: np.ndarray, conic: np.ndarray, lim: np.ndarray, bins: np.ndarray) -> np.ndarray:
+    """For pairs (Gaussian i, bin bx, by) as rows of ``bins`` (K, 3), whether some pixel centre (u, v) of the
+    bin has d^T Q d <= lim[i], d = (u, v) - mean2d[i], Q = [[a, b], [b, c]] its conic: brute force over the
+    bin's BIN x BIN pixels, float64. The kernels' box minimum (``kernels/binning.py``) keeps a superset."""
+    i, bx, by = bins[:, 0], bins[:, 1], bins[:, 2]
+    off = np.arange(BIN, dtype=np.float64)
+    dx = (bx[:, None] * BIN + off[None] - mean2d[i, 0:1].astype(np.float64))[:, None, :]  # (K, 1, BIN)
+    dy = (by[:, None] * BIN + off[None] - mean2d[i, 1:2].astype(np.float64))[:, :, None]  # (K, BIN, 1)
+    a, b, c = (conic[i, k].astype(np.float64)[:, None, None] for k in range(3))
+    q = a * dx * dx + 2.0 * b * dx * dy + c * dy * dy
+    return q.reshape(len(bins), -1).min(1) <= lim[i].astype(np.float64)
 
 
 def surface_depth_band(w: np.ndarray, z: np.ndarray, median: np.ndarray, band: float = SURFACE_BAND,
