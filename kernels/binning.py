@@ -2,6 +2,9 @@
 
 Nothing here is CUDA-only (no ``ti.simt``, no warp intrinsics, no radix sort library):
   1. ``pair_count_kernel``: per Gaussian, the number of tiles its rectangle covers (no atomics).
+  1b. With ``RasterConfig.bin_cull = ellipse`` (the default), ``bin_cull_kernel`` then marks, per Gaussian, the
+     bins of its rectangle its alpha >= 1/255 ellipse can reach (``bin_meets_ellipse``) and counts those;
+     the kernels below take the marks (``ellipse``, a template flag) and skip the unmarked bins.
   2. Host: exclusive prefix sum over Gaussians -> each Gaussian's first pair slot; P = total pairs.
   3. ``pair_tiles_kernel``: one thread per Gaussian writes its (Gaussian, tile) pairs at its offset;
      ``tile_count_kernel``: one thread per pair counts it into its tile (an integer atomic in a flat loop).
