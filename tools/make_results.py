@@ -151,7 +151,8 @@ def raster_section(work: Path) -> tuple:
                          forwards=("rows", "pixels"), backwards=("rows", "tiles", "pixels"))
     lines += ["", "Every schedule pair on the CPU arch, 320x240 / 100k Gaussians, in one run (median of 5; "
                   "`onlinepg-ti bench raster --archs cpu --sizes 320x240 --gaussians 100000 --no-numpy --forward "
-                  "rows pixels --backward rows tiles pixels`). fwd+bwd - fwd is the backward with its "
+                  "rows pixels --backward rows tiles pixels`; the six timed in turn in each round). fwd+bwd - fwd is "
+                  "the backward with its "
                   "projection backward; the render is not shared between the two timings.", "",
               "| forward | backward | fwd (ms) | fwd+bwd (ms) |", "|---|---|---|---|"]
     for r in sched:
@@ -159,7 +160,8 @@ def raster_section(work: Path) -> tuple:
     # the two bin culls side by side, in the same run (`bench raster --bin-cull ellipse box`)
     culls = bench_raster(["cpu"], [(640, 480), (320, 240)], [100000, 300000], repeat=5, with_numpy=False,
                          bin_culls=("ellipse", "box"))
-    lines += ["", "Which bins list a Gaussian (`raster.bin_cull`), CPU arch, in one run (median of 5; `onlinepg-ti "
+    lines += ["", "Which bins list a Gaussian (`raster.bin_cull`), CPU arch, in one run (median of 5 rounds, the two "
+                  "timed in turn in each, so a drift of the VM hits both; `onlinepg-ti "
                   "bench raster --archs cpu --no-numpy --gaussians 100000 300000 --bin-cull ellipse box`): *ellipse* "
                   "(the default) lists it only in the bins its alpha >= 1/255 ellipse reaches, *box* in every bin of "
                   "the box around that ellipse. Same images; these Gaussians are isotropic, so only the box's "

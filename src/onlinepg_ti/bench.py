@@ -21,13 +21,28 @@ def _median_ms(fn: Callable[[], object], repeat: int) -> float:
     return 1000.0 * float(np.median(ts))
 
 
+def _interleaved_ms(fns: Sequence[Callable[[], object]], repeat: int) -> List[float]:
+    """Median milliseconds of each of ``fns``, timed in turn within each of ``repeat`` rounds (after one warm-up
+    round), so a drift of the machine's speed during the benchmark hits every one of them alike."""
+    for fn in fns:
+        fn()  # warm-up / compile
+    ts: List[List[float]] = [[] for _ in fns]
+    for _ in range(repeat):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t0)
+    return [1000.0 * float(np.median(t)) for t in ts]
+
+
 def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[int], repeat: int = 5,
                  numpy_repeat: int = 1, with_numpy: bool = True, log: Callable[[str], None] = print,
                  forwards: Sequence[str] = ("auto",), backwards: Sequence[str] = ("auto",),
                  bin_culls: Sequence[str] = ("ellipse",)) -> List[dict]:
     """Forward and forward+backward milliseconds per (arch, forward schedule, backward schedule, bin cull, size,
     count), and the numpy tile rasterizer's. ``forwards`` / ``backwards`` / ``bin_culls``: RasterConfig.forward
-    / .schedule / .bin_cull values to time on every arch (e.g. rows and pixels)."""
+    / .schedule / .bin_cull values to time on every arch (e.g. rows and pixels), interleaved round by round
+    within an arch (``_interleaved_ms``), so their ratios are not a drift of the machine."""
     from . import backend
     from .bench_scene import room_gaussians
     from .mapping.rasterizer import RasterConfig, Rasterizer
@@ -49,22 +64,23 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
                 npr = NumpyTileRasterizer()
                 row["numpy_fwd_ms"] = _median_ms(lambda: npr.render(g, cam), numpy_repeat)
                 row["numpy_fwdbwd_ms"] = _median_ms(lambda: npr.backward(npr.render(g, cam), gc, gd), numpy_repeat)
-            for arch, fwd, bwd, cull in ((a, f, b, c) for a in archs for f in forwards for b in backwards
-                                         for c in bin_culls):
+            for arch in archs:
                 backend.init(arch)
-                r = Rasterizer(RasterConfig(forward=fwd, schedule=bwd, bin_cull=cull))
-                out = r.render(g, cam)
-                r2 = dict(row, arch=arch, forward=r.config.resolved_forward(), backward=r.config.resolved_schedule(),
-                          bin_cull=cull,
-                          pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()),
-                          mean_last=float(out.ctx["last"].mean()))
-                r2["fwd_ms"] = _median_ms(lambda: r.render(g, cam), repeat)
-                r2["fwdbwd_ms"] = _median_ms(lambda: r.backward(r.render(g, cam), gc, gd), repeat)
-                if with_numpy:
-                    r2["speedup_fwd"] = r2["numpy_fwd_ms"] / r2["fwd_ms"]
-                    r2["speedup_fwdbwd"] = r2["numpy_fwdbwd_ms"] / r2["fwdbwd_ms"]
-                rows.append(r2)
-                log(format_raster_row(r2))
+                ras = [Rasterizer(RasterConfig(forward=f, schedule=b, bin_cull=c))
+                       for f in forwards for b in backwards for c in bin_culls]
+                timed = _interleaved_ms([(lambda r=r: r.render(g, cam)) for r in ras] +
+                                        [(lambda r=r: r.backward(r.render(g, cam), gc, gd)) for r in ras], repeat)
+                for k, r in enumerate(ras):
+                    out = r.render(g, cam)
+                    r2 = dict(row, arch=arch, forward=r.config.resolved_forward(),
+                              backward=r.config.resolved_schedule(), bin_cull=r.config.bin_cull,
+                              pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()),
+                              mean_last=float(out.ctx["last"].mean()), fwd_ms=timed[k], fwdbwd_ms=timed[len(ras) + k])
+                    if with_numpy:
+                        r2["speedup_fwd"] = r2["numpy_fwd_ms"] / r2["fwd_ms"]
+                        r2["speedup_fwdbwd"] = r2["numpy_fwdbwd_ms"] / r2["fwdbwd_ms"]
+                    rows.append(r2)
+                    log(format_raster_row(r2))
     backend.init("cpu")
     return rows
 
