@@ -17,6 +17,24 @@ def random_gaussians(rng, n, spread=1.0, center=(0, 0, 3)):
     return GaussianParams.cast(means, log_scales, quats, op, colors)
 
 
+def separate_depth_ties(g, cam, rel=1e-5):
+    """Push apart (along the optical axis) Gaussians whose view depths lie within ``rel`` of each other. A tie
+    closer than float32 rounding has no right order: the kernel and the float64 reference may stack the two
+    either way and every pixel they share then differs by their colour difference. (Seen in CI: 150 random
+    Gaussians, two overlapping ones 4.8e-9 apart in depth, 1.9 % of pixels off by up to 0.029; about one draw
+    in 1,600.)"""
+    R, t = cam.world_to_camera()
+    for _ in range(100):
+        z = np.asarray(g.means, np.float64) @ R[2] + t[2]
+        order = np.argsort(z, kind="stable")
+        close = np.nonzero(np.diff(z[order]) < rel * np.abs(z[order][1:]))[0]
+        if close.size == 0:
+            return g
+        for j in close:
+            g.means[order[j + 1]] += (R[2] * 4 * rel * abs(z[order[j + 1]])).astype(g.means.dtype)
+    raise AssertionError("could not separate the depth ties")
+
+
 def small_camera(W=64, H=48, pose=None):
     return Camera(np.eye(4) if pose is None else pose, fx=50.0, fy=52.0, cx=(W - 1) / 2 + 0.7, cy=(H - 1) / 2 - 0.4,
                   width=W, height=H)
@@ -50,12 +68,15 @@ def as64(g):
 @pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("forward", ["rows", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
-def test_forward_matches_reference(arch, trial, forward, splat_depth):
-    rng = np.random.default_rng()
+def test_forward_matches_reference(arch, trial, forward, splat_depth, seed=None):
+    seed = np.random.SeedSequence().entropy if seed is None else seed  # fresh each run, named on failure
+    rng = np.random.default_rng(seed)
     g = random_gaussians(rng, 150)
     pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
     # look_at gives z up; this scene is laid out along +z: any rigid pose is a fair test
     cam = small_camera(W=61, H=45, pose=pose)  # not a whole number of 8x8 bins
+    separate_depth_ties(g, cam)
+    print(f"seed {seed}")  # pytest shows it with a failure
     ref = render_reference(*as64(g), cam, splat_depth=splat_depth)
     out = Rasterizer(RasterConfig(forward=forward, splat_depth=splat_depth)).render(g, cam, median=True)
     assert ref["alpha"].max() > 0.5  # the view really sees the Gaussians
@@ -91,13 +112,16 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
 
 @pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("forward", ["rows", "pixels"])
-def test_surface_depth_matches_reference(arch, forward, splat_depth):
+def test_surface_depth_matches_reference(arch, forward, splat_depth, seed=None):
     """The surface depth (mean depth of the composited Gaussians within a band of the median depth) against
     the float64 reference, for a band that takes in most of a pixel's Gaussians and one that leaves most out."""
-    rng = np.random.default_rng()
+    seed = np.random.SeedSequence().entropy if seed is None else seed
+    rng = np.random.default_rng(seed)
     g = random_gaussians(rng, 150)
     pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
     cam = small_camera(W=61, H=45, pose=pose)
+    separate_depth_ties(g, cam)
+    print(f"seed {seed}")  # pytest shows it with a failure
     r = Rasterizer(RasterConfig(forward=forward, splat_depth=splat_depth))
     for band in ((0.3, 0.0), (0.02, 0.01)):
         ref = render_reference(*as64(g), cam, splat_depth=splat_depth, surface_band=band)
@@ -820,3 +844,4 @@ def test_bin_cull_renders_the_same(arch, forward):
         for name in ("means", "log_scales", "quats", "opacity_logits", "colors", "mean2d"):
             x, y = getattr(grads["ellipse", sch], name), getattr(grads["box", sch], name)
             assert np.linalg.norm(x - y) <= 1e-5 * np.linalg.norm(y) + 1e-7, (sch, name, arch)
+
