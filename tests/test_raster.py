@@ -845,3 +845,26 @@ def test_bin_cull_renders_the_same(arch, forward):
             x, y = getattr(grads["ellipse", sch], name), getattr(grads["box", sch], name)
             assert np.linalg.norm(x - y) <= 1e-5 * np.linalg.norm(y) + 1e-7, (sch, name, arch)
 
+
+def test_depth_order_is_a_stable_argsort():
+    """``depth_order`` (the ordered binning's front-to-back order) against numpy's stable argsort: many exact
+    ties, a sparse visible set, and depths that make it fall back (0, negative, NaN, float64)."""
+    from onlinepg_ti.mapping.rasterizer import depth_order
+
+    rng = np.random.default_rng()
+    n = 5000
+    depth = rng.uniform(0.05, 8.0, n).astype(np.float32)
+    depth[rng.integers(0, n, n // 3)] = depth[rng.integers(0, n, n // 3)]  # exact ties
+    depth[:50] = np.float32(2.5)
+    for vis in (np.arange(n), np.sort(rng.choice(n, n // 4, replace=False)), np.array([7])):
+        want = vis[np.argsort(depth[vis], kind="stable")].astype(np.int32)
+        got = depth_order(depth, vis)
+        assert got.dtype == np.int32 and np.array_equal(got, want)
+    for bad in (0.0, -1.0, np.nan):
+        d = depth.copy()
+        d[11] = bad
+        vis = np.arange(n)
+        np.testing.assert_array_equal(depth_order(d, vis), vis[np.argsort(d, kind="stable")])
+    d64 = depth.astype(np.float64)
+    np.testing.assert_array_equal(depth_order(d64, np.arange(n)), np.argsort(d64, kind="stable"))
+    assert depth_order(depth, np.zeros(0, np.int64)).size == 0

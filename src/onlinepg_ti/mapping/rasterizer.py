@@ -158,6 +158,21 @@ def _w2c(cam: Camera) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([R, t[:, None]], 1), dtype=np.float32)
 
 
+def depth_order(depth: np.ndarray, vis: np.ndarray) -> np.ndarray:
+    """The Gaussians ``vis`` (ascending indices) front to back: a stable argsort of ``depth[vis]`` (ties keep index
+    order), as int32. For positive float32 depths it sorts one 64-bit key per Gaussian, the depth's bits over the
+    index (positive floats order as their bit patterns; the keys are distinct, so any sort is stable), which
+    numpy's SIMD sort does about 3x faster than the argsort it replaces; anything else takes the argsort."""
+    d = depth[vis]
+    if d.dtype == np.float32 and len(d) and bool(np.all(d > 0)) and int(vis[-1]) < 2**31:
+        key = d.view(np.uint32).astype(np.uint64)
+        key <<= np.uint64(32)
+        key |= vis.astype(np.uint64)
+        key.sort()
+        return key.astype(np.uint32).view(np.int32)  # the low 32 bits: the index
+    return vis[np.argsort(d, kind="stable")].astype(np.int32)
+
+
 def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, tiles_y: int, sort: str = "heap",
                   ellipse: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
@@ -201,8 +216,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
 
         bin_count_kernel(rect, n, tiles_x, tile_count, cull, *ell)
         tile_start[1:] = np.cumsum(tile_count)[:-1]
-        vis = np.nonzero(per_gauss)[0]
-        order = vis[np.argsort(depth[vis], kind="stable")].astype(np.int32)
+        order = depth_order(depth, np.nonzero(per_gauss)[0])
         gauss_ids = np.empty(pairs, np.int32)
         pair_slot = np.empty(pairs, np.int32)
         fill_ordered_kernel(order, len(order), rect, tiles_x, offset_end, tile_start.copy(), gauss_ids, pair_slot,
@@ -303,8 +317,9 @@ class Rasterizer:
             rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort(), ellipse)
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
 
-        packed = np.zeros((max(pairs, 1), PACK), np.float32)
+        packed = np.zeros((1, PACK), np.float32)
         if pairs:
+            packed = np.empty((pairs, PACK), np.float32)  # pack_kernel writes every row
             rows = np.empty((nb, PACK), np.float32)
             pack_gauss_kernel(n, mean2d, conic, depth, g.opacity_logits, g.colors, slope, rows)
             pack_kernel(pairs, gauss_ids, rows, packed)

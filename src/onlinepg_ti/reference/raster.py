@@ -155,9 +155,22 @@ def sigmoid(x):
 def bin_cull_limit(opacity_logits: np.ndarray) -> np.ndarray:
     """Per Gaussian, the bound on d^T Q d within which its alpha can reach 1/255, -2 log(1/(255 sigma)), widened
     by BIN_CULL_MARGIN (float32, for ``bin_meets_ellipse``); -1 where sigma < 1/255 (no pixel at all)."""
-    op = sigmoid(np.asarray(opacity_logits, np.float64))
-    q = -2.0 * np.log(ALPHA_MIN / op)
-    return np.where(q > 0, q * (1.0 + BIN_CULL_MARGIN) + BIN_CULL_MARGIN, -1.0).astype(np.float32)
+    # the formula below, -2 log(ALPHA_MIN / sigmoid(x)) * (1 + M) + M, done in place on one float64 copy: it runs
+    # on every render, and the temporaries of the plain expression cost a third of its time (the same operations
+    # in the same order, so the same bits)
+    t = np.array(opacity_logits, np.float64)
+    np.negative(t, out=t)
+    np.exp(t, out=t)
+    t += 1.0
+    np.divide(1.0, t, out=t)  # sigma
+    np.divide(ALPHA_MIN, t, out=t)
+    np.log(t, out=t)
+    t *= -2.0  # q
+    reach = t > 0
+    t *= 1.0 + BIN_CULL_MARGIN
+    t += BIN_CULL_MARGIN
+    t[~reach] = -1.0
+    return t.astype(np.float32)
 
 
 def bins_meeting_ellipse(mean2d: np.ndarray, conic: np.ndarray, lim: np.ndarray, bins: np.ndarray) -> np.ndarray:
