@@ -784,7 +784,7 @@ def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
     """raster.bin_cull=ellipse: each bin's list is the box list with entries dropped, in the same order; no
     bin where some pixel centre lies in a Gaussian's alpha >= 1/255 ellipse (brute force, float64, unwidened
     threshold) is dropped; pairs and slots stay consistent; and on an anisotropic room a good share goes."""
-    from onlinepg_ti.mapping.rasterizer import bin_gaussians
+    from onlinepg_ti.mapping.rasterizer import _w2c, bin_gaussians
     from onlinepg_ti.reference.raster import bin_cull_limit, bins_meeting_ellipse, sigmoid
 
     if sort == "ordered" and arch != "cpu":
@@ -792,8 +792,7 @@ def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
     rng = np.random.default_rng()
     g, cam = anisotropic_room(4000, 131, 96, int(rng.integers(100)), rng)
     ras = Rasterizer()
-    mean2d, conic, depth, radius, rect, slope = ras._project(g, cam, __import__(
-        "onlinepg_ti.mapping.rasterizer", fromlist=["_w2c"])._w2c(cam))
+    mean2d, conic, depth, radius, rect, slope = ras._project(g, cam, _w2c(cam))
     n, tx, ty = len(g), (131 + BIN - 1) // BIN, (96 + BIN - 1) // BIN
     lim = bin_cull_limit(g.opacity_logits)
     box = bin_gaussians(rect, depth, n, tx, ty, sort)
