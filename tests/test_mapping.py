@@ -988,3 +988,34 @@ def test_free_space_prune_resumes_to_the_same_map():
     assert b.stats.free_space_pruned == a.stats.free_space_pruned
     for key, v in a.store.state_dict().items():
         np.testing.assert_array_equal(b.store.state_dict()[key], v, err_msg=key)
+
+
+def test_bin_cull_limit_reused_across_a_steps_views_changes_nothing(monkeypatch):
+    """Inside ``optimize`` the bin-cull limits are computed once per Adam step and shared by the step's views
+    (``GaussianMapper._cull_limit``): the same map, bit for bit, as computing them in every render, with one
+    computation per step instead of one per view. A stale limit (kept across a step) would move the map."""
+    from onlinepg_ti.mapping import mapper as mapper_mod
+    from onlinepg_ti.mapping.mapper import KeyframeView
+
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=6)
+    for k, eye in enumerate(([0.3, -0.2, 0.1], [-0.3, 0.1, -0.1]), 1):
+        cam = Camera.from_intrinsics(pose @ np.block([[np.eye(3), np.array(eye)[:, None]], [np.zeros((1, 3)), 1]]), K)
+        m.keyframes.append(KeyframeView(k, str(k), (rgb / 255.0).astype(np.float32), depth, cam))
+    calls = []
+    real = mapper_mod.bin_cull_limit
+    monkeypatch.setattr(mapper_mod, "bin_cull_limit", lambda o: calls.append(len(o)) or real(o))
+    before = m.store.state_dict()
+    st_reuse, s_reuse = optimise_from(m, before)
+    n_reuse = len(calls)
+    monkeypatch.setattr(GaussianMapper, "_cull_limit", lambda self, store: real(store.params().opacity_logits))
+    st_fresh, s_fresh = optimise_from(m, before)
+    assert st_reuse.renders == st_fresh.renders == 6 * 3
+    assert n_reuse == 6  # one per step, for its 3 views
+    assert s_reuse.keys() == s_fresh.keys()
+    for key in s_reuse:
+        assert np.array_equal(np.asarray(s_reuse[key]), np.asarray(s_fresh[key])), key
+    assert not np.array_equal(s_reuse["p/opacity_logits"], before["p/opacity_logits"])  # the steps moved them
+    assert m._limit_of is None  # no reuse outside optimize
+    with pytest.raises(ValueError, match="cull_limit"):
+        m.rasterizer.render(m.store.params(), cam, cull_limit=np.zeros(3, np.float32))

@@ -39,6 +39,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ..config import MappingConfig
+from ..reference.raster import bin_cull_limit
 from .depth_cull import DepthCullConfig, behind_observed_depth
 from .free_space import FreeSpaceConfig, in_observed_free_space
 from .gaussians import AdamConfig, GaussianStore
@@ -190,6 +191,7 @@ class GaussianMapper:
         self.keyframes: List[KeyframeView] = []
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
+        self._limit_of: Optional[tuple] = None  # None (no reuse), or () / (store, step count, limits): _cull_limit
 
     def __len__(self) -> int:
         return len(self.store)
@@ -252,15 +254,31 @@ class GaussianMapper:
             seen |= self.rasterizer.touches(p, v.camera)
         return seen
 
+    def _cull_limit(self, store: GaussianStore) -> Optional[np.ndarray]:
+        """``bin_cull_limit`` of ``store``'s opacities; inside ``optimize``, once per Adam step rather than once
+        per view. There only a step changes a store's opacities (and moves its step count; an undone step
+        puts back both), while insertion and pruning between keyframes may leave the size and step count as
+        they were: so the reuse is on only while ``optimize`` runs. Keeping the store keeps its id unique."""
+        if self.rasterizer.config.bin_cull != "ellipse":
+            return None
+        c = self._limit_of
+        if c is None:
+            return bin_cull_limit(store.params().opacity_logits)
+        if not c or c[0] is not store or c[1] != store.step_count or len(c[2]) != len(store):
+            self._limit_of = c = (store, store.step_count, bin_cull_limit(store.params().opacity_logits))
+        return c[2]
+
     def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
                   store: Optional[GaussianStore] = None, rows: Optional[np.ndarray] = None, want_reached: bool = False):
         """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``rows`` (indices into the
         store), when given, renders only those Gaussians (the others get no gradient). Returns the loss, the
         total and, if ``want_reached``, the Gaussians (store indices) the render reached (``Rasterizer.walked``)."""
-        params = (self.store if store is None else store).params()
+        store = self.store if store is None else store
+        params, limit = store.params(), self._cull_limit(store)
         if rows is not None:
             params = GaussianParams(*(np.take(getattr(params, k), rows, axis=0) for k in _PARAMS))  # 4x faster than []
-        out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median")
+            limit = None if limit is None else np.take(limit, rows)
+        out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median", cull_limit=limit)
         self._pairs += out.ctx["pairs"]
         self._renders += 1
         reached = None
@@ -270,13 +288,20 @@ class GaussianMapper:
         loss, *image_grads = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth_render,
                                           self.cfg.depth_alpha_floor)
         g = self.rasterizer.backward(out, *image_grads)
-        return loss, _accumulate(total, g, weight, rows, len(self.store if store is None else store)), reached
+        return loss, _accumulate(total, g, weight, rows, len(store)), reached
 
     def optimize(self) -> float:
         """Optimise the newest keyframe with its history (eq. 2, Adam); returns the last iteration's loss.
 
         ``stats.map_wide_s`` times the steps whose work grows with the whole map rather than with what the
         views see: selecting the Gaussians that touch the views, writing them back, pruning."""
+        self._limit_of = ()
+        try:
+            return self._optimize()
+        finally:
+            self._limit_of = None
+
+    def _optimize(self) -> float:
         self.stats.map_wide_s = 0.0
         if not self.keyframes or not len(self.store):
             return float("nan")

@@ -296,12 +296,18 @@ class Rasterizer:
         return walked
 
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None,
-               median: bool = False, surface: Optional[Tuple[float, float]] = None) -> RenderOutput:
+               median: bool = False, surface: Optional[Tuple[float, float]] = None,
+               cull_limit: Optional[np.ndarray] = None) -> RenderOutput:
         """Colour, expected depth, silhouette, ``features`` (N, F) composited if given, with ``median`` the
         median depth (``RenderOutput.median``; None otherwise: it slows the CPU forward by about a fifth), and
-        with ``surface`` = (band, band_rel) (which needs ``median``) the surface depth (``surface_depth``)."""
+        with ``surface`` = (band, band_rel) (which needs ``median``) the surface depth (``surface_depth``).
+        ``cull_limit``: ``bin_cull_limit(g.opacity_logits)`` where the caller already has it (the mapper computes
+        it once per optimisation step for all the step's views); computed here when None."""
         if surface is not None and not median:
             raise ValueError("render(surface=...) needs median=True: the surface depth is found around the median")
+        if cull_limit is not None and (cull_limit.shape != (len(g),) or cull_limit.dtype != np.float32):
+            raise ValueError(f"cull_limit must be float32 of shape ({len(g)},), got {cull_limit.dtype} "
+                             f"{cull_limit.shape}")
         from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
 
         n = len(g)
@@ -312,7 +318,7 @@ class Rasterizer:
         mean2d, conic, depth, radius, rect, slope = self._project(g, cam, w2c)
         ellipse = None
         if self.config.bin_cull == "ellipse" and n:
-            ellipse = (mean2d, conic, bin_cull_limit(g.opacity_logits))
+            ellipse = (mean2d, conic, bin_cull_limit(g.opacity_logits) if cull_limit is None else cull_limit)
         tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
             rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort(), ellipse)
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
