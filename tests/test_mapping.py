@@ -991,9 +991,9 @@ def test_free_space_prune_resumes_to_the_same_map():
 
 
 def test_bin_cull_limit_reused_across_a_steps_views_changes_nothing(monkeypatch):
-    """Inside ``optimize`` the bin-cull limits are computed once per Adam step and shared by the step's views
-    (``GaussianMapper._cull_limit``): the same map, bit for bit, as computing them in every render, with one
-    computation per step instead of one per view. A stale limit (kept across a step) would move the map."""
+    """Inside ``optimize`` the bin-cull limits are computed once per iteration (one Adam step) and shared by its
+    views (``GaussianMapper._cull_limit``): the same map, bit for bit, as each render computing its own, with
+    one computation per step instead of one per view. A stale limit (kept across a step) would move the map."""
     from onlinepg_ti.mapping import mapper as mapper_mod
     from onlinepg_ti.mapping.mapper import KeyframeView
 
@@ -1008,7 +1008,7 @@ def test_bin_cull_limit_reused_across_a_steps_views_changes_nothing(monkeypatch)
     before = m.store.state_dict()
     st_reuse, s_reuse = optimise_from(m, before)
     n_reuse = len(calls)
-    monkeypatch.setattr(GaussianMapper, "_cull_limit", lambda self, store: real(store.params().opacity_logits))
+    monkeypatch.setattr(GaussianMapper, "_cull_limit", lambda self, store: None)  # each render computes its own
     st_fresh, s_fresh = optimise_from(m, before)
     assert st_reuse.renders == st_fresh.renders == 6 * 3
     assert n_reuse == 6  # one per step, for its 3 views
@@ -1016,6 +1016,5 @@ def test_bin_cull_limit_reused_across_a_steps_views_changes_nothing(monkeypatch)
     for key in s_reuse:
         assert np.array_equal(np.asarray(s_reuse[key]), np.asarray(s_fresh[key])), key
     assert not np.array_equal(s_reuse["p/opacity_logits"], before["p/opacity_logits"])  # the steps moved them
-    assert m._limit_of is None  # no reuse outside optimize
     with pytest.raises(ValueError, match="cull_limit"):
         m.rasterizer.render(m.store.params(), cam, cull_limit=np.zeros(3, np.float32))

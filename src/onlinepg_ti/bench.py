@@ -11,16 +11,6 @@ from typing import Callable, List, Sequence
 import numpy as np
 
 
-def _median_ms(fn: Callable[[], object], repeat: int) -> float:
-    fn()  # warm-up / compile
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts))
-
-
 def _interleaved_ms(fns: Sequence[Callable[[], object]], repeat: int) -> List[float]:
     """Median milliseconds of each of ``fns``, timed in turn within each of ``repeat`` rounds (after one warm-up
     round), so a drift of the machine's speed during the benchmark hits every one of them alike."""
@@ -33,6 +23,10 @@ def _interleaved_ms(fns: Sequence[Callable[[], object]], repeat: int) -> List[fl
             fn()
             ts[k].append(time.perf_counter() - t0)
     return [1000.0 * float(np.median(t)) for t in ts]
+
+
+def _median_ms(fn: Callable[[], object], repeat: int) -> float:
+    return _interleaved_ms([fn], repeat)[0]
 
 
 def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[int], repeat: int = 5,

@@ -191,7 +191,6 @@ class GaussianMapper:
         self.keyframes: List[KeyframeView] = []
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
-        self._limit_of: Optional[tuple] = None  # None (no reuse), or () / (store, step count, limits): _cull_limit
 
     def __len__(self) -> int:
         return len(self.store)
@@ -255,26 +254,21 @@ class GaussianMapper:
         return seen
 
     def _cull_limit(self, store: GaussianStore) -> Optional[np.ndarray]:
-        """``bin_cull_limit`` of ``store``'s opacities; inside ``optimize``, once per Adam step rather than once
-        per view. There only a step changes a store's opacities (and moves its step count; an undone step
-        puts back both), while insertion and pruning between keyframes may leave the size and step count as
-        they were: so the reuse is on only while ``optimize`` runs. Keeping the store keeps its id unique."""
+        """``bin_cull_limit`` of ``store``'s opacities (None when the rasterizer does not cull by ellipse):
+        ``optimize`` takes it once per iteration, for all the iteration's views, which share one Adam step."""
         if self.rasterizer.config.bin_cull != "ellipse":
             return None
-        c = self._limit_of
-        if c is None:
-            return bin_cull_limit(store.params().opacity_logits)
-        if not c or c[0] is not store or c[1] != store.step_count or len(c[2]) != len(store):
-            self._limit_of = c = (store, store.step_count, bin_cull_limit(store.params().opacity_logits))
-        return c[2]
+        return bin_cull_limit(store.params().opacity_logits)
 
     def view_loss(self, view: KeyframeView, weight: float, total: Optional[Gradients],
-                  store: Optional[GaussianStore] = None, rows: Optional[np.ndarray] = None, want_reached: bool = False):
+                  store: Optional[GaussianStore] = None, rows: Optional[np.ndarray] = None, want_reached: bool = False,
+                  limit: Optional[np.ndarray] = None):
         """Eq. 2 on one view; its gradients, x ``weight``, added to ``total``. ``rows`` (indices into the
-        store), when given, renders only those Gaussians (the others get no gradient). Returns the loss, the
-        total and, if ``want_reached``, the Gaussians (store indices) the render reached (``Rasterizer.walked``)."""
+        store), when given, renders only those Gaussians (the others get no gradient). ``limit``: the store's
+        ``_cull_limit`` if the caller has it (else the render computes it). Returns the loss, the total and, if
+        ``want_reached``, the Gaussians (store indices) the render reached (``Rasterizer.walked``)."""
         store = self.store if store is None else store
-        params, limit = store.params(), self._cull_limit(store)
+        params = store.params()
         if rows is not None:
             params = GaussianParams(*(np.take(getattr(params, k), rows, axis=0) for k in _PARAMS))  # 4x faster than []
             limit = None if limit is None else np.take(limit, rows)
@@ -295,13 +289,6 @@ class GaussianMapper:
 
         ``stats.map_wide_s`` times the steps whose work grows with the whole map rather than with what the
         views see: selecting the Gaussians that touch the views, writing them back, pruning."""
-        self._limit_of = ()
-        try:
-            return self._optimize()
-        finally:
-            self._limit_of = None
-
-    def _optimize(self) -> float:
         self.stats.map_wide_s = 0.0
         if not self.keyframes or not len(self.store):
             return float("nan")
@@ -330,8 +317,10 @@ class GaussianMapper:
         for it in range(self.cfg.iterations if len(store) else 0):
             batch = range(len(views)) if self.cfg.batch == "all" else [it % len(views)]
             total, loss, reached = None, 0.0, []
+            limit = self._cull_limit(store)  # the opacities stay as they are until this iteration's step
             for j in batch:
-                lv, total, r = self.view_loss(views[j], 1.0 / len(batch), total, store, rows[j], cull and it == 0)
+                lv, total, r = self.view_loss(views[j], 1.0 / len(batch), total, store, rows[j], cull and it == 0,
+                                              limit)
                 reached.append(r)
                 loss += lv / len(batch)
             if cull and it == 0:
