@@ -455,6 +455,25 @@ def test_insertion_skips_what_the_map_explains():
     assert added < 0.05 * n, (added, n)
 
 
+def test_gap_frame_inserts_what_only_it_sees_and_keeps_no_view():
+    rng = np.random.default_rng()
+    m, rgb, depth, pose = small_mapper(rng, iterations=40)
+    m.optimize()
+    n, tags_before = len(m), m.store.tag("keyframe").copy()
+    moved = pose.copy()
+    moved[:3, 3] += pose[:3, 0] * 0.5  # half a metre to the camera's right: new wall on the right
+    added = m.add_gap_frame(rgb, depth, moved, K)
+    assert 0 < added < 0.6 * n, (added, n)
+    assert len(m.keyframes) == 1 and m.stats.gap_frames == 1 and m.stats.gap_inserted == added
+    tags = m.store.tag("keyframe")
+    assert np.array_equal(tags[:n], tags_before) and (tags[n:] == -1).all() and (m.store.tag("mask_id")[n:] == -1).all()
+    # they fill the strip the keyframe did not see: right of its right image edge (x > 2 m * 32.5 / 60)
+    x = (m.store.params().means[n:] - pose[:3, 3]) @ pose[:3, 0]
+    assert np.median(x) > 2.0 * (K.width - K.cx) / K.fx, np.median(x)
+    again = m.add_gap_frame(rgb, depth, moved, K)  # now the map explains it (the new ones at opacity 0.5)
+    assert again < 0.1 * added, (again, added)
+
+
 def test_prune_removes_transparent_and_huge():
     rng = np.random.default_rng()
     m, *_ = small_mapper(rng, iterations=0)

@@ -22,6 +22,31 @@ def test_depth_edges_marks_jumps_not_slopes():
     assert not depth_edges(np.full((5, 5), 3.0)).any()
 
 
+def test_pose_motion_measures_a_known_turn():
+    """A camera turning 1.5 degrees about a random axis and moving 3 cm per frame: the per-frame figures, and
+    30 degrees per 20-frame keyframe interval (only whole intervals count)."""
+    from make_results import pose_motion
+
+    rng = np.random.default_rng()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    step = np.radians(1.5)
+    kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    r = np.eye(3) + np.sin(step) * kx + (1 - np.cos(step)) * kx @ kx  # Rodrigues
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    poses, R = [], np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    for i in range(47):
+        p = np.eye(4)
+        p[:3, :3], p[:3, 3] = R, direction * 0.03 * i
+        poses.append(p)
+        R = R @ r
+    m = pose_motion(poses, 20)
+    assert m["deg_per_frame"] == pytest.approx(1.5, abs=1e-6)
+    assert m["cm_per_frame"] == pytest.approx(3.0, abs=1e-6)
+    assert m["deg_per_keyframe_interval"] == pytest.approx(30.0, abs=1e-5)
+
+
 def test_keyframe_cost_fit_recovers_a_known_law():
     """Per-keyframe rows made from ms per render = 4 + 40 pairs/1e5 + 3 G/1e5 (plus noise): the fit finds the
     law, and keyframes with fewer renders (a short history) stay out of it."""

@@ -74,6 +74,39 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert code == 2 and "out of range" in err
 
 
+def test_gap_frames_and_the_held_out_quality_view():
+    from onlinepg_ti.pipeline import gap_frames, held_out_frame
+
+    assert gap_frames(40, 20, 0, 300) == []  # the paper: keyframes only
+    assert gap_frames(40, 20, 5, 300) == [45, 50, 55]
+    assert gap_frames(40, 20, 4, 300) == [44, 48, 52, 56]
+    assert gap_frames(280, 20, 5, 290) == [285]  # the stream ends before the next keyframe
+    assert held_out_frame(40, 20, 0, 300) == 50  # half-way, as without gap frames
+    assert held_out_frame(40, 20, 4, 300) == 50  # 48 and 52 were read, 50 was not
+    assert held_out_frame(40, 20, 5, 300) == 51  # 50 was read: the nearest unread one, the later first
+    assert held_out_frame(40, 20, 1, 300) is None  # every frame between was read
+    assert held_out_frame(280, 20, 0, 289) is None  # half-way is past the end
+    assert held_out_frame(0, 1, 0, 10) is None  # no frame between keyframes
+
+
+def test_gap_frames_insert_and_the_non_keyframe_views_stay_unread(clean_small, tmp_path, capsys):
+    out = tmp_path / "gap"
+    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", *FAST, "--set", "mapping.insert_every=2"],
+                           capsys)
+    assert code == 0, err
+    t = json.loads((out / "timings.json").read_text())
+    assert t["keyframes"] == 8 and t["gap_frames"] == 16 and t["gap_inserted"] > 0  # frames 2 and 4 of each 5
+    assert len(t["per_keyframe"]) == 8
+    tags = np.load(out / "map_tags.npz")
+    gap = tags["keyframe"] == -1
+    assert gap.any() and (tags["mask_id"][gap] == -1).all()
+    q = json.loads((out / "quality.json").read_text())
+    frames = [f["frame"] for f in q["non_keyframes"]["frames"]]
+    assert frames and all(f % 5 in (1, 3) for f in frames), frames  # neither a keyframe nor a gap frame
+    w = json.loads((out / "windows.json").read_text())
+    assert w and all(r["gaussians"] > 0 for r in w)
+
+
 def test_render_needs_a_mapped_run(clean_small, tmp_path, capsys):
     out = tmp_path / "run"
     code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--set", "mapping.enabled=false",
@@ -88,16 +121,18 @@ def _cmd(scene, out, *extra):
             "--checkpoint-every", "1", *FAST, *extra]
 
 
-def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path):
+@pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert_every=2")], ids=["keyframes", "gap-frames"])
+def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path, extra):
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
 
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     ref = tmp_path / "ref"
-    subprocess.run(_cmd(clean_small, ref), check=True, capture_output=True, env=env)
+    subprocess.run(_cmd(clean_small, ref, *extra), check=True, capture_output=True, env=env)
     assert not (ref / "checkpoint.npz").exists()  # removed once the outputs are complete
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen(_cmd(clean_small, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(_cmd(clean_small, out, *extra), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=env)
     deadline = time.time() + 300
     while not (out / "checkpoint.npz").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
@@ -108,7 +143,7 @@ def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path):
         done = int(z["loop/ints"][0])
     assert 1 <= done < 8 and not (out / "map.ply").exists()
 
-    r = subprocess.run(_cmd(clean_small, out, "--resume"), capture_output=True, text=True, env=env)
+    r = subprocess.run(_cmd(clean_small, out, *extra, "--resume"), capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     assert f"resuming after keyframe {done} of 8" in r.stderr
     a, b = read_gaussian_ply(ref / "map.ply"), read_gaussian_ply(out / "map.ply")
@@ -120,6 +155,7 @@ def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path):
     ta = json.loads((ref / "timings.json").read_text())
     tb = json.loads((out / "timings.json").read_text())
     assert ta["keyframes"] == tb["keyframes"] == 8 and len(tb["per_keyframe"]) == 8
+    assert ta.get("gap_frames") == tb.get("gap_frames") and ta.get("gap_inserted") == tb.get("gap_inserted")
 
 
 def test_resume_refuses_another_config(clean_small, tmp_path):

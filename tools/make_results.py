@@ -1018,8 +1018,91 @@ def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "keyframe", "stride", "stretch", "freespace", "splatdepth",
-            "archs",
+GAP_EVERY = (0, 4)  # mapping.insert_every: the paper's keyframes-only first; 4 keeps the half-way views unread
+
+
+def camera_motion(src: Path, keyframe_every: int = 20) -> dict:
+    """``pose_motion`` of the stream at ``src``."""
+    from onlinepg_ti.io.detect import open_sequence
+
+    seq = open_sequence(src)
+    return pose_motion([seq.load(i).pose for i in range(len(seq))], keyframe_every)
+
+
+def pose_motion(poses: list, keyframe_every: int = 20) -> dict:
+    """Mean rotation (degrees) and camera-centre travel (cm) from frame to frame of camera-to-world ``poses``,
+    and the rotation summed over each whole keyframe interval (mean): how far apart the paper's keyframes look."""
+    import numpy as np
+
+    deg, cm = [], []
+    for a, b in zip(poses[:-1], poses[1:]):
+        r = a[:3, :3].T @ b[:3, :3]
+        deg.append(float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))))
+        cm.append(float(np.linalg.norm(b[:3, 3] - a[:3, 3]) * 100))
+    per_kf = [sum(deg[i:i + keyframe_every]) for i in range(0, len(deg) - keyframe_every + 1, keyframe_every)]
+    return {"deg_per_frame": float(np.mean(deg)), "cm_per_frame": float(np.mean(cm)),
+            "deg_per_keyframe_interval": float(np.mean(per_kf))}
+
+
+def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert_every``
+    (``GAP_EVERY``) on the room and Redwood, in one run, with each stream's camera motion."""
+    sources = room_and_redwood(work, dim, fresh)
+    rows = {}
+    for key, src in sources:
+        rows[f"{key}/motion"] = camera_motion(src)
+        for k in GAP_EVERY:
+            run = work / "runs" / f"gap_{key}_{k}"
+            rows[f"{key}/{k}"] = r = _mapping_run(src, run, "--set", f"mapping.insert_every={k}")
+            if key == "room":
+                r["clean"] = clean_depth_check(src, run, r["quality"], ("surface",))
+    lines = ["## Frames between keyframes: insertion from the frames the paper skips (issue 4)", "",
+             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's optimisation schedule), with "
+             "`--set mapping.insert_every=k`: between two keyframes every k-th frame also inserts Gaussians where the "
+             "map does not explain its depth (the keyframes' rule), is not optimised on, and keeps no view (not the "
+             "paper's schedule; 0 = keyframes only, the paper and the default). k = 4 reads frames 4, 8, 12 and 16 "
+             "of each 20, so the quality views half-way between keyframes (frame 10) stay frames the mapper never "
+             "read, the same views as the default's. All runs of a scene in this one section, so their speeds "
+             "compare. Quality at the full 640x480 on 10 keyframes and 10 frames half-way between keyframes; depth "
+             "L1 = the depth the map outputs (`mapping.depth_eval=surface`), against the observed depth; *seen by "
+             "a keyframe* counts keyframes only. *motion* = the stream's mean rotation per frame and per keyframe "
+             "interval (20 frames), and its camera travel per frame.", "",
+             "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert_every | frames read between keyframes "
+             "| Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) | non-keyframes "
+             "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | FPS | #1 preprocess + "
+             "insert (s) | #2 optimise (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, _ in sources:
+        m = rows[f"{key}/motion"]
+        motion = f"{m['deg_per_frame']:.2f}, {m['deg_per_keyframe_interval']:.1f}, {m['cm_per_frame']:.2f}"
+        for k in GAP_EVERY:
+            r = rows[f"{key}/{k}"]
+            t, q = r["timings"], r["quality"]
+            kf, nk = q["keyframes"], q["non_keyframes"]
+            lines.append(f"| {SCENE_NAMES[key]} | {motion} | {k}{' (default)' if k == 0 else ''} | "
+                         f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
+                         f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
+                         f"{100 * nk['kf_seen']:.1f}% | {t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | "
+                         f"{t['stages_s']['optimize']:.1f} |")
+    if "room/0" in rows:
+        lines += ["", "The room's depth against the noise-free depth (ray cast again from the scene generator, "
+                  "`clean_depth_check`, as in the mapping section), on the same views and pixels; *near a depth "
+                  "edge* = within 2 px of a jump in the noise-free depth larger than max(5 cm, 3 %):", "",
+                  "| room views | insert_every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
+                  "L1 vs observed (cm) | map depth L1 vs noise-free (cm) | vs noise-free near edges (cm) | vs "
+                  "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|"]
+        for view in ("keyframes", "non_keyframes"):
+            for k in GAP_EVERY:
+                c = rows[f"room/{k}"]["clean"][view]
+                s_ = c["readings"]["surface"]
+                lines.append(f"| {view.replace('_', '-')} | {k} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
+                             f"{s_['depth_l1_clean_cm']:.2f} | {s_['depth_l1_clean_edge_cm']:.2f} | "
+                             f"{s_['depth_l1_clean_off_edge_cm']:.2f} | {s_['signed_clean_off_edge_cm']:.2f} |")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
+SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
+            "splatdepth", "archs",
             "clustering", "panoptic", "fusion", "query")
 
 
@@ -1045,6 +1128,8 @@ def main() -> int:
             md, rows = real_data_section(work)
         elif name == "mapping":
             md, rows = mapping_section(work, args.dim, args.fresh)
+        elif name == "gap":
+            md, rows = gap_section(work, args.dim, args.fresh)
         elif name == "keyframe":
             md, rows = keyframe_section(work, args.dim, args.fresh)
         elif name == "stride":

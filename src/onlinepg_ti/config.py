@@ -50,6 +50,10 @@ class MappingConfig:
     # (mapping.mapper.resize_rgbd) instead of reading the average of the two surfaces
     drop_mixed_depth: bool = False
     insert_stride: int = 4  # new Gaussians at every n-th depth pixel (full resolution) the map misses
+    # > 0: between two keyframes, every n-th frame (its offset from the keyframe before it a multiple of n) also
+    # inserts Gaussians where the map misses its depth, and is not optimised on (our addition, not the paper's
+    # schedule: for cameras that move far between keyframes; pipeline.gap_frames). 0: keyframes only (paper)
+    insert_every: int = 0
     insert_silhouette: float = 0.5
     insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
     # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
@@ -335,6 +339,7 @@ def validate(cfg: Config) -> None:
          "mapping.iterations and mapping.history_keyframes must be >= 0"),
         (0.05 <= cfg.mapping.render_scale <= 1.0, "mapping.render_scale must be in [0.05, 1]"),
         (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
+        (cfg.mapping.insert_every >= 0, "mapping.insert_every must be >= 0 (0: insert at keyframes only)"),
         (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
         (cfg.mapping.insert_stretch_clearance >= 0, "mapping.insert_stretch_clearance must be >= 0"),
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),

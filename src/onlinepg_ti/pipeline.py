@@ -6,7 +6,8 @@ map; each time the sliding window moves, stage #3 clusters it into a local map (
 stage #4 matches and fuses that into the global map (``panoptic.global_map``). ``fusion.method = reference``
 replaces #3-#4 by the numpy baseline (every keyframe fused per voxel, no masks); it is also what a run
 without priors uses, for the geometry.
-Only keyframes are read, so FPS counts all frames of the stream over the wall time (VLM time excluded).
+Only keyframes are read (and, with ``mapping.insert_every`` > 0, the frames of ``gap_frames``, which insert
+Gaussians in stage #1 too), so FPS counts all frames of the stream over the wall time (VLM time excluded).
 
 ``checkpoint_every = N`` writes the whole state to ``checkpoint.npz`` (atomically) every N keyframes;
 ``resume=True`` continues from it and ends with the same map as an uninterrupted run (the history draws are
@@ -54,6 +55,32 @@ class RunResult:
     partial: bool = False
     warnings: list = field(default_factory=list)
     quality: Optional[dict] = None
+
+
+def gap_frames(keyframe: int, keyframe_every: int, insert_every: int, n_frames: int) -> List[int]:
+    """The frames after keyframe ``keyframe`` and before the next one that insert Gaussians with
+    ``mapping.insert_every`` = ``insert_every`` (> 0): those whose offset from it is a multiple of
+    ``insert_every``. None when it is 0 (the paper: keyframes only)."""
+    if insert_every <= 0:
+        return []
+    end = min(keyframe + keyframe_every, n_frames)
+    return list(range(keyframe + insert_every, end, insert_every))
+
+
+def held_out_frame(keyframe: int, keyframe_every: int, insert_every: int, n_frames: int) -> Optional[int]:
+    """The quality view between keyframe ``keyframe`` and the next: the frame half-way, or, if that one
+    inserted Gaussians (``gap_frames``), the frame nearest half-way (the later one first) that the mapper
+    never read. None if half-way is past the stream's end or every frame between was read."""
+    half = max(keyframe_every // 2, 1)
+    mid = keyframe + half
+    if mid >= n_frames or half >= keyframe_every:
+        return None
+    read = set(gap_frames(keyframe, keyframe_every, insert_every, n_frames))
+    for d in range(keyframe_every):
+        for j in (mid + d, mid - d):
+            if keyframe < j < min(keyframe + keyframe_every, n_frames) and j not in read:
+                return j
+    return None
 
 
 def peak_rss_mb() -> float:
@@ -145,7 +172,27 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     return loop
 
 
-def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
+def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, warnings: List[str]) -> float:
+    """Stage #1 for the ``gap_frames`` after ``keyframe`` (``mapping.insert_every``): each inserts what the map
+    misses. A frame that fails to load or has no valid depth is skipped with a warning. Returns the seconds."""
+    t0 = time.perf_counter()
+    m = cfg.mapping
+    for j in gap_frames(keyframe, m.keyframe_every, m.insert_every, len(seq)):
+        try:
+            f = seq.load(j)
+        except DataError as exc:
+            log.warning("skipping frame %s: %s", seq.refs[j].stem, exc)
+            warnings.append(str(exc))
+            continue
+        if not np.any(f.depth > 0):
+            log.warning("skipping frame %s: no valid depth", f.stem)
+            warnings.append(f"{seq.refs[j].depth}: no valid depth")
+            continue
+        mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics)
+    return time.perf_counter() - t0
+
+
+def _quality(seq, mapper, cfg: Config) -> dict:
     """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes."""
     from .mapping.quality import keyframe_seen, summarize_views, view_quality
     from .mapping.rasterizer import Camera
@@ -157,9 +204,9 @@ def _quality(seq, mapper, kf_idx: List[int], cfg: Config) -> dict:
         return [idx[j] for j in sorted(set(np.linspace(0, len(idx) - 1, min(k, len(idx))).round().astype(int)))]
 
     mapped = [k.index for k in mapper.keyframes]
-    half = max(cfg.mapping.keyframe_every // 2, 1)
-    kf_set = set(kf_idx)
-    between = [i + half for i in mapped if i + half < len(seq) and i + half not in kf_set]
+    m = cfg.mapping
+    between = [j for j in (held_out_frame(i, m.keyframe_every, m.insert_every, len(seq)) for i in mapped)
+               if j is not None]
     result = {}
     for name, idx in (("keyframes", pick(mapped)), ("non_keyframes", pick(between))):
         rows = []
@@ -303,6 +350,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                                       float(mapper.stats.behind), mapper.stats.map_wide_s])
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
+        if mapper is not None and cfg.mapping.insert_every > 0:
+            stages["preprocess"] += _insert_gap_frames(seq, mapper, i, cfg, warnings)
         loop.next_step = step + 1
         elapsed = loop.wall_before + time.perf_counter() - t_start
         if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
@@ -360,6 +409,9 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     if mapper is not None:
         timings["gaussians"] = len(mapper)
         timings["rejected_steps"] = mapper.stats.rejected_steps
+        if cfg.mapping.insert_every > 0:
+            timings["gap_frames"] = mapper.stats.gap_frames
+            timings["gap_inserted"] = mapper.stats.gap_inserted
         if mapper.cfg.free_space_prune != "none":
             timings["free_space_pruned"] = mapper.stats.free_space_pruned
         # touching: Gaussians touching one of the keyframe's views; optimised: those its iterations after the
@@ -381,7 +433,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     ck_path.unlink(missing_ok=True)  # the outputs are complete; the checkpoint is large and now stale
     if mapper is not None and cfg.mapping.quality_views:
         tq = time.perf_counter()
-        result.quality = _quality(seq, mapper, kf_idx, cfg)
+        result.quality = _quality(seq, mapper, cfg)
         result.quality["seconds"] = round(time.perf_counter() - tq, 2)
         write_json(out_dir / "quality.json", result.quality)
     if evaluate and gt_dir and text is not None:

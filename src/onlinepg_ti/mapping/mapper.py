@@ -27,6 +27,10 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    its observed depth (``depth_cull.py``). The occlusion cull cannot drop those while the surface in front is
    not yet opaque, since the compositing walks through it; the sensor's depth says they are hidden anyway.
 
+``add_gap_frame`` (``mapping.insert_every`` > 0; not the paper's schedule): frames between keyframes insert
+Gaussians the same way, so surfaces that only they see enter the map; no iteration renders them, and the
+keyframes' iterations optimise those Gaussians wherever their views see them.
+
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
 from __future__ import annotations
@@ -136,6 +140,8 @@ class MapperStats:
     behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
     map_wide_s: float = 0.0  # seconds of the last optimize() in the steps that walk the whole map (see optimize)
     free_space_pruned: int = 0  # Gaussians removed because a keyframe's depth sees through them (all keyframes)
+    gap_frames: int = 0  # frames between keyframes that inserted Gaussians (mapping.insert_every)
+    gap_inserted: int = 0  # Gaussians they inserted (also counted in ``inserted``)
 
 
 _PARAMS = ("means", "log_scales", "quats", "opacity_logits", "colors")
@@ -199,11 +205,28 @@ class GaussianMapper:
     def add_keyframe(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
                      intrinsics, masks: Optional[np.ndarray] = None) -> int:
         """Insert Gaussians for what the map misses in this keyframe and remember it; returns how many."""
+        kv = self.view(index, stem, rgb, depth, pose, intrinsics)
+        n = self._insert_unexplained(rgb, depth, pose, intrinsics, kv.camera, masks, len(self.keyframes))
+        self.keyframes.append(kv)
+        return n
+
+    def add_gap_frame(self, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, intrinsics) -> int:
+        """``mapping.insert_every``: insert Gaussians for what the map misses in a frame between keyframes,
+        as a keyframe would, but keep no view of it (no iteration renders it) and tag them keyframe -1, mask -1
+        (no 2D mask: no 3D segment claims them). Returns how many."""
+        cam = scaled_camera(Camera.from_intrinsics(pose, intrinsics), self.cfg.render_scale)
+        n = self._insert_unexplained(rgb, depth, pose, intrinsics, cam, None, -1)
+        self.stats.gap_frames += 1
+        self.stats.gap_inserted += n
+        return n
+
+    def _insert_unexplained(self, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, intrinsics, cam: Camera,
+                            masks: Optional[np.ndarray], tag: int) -> int:
+        """Render the map at ``cam`` (the optimisation resolution), append Gaussians for the full-resolution
+        depth pixels it does not explain (``insertion.py``) with keyframe tag ``tag``; returns how many."""
         import cv2
 
         full = Camera.from_intrinsics(pose, intrinsics)
-        kv = self.view(index, stem, rgb, depth, pose, intrinsics)
-        cam = kv.camera
         rendered = None
         if len(self.store):
             out = self.rasterizer.render(self.store.params(), cam)
@@ -223,9 +246,7 @@ class GaussianMapper:
                                                self.cfg.insert_stride, masks, self.cfg.insert_edge_aware,
                                                self.cfg.insert_shape, self.cfg.insert_stretch_clearance,
                                                self.cfg.insert_depth)
-        kf_number = len(self.keyframes)
-        self.store.append(params, keyframe=kf_number, mask_id=mask_id)
-        self.keyframes.append(kv)
+        self.store.append(params, keyframe=tag, mask_id=mask_id)
         self.stats.inserted += len(params)
         return len(params)
 
@@ -408,6 +429,7 @@ class GaussianMapper:
         s = self.stats
         d["stats"] = np.array([s.inserted, s.pruned, s.steps, s.rejected_steps], np.int64)
         d["stats/free_space_pruned"] = np.array(s.free_space_pruned, np.int64)
+        d["stats/gap"] = np.array([s.gap_frames, s.gap_inserted], np.int64)
         return d
 
     def load_state(self, d: Dict[str, np.ndarray], keyframes: List[KeyframeView]) -> None:
@@ -416,6 +438,7 @@ class GaussianMapper:
         self.keyframes = list(keyframes)
         self.stats.inserted, self.stats.pruned, self.stats.steps, self.stats.rejected_steps = (int(x) for x in d["stats"])
         self.stats.free_space_pruned = int(d["stats/free_space_pruned"]) if "stats/free_space_pruned" in d else 0
+        self.stats.gap_frames, self.stats.gap_inserted = (int(x) for x in d.get("stats/gap", (0, 0)))
 
     def view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
              intrinsics) -> KeyframeView:
