@@ -6,11 +6,11 @@
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 4.5 hours
 on 2 CPU cores with the defaults (the stamps of the 2026-12 results, 2-core Xeon and EPYC VMs): the mapping
-section about 70 min, most of it the 1000-frame apartment; the keyframe-cost benchmark on that apartment
-about 18 (with the apartment's synthesis); the insertion-density runs about 14; the stretch-clearance runs
-about 42; the free-space-pruning runs about 37; the panoptic section, the full system and its ablations,
-about 21; the archs section 35-50, its Vulkan runs going through Mesa's software driver where no GPU is
-present; the rest about 15 together.
+section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 10; the
+keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
+runs about 14; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
+section, the full system and its ablations, about 21; the archs section 35-50, its Vulkan runs going through
+Mesa's software driver where no GPU is present; the rest about 15 together.
 """
 from __future__ import annotations
 
