@@ -6,7 +6,7 @@
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 4.5 hours
 on 2 CPU cores with the defaults (the stamps of the 2026-12 results, 2-core Xeon and EPYC VMs): the mapping
-section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 10; the
+section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 25; the
 keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
 runs about 14; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
 section, the full system and its ablations, about 21; the archs section 35-50, its Vulkan runs going through
@@ -1046,8 +1046,10 @@ def pose_motion(poses: list, keyframe_every: int = 20) -> dict:
 
 def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert_every``
-    (``GAP_EVERY``) on the room and Redwood, in one run, with each stream's camera motion."""
-    sources = room_and_redwood(work, dim, fresh)
+    (``GAP_EVERY``) on the room, Redwood and the 1000-frame apartment, in one run, with each stream's camera
+    motion."""
+    sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh))]
+    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
     rows = {}
     for key, src in sources:
         rows[f"{key}/motion"] = camera_motion(src)
@@ -1078,7 +1080,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
             r = rows[f"{key}/{k}"]
             t, q = r["timings"], r["quality"]
             kf, nk = q["keyframes"], q["non_keyframes"]
-            lines.append(f"| {SCENE_NAMES[key]} | {motion} | {k}{' (default)' if k == 0 else ''} | "
+            lines.append(f"| {names[key]} | {motion} | {k}{' (default)' if k == 0 else ''} | "
                          f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
                          f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
                          f"{100 * nk['kf_seen']:.1f}% | {t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | "
