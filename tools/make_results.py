@@ -1022,11 +1022,12 @@ GAP_EVERY = (0, 4)  # mapping.insert_every: the paper's keyframes-only first; 4 
 
 
 def camera_motion(src: Path, keyframe_every: int = 20) -> dict:
-    """``pose_motion`` of the stream at ``src``."""
+    """``pose_motion`` of the stream at ``src``'s valid poses (read from its index, no image decoded)."""
     from onlinepg_ti.io.detect import open_sequence
+    from onlinepg_ti.io.frame import valid_pose
 
     seq = open_sequence(src)
-    return pose_motion([seq.load(i).pose for i in range(len(seq))], keyframe_every)
+    return pose_motion([r.pose for r in seq.refs if valid_pose(r.pose)], keyframe_every)
 
 
 def pose_motion(poses: list, keyframe_every: int = 20) -> dict:

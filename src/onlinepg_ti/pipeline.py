@@ -60,7 +60,7 @@ class RunResult:
 def gap_frames(keyframe: int, keyframe_every: int, insert_every: int, n_frames: int) -> List[int]:
     """The frames after keyframe ``keyframe`` and before the next one that insert Gaussians with
     ``mapping.insert_every`` = ``insert_every`` (> 0): those whose offset from it is a multiple of
-    ``insert_every``. None when it is 0 (the paper: keyframes only)."""
+    ``insert_every``. Empty when it is 0 (the paper: keyframes only)."""
     if insert_every <= 0:
         return []
     end = min(keyframe + keyframe_every, n_frames)
@@ -172,23 +172,30 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     return loop
 
 
+def _load_or_skip(seq, i: int, kind: str, warnings: List[str]):
+    """Frame ``i``, or None (with a warning logged and kept) if it cannot be read or has no valid depth."""
+    try:
+        frame = seq.load(i)
+    except DataError as exc:
+        log.warning("skipping %s %s: %s", kind, seq.refs[i].stem, exc)
+        warnings.append(str(exc))
+        return None
+    if not np.any(frame.depth > 0):
+        log.warning("skipping %s %s: no valid depth", kind, frame.stem)
+        warnings.append(f"{seq.refs[i].depth}: no valid depth")
+        return None
+    return frame
+
+
 def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, warnings: List[str]) -> float:
     """Stage #1 for the ``gap_frames`` after ``keyframe`` (``mapping.insert_every``): each inserts what the map
     misses. A frame that fails to load or has no valid depth is skipped with a warning. Returns the seconds."""
     t0 = time.perf_counter()
     m = cfg.mapping
     for j in gap_frames(keyframe, m.keyframe_every, m.insert_every, len(seq)):
-        try:
-            f = seq.load(j)
-        except DataError as exc:
-            log.warning("skipping frame %s: %s", seq.refs[j].stem, exc)
-            warnings.append(str(exc))
-            continue
-        if not np.any(f.depth > 0):
-            log.warning("skipping frame %s: no valid depth", f.stem)
-            warnings.append(f"{seq.refs[j].depth}: no valid depth")
-            continue
-        mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics)
+        f = _load_or_skip(seq, j, "frame", warnings)
+        if f is not None:
+            mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics)
     return time.perf_counter() - t0
 
 
@@ -300,16 +307,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     for step in range(loop.next_step, len(kf_idx)):
         i = kf_idx[step]
         t0 = time.perf_counter()
-        frame = None
-        try:
-            frame = seq.load(i)
-        except DataError as exc:
-            log.warning("skipping keyframe %s: %s", seq.refs[i].stem, exc)
-            warnings.append(str(exc))
-        if frame is not None and not np.any(frame.depth > 0):
-            log.warning("skipping keyframe %s: no valid depth", frame.stem)
-            warnings.append(f"{seq.refs[i].depth}: no valid depth")
-            frame = None
+        frame = _load_or_skip(seq, i, "keyframe", warnings)
         if frame is not None:
             H, W = frame.depth.shape
             try:
