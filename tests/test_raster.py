@@ -110,11 +110,50 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
                    np.zeros((45, 61), np.float32))
 
 
+def threshold_tie_references(monkeypatch, g, cam, rel=1e-5, **kw) -> list:
+    """float64 references rendered with the alpha >= 1/255 and T >= 1e-4 thresholds moved by ``rel`` either
+    way: at a pixel where a slot's alpha (or T) lies within float32 rounding of its threshold the kernel may
+    take or skip that slot, and then it must agree with one of these instead of the reference itself."""
+    from onlinepg_ti.reference import raster as ref_raster
+
+    out = []
+    for name in ("ALPHA_MIN", "T_MIN"):
+        base = getattr(ref_raster, name)
+        for f in (1 - rel, 1 + rel):
+            monkeypatch.setattr(ref_raster, name, base * f)
+            out.append(render_reference(*as64(g), cam, **kw))
+        monkeypatch.setattr(ref_raster, name, base)
+    return out
+
+
+def test_threshold_tie_references_move_only_the_tied_pixel(monkeypatch):
+    """The draw CI met: pixel (29, 35) composites a slot with alpha = 1/255 (1 + 1.2e-7). Raising the alpha
+    threshold by 1e-5 drops that slot there (its surface moves by 1.2e-4, to what the kernel gave) and moves
+    almost no other pixel; the thresholds are restored afterwards."""
+    from onlinepg_ti.reference import raster as ref_raster
+
+    rng = np.random.default_rng(273986389659908468110989335977285186180)
+    g = random_gaussians(rng, 150)
+    pose = look_at(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), -0.2]), np.array([0, 0, 3.0]))
+    cam = small_camera(W=61, H=45, pose=pose)
+    separate_depth_ties(g, cam)
+    kw = dict(splat_depth="affine", surface_band=(0.3, 0.0))
+    ref = render_reference(*as64(g), cam, **kw)
+    alts = threshold_tie_references(monkeypatch, g, cam, **kw)
+    assert (ref_raster.ALPHA_MIN, ref_raster.T_MIN) == (ALPHA_MIN, 1e-4)
+    moved = [np.abs(a["surface"] - ref["surface"]) > 1e-6 for a in alts]
+    assert moved[1][29, 35] and abs(alts[1]["surface"][29, 35] - 2.9716291) < 1e-6
+    assert all(m.mean() < 1e-3 for m in moved)
+
+
 @pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("forward", ["rows", "pixels"])
-def test_surface_depth_matches_reference(arch, forward, splat_depth, seed=None):
+def test_surface_depth_matches_reference(arch, forward, splat_depth, monkeypatch, seed=None):
     """The surface depth (mean depth of the composited Gaussians within a band of the median depth) against
-    the float64 reference, for a band that takes in most of a pixel's Gaussians and one that leaves most out."""
+    the float64 reference, for a band that takes in most of a pixel's Gaussians and one that leaves most out.
+    A pixel that differs must be a threshold tie: it agrees with the reference under a threshold moved by
+    1e-5 (CI met one, a slot with alpha = 1/255 (1 + 1.2e-7), 1.2e-4 off; seed
+    273986389659908468110989335977285186180, vulkan, rows, affine)."""
     seed = np.random.SeedSequence().entropy if seed is None else seed
     rng = np.random.default_rng(seed)
     g = random_gaussians(rng, 150)
@@ -132,7 +171,14 @@ def test_surface_depth_matches_reference(arch, forward, splat_depth, seed=None):
         same = np.where(slot >= 0, out.ctx["gauss_ids"][np.maximum(slot, 0)], -1) == ref["median_id"]
         assert same.mean() >= 0.999
         np.testing.assert_array_equal(out.surface[~has & same], 0.0)  # no median, no surface
-        np.testing.assert_allclose(out.surface[same], ref["surface"][same], rtol=2e-5, atol=2e-6)
+        close = np.isclose(out.surface, ref["surface"], rtol=2e-5, atol=2e-6)
+        off = same & ~close
+        assert off.sum() <= 1e-3 * same.sum(), f"{off.sum()} of {same.sum()} pixels differ"
+        if off.any():
+            tied = np.zeros_like(off)
+            for alt in threshold_tie_references(monkeypatch, g, cam, splat_depth=splat_depth, surface_band=band):
+                tied |= np.isclose(out.surface, alt["surface"], rtol=2e-5, atol=2e-6)
+            np.testing.assert_allclose(out.surface[off & ~tied], ref["surface"][off & ~tied], rtol=2e-5, atol=2e-6)
         # the band really does leave Gaussians out of some pixels, and keeps more than the median in others
         normalized = ref["depth"] / np.maximum(ref["alpha"], 1e-12)
         assert np.mean(np.abs(ref["surface"] - normalized)[has] > 1e-3) > 0.1
