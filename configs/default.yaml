@@ -20,7 +20,8 @@ mapping:
   render_scale: 1.0     # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels)
   drop_mixed_depth: false  # render_scale < 1: reduced depth pixels straddling a depth edge stay out of the loss
   insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
-  insert_every: 0       # > 0: every n-th frame between keyframes inserts too, without optimisation (not the paper's)
+  insert_every: 0       # > 0: every n-th frame between keyframes inserts too (not the paper's)
+  gap_history: false    # true: those frames are kept as views and drawn as history too (not the paper's)
   insert_silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
   insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
   insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole

@@ -41,6 +41,7 @@ def test_packaged_configs_resolve_by_name():
     ("mapping.insert_shape=sphere", "insert_shape must be one of"),
     ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
     ("mapping.insert_every=-1", "insert_every must be >= 0"),
+    ("mapping.gap_history=true", "gap_history needs mapping.insert_every > 0"),
     ("raster.near=0", "raster.near must be > 0"),
     ("raster.splat_depth=plane", "must be one of"),
     ("raster.bin_cull=circle", "must be one of"),

@@ -409,6 +409,58 @@ def test_history_draw_is_reproducible_and_valid():
     assert len(draws) > 1  # the seed matters
 
 
+def test_gap_history_draws_from_the_keyframes_and_the_gap_views_read_before():
+    paper = GaussianMapper(MappingConfig(), seed=3)
+    m = GaussianMapper(MappingConfig(insert_every=4, gap_history=True), seed=3)
+    m.gap_after = [1] * 4 + [2] * 4 + [3] * 4  # four gap views read after each of keyframes 0, 1 and 2
+    for k in range(8):
+        h = m.history_for(k)
+        n_gap = sum(a <= k for a in m.gap_after)
+        assert len(h) == min(5, k + n_gap) and len(set(h)) == len(h)
+        assert all(0 <= i < k or 0 < -i <= n_gap for i in h), (k, h)
+        same = GaussianMapper(MappingConfig(insert_every=4, gap_history=True), seed=3)
+        same.gap_after = list(m.gap_after)
+        assert h == same.history_for(k)  # reproducible: a resumed run draws the same
+    draws = [m.history_for(k) for k in range(1, 30)]
+    assert any(i < 0 for h in draws for i in h) and any(i >= 0 for h in draws for i in h)
+    m.gap_after = []  # no gap views: the paper's draw, the same numbers
+    assert all(m.history_for(k) == paper.history_for(k) for k in range(30))
+
+
+def test_gap_history_optimises_what_only_a_gap_frame_saw(arch):
+    """A gap frame sees a strip of wall the keyframes do not. Without gap_history the next keyframe's views
+    touch only the strip's Gaussians beside their image edge (a quarter of them move); with it the gap view
+    is drawn as history (the pool holds keyframe 0 and it) and all of them are optimised. The state
+    round-trips, and a restore without the gap views is refused."""
+    rng = np.random.default_rng()
+    moved = None
+    for gap_history in (False, True):
+        m, rgb, depth, pose = small_mapper(rng, iterations=10, insert_every=4, gap_history=gap_history)
+        m.optimize()
+        moved = pose.copy()
+        moved[:3, 3] += pose[:3, 0] * 0.5
+        n = len(m)
+        assert m.add_gap_frame(rgb, depth, moved, K, index=3, stem="3") > 0
+        before = m.store.params().means[n:].copy()
+        m.add_keyframe(1, "1", rgb, depth, pose, K)
+        m.optimize()
+        assert m.stats.history == ([0, -1] if gap_history else [0])
+        gap = m.store.tag("keyframe") == -1
+        assert gap.sum() == len(before)  # nothing pruned from the strip
+        changed = np.abs(m.store.params().means[gap] - before).max(axis=1) > 0
+        if gap_history:
+            assert changed.mean() > 0.95, changed.mean()  # measured 1.0
+            assert [v.index for v in m.gap_views] == [3] and m.gap_after == [1]
+            d = m.state_dict()
+            again = GaussianMapper(m.cfg)
+            again.load_state(d, m.keyframes, m.gap_views)
+            assert again.gap_after == [1] and again.history_for(1) == m.history_for(1)
+            with pytest.raises(ValueError, match="gap views"):
+                GaussianMapper(m.cfg).load_state(d, m.keyframes)
+        else:
+            assert m.gap_views == [] and changed.mean() < 0.4, changed.mean()  # measured 0.19-0.26
+
+
 def small_mapper(rng, **kw):
     cfg = MappingConfig(iterations=kw.pop("iterations", 30), insert_stride=2, **kw)
     m = GaussianMapper(cfg)

@@ -121,7 +121,9 @@ def _cmd(scene, out, *extra):
             "--checkpoint-every", "1", *FAST, *extra]
 
 
-@pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert_every=2")], ids=["keyframes", "gap-frames"])
+@pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert_every=2"),
+                                   ("--set", "mapping.insert_every=2", "--set", "mapping.gap_history=true")],
+                         ids=["keyframes", "gap-frames", "gap-history"])
 def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path, extra):
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
 

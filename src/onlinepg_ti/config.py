@@ -54,6 +54,10 @@ class MappingConfig:
     # inserts Gaussians where the map misses its depth, and is not optimised on (our addition, not the paper's
     # schedule: for cameras that move far between keyframes; pipeline.gap_frames). 0: keyframes only (paper)
     insert_every: int = 0
+    # true (with insert_every > 0): those frames are kept as views too, and each keyframe's history views are
+    # drawn from the earlier keyframes and these frames together, so what only they see is optimised (our
+    # addition; false: the paper's draw from keyframes, and no iteration renders those frames)
+    gap_history: bool = False
     insert_silhouette: float = 0.5
     insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
     # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
@@ -340,6 +344,8 @@ def validate(cfg: Config) -> None:
         (0.05 <= cfg.mapping.render_scale <= 1.0, "mapping.render_scale must be in [0.05, 1]"),
         (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
         (cfg.mapping.insert_every >= 0, "mapping.insert_every must be >= 0 (0: insert at keyframes only)"),
+        (not cfg.mapping.gap_history or cfg.mapping.insert_every > 0,
+         "mapping.gap_history needs mapping.insert_every > 0 (the frames it keeps are the ones that insert)"),
         (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
         (cfg.mapping.insert_stretch_clearance >= 0, "mapping.insert_stretch_clearance must be >= 0"),
         (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),

@@ -151,10 +151,14 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     if mapper is not None:
         md = {k[7:]: v for k, v in d.items() if k.startswith("mapper/")}
         views = []
-        for i, stem in zip(md["kf/index"], md["kf/stem"]):
+        for i in md["kf/index"]:
             f = seq.load(int(i))
             views.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
-        mapper.load_state(md, views)
+        gap = []
+        for i in md.get("gap/index", []):  # mapping.gap_history
+            f = seq.load(int(i))
+            gap.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
+        mapper.load_state(md, views, gap)
     if local is not None and "local/state" in d:
         st = json.loads(str(d["local/state"]))
         observations = []
@@ -195,7 +199,7 @@ def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, warnings: List[s
     for j in gap_frames(keyframe, m.keyframe_every, m.insert_every, len(seq)):
         f = _load_or_skip(seq, j, "frame", warnings)
         if f is not None:
-            mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics)
+            mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics, f.index, f.stem)
     return time.perf_counter() - t0
 
 

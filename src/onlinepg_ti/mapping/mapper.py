@@ -29,7 +29,10 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
 
 ``add_gap_frame`` (``mapping.insert_every`` > 0; not the paper's schedule): frames between keyframes insert
 Gaussians the same way, so surfaces that only they see enter the map; no iteration renders them, and the
-keyframes' iterations optimise those Gaussians wherever their views see them.
+keyframes' iterations optimise those Gaussians wherever their views see them. With ``gap_history`` they are
+kept as views too and join the pool the history views are drawn from (``history_for``): still 5 history
+views per keyframe, now from the earlier keyframes and the frames read before it, so those Gaussians are also
+optimised from the views that saw them (and each keyframe is drawn as history less often).
 
 A step whose gradients or result are not finite is undone and counted, so NaN or Inf never enters the map.
 """
@@ -38,7 +41,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -195,6 +198,10 @@ class GaussianMapper:
                                           max_window=cfg.depth_cull_max_window)
         self.free_space = FreeSpaceConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel)
         self.keyframes: List[KeyframeView] = []
+        # gap_history: the views of the frames between keyframes, and how many keyframes there were when each
+        # was read (it may be drawn as history from the next keyframe on)
+        self.gap_views: List[KeyframeView] = []
+        self.gap_after: List[int] = []
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
 
@@ -210,12 +217,16 @@ class GaussianMapper:
         self.keyframes.append(kv)
         return n
 
-    def add_gap_frame(self, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, intrinsics) -> int:
+    def add_gap_frame(self, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, intrinsics, index: int = -1,
+                      stem: str = "") -> int:
         """``mapping.insert_every``: insert Gaussians for what the map misses in a frame between keyframes,
-        as a keyframe would, but keep no view of it (no iteration renders it) and tag them keyframe -1, mask -1
-        (no 2D mask: no 3D segment claims them). Returns how many."""
+        as a keyframe would, tagged keyframe -1, mask -1 (no 2D mask: no 3D segment claims them). Keeps no view
+        of it unless ``gap_history`` (then it may be drawn as history, ``history_for``). Returns how many."""
         cam = scaled_camera(Camera.from_intrinsics(pose, intrinsics), self.cfg.render_scale)
         n = self._insert_unexplained(rgb, depth, pose, intrinsics, cam, None, -1)
+        if self.cfg.gap_history:
+            self.gap_views.append(self.view(index, stem, rgb, depth, pose, intrinsics))
+            self.gap_after.append(len(self.keyframes))
         self.stats.gap_frames += 1
         self.stats.gap_inserted += n
         return n
@@ -252,19 +263,29 @@ class GaussianMapper:
 
     # -- stage 2 -------------------------------------------------------------------------------------------
     def history_for(self, kf_number: int) -> List[int]:
-        """The past keyframes optimised with keyframe ``kf_number`` (drawn once, reproducibly; see module)."""
-        k = min(self.cfg.history_keyframes, kf_number)
+        """The past views optimised with keyframe ``kf_number`` (drawn once, reproducibly; see module): keyframe
+        numbers, and with ``gap_history`` gap view j as -(j + 1). The pool is the ``kf_number`` earlier
+        keyframes followed by the gap views read before this keyframe; without gap views the draw is the
+        paper's, identical to drawing from the keyframes alone."""
+        n_gap = int(np.searchsorted(self.gap_after, kf_number, side="right"))
+        pool = kf_number + n_gap
+        k = min(self.cfg.history_keyframes, pool)
         if k == 0:
             return []
         rng = np.random.default_rng([self.seed, kf_number])
-        return sorted(int(i) for i in rng.choice(kf_number, k, replace=False))
+        drawn = sorted(int(i) for i in rng.choice(pool, k, replace=False))
+        return [i if i < kf_number else -(i - kf_number + 1) for i in drawn]
+
+    def history_view(self, h: int) -> KeyframeView:
+        """The view of history entry ``h`` (``history_for``)."""
+        return self.keyframes[h] if h >= 0 else self.gap_views[-h - 1]
 
     def views_for(self, kf_number: int) -> List[KeyframeView]:
-        """Keyframe ``kf_number`` and its history keyframes: the views its iterations render (sets
+        """Keyframe ``kf_number`` and its history views: the views its iterations render (sets
         ``stats.history``)."""
         hist = self.history_for(kf_number)
         self.stats.history = hist
-        return [self.keyframes[kf_number]] + [self.keyframes[i] for i in hist]
+        return [self.keyframes[kf_number]] + [self.history_view(h) for h in hist]
 
     def touching(self, views: List[KeyframeView]) -> np.ndarray:
         """Which Gaussians of the store cover a tile of one of ``views`` (``Rasterizer.touches``)."""
@@ -366,7 +387,8 @@ class GaussianMapper:
             self.store.assign(idx, outer)
         self.stats.pairs_per_render = self._pairs / max(self._renders, 1)
         self.stats.renders = self._renders
-        self.prune(dict(zip([newest] + self.stats.history, views)))
+        # a gap view owns no Gaussians of its own (they all carry tag -1): it prunes only under "batch"
+        self.prune(list(zip([newest] + [h if h >= 0 else None for h in self.stats.history], views)))
         self.stats.map_wide_s = map_wide + time.perf_counter() - t_back
         self.stats.last_loss = loss
         return loss
@@ -389,11 +411,11 @@ class GaussianMapper:
         self.stats.steps += 1
         return True
 
-    def prune(self, views: Optional[Dict[int, KeyframeView]] = None) -> int:
+    def prune(self, views: Optional[List[Tuple[Optional[int], KeyframeView]]] = None) -> int:
         """Remove the Gaussians more transparent than ``prune_opacity`` or larger than ``prune_scale`` and, with
-        ``free_space_prune``, those the full-resolution depth of ``views`` (keyframe number -> view) sees
-        through (``free_space.py``): ``own``, in the keyframe that inserted them; ``batch``, in any of them.
-        Returns how many."""
+        ``free_space_prune``, those the full-resolution depth of ``views`` ((keyframe number or None, view)
+        pairs) sees through (``free_space.py``): ``own``, in the keyframe that inserted them (a view with None
+        owns none); ``batch``, in any of them. Returns how many."""
         p = self.store.params()
         opacity = 1.0 / (1.0 + np.exp(-p.opacity_logits.astype(np.float64)))
         big = np.exp(p.log_scales.max(axis=1)) > self.cfg.prune_scale
@@ -401,8 +423,8 @@ class GaussianMapper:
         if self.cfg.free_space_prune != "none" and views:
             free = np.zeros(len(keep), bool)
             source = self.store.tag("keyframe")
-            for number, v in views.items():
-                if v.full_depth is None:
+            for number, v in views:
+                if v.full_depth is None or (number is None and self.cfg.free_space_prune != "batch"):
                     continue
                 test = np.ones(len(keep), bool) if self.cfg.free_space_prune == "batch" else source == number
                 if test.any():
@@ -430,12 +452,21 @@ class GaussianMapper:
         d["stats"] = np.array([s.inserted, s.pruned, s.steps, s.rejected_steps], np.int64)
         d["stats/free_space_pruned"] = np.array(s.free_space_pruned, np.int64)
         d["stats/gap"] = np.array([s.gap_frames, s.gap_inserted], np.int64)
+        d["gap/index"] = np.array([v.index for v in self.gap_views], np.int64)
+        d["gap/stem"] = np.array([v.stem for v in self.gap_views], dtype=str)
+        d["gap/after"] = np.array(self.gap_after, np.int64)
         return d
 
-    def load_state(self, d: Dict[str, np.ndarray], keyframes: List[KeyframeView]) -> None:
-        """Restore a ``state_dict``; ``keyframes`` are the views re-read from the dataset, in order."""
+    def load_state(self, d: Dict[str, np.ndarray], keyframes: List[KeyframeView],
+                   gap_views: Optional[List[KeyframeView]] = None) -> None:
+        """Restore a ``state_dict``; ``keyframes`` (and ``gap_views``, ``gap_history``) are the views re-read
+        from the dataset, in order (``d["kf/index"]``, ``d["gap/index"]``)."""
         self.store = GaussianStore.from_state({k[6:]: v for k, v in d.items() if k.startswith("store/")})
         self.keyframes = list(keyframes)
+        self.gap_views = list(gap_views or [])
+        self.gap_after = [int(x) for x in d.get("gap/after", [])]
+        if len(self.gap_after) != len(self.gap_views):
+            raise ValueError(f"the state lists {len(self.gap_after)} gap views, {len(self.gap_views)} given")
         self.stats.inserted, self.stats.pruned, self.stats.steps, self.stats.rejected_steps = (int(x) for x in d["stats"])
         self.stats.free_space_pruned = int(d["stats/free_space_pruned"]) if "stats/free_space_pruned" in d else 0
         self.stats.gap_frames, self.stats.gap_inserted = (int(x) for x in d.get("stats/gap", (0, 0)))
