@@ -307,6 +307,15 @@ def ensure_apartment(work: Path, dim: int, fresh: bool) -> Path:
     return apt
 
 
+def ensure_slow_room(work: Path, dim: int, fresh: bool) -> Path:
+    """The room's camera path sampled at 1500 frames instead of 300: the same views, a fifth of the motion per
+    frame (about Redwood's), for the frames-between-keyframes section."""
+    slow = work / "scenes" / f"room_realistic_s0_d{dim}_f1500"
+    if fresh or not (slow / "scene.json").exists():
+        cli("synth", slow, "--scene", "room", "--noise", "realistic", "--seed", 0, "--dim", dim, "--frames", 1500)
+    return slow
+
+
 REDWOOD = ROOT.parent / "shared" / "data" / "redwood-livingroom1-micro"  # the real frames issue 4 names
 
 
@@ -1018,7 +1027,9 @@ def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-GAP_EVERY = (0, 4)  # mapping.insert_every: the paper's keyframes-only first; 4 keeps the half-way views unread
+# (key, mapping.insert_every, mapping.gap_history): the paper's keyframes-only first; 4 keeps the half-way
+# views unread; then the same frames drawn as history views too
+GAP_SETTINGS = (("0", 0, False), ("4", 4, False), ("4h", 4, True))
 
 
 def camera_motion(src: Path, keyframe_every: int = 20) -> dict:
@@ -1047,17 +1058,21 @@ def pose_motion(poses: list, keyframe_every: int = 20) -> dict:
 
 def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert_every``
-    (``GAP_EVERY``) on the room, Redwood and the 1000-frame apartment, in one run, with each stream's camera
-    motion."""
-    sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh))]
-    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
+    and ``mapping.gap_history`` (``GAP_SETTINGS``) on the room, Redwood and the 1000-frame apartment, in one run,
+    with each stream's camera motion."""
+    sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh)),
+                                                    ("room1500", ensure_slow_room(work, dim, fresh))]
+    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)",
+                 room1500="room, its path in 1500 frames (synthetic, realistic priors, seed 0)")
+    settings = {key: GAP_SETTINGS[:1] if key == "room1500" else GAP_SETTINGS for key, _ in sources}
     rows = {}
     for key, src in sources:
         rows[f"{key}/motion"] = camera_motion(src)
-        for k in GAP_EVERY:
+        for k, every, history in settings[key]:
             run = work / "runs" / f"gap_{key}_{k}"
-            rows[f"{key}/{k}"] = r = _mapping_run(src, run, "--set", f"mapping.insert_every={k}")
-            if key == "room":
+            rows[f"{key}/{k}"] = r = _mapping_run(src, run, "--set", f"mapping.insert_every={every}", "--set",
+                                                  f"mapping.gap_history={str(history).lower()}")
+            if key.startswith("room"):
                 r["clean"] = clean_depth_check(src, run, r["quality"], ("surface",))
     lines = ["## Frames between keyframes: insertion from the frames the paper skips (issue 4)", "",
              "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's optimisation schedule), with "
@@ -1065,11 +1080,15 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
              "map does not explain its depth (the keyframes' rule), is not optimised on, and keeps no view (not the "
              "paper's schedule; 0 = keyframes only, the paper and the default). k = 4 reads frames 4, 8, 12 and 16 "
              "of each 20, so the quality views half-way between keyframes (frame 10) stay frames the mapper never "
-             "read, the same views as the default's. All runs of a scene in this one section, so their speeds "
+             "read, the same views as the default's. *4 + history* adds `--set mapping.gap_history=true`: those "
+             "frames are kept as views, and each keyframe's 5 history views are drawn from the earlier keyframes "
+             "and these frames together (still 6 views per iteration). All runs of a scene in this one section, so their speeds "
              "compare. Quality at the full 640x480 on 10 keyframes and 10 frames half-way between keyframes; depth "
              "L1 = the depth the map outputs (`mapping.depth_eval=surface`), against the observed depth; *seen by "
              "a keyframe* counts keyframes only. *motion* = the stream's mean rotation per frame and per keyframe "
-             "interval (20 frames), and its camera travel per frame.", "",
+             "interval (20 frames), and its camera travel per frame. *room, its path in 1500 frames* = the same "
+             "scene and camera path sampled five times as densely (`onlinepg-ti synth --scene room --frames 1500`): "
+             "its camera turns about as far per frame as Redwood's; the paper's setting only (75 keyframes).", "",
              "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert_every | frames read between keyframes "
              "| Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) | non-keyframes "
              "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | FPS | #1 preprocess + "
@@ -1077,11 +1096,12 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
     for key, _ in sources:
         m = rows[f"{key}/motion"]
         motion = f"{m['deg_per_frame']:.2f}, {m['deg_per_keyframe_interval']:.1f}, {m['cm_per_frame']:.2f}"
-        for k in GAP_EVERY:
+        for k, every, history in settings[key]:
             r = rows[f"{key}/{k}"]
             t, q = r["timings"], r["quality"]
             kf, nk = q["keyframes"], q["non_keyframes"]
-            lines.append(f"| {names[key]} | {motion} | {k}{' (default)' if k == 0 else ''} | "
+            setting = f"{every}{' (default)' if every == 0 else ''}{' + history' if history else ''}"
+            lines.append(f"| {names[key]} | {motion} | {setting} | "
                          f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
                          f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
                          f"{100 * nk['kf_seen']:.1f}% | {t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | "
@@ -1090,14 +1110,17 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
         lines += ["", "The room's depth against the noise-free depth (ray cast again from the scene generator, "
                   "`clean_depth_check`, as in the mapping section), on the same views and pixels; *near a depth "
                   "edge* = within 2 px of a jump in the noise-free depth larger than max(5 cm, 3 %):", "",
-                  "| room views | insert_every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
+                  "| stream | views | insert_every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
                   "L1 vs observed (cm) | map depth L1 vs noise-free (cm) | vs noise-free near edges (cm) | vs "
-                  "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|"]
+                  "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|---|"]
         for view in ("keyframes", "non_keyframes"):
-            for k in GAP_EVERY:
-                c = rows[f"room/{k}"]["clean"][view]
+            for key, k, every, history in [("room", *g) for g in GAP_SETTINGS] + [("room1500", *GAP_SETTINGS[0])]:
+                if f"{key}/{k}" not in rows:
+                    continue
+                c = rows[f"{key}/{k}"]["clean"][view]
                 s_ = c["readings"]["surface"]
-                lines.append(f"| {view.replace('_', '-')} | {k} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
+                setting = f"{every}{' + history' if history else ''}"
+                lines.append(f"| {'room, 1500 frames' if key == 'room1500' else 'room'} | {view.replace('_', '-')} | {setting} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
                              f"{s_['depth_l1_clean_cm']:.2f} | {s_['depth_l1_clean_edge_cm']:.2f} | "
                              f"{s_['depth_l1_clean_off_edge_cm']:.2f} | {s_['signed_clean_off_edge_cm']:.2f} |")
     lines.append("")
