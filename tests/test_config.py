@@ -15,6 +15,7 @@ def test_defaults_are_the_papers_settings():
     m = cfg.mapping
     assert (m.lr_position, m.lr_opacity, m.lr_scale, m.lr_color, m.lr_rotation) == (0.00015, 0.05, 0.001, 0.001, 0.01)
     assert m.iterations == 20 and m.history_keyframes == 5
+    assert m.insert_every == 0 and not m.gap_history  # keyframes alone insert and are optimised on
     assert cfg.runtime.arch == "cpu"
 
 
