@@ -451,6 +451,7 @@ def test_gap_history_optimises_what_only_a_gap_frame_saw(arch):
         if gap_history:
             assert changed.mean() > 0.95, changed.mean()  # measured 1.0
             assert [v.index for v in m.gap_views] == [3] and m.gap_after == [1]
+            assert m.gap_views[0].full_depth is None and m.keyframes[0].full_depth is not None  # owns nothing
             d = m.state_dict()
             again = GaussianMapper(m.cfg)
             again.load_state(d, m.keyframes, m.gap_views)

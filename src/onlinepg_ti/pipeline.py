@@ -157,7 +157,7 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
         gap = []
         for i in md.get("gap/index", []):  # mapping.gap_history
             f = seq.load(int(i))
-            gap.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
+            gap.append(mapper.gap_view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
         mapper.load_state(md, views, gap)
     if local is not None and "local/state" in d:
         st = json.loads(str(d["local/state"]))

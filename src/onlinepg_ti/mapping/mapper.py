@@ -225,7 +225,7 @@ class GaussianMapper:
         cam = scaled_camera(Camera.from_intrinsics(pose, intrinsics), self.cfg.render_scale)
         n = self._insert_unexplained(rgb, depth, pose, intrinsics, cam, None, -1)
         if self.cfg.gap_history:
-            self.gap_views.append(self.view(index, stem, rgb, depth, pose, intrinsics))
+            self.gap_views.append(self.gap_view(index, stem, rgb, depth, pose, intrinsics))
             self.gap_after.append(len(self.keyframes))
         self.stats.gap_frames += 1
         self.stats.gap_inserted += n
@@ -470,6 +470,16 @@ class GaussianMapper:
         self.stats.inserted, self.stats.pruned, self.stats.steps, self.stats.rejected_steps = (int(x) for x in d["stats"])
         self.stats.free_space_pruned = int(d["stats/free_space_pruned"]) if "stats/free_space_pruned" in d else 0
         self.stats.gap_frames, self.stats.gap_inserted = (int(x) for x in d.get("stats/gap", (0, 0)))
+
+    def gap_view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
+                 intrinsics) -> KeyframeView:
+        """A frame between keyframes as ``gap_history`` keeps it: as a keyframe's view, but without the
+        full-resolution depth unless ``free_space_prune = batch`` (under ``own`` it prunes nothing, owning no
+        Gaussians, and a 640x480 depth per kept frame adds up over a long stream)."""
+        v = self.view(index, stem, rgb, depth, pose, intrinsics)
+        if self.cfg.free_space_prune != "batch" and v.full_depth is not None:
+            v = KeyframeView(v.index, v.stem, v.rgb, v.depth, v.camera)
+        return v
 
     def view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
              intrinsics) -> KeyframeView:
