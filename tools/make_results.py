@@ -6,7 +6,7 @@
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
 runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 4.5 hours
 on 2 CPU cores with the defaults (the stamps of the 2026-12 results, 2-core Xeon and EPYC VMs): the mapping
-section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 25; the
+section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 45; the
 keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
 runs about 14; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
 section, the full system and its ablations, about 21; the archs section 35-50, its Vulkan runs going through
@@ -1032,6 +1032,11 @@ def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
 GAP_SETTINGS = (("0", 0, False), ("4", 4, False), ("4h", 4, True))
 
 
+def gap_setting(every: int, history: bool, mark_default: bool = False) -> str:
+    """A ``GAP_SETTINGS`` entry as the tables name it: "0 (default)", "4", "4 + history"."""
+    return f"{every}{' (default)' if mark_default and every == 0 else ''}{' + history' if history else ''}"
+
+
 def camera_motion(src: Path, keyframe_every: int = 20) -> dict:
     """``pose_motion`` of the stream at ``src``'s valid poses (read from its index, no image decoded)."""
     from onlinepg_ti.io.detect import open_sequence
@@ -1100,8 +1105,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
             r = rows[f"{key}/{k}"]
             t, q = r["timings"], r["quality"]
             kf, nk = q["keyframes"], q["non_keyframes"]
-            setting = f"{every}{' (default)' if every == 0 else ''}{' + history' if history else ''}"
-            lines.append(f"| {names[key]} | {motion} | {setting} | "
+            lines.append(f"| {names[key]} | {motion} | {gap_setting(every, history, mark_default=True)} | "
                          f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
                          f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
                          f"{100 * nk['kf_seen']:.1f}% | {t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | "
@@ -1114,13 +1118,11 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
                   "L1 vs observed (cm) | map depth L1 vs noise-free (cm) | vs noise-free near edges (cm) | vs "
                   "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|---|"]
         for view in ("keyframes", "non_keyframes"):
-            for key, k, every, history in [("room", *g) for g in GAP_SETTINGS] + [("room1500", *GAP_SETTINGS[0])]:
-                if f"{key}/{k}" not in rows:
-                    continue
+            for key, k, every, history in [(key, *g) for key in ("room", "room1500") for g in settings.get(key, ())]:
                 c = rows[f"{key}/{k}"]["clean"][view]
                 s_ = c["readings"]["surface"]
-                setting = f"{every}{' + history' if history else ''}"
-                lines.append(f"| {'room, 1500 frames' if key == 'room1500' else 'room'} | {view.replace('_', '-')} | {setting} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
+                lines.append(f"| {'room, 1500 frames' if key == 'room1500' else 'room'} | {view.replace('_', '-')} | "
+                             f"{gap_setting(every, history)} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
                              f"{s_['depth_l1_clean_cm']:.2f} | {s_['depth_l1_clean_edge_cm']:.2f} | "
                              f"{s_['depth_l1_clean_off_edge_cm']:.2f} | {s_['signed_clean_off_edge_cm']:.2f} |")
     lines.append("")

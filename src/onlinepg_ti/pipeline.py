@@ -150,15 +150,11 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     fusion.load_state({k[7:]: v for k, v in d.items() if k.startswith("fusion/")})
     if mapper is not None:
         md = {k[7:]: v for k, v in d.items() if k.startswith("mapper/")}
-        views = []
-        for i in md["kf/index"]:
-            f = seq.load(int(i))
-            views.append(mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
-        gap = []
-        for i in md.get("gap/index", []):  # mapping.gap_history
-            f = seq.load(int(i))
-            gap.append(mapper.gap_view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics))
-        mapper.load_state(md, views, gap)
+        def reread(indices, make) -> list:
+            return [make(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics) for f in map(seq.load, map(int, indices))]
+
+        mapper.load_state(md, reread(md["kf/index"], mapper.view),
+                          reread(md.get("gap/index", []), mapper.gap_view))  # gap views: mapping.gap_history
     if local is not None and "local/state" in d:
         st = json.loads(str(d["local/state"]))
         observations = []

@@ -476,17 +476,15 @@ class GaussianMapper:
         """A frame between keyframes as ``gap_history`` keeps it: as a keyframe's view, but without the
         full-resolution depth unless ``free_space_prune = batch`` (under ``own`` it prunes nothing, owning no
         Gaussians, and a 640x480 depth per kept frame adds up over a long stream)."""
-        v = self.view(index, stem, rgb, depth, pose, intrinsics)
-        if self.cfg.free_space_prune != "batch" and v.full_depth is not None:
-            v = KeyframeView(v.index, v.stem, v.rgb, v.depth, v.camera)
-        return v
+        return self.view(index, stem, rgb, depth, pose, intrinsics, keep_full=self.cfg.free_space_prune == "batch")
 
     def view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
-             intrinsics) -> KeyframeView:
-        """A keyframe view as ``add_keyframe`` keeps it (used to rebuild the keyframes on resume)."""
+             intrinsics, keep_full: bool = True) -> KeyframeView:
+        """A keyframe view as ``add_keyframe`` keeps it (used to rebuild the keyframes on resume); the
+        full-resolution depth only with ``free_space_prune`` and ``keep_full``."""
         full = Camera.from_intrinsics(pose, intrinsics)
         cam = scaled_camera(full, self.cfg.render_scale)
         col, d = resize_rgbd(rgb, depth, cam.width, cam.height, self.cfg.drop_mixed_depth)
-        if self.cfg.free_space_prune == "none":
+        if self.cfg.free_space_prune == "none" or not keep_full:
             return KeyframeView(index, stem, col, d, cam)
         return KeyframeView(index, stem, col, d, cam, np.asarray(depth, np.float32), full)
