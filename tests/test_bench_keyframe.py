@@ -62,6 +62,14 @@ def test_bench_keyframe_replays_each_probe(realistic_small):
         assert r["map_wide_full_s"] > 0 and r["map_wide_cut_s"] > 0
     assert rows[1]["map_gaussians"] > rows[0]["map_gaussians"]  # the later probe sees a bigger map
     assert rows[0]["full_vs_first"] == 1.0
+    # each probe's view, measured after it and after every later probe, on a growing map
+    assert [v["after"] for v in rows[0]["view_loads"]] == [2, 4] and [v["after"] for v in rows[1]["view_loads"]] == [4]
+    for r in rows:
+        for v in r["view_loads"]:
+            assert 0 < v["kept"] <= v["map"] and v["pairs"] > 0 and 0 <= v["hidden_walked"] <= v["hidden"] <= v["kept"]
+            assert 0 <= v["hidden_pairs"] <= v["pairs"]
+    assert rows[0]["view_loads"][1]["map"] > rows[0]["view_loads"][0]["map"]
+    assert any(s.startswith("  view ") for s in lines)
     assert any("opt full" in s for s in lines) and sum(s.startswith("cpu ") for s in lines) == 2
 
 
@@ -94,3 +102,33 @@ def test_bench_keyframe_skips_a_broken_keyframe_and_says_which_probes_it_missed(
     (scene / "depth" / "24.png").write_bytes(b"")  # 2 keyframes left
     with pytest.raises(Exception, match="no probe keyframe"):
         bench_keyframe(str(scene), load_config([], TINY), ["cpu"], probes=1, at=[4], rounds=1, log=lines.append)
+
+
+def test_view_load_counts_what_sits_behind_the_view_s_surface():
+    """A half-transparent wall with Gaussians behind it: with the depth cull off they are composited through
+    the wall and counted as hidden (pairs included), with it on they are left out; Gaussians added in front
+    of the wall count as load, not as hidden."""
+    from onlinepg_ti.bench_keyframe import view_load
+
+    rng = np.random.default_rng()
+    m, *_ = small_mapper(rng, iterations=3)
+    m.optimize()
+    view = m.keyframes[-1]
+    n_wall = len(m)
+    m.store._p["opacity_logits"][:n_wall] = 0.0  # opacity 0.5: the walk goes on through the wall
+    base = view_load(m, view)
+    assert base["map"] == n_wall and base["pairs"] > 0 and base["hidden"] == 0 and base["hidden_pairs"] == 0
+
+    k = 30
+    behind = GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.0, 2.0, k),
+                                           rng.uniform(0.7, 1.3, k)], 1),  # the wall is the plane y = 0
+                                 np.full((k, 3), np.log(0.03)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 3.0),
+                                 rng.uniform(0, 1, (k, 3)))
+    m.store.append(behind)
+    m.cfg.depth_cull = False
+    seen = view_load(m, view)
+    assert seen["kept"] == n_wall + k and seen["hidden"] == k and seen["hidden_walked"] == k
+    assert 0 < seen["hidden_pairs"] == seen["pairs"] - base["pairs"]
+    m.cfg.depth_cull = True
+    culled = view_load(m, view)
+    assert culled["kept"] == n_wall and culled["hidden"] == 0 and culled["pairs"] == base["pairs"]

@@ -920,6 +920,34 @@ def test_wider_boxes_cull_wide_gaussians_behind_a_wall_but_not_beside_a_far_surf
     assert grown.tolist() == [True, False]
 
 
+def test_behind_centre_depth_tests_the_centre_pixel_only():
+    """The diagnostic's one-pixel rule on the hand-made wall: a Gaussian 3 px beside a far strip, which the
+    box cull keeps, is behind the wall at its centre; a hole, the image's edge and the margin still count."""
+    from onlinepg_ti.mapping.depth_cull import DepthCullConfig, behind_centre_depth, behind_observed_depth
+
+    cam = Camera.from_intrinsics(np.eye(4), K)
+    depth = np.full((K.height, K.width), 2.0, np.float32)
+    depth[:, 56:] = 4.0  # a far strip on the right
+    depth[5:10, 5:10] = 0.0  # a hole
+    px = lambda u, v, z: [(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z]
+    cases = [  # (centre, sigma, behind at the centre pixel?)
+        (px(53, 24, 3.0), 0.01, True),  # beside the strip: the box sees 4 m, the centre pixel 2 m
+        (px(60, 24, 3.0), 0.01, False),  # in front of the strip
+        (px(60, 24, 4.5), 0.01, True),  # behind the strip by more than 5 % of 4 m
+        (px(30, 24, 2.15), 0.01, True),  # just past the 10 cm margin
+        (px(30, 24, 2.2), 0.04, False),  # its 3-sigma near side is within the margin
+        (px(7, 7, 3.0), 0.01, False),  # behind a hole: no claim
+        (px(80, 24, 3.0), 0.01, False),  # outside the image
+        ([0.0, 0.0, -3.0], 0.01, False),  # behind the camera
+    ]
+    g = GaussianParams.cast(np.array([c[0] for c in cases]),
+                            np.log(np.array([c[1] for c in cases]))[:, None].repeat(3, 1),
+                            np.tile([1.0, 0, 0, 0], (len(cases), 1)), np.zeros(len(cases)), np.zeros((len(cases), 3)))
+    cfg = DepthCullConfig(margin=0.10, margin_rel=0.05, window=9, max_window=9)
+    assert behind_centre_depth(g, cam, depth, cfg).tolist() == [c[2] for c in cases]
+    assert not behind_observed_depth(g, cam, depth, cfg)[0]  # what the box cull keeps and the diagnostic finds
+
+
 def test_depth_cull_box_sizes():
     from onlinepg_ti.mapping.depth_cull import box_sizes
 

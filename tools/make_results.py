@@ -596,7 +596,42 @@ def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
               f"Gaussians its views do not touch add {wide:.2f} s of that (timed directly), "
               f"{last['map_overhead_s']:.2f} s end to end (full - cut), where replays of that same work spread over "
               f"{max(last['optimize_full_all_s']) - min(last['optimize_full_all_s']):.2f} s.", ""]
+    lines += view_load_lines(rows)
     return "\n".join(lines), rows
+
+
+def view_load_lines(rows: list) -> list:
+    """The keyframe section's table of each probe view's load after it and after each later probe
+    (``bench_keyframe.view_load``), and what grew."""
+    loads = [(r["keyframe"], v) for r in rows for v in r.get("view_loads", [])]
+    if not loads:
+        return []
+    lines = ["What a fixed view composites as the map grows (`bench_keyframe.view_load`): each probe keyframe's "
+             "own view, rendered as its first iteration renders it (after `mapping.depth_cull`) right after it "
+             "and after each later probe keyframe was optimised, in the same mapping pass. The view's images do "
+             "not change: its load grows by what later keyframes insert within its view and by how their "
+             "iterations reshape what is there. *hidden* = kept "
+             "Gaussians lying behind the observed depth at their centre's pixel by more than max(10 cm, 5 %) "
+             "(`behind_centre_depth`; the depth cull tests the farthest depth of a box around the whole "
+             "footprint, so it keeps those beside a depth edge; neither claims anything for a Gaussian whose centre "
+             "falls outside the image); "
+             "*reached* = of those, the ones some pixel's compositing still reached through a surface that is "
+             "not opaque yet, which the occlusion cull therefore keeps in the view's other 19 renders; *hidden "
+             "pairs* = the pairs the view composites less without them.", "",
+             "| view (keyframe) | after keyframe | map Gaussians | kept after the depth cull | pairs | hidden | "
+             "reached | hidden pairs |", "|---|---|---|---|---|---|---|---|"]
+    for kf, v in loads:
+        lines.append(f"| {kf} | {v['after']} | {v['map']} | {v['kept']} | {v['pairs']} | {v['hidden']} | "
+                     f"{v['hidden_walked']} | {v['hidden_pairs']} ({100 * v['hidden_pairs'] / max(v['pairs'], 1):.0f} %) |")
+    grown = [(kf, r["view_loads"][0], r["view_loads"][-1]) for r in rows for kf in [r["keyframe"]]
+             if len(r.get("view_loads", [])) > 1]
+    if grown:
+        parts = [f"view {kf}: x{b['pairs'] / max(a['pairs'], 1):.2f} (hidden {100 * a['hidden_pairs'] / max(a['pairs'], 1):.0f} "
+                 f"-> {100 * b['hidden_pairs'] / max(b['pairs'], 1):.0f} % of its pairs; without the hidden ones "
+                 f"x{(b['pairs'] - b['hidden_pairs']) / max(a['pairs'] - a['hidden_pairs'], 1):.2f})" for kf, a, b in grown]
+        lines += ["", f"From right after each view's keyframe to after keyframe {grown[0][2]['after']}, its pairs grow "
+                  + "; ".join(parts) + ".", ""]
+    return lines
 
 
 STRIDES = (4, 3, 2)  # mapping.insert_stride: the default, then denser

@@ -21,6 +21,13 @@ On this 2-core VM one replay of the same work varies by 10-25 %, more than *full
 also reports the mapper's own timer of the steps that walk the whole map (``MapperStats.map_wide_s``:
 selecting what touches the views, writing it back, pruning), whose difference between the two variants
 is that same cost, timed directly.
+
+What a keyframe composites grows with what its views see, so the benchmark also follows each probe's own
+view as the map grows (``view_load``): right after each probe keyframe is optimised in the mapping pass, it
+renders every probe view so far as the first iteration would (after ``mapping.depth_cull``) and counts the
+tile-Gaussian pairs, and how many of them belong to Gaussians lying behind the observed depth at their
+centre's pixel (``depth_cull.behind_centre_depth``). A view's load rising while it sees the same images is
+the map filling in behind and around what the view sees.
 """
 from __future__ import annotations
 
@@ -39,6 +46,28 @@ class _Probe:
     frame: object  # the keyframe's Frame record
     state: Dict[str, np.ndarray]  # the store just before it
     keyframes: list  # the mapper's keyframe views just before it
+
+
+def view_load(mapper, view) -> dict:
+    """What ``view`` composites on the mapper's map as it stands, as its first iteration renders it (after
+    ``mapping.depth_cull``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
+    observed depth at the Gaussian's centre pixel (``behind_centre_depth``; *hidden_walked*: of those, the
+    ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations)."""
+    from .mapping.depth_cull import behind_centre_depth, behind_observed_depth
+    from .mapping.rasterizer import GaussianParams
+
+    p = mapper.store.params()
+    keep = np.ones(len(p), bool)
+    if mapper.cfg.depth_cull:
+        keep &= ~behind_observed_depth(p, view.camera, view.depth, mapper.depth_cull)
+    sub = lambda m: GaussianParams(*(a[m] for a in (p.means, p.log_scales, p.quats, p.opacity_logits, p.colors)))
+    out = mapper.rasterizer.render(sub(keep), view.camera)
+    hidden = keep & behind_centre_depth(p, view.camera, view.depth, mapper.depth_cull)
+    walked = np.zeros(len(p), bool)
+    walked[np.nonzero(keep)[0][mapper.rasterizer.walked(out)]] = True
+    rest = mapper.rasterizer.render(sub(keep & ~hidden), view.camera)
+    return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx["pairs"]), hidden=int(hidden.sum()),
+                hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]))
 
 
 def probe_numbers(n_keyframes: int, history: int, probes: int) -> List[int]:
@@ -86,6 +115,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
         mapper = GaussianMapper(cfg.mapping, cfg.runtime.seed, raster=RasterConfig.from_settings(cfg.raster),
                                 max_depth=cfg.grid.max_depth)
         kept: List[_Probe] = []
+        loads: Dict[int, List[dict]] = {}  # probe number -> its view's load after each probe so far
         t_map = time.perf_counter()
         for i in kf_idx:  # the run's mapping loop, up to the last probe (unreadable or depthless frames skipped)
             if len(mapper.keyframes) > wanted[-1]:
@@ -103,6 +133,9 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                 kept.append(_Probe(k, f, mapper.store.state_dict(), list(mapper.keyframes)))
             mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
             mapper.optimize()
+            if k in wanted:
+                for q in kept:
+                    loads.setdefault(q.number, []).append(dict(after=k, **view_load(mapper, mapper.keyframes[q.number])))
             if k in wanted or (k + 1) % 10 == 0:  # progress: the mapping pass is most of the benchmark's time
                 log(f"{arch}: keyframe {k + 1}/{wanted[-1] + 1} mapped ({len(mapper)} Gaussians, "
                     f"{time.perf_counter() - t_map:.0f} s)")
@@ -151,7 +184,8 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                        map_wide_cut_s=float(np.median(tc["map_wide_s"])),
                        optimize_full_all_s=tf["optimize_s"], optimize_cut_all_s=tc["optimize_s"],
                        loss_full=full["loss"], loss_cut=cut["loss"],
-                       same_loss=bool(full["loss"] == cut["loss"] or (np.isnan(full["loss"]) and np.isnan(cut["loss"]))))
+                       same_loss=bool(full["loss"] == cut["loss"] or (np.isnan(full["loss"]) and np.isnan(cut["loss"]))),
+                       view_loads=loads.get(p.number, []))
             row["map_overhead_s"] = row["optimize_full_s"] - row["optimize_cut_s"]
             row["ns_per_pair"] = row["optimize_cut_s"] / max(row["renders"] * row["pairs_per_render"], 1) * 1e9
             rows.append(row)
@@ -161,6 +195,13 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
             if r["arch"] == arch:
                 r["full_vs_first"] = r["optimize_full_s"] / base["optimize_full_s"]
                 log(format_keyframe_row(r))
+        log("view load (pairs of one probe's view as the first iteration renders it; hidden = behind the observed "
+            "depth at the centre pixel):")
+        for r in rows:
+            if r["arch"] == arch and r["view_loads"]:
+                log(f"  view {r['keyframe']:>3}: " + ", ".join(
+                    f"after {v['after']}: {v['pairs']} ({100 * v['hidden_pairs'] / max(v['pairs'], 1):.0f} % hidden)"
+                    for v in r["view_loads"]))
     backend.init("cpu")
     return rows
 

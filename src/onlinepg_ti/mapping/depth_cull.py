@@ -93,3 +93,24 @@ def behind_observed_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
         far = np.where(valid & (share >= cfg.min_valid - 1e-6), far, np.inf)
         d[sel] = far[v[sel].astype(np.int64), u[sel].astype(np.int64)]
     return np.isfinite(d) & (z - ext > d + np.maximum(cfg.margin, cfg.margin_rel * d))
+
+
+def behind_centre_depth(g: GaussianParams, cam: Camera, depth: np.ndarray,
+                        cfg: DepthCullConfig = DepthCullConfig()) -> np.ndarray:
+    """Bool (N,): the Gaussians whose near side (centre depth minus 3 sigma of the largest axis) lies behind
+    the observed depth at their centre's pixel by more than max(``margin``, ``margin_rel`` x depth).
+
+    A diagnostic, not a cull: it tests one pixel where ``behind_observed_depth`` tests the farthest depth of
+    a box around the whole footprint, so a Gaussian beside a depth edge (a doorway, an object's outline) can
+    pass it and still show through the edge. It tells how much of what a view composites sits behind the
+    surface the sensor sees there (``bench keyframe``'s view loads)."""
+    z, zs, u, v, on = centre_pixels(g, cam)
+    out = np.zeros(len(g), bool)
+    if not on.any():
+        return out
+    ui, vi = u[on].astype(np.int64), v[on].astype(np.int64)
+    d = np.asarray(depth, np.float64)[vi, ui]
+    ext = 3.0 * np.exp(g.log_scales[on].astype(np.float64).max(axis=1))
+    ok = (d > 0) & np.isfinite(d)
+    out[np.nonzero(on)[0]] = ok & (z[on] - ext > np.where(ok, d, 0) + np.maximum(cfg.margin, cfg.margin_rel * d))
+    return out
