@@ -69,6 +69,8 @@ def test_bench_keyframe_replays_each_probe(realistic_small):
             assert 0 < v["kept"] <= v["map"] and v["pairs"] > 0 and 0 <= v["hidden_walked"] <= v["hidden"] <= v["kept"]
             assert 0 <= v["hidden_pairs"] <= v["pairs"]
     assert rows[0]["view_loads"][1]["map"] > rows[0]["view_loads"][0]["map"]
+    for r in rows:  # the keyframe's view and its 2 history views, each rendered once before the iterations
+        assert len(r["views_first_pairs"]) == 3 and min(r["views_first_pairs"]) > 0
     assert any(s.startswith("  view ") for s in lines)
     assert any("opt full" in s for s in lines) and sum(s.startswith("cpu ") for s in lines) == 2
 

@@ -606,7 +606,22 @@ def view_load_lines(rows: list) -> list:
     loads = [(r["keyframe"], v) for r in rows for v in r.get("view_loads", [])]
     if not loads:
         return []
-    lines = ["What a fixed view composites as the map grows (`bench_keyframe.view_load`): each probe keyframe's "
+    lines = []
+    if all(r.get("views_first_pairs") for r in rows):
+        lines += ["What a probe keyframe's 6 views composite in their first render, before its iterations (the "
+                  "keyframe's own view, then its 5 history views, drawn from the whole past: the paper's rule), "
+                  "against the mean over all its renders (the occlusion cull shortens the renders after the "
+                  "first):", "",
+                  "| keyframe | map Gaussians | own view, first render (pairs) | history views, first render (pairs: "
+                  "mean; min - max) | all renders (pairs per render) | optimise, full (s) |",
+                  "|---|---|---|---|---|---|"]
+        for r in rows:
+            own, hist = r["views_first_pairs"][0], r["views_first_pairs"][1:]
+            h = (f"{sum(hist) / len(hist):.0f}; {min(hist)} - {max(hist)}") if hist else "-"
+            lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {own} | {h} | {r['pairs_per_render']:.0f} | "
+                         f"{r['optimize_full_s']:.2f} |")
+        lines.append("")
+    lines += ["What a fixed view composites as the map grows (`bench_keyframe.view_load`): each probe keyframe's "
              "own view, rendered as its first iteration renders it (after `mapping.depth_cull`) right after it "
              "and after each later probe keyframe was optimised, in the same mapping pass. The view's images do "
              "not change: its load grows by what later keyframes insert within its view and by how their "

@@ -27,7 +27,9 @@ view as the map grows (``view_load``): right after each probe keyframe is optimi
 renders every probe view so far as the first iteration would (after ``mapping.depth_cull``) and counts the
 tile-Gaussian pairs, and how many of them belong to Gaussians lying behind the observed depth at their
 centre's pixel (``depth_cull.behind_centre_depth``). A view's load rising while it sees the same images is
-the map filling in behind and around what the view sees.
+the map filling in behind and around what the view sees. It also records, per probe, the first-render load
+of each of the 6 views its iterations render (``views_first_pairs``: the keyframe's, then its history's):
+the history is drawn from the whole past, so which views are drawn sets much of a keyframe's load.
 """
 from __future__ import annotations
 
@@ -116,6 +118,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                                 max_depth=cfg.grid.max_depth)
         kept: List[_Probe] = []
         loads: Dict[int, List[dict]] = {}  # probe number -> its view's load after each probe so far
+        drawn: Dict[int, List[int]] = {}  # probe number -> first-render pairs of its view and its history views
         t_map = time.perf_counter()
         for i in kf_idx:  # the run's mapping loop, up to the last probe (unreadable or depthless frames skipped)
             if len(mapper.keyframes) > wanted[-1]:
@@ -132,6 +135,8 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
             if k in wanted:
                 kept.append(_Probe(k, f, mapper.store.state_dict(), list(mapper.keyframes)))
             mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
+            if k in wanted:  # the first-render load of each view its iterations will render (same draw)
+                drawn[k] = [view_load(mapper, v)["pairs"] for v in mapper.views_for(k)]
             mapper.optimize()
             if k in wanted:
                 for q in kept:
@@ -185,7 +190,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                        optimize_full_all_s=tf["optimize_s"], optimize_cut_all_s=tc["optimize_s"],
                        loss_full=full["loss"], loss_cut=cut["loss"],
                        same_loss=bool(full["loss"] == cut["loss"] or (np.isnan(full["loss"]) and np.isnan(cut["loss"]))),
-                       view_loads=loads.get(p.number, []))
+                       view_loads=loads.get(p.number, []), views_first_pairs=drawn.get(p.number, []))
             row["map_overhead_s"] = row["optimize_full_s"] - row["optimize_cut_s"]
             row["ns_per_pair"] = row["optimize_cut_s"] / max(row["renders"] * row["pairs_per_render"], 1) * 1e9
             rows.append(row)
