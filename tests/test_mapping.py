@@ -456,10 +456,12 @@ def test_gap_history_optimises_what_only_a_gap_frame_saw(arch):
             again = GaussianMapper(m.cfg)
             again.load_state(d, m.keyframes, m.gap_views)
             assert again.gap_after == [1] and again.history_for(1) == m.history_for(1)
+            assert m.gap_read == again.gap_read == [3]  # the frames read between keyframes (quality's read_seen)
             with pytest.raises(ValueError, match="gap views"):
                 GaussianMapper(m.cfg).load_state(d, m.keyframes)
         else:
             assert m.gap_views == [] and changed.mean() < 0.4, changed.mean()  # measured 0.19-0.26
+            assert m.gap_read == [3]  # read, though no view of it is kept
 
 
 def small_mapper(rng, **kw):

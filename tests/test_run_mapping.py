@@ -54,6 +54,7 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     # a keyframe view is seen by its own keyframe; the map cannot cover much more than the keyframes saw
     assert q["keyframes"]["kf_seen"] > 0.99
     assert 0 < q["non_keyframes"]["kf_seen"] <= 1 and q["non_keyframes"]["coverage"] <= q["non_keyframes"]["kf_seen"] + 0.05
+    assert "read_seen" not in q["non_keyframes"]  # only keyframes were read: no second bound
     assert "PSNR" in text and "map.ply" in text
     # the window's segments know the Gaussians inserted from their (keyframe, mask id)
     w = json.loads((out / "windows.json").read_text())
@@ -103,6 +104,10 @@ def test_gap_frames_insert_and_the_non_keyframe_views_stay_unread(clean_small, t
     q = json.loads((out / "quality.json").read_text())
     frames = [f["frame"] for f in q["non_keyframes"]["frames"]]
     assert frames and all(f % 5 in (1, 3) for f in frames), frames  # neither a keyframe nor a gap frame
+    for view in ("keyframes", "non_keyframes"):  # the bound over every frame read can only be wider
+        for f in q[view]["frames"]:
+            assert f["read_seen"] >= f["kf_seen"] and f["psnr_read_seen_exact"] >= f["psnr_seen_exact"], f
+        assert q[view]["read_seen"] >= q[view]["kf_seen"]
     w = json.loads((out / "windows.json").read_text())
     assert w and all(r["gaussians"] > 0 for r in w)
 

@@ -1140,14 +1140,21 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
              "and these frames together (still 6 views per iteration). All runs of a scene in this one section, so their speeds "
              "compare. Quality at the full 640x480 on 10 keyframes and 10 frames half-way between keyframes; depth "
              "L1 = the depth the map outputs (`mapping.depth_eval=surface`), against the observed depth; *seen by "
-             "a keyframe* counts keyframes only. *motion* = the stream's mean rotation per frame and per keyframe "
+             "a keyframe* = share of valid-depth pixels whose surface point some keyframe observed (the mapping "
+             "section's bound), *seen by a frame read* = the same over every frame the mapper read, keyframes "
+             "and the frames between them that inserted (`read_seen`; the keyframes' figure where k = 0). "
+             "*renders* and *M pairs* = the renders of the whole run's iterations and the million tile-Gaussian "
+             "pairs they composited (from `timings.json`'s per-keyframe counts): the work, which a drift of this "
+             "VM's speed does not change; *ns per pair* = #2 optimise time / pairs, where such a drift shows. "
+             "*motion* = the stream's mean rotation per frame and per keyframe "
              "interval (20 frames), and its camera travel per frame. *room, its path in 1500 frames* = the same "
              "scene and camera path sampled five times as densely (`onlinepg-ti synth --scene room --frames 1500`): "
              "its camera turns about as far per frame as Redwood's; the paper's setting only (75 keyframes).", "",
              "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert_every | frames read between keyframes "
              "| Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) | non-keyframes "
-             "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | FPS | #1 preprocess + "
-             "insert (s) | #2 optimise (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | non-keyframes seen by a "
+             "frame read | FPS | #1 preprocess + insert (s) | #2 optimise (s) | renders | M pairs | ns per pair | "
+             "peak RSS (MB) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, _ in sources:
         m = rows[f"{key}/motion"]
         motion = f"{m['deg_per_frame']:.2f}, {m['deg_per_keyframe_interval']:.1f}, {m['cm_per_frame']:.2f}"
@@ -1155,11 +1162,15 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
             r = rows[f"{key}/{k}"]
             t, q = r["timings"], r["quality"]
             kf, nk = q["keyframes"], q["non_keyframes"]
+            renders = sum(p["renders"] for p in t["per_keyframe"])
+            pairs = sum(p["renders"] * p["pairs_per_render"] for p in t["per_keyframe"])
             lines.append(f"| {names[key]} | {motion} | {gap_setting(every, history, mark_default=True)} | "
                          f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
                          f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
-                         f"{100 * nk['kf_seen']:.1f}% | {t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | "
-                         f"{t['stages_s']['optimize']:.1f} |")
+                         f"{100 * nk['kf_seen']:.1f}% | {100 * nk.get('read_seen', nk['kf_seen']):.1f}% | "
+                         f"{t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | {t['stages_s']['optimize']:.1f} | "
+                         f"{renders} | {pairs / 1e6:.0f} | {1e9 * t['stages_s']['optimize'] / max(pairs, 1):.0f} | "
+                         f"{t['peak_rss_mb']:.0f} |")
     if "room/0" in rows:
         lines += ["", "The room's depth against the noise-free depth (ray cast again from the scene generator, "
                   "`clean_depth_check`, as in the mapping section), on the same views and pixels; *near a depth "

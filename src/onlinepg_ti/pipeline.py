@@ -200,8 +200,13 @@ def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, warnings: List[s
 
 
 def _quality(seq, mapper, cfg: Config) -> dict:
-    """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes."""
-    from .mapping.quality import keyframe_seen, summarize_views, view_quality
+    """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes.
+
+    With ``mapping.insert_every`` the frames between keyframes that the mapper read insert Gaussians too, so
+    the keyframes-only bound (``kf_seen``, ``psnr_seen_exact``) is joined by the same bound over every frame
+    it read (``read_seen``, ``psnr_read_seen_exact``: keyframes and those frames, re-read here at the
+    optimisation resolution, as the keyframes are kept)."""
+    from .mapping.quality import keyframe_seen, seen_bound, summarize_views, view_quality
     from .mapping.rasterizer import Camera
 
     def pick(idx: List[int]) -> List[int]:
@@ -215,6 +220,15 @@ def _quality(seq, mapper, cfg: Config) -> dict:
     between = [j for j in (held_out_frame(i, m.keyframe_every, m.insert_every, len(seq)) for i in mapped)
                if j is not None]
     result = {}
+    read: List[tuple] = []  # (depth, camera) of the frames between keyframes that the mapper read
+    for j in mapper.gap_read if (pick(mapped) or pick(between)) else []:
+        try:
+            f = seq.load(j)
+        except DataError as exc:
+            log.warning("quality: frame %d left out of read_seen: %s", j, exc)
+            continue
+        v = mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics, keep_full=False)
+        read.append((v.depth, v.camera))
     for name, idx in (("keyframes", pick(mapped)), ("non_keyframes", pick(between))):
         rows = []
         for i in idx:
@@ -224,9 +238,13 @@ def _quality(seq, mapper, cfg: Config) -> dict:
                 log.warning("quality: skipping %s", exc)
                 continue
             cam = Camera.from_intrinsics(f.pose, f.intrinsics)
-            seen = keyframe_seen(f.depth, cam, [(k.depth, k.camera) for k in mapper.keyframes])
-            q = view_quality(mapper.render(cam), f.rgb, f.depth, seen, cfg.mapping.depth_eval,
+            kfs = [(k.depth, k.camera) for k in mapper.keyframes]
+            out = mapper.render(cam)
+            q = view_quality(out, f.rgb, f.depth, keyframe_seen(f.depth, cam, kfs), cfg.mapping.depth_eval,
                              cfg.mapping.depth_alpha_floor)
+            if mapper.gap_read:
+                q["read_seen"], q["psnr_read_seen_exact"] = seen_bound(out, f.rgb, f.depth,
+                                                                       keyframe_seen(f.depth, cam, kfs + read))
             rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
         result[name] = {**summarize_views(rows), "frames": rows}
     return result

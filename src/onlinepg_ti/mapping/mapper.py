@@ -202,6 +202,7 @@ class GaussianMapper:
         # was read (it may be drawn as history from the next keyframe on)
         self.gap_views: List[KeyframeView] = []
         self.gap_after: List[int] = []
+        self.gap_read: List[int] = []  # frame indices of every frame between keyframes that add_gap_frame read
         self.stats = MapperStats()
         self._pairs, self._renders = 0, 0  # tile-Gaussian pairs rendered and renders, this keyframe's iterations
 
@@ -227,6 +228,7 @@ class GaussianMapper:
         if self.cfg.gap_history:
             self.gap_views.append(self.gap_view(index, stem, rgb, depth, pose, intrinsics))
             self.gap_after.append(len(self.keyframes))
+        self.gap_read.append(int(index))
         self.stats.gap_frames += 1
         self.stats.gap_inserted += n
         return n
@@ -455,6 +457,7 @@ class GaussianMapper:
         d["gap/index"] = np.array([v.index for v in self.gap_views], np.int64)
         d["gap/stem"] = np.array([v.stem for v in self.gap_views], dtype=str)
         d["gap/after"] = np.array(self.gap_after, np.int64)
+        d["gap/read"] = np.array(self.gap_read, np.int64)
         return d
 
     def load_state(self, d: Dict[str, np.ndarray], keyframes: List[KeyframeView],
@@ -465,6 +468,7 @@ class GaussianMapper:
         self.keyframes = list(keyframes)
         self.gap_views = list(gap_views or [])
         self.gap_after = [int(x) for x in d.get("gap/after", [])]
+        self.gap_read = [int(x) for x in d.get("gap/read", [])]
         if len(self.gap_after) != len(self.gap_views):
             raise ValueError(f"the state lists {len(self.gap_after)} gap views, {len(self.gap_views)} given")
         self.stats.inserted, self.stats.pruned, self.stats.steps, self.stats.rejected_steps = (int(x) for x in d["stats"])

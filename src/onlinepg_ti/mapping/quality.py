@@ -95,9 +95,17 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Op
          "psnr_covered": psnr(out.color[cov], col[cov]) if cov.any() else float("nan"),
          "psnr_depth_masked": psnr_depth_masked(out.color, col, depth)}
     if seen is not None:
-        q["kf_seen"] = float(seen[valid].mean()) if valid.any() else float("nan")
-        q["psnr_seen_exact"] = psnr(np.where(seen[..., None], col, np.clip(out.color, 0, 1)), col)
+        q["kf_seen"], q["psnr_seen_exact"] = seen_bound(out, rgb, depth, seen)
     return q
+
+
+def seen_bound(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: np.ndarray) -> Tuple[float, float]:
+    """The share of valid-depth pixels ``seen`` marks (``keyframe_seen``) and the PSNR of the rendering with
+    those pixels replaced by the truth (``view_quality``'s ``kf_seen`` and ``psnr_seen_exact``)."""
+    col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    valid = depth > 0
+    share = float(seen[valid].mean()) if valid.any() else float("nan")
+    return share, psnr(np.where(seen[..., None], col, np.clip(out.color, 0, 1)), col)
 
 
 def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
@@ -106,7 +114,8 @@ def summarize_views(rows: Iterable[Dict[str, float]]) -> Dict[str, float]:
         return {"views": 0}
     keys = [k for k in ("psnr", "depth_l1_cm", "depth_l1_cm_expected", "depth_l1_cm_normalized",
                         "depth_l1_cm_median", "depth_l1_cm_surface", "coverage",
-                        "psnr_covered", "psnr_depth_masked", "kf_seen", "psnr_seen_exact") if k in rows[0]]
+                        "psnr_covered", "psnr_depth_masked", "kf_seen", "psnr_seen_exact", "read_seen",
+                        "psnr_read_seen_exact") if k in rows[0]]
 
     def mean(values: List[float]) -> float:  # NaN (not a warning) when no view defines it, e.g. nothing covered
         v = np.asarray(values, np.float64)
