@@ -9,7 +9,7 @@ from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, probe_numb
 from onlinepg_ti.config import load_config
 from onlinepg_ti.mapping.gaussians import GaussianStore
 from onlinepg_ti.mapping.rasterizer import GaussianParams
-from test_mapping import small_mapper
+from test_mapping import behind_the_wall, small_mapper
 
 TINY = ["mapping.keyframe_every=8", "mapping.iterations=2", "mapping.render_scale=0.25", "mapping.insert_stride=8",
         "mapping.history_keyframes=2", "mapping.quality_views=0"]
@@ -122,11 +122,7 @@ def test_view_load_counts_what_sits_behind_the_view_s_surface():
     assert base["map"] == n_wall and base["pairs"] > 0 and base["hidden"] == 0 and base["hidden_pairs"] == 0
 
     k = 30
-    behind = GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.0, 2.0, k),
-                                           rng.uniform(0.7, 1.3, k)], 1),  # the wall is the plane y = 0
-                                 np.full((k, 3), np.log(0.03)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 3.0),
-                                 rng.uniform(0, 1, (k, 3)))
-    m.store.append(behind)
+    m.store.append(behind_the_wall(rng, k))
     m.cfg.depth_cull = False
     seen = view_load(m, view)
     assert seen["kept"] == n_wall + k and seen["hidden"] == k and seen["hidden_walked"] == k

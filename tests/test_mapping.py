@@ -957,6 +957,14 @@ def test_depth_cull_box_sizes():
     assert box_sizes(1, 9) == [1, 3, 5, 9]
 
 
+def behind_the_wall(rng, k: int) -> GaussianParams:
+    """``k`` small opaque Gaussians 1-2 m behind ``wall_frame``'s wall (the plane y = 0), inside its view."""
+    return GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.0, 2.0, k),
+                                         rng.uniform(0.7, 1.3, k)], 1),
+                               np.full((k, 3), np.log(0.03)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 3.0),
+                               rng.uniform(0, 1, (k, 3)))
+
+
 def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():
     """Gaussians behind a half-transparent wall are reached through it, so the occlusion cull keeps them; the
     depth cull knows from the sensor that the wall is there: they are not rendered (fewer pairs per render),
@@ -967,11 +975,7 @@ def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():
     n_wall = len(m)
     m.store._p["opacity_logits"][:n_wall] = 0.0  # opacity 0.5: pixels do not saturate on the wall
     k = 30
-    hidden = GaussianParams.cast(np.stack([rng.uniform(-0.5, 0.5, k), rng.uniform(1.0, 2.0, k),
-                                           rng.uniform(0.7, 1.3, k)], 1),  # the wall is the plane y = 0
-                                 np.full((k, 3), np.log(0.03)), np.tile([1.0, 0, 0, 0], (k, 1)), np.full(k, 3.0),
-                                 rng.uniform(0, 1, (k, 3)))
-    m.store.append(hidden)
+    m.store.append(behind_the_wall(rng, k))
     m.store._m["means"][n_wall:] = 0.3
     before = m.store.state_dict()
     runs = {}
