@@ -50,24 +50,41 @@ class _Probe:
     keyframes: list  # the mapper's keyframe views just before it
 
 
-def view_load(mapper, view) -> dict:
-    """What ``view`` composites on the mapper's map as it stands, as its first iteration renders it (after
-    ``mapping.depth_cull``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
-    observed depth at the Gaussian's centre pixel (``behind_centre_depth``; *hidden_walked*: of those, the
-    ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations)."""
-    from .mapping.depth_cull import behind_centre_depth, behind_observed_depth
+def _params_of(p, m: np.ndarray):
     from .mapping.rasterizer import GaussianParams
+
+    return GaussianParams(*(getattr(p, k)[m] for k in ("means", "log_scales", "quats", "opacity_logits", "colors")))
+
+
+def _first_render(mapper, view):
+    """The map's params, the Gaussians ``view``'s first iteration keeps (after ``mapping.depth_cull``) and
+    its render of them."""
+    from .mapping.depth_cull import behind_observed_depth
 
     p = mapper.store.params()
     keep = np.ones(len(p), bool)
     if mapper.cfg.depth_cull:
         keep &= ~behind_observed_depth(p, view.camera, view.depth, mapper.depth_cull)
-    sub = lambda m: GaussianParams(*(a[m] for a in (p.means, p.log_scales, p.quats, p.opacity_logits, p.colors)))
-    out = mapper.rasterizer.render(sub(keep), view.camera)
+    return p, keep, mapper.rasterizer.render(_params_of(p, keep), view.camera)
+
+
+def first_render_pairs(mapper, view) -> int:
+    """The tile-Gaussian pairs of ``view``'s first render on the map as it stands (``view_load``'s pairs)."""
+    return int(_first_render(mapper, view)[2].ctx["pairs"])
+
+
+def view_load(mapper, view) -> dict:
+    """What ``view`` composites on the mapper's map as it stands, as its first iteration renders it (after
+    ``mapping.depth_cull``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
+    observed depth at the Gaussian's centre pixel (``behind_centre_depth``; *hidden_walked*: of those, the
+    ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations)."""
+    from .mapping.depth_cull import behind_centre_depth
+
+    p, keep, out = _first_render(mapper, view)
     hidden = keep & behind_centre_depth(p, view.camera, view.depth, mapper.depth_cull)
     walked = np.zeros(len(p), bool)
     walked[np.nonzero(keep)[0][mapper.rasterizer.walked(out)]] = True
-    rest = mapper.rasterizer.render(sub(keep & ~hidden), view.camera)
+    rest = mapper.rasterizer.render(_params_of(p, keep & ~hidden), view.camera)
     return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx["pairs"]), hidden=int(hidden.sum()),
                 hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]))
 
@@ -136,7 +153,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                 kept.append(_Probe(k, f, mapper.store.state_dict(), list(mapper.keyframes)))
             mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
             if k in wanted:  # the first-render load of each view its iterations will render (same draw)
-                drawn[k] = [view_load(mapper, v)["pairs"] for v in mapper.views_for(k)]
+                drawn[k] = [first_render_pairs(mapper, v) for v in mapper.views_for(k)]
             mapper.optimize()
             if k in wanted:
                 for q in kept:

@@ -220,8 +220,10 @@ def _quality(seq, mapper, cfg: Config) -> dict:
     between = [j for j in (held_out_frame(i, m.keyframe_every, m.insert_every, len(seq)) for i in mapped)
                if j is not None]
     result = {}
-    read: List[tuple] = []  # (depth, camera) of the frames between keyframes that the mapper read
-    for j in mapper.gap_read if (pick(mapped) or pick(between)) else []:
+    views = (("keyframes", pick(mapped)), ("non_keyframes", pick(between)))
+    kfs = [(k.depth, k.camera) for k in mapper.keyframes]
+    read = list(kfs)  # (depth, camera) of every frame the mapper read: the keyframes, then the gap frames
+    for j in mapper.gap_read if any(idx for _, idx in views) else []:
         try:
             f = seq.load(j)
         except DataError as exc:
@@ -229,7 +231,7 @@ def _quality(seq, mapper, cfg: Config) -> dict:
             continue
         v = mapper.view(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics, keep_full=False)
         read.append((v.depth, v.camera))
-    for name, idx in (("keyframes", pick(mapped)), ("non_keyframes", pick(between))):
+    for name, idx in views:
         rows = []
         for i in idx:
             try:
@@ -238,13 +240,12 @@ def _quality(seq, mapper, cfg: Config) -> dict:
                 log.warning("quality: skipping %s", exc)
                 continue
             cam = Camera.from_intrinsics(f.pose, f.intrinsics)
-            kfs = [(k.depth, k.camera) for k in mapper.keyframes]
             out = mapper.render(cam)
             q = view_quality(out, f.rgb, f.depth, keyframe_seen(f.depth, cam, kfs), cfg.mapping.depth_eval,
                              cfg.mapping.depth_alpha_floor)
             if mapper.gap_read:
                 q["read_seen"], q["psnr_read_seen_exact"] = seen_bound(out, f.rgb, f.depth,
-                                                                       keyframe_seen(f.depth, cam, kfs + read))
+                                                                       keyframe_seen(f.depth, cam, read))
             rows.append({"frame": int(i), "stem": f.stem, **{k: round(v, 4) for k, v in q.items()}})
         result[name] = {**summarize_views(rows), "frames": rows}
     return result
