@@ -620,6 +620,41 @@ def test_culling_changes_nothing_when_everything_is_seen_and_reached(flag):
         assert np.array_equal(stores[0][k], stores[1][k]), k
 
 
+def test_each_view_renders_only_the_gaussians_touching_it():
+    """With visible_only, a view renders only the Gaussians that touch it, not all that touch one of the 6
+    views: the others fall in none of its bins, so the map is bit for bit the one rendering the union gives.
+    Views: the wall head-on, a closer one seeing part of it, and the newest looking away (touches nothing)."""
+    from onlinepg_ti.mapping.mapper import KeyframeView
+
+    seed = int(np.random.default_rng().integers(1 << 30))
+    stores, rendered = [], []
+    for per_view in (True, False):
+        rng = np.random.default_rng(seed)
+        m, rgb, depth, pose = small_mapper(rng, iterations=4, depth_cull=False)
+        m.optimize()
+        for k, (eye, at) in enumerate([((0.6, -1.0, 1.2), (0.6, 0.0, 1.2)), ((0.0, -2.0, 1.0), (0.0, -4.0, 1.0))]):
+            cam = Camera.from_intrinsics(look_at(np.array(eye), np.array(at)), K)
+            m.keyframes.append(KeyframeView(k + 1, str(k + 1), (rgb / 255.0).astype(np.float32),
+                                            np.full((K.height, K.width), 1.0, np.float32), cam))
+        m.cfg.history_keyframes = 2
+        each = m.touching_each(m.views_for(2))
+        counts = [int(t.sum()) for t in each]
+        assert counts[0] == 0 and counts[1] == len(m) and 0 < counts[2] < len(m), counts  # newest first
+        if not per_view:  # every view renders the union, as before
+            own = m.touching_each
+            m.touching_each = lambda views: [np.logical_or.reduce(own(views))] * len(views)
+        sizes = []
+        real = m.view_loss
+        m.view_loss = lambda view, w, total, store=None, rows=None, *a, **kw: (
+            sizes.append(len(store) if rows is None else len(rows)) or real(view, w, total, store, rows, *a, **kw))
+        m.optimize()
+        stores.append(m.store.state_dict())
+        rendered.append(sizes[:3])
+    assert rendered[0] == counts and rendered[1] == [counts[1]] * 3
+    for k in stores[0]:
+        assert np.array_equal(stores[0][k], stores[1][k]), k
+
+
 def test_keyframe_seen_checks_frustum_validity_and_occlusion():
     """keyframe_seen against hand-made cases: a wall at 2 m seen by a keyframe that sees half of it, has a hole
     and an occluder; at another resolution."""

@@ -57,14 +57,16 @@ def _params_of(p, m: np.ndarray):
 
 
 def _first_render(mapper, view):
-    """The map's params, the Gaussians ``view``'s first iteration keeps (after ``mapping.depth_cull``) and
-    its render of them."""
+    """The map's params, the Gaussians ``view``'s first iteration keeps (those touching it, less those
+    ``mapping.depth_cull`` finds behind its depth, as ``GaussianMapper.optimize`` keeps them) and its render
+    of them."""
     from .mapping.depth_cull import behind_observed_depth
 
     p = mapper.store.params()
-    keep = np.ones(len(p), bool)
+    keep = mapper.touching_each([view])[0]
     if mapper.cfg.depth_cull:
-        keep &= ~behind_observed_depth(p, view.camera, view.depth, mapper.depth_cull)
+        rows = np.nonzero(keep)[0]
+        keep[rows[behind_observed_depth(_params_of(p, rows), view.camera, view.depth, mapper.depth_cull)]] = False
     return p, keep, mapper.rasterizer.render(_params_of(p, keep), view.camera)
 
 

@@ -12,9 +12,10 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    losses and takes one Adam step (``batch = one`` cycles one view per iteration). Afterwards Gaussians more
    transparent than ``prune_opacity`` or larger than ``prune_scale`` are removed.
    ``visible_only`` (default): the iterations run on a copy of the Gaussians that touch one of the 6 views
-   (``Rasterizer.touches``), written back afterwards. The others would get zero gradients anyway; this way
-   their stale Adam moments do not move them either (selective Adam, as gsplat's), and the per-step work
-   (projection, Adam, the finite-check snapshot) scales with what the views see, not with the whole map.
+   (``Rasterizer.touches``), written back afterwards, and each view renders only those touching it. The others
+   would get zero gradients anyway; this way their stale Adam moments do not move them either (selective
+   Adam, as gsplat's), and the per-step work (projection, Adam, the finite-check snapshot) scales with what
+   the views see, not with the whole map.
    ``occlusion_cull`` (default, with ``batch = all``): from the first iteration's step on, only the Gaussians
    that some pixel of the 6 views reached in its renders (``Rasterizer.walked``) are stepped, and each view
    renders only the ones it reached itself; the others sit behind surfaces that view saturates on, have
@@ -179,6 +180,11 @@ def _take(g: Gradients, idx: np.ndarray) -> Gradients:
     return Gradients.from_packed(*(a[idx] for a in g.packed))
 
 
+def _rows_of(p: GaussianParams, rows: np.ndarray) -> GaussianParams:
+    """The Gaussians ``rows`` of ``p`` (copies)."""
+    return GaussianParams(*(np.take(getattr(p, k), rows, axis=0) for k in _PARAMS))  # 4x faster than []
+
+
 def _finite(g: Gradients) -> bool:
     return all(np.isfinite(getattr(g, k)).all() for k in _PARAMS)
 
@@ -289,12 +295,16 @@ class GaussianMapper:
         self.stats.history = hist
         return [self.keyframes[kf_number]] + [self.history_view(h) for h in hist]
 
-    def touching(self, views: List[KeyframeView]) -> np.ndarray:
-        """Which Gaussians of the store cover a tile of one of ``views`` (``Rasterizer.touches``)."""
+    def touching_each(self, views: List[KeyframeView]) -> List[np.ndarray]:
+        """Per view, which Gaussians of the store cover a tile of it (``Rasterizer.touches``)."""
         p = self.store.params()
+        return [self.rasterizer.touches(p, v.camera) for v in views]
+
+    def touching(self, views: List[KeyframeView]) -> np.ndarray:
+        """Which Gaussians of the store cover a tile of one of ``views``."""
         seen = np.zeros(len(self.store), bool)
-        for v in views:
-            seen |= self.rasterizer.touches(p, v.camera)
+        for t in self.touching_each(views):
+            seen |= t
         return seen
 
     def _cull_limit(self, store: GaussianStore) -> Optional[np.ndarray]:
@@ -314,7 +324,7 @@ class GaussianMapper:
         store = self.store if store is None else store
         params = store.params()
         if rows is not None:
-            params = GaussianParams(*(np.take(getattr(params, k), rows, axis=0) for k in _PARAMS))  # 4x faster than []
+            params = _rows_of(params, rows)
             limit = None if limit is None else np.take(limit, rows)
         out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median", cull_limit=limit)
         self._pairs += out.ctx["pairs"]
@@ -340,24 +350,34 @@ class GaussianMapper:
         newest = len(self.keyframes) - 1
         views = self.views_for(newest)
         store, idx = self.store, None
+        rows: List[Optional[np.ndarray]] = [None] * len(views)  # per view, the Gaussians it renders (None: all)
         if self.cfg.visible_only and self.cfg.iterations > 0:
-            seen = self.touching(views)
+            each = self.touching_each(views)
+            seen = np.logical_or.reduce(each)
             if not seen.all():
                 idx = np.nonzero(seen)[0]
                 store = self.store.subset(idx)
+                each = [t[idx] for t in each]
+            # each view renders only what touches it: the others fall in none of its bins, so leaving them
+            # out changes no pixel and no gradient (bit for bit: the depth order keeps index order on ties)
+            rows = [None if t.all() else np.nonzero(t)[0] for t in each]
         map_wide = time.perf_counter() - t_select
         self.stats.optimised = self.stats.touching = len(store)
         self._pairs, self._renders = 0, 0
         loss = float("nan")
         cull = self.cfg.occlusion_cull and self.cfg.batch == "all" and self.cfg.iterations > 1
         outer, inner_idx = store, None
-        rows: List[Optional[np.ndarray]] = [None] * len(views)  # per view, the Gaussians it renders
         self.stats.behind = 0
         if self.cfg.depth_cull and len(store):
             sp = store.params()
-            behind = [behind_observed_depth(sp, v.camera, v.depth, self.depth_cull) for v in views]
-            rows = [np.nonzero(~b)[0] if b.any() else None for b in behind]
-            self.stats.behind = int(np.mean([b.sum() for b in behind]))
+            behind = []
+            for j, v in enumerate(views):  # tested among the Gaussians the view renders
+                r = rows[j]
+                b = behind_observed_depth(sp if r is None else _rows_of(sp, r), v.camera, v.depth, self.depth_cull)
+                behind.append(int(b.sum()))
+                if b.any():
+                    rows[j] = np.nonzero(~b)[0] if r is None else r[~b]
+            self.stats.behind = int(np.mean(behind))
         for it in range(self.cfg.iterations if len(store) else 0):
             batch = range(len(views)) if self.cfg.batch == "all" else [it % len(views)]
             total, loss, reached = None, 0.0, []
