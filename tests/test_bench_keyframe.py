@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fixtures import run_cli
-from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, probe_numbers
+from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, expected_pairs_per_view, probe_numbers
 from onlinepg_ti.config import load_config
 from onlinepg_ti.mapping.gaussians import GaussianStore
 from onlinepg_ti.mapping.rasterizer import GaussianParams
@@ -71,8 +71,25 @@ def test_bench_keyframe_replays_each_probe(realistic_small):
     assert rows[0]["view_loads"][1]["map"] > rows[0]["view_loads"][0]["map"]
     for r in rows:  # the keyframe's view and its 2 history views, each rendered once before the iterations
         assert len(r["views_first_pairs"]) == 3 and min(r["views_first_pairs"]) > 0
+        # every earlier keyframe's view rendered the same way: the draw's pool
+        assert len(r["pool_first_pairs"]) == r["keyframe"] and min(r["pool_first_pairs"]) > 0
+        assert set(r["views_first_pairs"][1:]) <= set(r["pool_first_pairs"])  # the drawn ones are among them
+    assert rows[0]["expected_pairs_per_view"] == pytest.approx(rows[0]["drawn_pairs_per_view"])  # 2 of 2: no choice
+    assert any(s.startswith("  keyframe ") and "expected" in s for s in lines)
     assert any(s.startswith("  view ") for s in lines)
     assert any("opt full" in s for s in lines) and sum(s.startswith("cpu ") for s in lines) == 2
+
+
+def test_expected_pairs_per_view_is_the_mean_over_every_draw():
+    """The expectation over the history draw against enumerating every draw of k from a small pool."""
+    import itertools
+
+    rng = np.random.default_rng()
+    own, pool = int(rng.integers(1, 1000)), rng.integers(1, 1000, int(rng.integers(3, 8))).tolist()
+    for k in range(0, len(pool) + 1):
+        draws = [np.mean([own] + [pool[i] for i in d]) for d in itertools.combinations(range(len(pool)), k)]
+        assert expected_pairs_per_view(own, pool, k) == pytest.approx(np.mean(draws))
+    assert expected_pairs_per_view(own, [], 5) == own
 
 
 def test_bench_keyframe_cli(realistic_small, tmp_path, capsys):

@@ -607,22 +607,36 @@ def view_load_lines(rows: list) -> list:
     if not loads:
         return []
     lines = []
-    if all(r.get("views_first_pairs") for r in rows):
+    if all(r.get("views_first_pairs") and r.get("pool_first_pairs") for r in rows):
         lines += ["What a probe keyframe's 6 views composite in their first render, before its iterations (the "
                   "keyframe's own view, then its 5 history views, drawn from the whole past: the paper's rule), "
                   "against the mean over all its renders (the occlusion cull shortens the renders after the "
-                  "first):", "",
+                  "first). *pool* = every view the draw could have picked (each earlier keyframe's), rendered the "
+                  "same way on the same map; *expected* = the 6 views' mean load in expectation over the draw, "
+                  "(own + 5 x the pool's mean) / 6 (`expected_pairs_per_view`), beside the *drawn* views' mean:", "",
                   "| keyframe | map Gaussians | own view, first render (pairs) | history views, first render (pairs: "
-                  "mean; min - max) | all renders (pairs per render) | optimise, full (s) |",
-                  "|---|---|---|---|---|---|"]
+                  "mean; min - max) | pool (views; pairs: mean; min - max) | per view: drawn / expected (pairs) | "
+                  "all renders (pairs per render) | optimise, full (s) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        mean = lambda v: sum(v) / len(v)
+        spread = lambda v: f"{mean(v):.0f}; {min(v)} - {max(v)}" if v else "-"
         for r in rows:
-            own, hist = r["views_first_pairs"][0], r["views_first_pairs"][1:]
-            h = (f"{sum(hist) / len(hist):.0f}; {min(hist)} - {max(hist)}") if hist else "-"
-            lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {own} | {h} | {r['pairs_per_render']:.0f} | "
+            own, hist, pool = r["views_first_pairs"][0], r["views_first_pairs"][1:], r.get("pool_first_pairs", [])
+            lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {own} | {spread(hist)} | "
+                         f"{len(pool)}; {spread(pool)} | {r['drawn_pairs_per_view']:.0f} / "
+                         f"{r['expected_pairs_per_view']:.0f} | {r['pairs_per_render']:.0f} | "
                          f"{r['optimize_full_s']:.2f} |")
-        lines.append("")
+        a, b = rows[0], rows[-1]
+        lines += ["", f"From keyframe {a['keyframe']} to {b['keyframe']}, the load the draw gives in expectation "
+                  f"grows x{b['expected_pairs_per_view'] / a['expected_pairs_per_view']:.2f} and the pool's mean "
+                  f"x{mean(b['pool_first_pairs']) / mean(a['pool_first_pairs']):.2f}, while the views "
+                  f"actually drawn grow x{b['drawn_pairs_per_view'] / a['drawn_pairs_per_view']:.2f} (their loads "
+                  f"range over x{min(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} - "
+                  f"x{max(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} of the "
+                  "expectation).", ""]
     lines += ["What a fixed view composites as the map grows (`bench_keyframe.view_load`): each probe keyframe's "
-             "own view, rendered as its first iteration renders it (after `mapping.depth_cull`) right after it "
+             "own view, rendered as its first iteration renders it (the Gaussians touching it, after "
+             "`mapping.depth_cull`) right after it "
              "and after each later probe keyframe was optimised, in the same mapping pass. The view's images do "
              "not change: its load grows by what later keyframes insert within its view and by how their "
              "iterations reshape what is there. *hidden* = kept "
@@ -633,7 +647,7 @@ def view_load_lines(rows: list) -> list:
              "*reached* = of those, the ones some pixel's compositing still reached through a surface that is "
              "not opaque yet, which the occlusion cull therefore keeps in the view's other 19 renders; *hidden "
              "pairs* = the pairs the view composites less without them.", "",
-             "| view (keyframe) | after keyframe | map Gaussians | kept after the depth cull | pairs | hidden | "
+             "| view (keyframe) | after keyframe | map Gaussians | touching, kept after the depth cull | pairs | hidden | "
              "reached | hidden pairs |", "|---|---|---|---|---|---|---|---|"]
     for kf, v in loads:
         lines.append(f"| {kf} | {v['after']} | {v['map']} | {v['kept']} | {v['pairs']} | {v['hidden']} | "

@@ -29,7 +29,10 @@ tile-Gaussian pairs, and how many of them belong to Gaussians lying behind the o
 centre's pixel (``depth_cull.behind_centre_depth``). A view's load rising while it sees the same images is
 the map filling in behind and around what the view sees. It also records, per probe, the first-render load
 of each of the 6 views its iterations render (``views_first_pairs``: the keyframe's, then its history's):
-the history is drawn from the whole past, so which views are drawn sets much of a keyframe's load.
+the history is drawn from the whole past, so which views are drawn sets much of a keyframe's load. To tell
+the draw from the map, it also renders every view the draw could have picked (``pool_first_pairs``: every
+earlier keyframe's) and reports the load the 6 views have in expectation over the draw
+(``expected_pairs_per_view``) beside the drawn one.
 """
 from __future__ import annotations
 
@@ -91,6 +94,15 @@ def view_load(mapper, view) -> dict:
                 hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]))
 
 
+def expected_pairs_per_view(own: int, pool: Sequence[int], k: int) -> float:
+    """The mean first-render pairs per view that a keyframe's views have in expectation over the history draw:
+    its own view and ``k`` views drawn uniformly without replacement from ``pool`` (each pool view is drawn
+    with probability k / len(pool), so the drawn views' expected sum is k x the pool's mean)."""
+    if k == 0 or not len(pool):
+        return float(own)
+    return (own + k * float(np.mean(pool))) / (k + 1)
+
+
 def probe_numbers(n_keyframes: int, history: int, probes: int) -> List[int]:
     """``probes`` keyframe numbers evenly spaced from the first with a full history to the last."""
     first = min(history, n_keyframes - 1)
@@ -138,6 +150,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
         kept: List[_Probe] = []
         loads: Dict[int, List[dict]] = {}  # probe number -> its view's load after each probe so far
         drawn: Dict[int, List[int]] = {}  # probe number -> first-render pairs of its view and its history views
+        pool: Dict[int, List[int]] = {}  # probe number -> first-render pairs of every earlier keyframe's view
         t_map = time.perf_counter()
         for i in kf_idx:  # the run's mapping loop, up to the last probe (unreadable or depthless frames skipped)
             if len(mapper.keyframes) > wanted[-1]:
@@ -154,8 +167,10 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
             if k in wanted:
                 kept.append(_Probe(k, f, mapper.store.state_dict(), list(mapper.keyframes)))
             mapper.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
-            if k in wanted:  # the first-render load of each view its iterations will render (same draw)
+            if k in wanted:  # the first-render load of each view its iterations will render (same draw) ...
                 drawn[k] = [first_render_pairs(mapper, v) for v in mapper.views_for(k)]
+                # ... and of every view the draw could have picked (the pool of history_for: the past keyframes)
+                pool[k] = [first_render_pairs(mapper, v) for v in mapper.keyframes[:k]]
             mapper.optimize()
             if k in wanted:
                 for q in kept:
@@ -209,7 +224,12 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                        optimize_full_all_s=tf["optimize_s"], optimize_cut_all_s=tc["optimize_s"],
                        loss_full=full["loss"], loss_cut=cut["loss"],
                        same_loss=bool(full["loss"] == cut["loss"] or (np.isnan(full["loss"]) and np.isnan(cut["loss"]))),
-                       view_loads=loads.get(p.number, []), views_first_pairs=drawn.get(p.number, []))
+                       view_loads=loads.get(p.number, []), views_first_pairs=drawn.get(p.number, []),
+                       pool_first_pairs=pool.get(p.number, []))
+            if row["views_first_pairs"]:
+                row["drawn_pairs_per_view"] = float(np.mean(row["views_first_pairs"]))
+                row["expected_pairs_per_view"] = expected_pairs_per_view(
+                    row["views_first_pairs"][0], row["pool_first_pairs"], len(row["views_first_pairs"]) - 1)
             row["map_overhead_s"] = row["optimize_full_s"] - row["optimize_cut_s"]
             row["ns_per_pair"] = row["optimize_cut_s"] / max(row["renders"] * row["pairs_per_render"], 1) * 1e9
             rows.append(row)
@@ -219,6 +239,11 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
             if r["arch"] == arch:
                 r["full_vs_first"] = r["optimize_full_s"] / base["optimize_full_s"]
                 log(format_keyframe_row(r))
+        log("history draw (first-render pairs per view: the views drawn, and their expectation over the draw):")
+        for r in rows:
+            if r["arch"] == arch and r.get("views_first_pairs"):
+                log(f"  keyframe {r['keyframe']:>3}: drawn {r['drawn_pairs_per_view']:.0f}, expected "
+                    f"{r['expected_pairs_per_view']:.0f} (pool of {len(r['pool_first_pairs'])} views)")
         log("view load (pairs of one probe's view as the first iteration renders it; hidden = behind the observed "
             "depth at the centre pixel):")
         for r in rows:
