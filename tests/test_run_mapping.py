@@ -112,6 +112,37 @@ def test_gap_frames_insert_and_the_non_keyframe_views_stay_unread(clean_small, t
     assert w and all(r["gaussians"] > 0 for r in w)
 
 
+def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
+    """With gap_history the frames between keyframes are kept as views, so quality's read_seen takes them from
+    the mapper instead of re-reading them: the same figures as re-reading, without loading those frames."""
+    from onlinepg_ti.config import load_config
+    from onlinepg_ti.io.detect import open_sequence
+    from onlinepg_ti.mapping.mapper import GaussianMapper
+    from onlinepg_ti.pipeline import _quality, gap_frames
+
+    cfg = load_config([], [s for s in FAST if s != "--set"] + ["mapping.insert_every=2", "mapping.gap_history=true"])
+    seq = open_sequence(clean_small)
+    m = GaussianMapper(cfg.mapping)
+    for k in range(0, 20, 5):  # the run's schedule: a keyframe, then the frames after it that insert
+        f = seq.load(k)
+        m.add_keyframe(f.index, f.stem, f.rgb, f.depth, f.pose, f.intrinsics)
+        m.optimize()
+        for i in gap_frames(k, 5, 2, len(seq)):
+            f = seq.load(i)
+            m.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics, f.index, f.stem)
+    assert m.gap_read and [v.index for v in m.gap_views] == m.gap_read
+    loaded = []
+    real = seq.load
+    seq.load = lambda i: loaded.append(i) or real(i)
+    kept = _quality(seq, m, cfg)
+    assert not set(loaded) & set(m.gap_read)  # only the quality views were loaded
+    m.gap_views = []  # as without gap_history: re-read
+    loaded.clear()
+    reread = _quality(seq, m, cfg)
+    assert set(m.gap_read) <= set(loaded)
+    assert kept == reread and "read_seen" in kept["non_keyframes"]
+
+
 def test_render_needs_a_mapped_run(clean_small, tmp_path, capsys):
     out = tmp_path / "run"
     code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--set", "mapping.enabled=false",

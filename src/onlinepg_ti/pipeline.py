@@ -204,8 +204,8 @@ def _quality(seq, mapper, cfg: Config) -> dict:
 
     With ``mapping.insert_every`` the frames between keyframes that the mapper read insert Gaussians too, so
     the keyframes-only bound (``kf_seen``, ``psnr_seen_exact``) is joined by the same bound over every frame
-    it read (``read_seen``, ``psnr_read_seen_exact``: keyframes and those frames, re-read here at the
-    optimisation resolution, as the keyframes are kept)."""
+    it read (``read_seen``, ``psnr_read_seen_exact``: keyframes and those frames at the optimisation
+    resolution, as the keyframes are kept; the frames are re-read here unless ``gap_history`` kept them)."""
     from .mapping.quality import keyframe_seen, seen_bound, summarize_views, view_quality
     from .mapping.rasterizer import Camera
 
@@ -223,7 +223,11 @@ def _quality(seq, mapper, cfg: Config) -> dict:
     views = (("keyframes", pick(mapped)), ("non_keyframes", pick(between)))
     kfs = [(k.depth, k.camera) for k in mapper.keyframes]
     read = list(kfs)  # (depth, camera) of every frame the mapper read: the keyframes, then the gap frames
+    kept = {v.index: v for v in mapper.gap_views}  # gap_history keeps them as views: no need to re-read those
     for j in mapper.gap_read if any(idx for _, idx in views) else []:
+        if j in kept:
+            read.append((kept[j].depth, kept[j].camera))
+            continue
         try:
             f = seq.load(j)
         except DataError as exc:
