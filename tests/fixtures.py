@@ -1,4 +1,5 @@
-"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each), and constructed voxel grids."""
+"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each), a scene rewritten from the ScanNet
+layout into the others (`relayout`), and constructed voxel grids."""
 from __future__ import annotations
 
 import json
@@ -92,6 +93,75 @@ def write_tum(root: Path, n: int = 4) -> Path:
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
     return root
+
+
+def relayout(src: Path, dst: Path, fmt: str) -> Path:
+    """The ScanNet-layout scene ``src`` (a synthetic one: priors and GT) rewritten in the ``fmt`` layout of
+    DATA.md §1 (``replica``, ``redwood`` or ``tum``): the same images, depths (in that layout's scale) and
+    poses, the priors renamed to that layout's file stems, the GT copied. TUM carries no intrinsics: pass
+    ``tum_intrinsics(src)`` as ``--intrinsics``."""
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    n = len(list((src / "color").glob("*.jpg")))
+    K = np.loadtxt(src / "intrinsic" / "intrinsic_depth.txt")
+    stems, poses = [], [np.loadtxt(src / "pose" / f"{i}.txt") for i in range(n)]
+    depth = lambda i: cv2.imread(str(src / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000
+    h, w = depth(0).shape
+    if fmt == "replica":
+        (dst / "results").mkdir(parents=True)
+        for i in range(n):
+            shutil.copy(src / "color" / f"{i}.jpg", dst / "results" / f"frame{i:06d}.jpg")
+            cv2.imwrite(str(dst / "results" / f"depth{i:06d}.png"), np.round(depth(i) * 6553.5).astype(np.uint16))
+            stems.append(f"frame{i:06d}")
+        np.savetxt(dst / "traj.txt", np.array([P.reshape(-1) for P in poses]))
+        cam = {"w": w, "h": h, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "scale": 6553.5}
+        (dst / "cam_params.json").write_text(json.dumps({"camera": cam}))
+    elif fmt == "redwood":
+        (dst / "image").mkdir(parents=True)
+        (dst / "depth").mkdir()
+        lines = []
+        for i, P in enumerate(poses):
+            shutil.copy(src / "color" / f"{i}.jpg", dst / "image" / f"{i:05d}.jpg")
+            shutil.copy(src / "depth" / f"{i}.png", dst / "depth" / f"{i:05d}.png")  # millimetres in both
+            stems.append(f"{i:05d}")
+            lines += [f"{i} {i} {i + 1}"] + [" ".join(f"{v:.9f}" for v in row) for row in P]
+        (dst / "trajectory.log").write_text("\n".join(lines) + "\n")
+        intr = {"width": w, "height": h, "intrinsic_matrix": [K[0, 0], 0, 0, 0, K[1, 1], 0, K[0, 2], K[1, 2], 1]}
+        (dst / "camera_intrinsic.json").write_text(json.dumps(intr))
+    elif fmt == "tum":
+        (dst / "rgb").mkdir(parents=True)
+        (dst / "depth").mkdir()
+        rgb_lines, depth_lines, gt_lines = ["# rgb"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+        for i, P in enumerate(poses):
+            t = f"{1305031102.0 + i / 30:.6f}"  # TUM's stems are timestamps, dots included
+            td = f"{1305031102.0 + i / 30 + 0.004:.6f}"
+            cv2.imwrite(str(dst / "rgb" / f"{t}.png"), cv2.imread(str(src / "color" / f"{i}.jpg")))
+            cv2.imwrite(str(dst / "depth" / f"{td}.png"), np.round(depth(i) * 5000).astype(np.uint16))
+            stems.append(t)
+            rgb_lines.append(f"{t} rgb/{t}.png")
+            depth_lines.append(f"{td} depth/{td}.png")
+            q = Rotation.from_matrix(P[:3, :3]).as_quat()  # x y z w, TUM's order
+            gt_lines.append(f"{1305031102.0 + i / 30 + 0.002:.6f} " + " ".join(f"{v:.9f}" for v in [*P[:3, 3], *q]))
+        for name, rows in (("rgb", rgb_lines), ("depth", depth_lines), ("groundtruth", gt_lines)):
+            (dst / f"{name}.txt").write_text("\n".join(rows) + "\n")
+    else:
+        raise ValueError(fmt)
+    for sub in ("masks", "features", "confidence"):
+        if (src / "priors" / sub).is_dir():
+            (dst / "priors" / sub).mkdir(parents=True)
+            for f in (src / "priors" / sub).iterdir():
+                shutil.copy(f, dst / "priors" / sub / f"{stems[int(f.stem)]}{f.suffix}")
+    shutil.copy(src / "priors" / "text_embeddings.npz", dst / "priors" / "text_embeddings.npz")
+    shutil.copytree(src / "gt", dst / "gt")
+    return dst
+
+
+def tum_intrinsics(src: Path) -> list:
+    """fx fy cx cy of the ScanNet-layout scene ``src`` (what a TUM copy of it needs as ``--intrinsics``)."""
+    K = np.loadtxt(src / "intrinsic" / "intrinsic_depth.txt")
+    return [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
 
 
 def run_cli(args, capsys):

@@ -143,6 +143,48 @@ def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
     assert kept == reread and "read_seen" in kept["non_keyframes"]
 
 
+@pytest.fixture(scope="module")
+def scannet_metrics(realistic_small, tmp_path_factory):
+    """The realistic small scene's metrics in its own (ScanNet) layout, under ``LAYOUT_RUN``."""
+    import contextlib
+    import io
+
+    from onlinepg_ti.cli import main
+
+    out = tmp_path_factory.mktemp("scannet") / "run"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["run", str(realistic_small), "--out", str(out), *LAYOUT_RUN]) == 0
+    return json.loads((out / "metrics.json").read_text())["mean"], json.loads((out / "timings.json").read_text())
+
+
+LAYOUT_RUN = ["--set", "mapping.render_scale=0.25", "--set", "mapping.quality_views=0"]
+
+
+@pytest.mark.parametrize("fmt", ["replica", "redwood", "tum"])
+def test_the_same_scene_in_every_layout_maps_to_the_same_metrics(realistic_small, scannet_metrics, tmp_path,
+                                                                 capsys, fmt):
+    """The whole system on the realistic small scene rewritten in each other layout of DATA.md §1 (its
+    images, depths in that layout's scale, poses, its priors under that layout's stems, its GT): the same
+    frames and keyframes, and the ScanNet layout's metrics. Replica's depth scale (1/6553.5 m) rounds the
+    depths differently from millimetres, so within 0.5 points; a prior missed for a stem would lose most."""
+    from fixtures import relayout, tum_intrinsics
+    from onlinepg_ti.io.detect import detect_format
+
+    scene = relayout(realistic_small, tmp_path / fmt, fmt)
+    extra = ["--intrinsics", *tum_intrinsics(realistic_small)] if fmt == "tum" else []
+    code, text, err = run_cli(["run", scene, "--out", tmp_path / "run", *LAYOUT_RUN, *extra], capsys)
+    assert code == 0, err
+    assert detect_format(scene) == fmt
+    want, t_want = scannet_metrics
+    got = json.loads((tmp_path / "run" / "metrics.json").read_text())["mean"]
+    t = json.loads((tmp_path / "run" / "timings.json").read_text())
+    assert (t["frames"], t["keyframes"]) == (t_want["frames"], t_want["keyframes"])
+    assert f"{t['keyframes']} keyframes ({t['keyframes']} with priors)" in text  # every stem found its priors
+    for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S"):
+        assert abs(got[k] - want[k]) <= 0.5, (k, got, want)
+    assert want["mIoU"] > 30  # a real panoptic map to compare, not two empty ones
+
+
 def test_render_needs_a_mapped_run(clean_small, tmp_path, capsys):
     out = tmp_path / "run"
     code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--set", "mapping.enabled=false",
