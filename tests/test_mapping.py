@@ -620,9 +620,10 @@ def test_culling_changes_nothing_when_everything_is_seen_and_reached(flag):
         assert np.array_equal(stores[0][k], stores[1][k]), k
 
 
-def test_each_view_renders_only_the_gaussians_touching_it():
+def test_each_view_renders_only_the_gaussians_touching_it(arch):
     """With visible_only, a view renders only the Gaussians that touch it, not all that touch one of the 6
-    views: the others fall in none of its bins, so the map is bit for bit the one rendering the union gives.
+    views: the others fall in none of its bins, so the map is bit for bit the one rendering the union gives
+    (on every arch).
     Views: the wall head-on, a closer one seeing part of it, and the newest looking away (touches nothing)."""
     from onlinepg_ti.mapping.mapper import KeyframeView
 
