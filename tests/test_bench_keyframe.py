@@ -67,7 +67,8 @@ def test_bench_keyframe_replays_each_probe(realistic_small):
     for r in rows:
         for v in r["view_loads"]:
             assert 0 < v["kept"] <= v["map"] and v["pairs"] > 0 and 0 <= v["hidden_walked"] <= v["hidden"] <= v["kept"]
-            assert 0 <= v["hidden_pairs"] <= v["pairs"]
+            assert 0 <= v["hidden_pairs"] <= v["pairs"] and 0 <= v["off_image_pairs"] <= v["pairs"]
+            assert 0 <= v["off_image"] <= v["kept"] - v["hidden"]  # a hidden one's centre is on the image
     assert rows[0]["view_loads"][1]["map"] > rows[0]["view_loads"][0]["map"]
     for r in rows:  # the keyframe's view and its 2 history views, each rendered once before the iterations
         assert len(r["views_first_pairs"]) == 3 and min(r["views_first_pairs"]) > 0
@@ -147,3 +148,11 @@ def test_view_load_counts_what_sits_behind_the_view_s_surface():
     m.cfg.depth_cull = True
     culled = view_load(m, view)
     assert culled["kept"] == n_wall and culled["hidden"] == 0 and culled["pairs"] == base["pairs"]
+    # one in front of the wall, its centre 3 px left of the image, its footprint reaching in: off the image
+    cam = view.camera
+    centre = (cam.pose @ np.array([(-3 - cam.cx) / cam.fx, 0.0, 1.0, 1.0]))[:3]
+    m.store.append(GaussianParams.cast(centre[None], np.full((1, 3), np.log(0.05)), [[1.0, 0, 0, 0]], [2.0],
+                                       [[0.5, 0.5, 0.5]]))
+    edge = view_load(m, view)
+    assert edge["kept"] == culled["kept"] + 1 and edge["off_image"] == culled["off_image"] + 1
+    assert edge["off_image_pairs"] - culled["off_image_pairs"] == edge["pairs"] - culled["pairs"] > 0

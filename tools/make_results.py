@@ -646,18 +646,24 @@ def view_load_lines(rows: list) -> list:
              "falls outside the image); "
              "*reached* = of those, the ones some pixel's compositing still reached through a surface that is "
              "not opaque yet, which the occlusion cull therefore keeps in the view's other 19 renders; *hidden "
-             "pairs* = the pairs the view composites less without them.", "",
+             "pairs* = the pairs the view composites less without them; *centre off the image* = kept Gaussians "
+             "whose centre projects outside the image while their footprint reaches into it, for which neither "
+             "test makes a claim, and the pairs they add.", "",
              "| view (keyframe) | after keyframe | map Gaussians | touching, kept after the depth cull | pairs | hidden | "
-             "reached | hidden pairs |", "|---|---|---|---|---|---|---|---|"]
+             "reached | hidden pairs | centre off the image (Gaussians; pairs) |", "|---|---|---|---|---|---|---|---|---|"]
+    pct = lambda a, b: f"{100 * a / max(b, 1):.0f} %"
     for kf, v in loads:
+        off = f"{v['off_image']}; {v['off_image_pairs']} ({pct(v['off_image_pairs'], v['pairs'])})" if "off_image" in v else "-"
         lines.append(f"| {kf} | {v['after']} | {v['map']} | {v['kept']} | {v['pairs']} | {v['hidden']} | "
-                     f"{v['hidden_walked']} | {v['hidden_pairs']} ({100 * v['hidden_pairs'] / max(v['pairs'], 1):.0f} %) |")
+                     f"{v['hidden_walked']} | {v['hidden_pairs']} ({pct(v['hidden_pairs'], v['pairs'])}) | {off} |")
     grown = [(kf, r["view_loads"][0], r["view_loads"][-1]) for r in rows for kf in [r["keyframe"]]
              if len(r.get("view_loads", [])) > 1]
     if grown:
         parts = [f"view {kf}: x{b['pairs'] / max(a['pairs'], 1):.2f} (hidden {100 * a['hidden_pairs'] / max(a['pairs'], 1):.0f} "
                  f"-> {100 * b['hidden_pairs'] / max(b['pairs'], 1):.0f} % of its pairs; without the hidden ones "
-                 f"x{(b['pairs'] - b['hidden_pairs']) / max(a['pairs'] - a['hidden_pairs'], 1):.2f})" for kf, a, b in grown]
+                 f"x{(b['pairs'] - b['hidden_pairs']) / max(a['pairs'] - a['hidden_pairs'], 1):.2f}"
+                 + (f"; centre off the image {pct(a['off_image_pairs'], a['pairs'])} -> {pct(b['off_image_pairs'], b['pairs'])}"
+                    if "off_image" in a else "") + ")" for kf, a, b in grown]
         lines += ["", f"From right after each view's keyframe to after keyframe {grown[0][2]['after']}, its pairs grow "
                   + "; ".join(parts) + ".", ""]
     return lines

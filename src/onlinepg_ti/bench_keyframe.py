@@ -82,16 +82,20 @@ def view_load(mapper, view) -> dict:
     """What ``view`` composites on the mapper's map as it stands, as its first iteration renders it (after
     ``mapping.depth_cull``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
     observed depth at the Gaussian's centre pixel (``behind_centre_depth``; *hidden_walked*: of those, the
-    ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations)."""
-    from .mapping.depth_cull import behind_centre_depth
+    ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations),
+    and the share whose centre projects off the image (*off_image*: neither test makes a claim for them)."""
+    from .mapping.depth_cull import behind_centre_depth, centre_pixels
 
     p, keep, out = _first_render(mapper, view)
     hidden = keep & behind_centre_depth(p, view.camera, view.depth, mapper.depth_cull)
     walked = np.zeros(len(p), bool)
     walked[np.nonzero(keep)[0][mapper.rasterizer.walked(out)]] = True
     rest = mapper.rasterizer.render(_params_of(p, keep & ~hidden), view.camera)
+    off = keep & ~centre_pixels(p, view.camera)[4]  # touching with its centre off the image: no cull tests it
+    inside = mapper.rasterizer.render(_params_of(p, keep & ~off), view.camera)
     return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx["pairs"]), hidden=int(hidden.sum()),
-                hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]))
+                hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]),
+                off_image=int(off.sum()), off_image_pairs=int(out.ctx["pairs"] - inside.ctx["pairs"]))
 
 
 def expected_pairs_per_view(own: int, pool: Sequence[int], k: int) -> float:
