@@ -120,3 +120,11 @@ def test_depth_error_split_bins_by_key():
         inside = (key >= lo) & (key < hi)
         assert share == pytest.approx(inside.mean())
         assert m["v"] == pytest.approx(val[inside].mean()) and m["twice"] == pytest.approx(2 * m["v"])
+
+
+def test_replay_spread_is_max_over_min_of_each_probe_s_rounds():
+    from make_results import replay_spread
+
+    rows = [dict(optimize_full_all_s=[2.0, 2.2, 2.1], optimize_cut_all_s=[1.0, 1.5]),
+            dict(optimize_full_all_s=[4.0, 4.0], optimize_cut_all_s=[3.0, 3.3])]
+    assert replay_spread(rows) == "0-50 %"

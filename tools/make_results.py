@@ -571,7 +571,8 @@ def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
              "*full* = on the map as it stood; *cut* = the same keyframe on the map cut to the Gaussians touching "
              "one of its 6 views, which optimises the same Gaussians the same way (*same loss*: the last loss is "
              "bit-identical), so *full - cut* is what the rest of the map costs the keyframe. Replays of the same "
-             "work vary by 10-25 % here, more than that difference; *map-wide steps* is therefore also timed "
+             f"work vary by {replay_spread(rows)} in this run (max / min - 1 over the rounds of each probe and "
+             "variant), more than that difference; *map-wide steps* is therefore also timed "
              "directly, by the mapper (`MapperStats.map_wide_s`: selecting the Gaussians that touch the views, "
              "writing them back, pruning; on the full map / on the cut one). *stepped* = Gaussians its iterations "
              "stepped after the first; *ns per pair* = cut time / (renders x pairs per render).", "",
@@ -598,6 +599,12 @@ def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
               f"{max(last['optimize_full_all_s']) - min(last['optimize_full_all_s']):.2f} s.", ""]
     lines += view_load_lines(rows)
     return "\n".join(lines), rows
+
+
+def replay_spread(rows: list) -> str:
+    """How much the rounds of one probe's replays differ, over the probes and both variants: "a-b %"."""
+    spread = [100 * (max(v) / min(v) - 1) for r in rows for v in (r["optimize_full_all_s"], r["optimize_cut_all_s"])]
+    return f"{min(spread):.0f}-{max(spread):.0f} %"
 
 
 def view_load_lines(rows: list) -> list:
