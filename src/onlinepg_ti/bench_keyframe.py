@@ -17,8 +17,8 @@ Each probe keyframe is replayed in two variants:
   *full - cut* is what the rest of the map costs the keyframe: the part of the per-keyframe time that grows
   with the map and not with what the keyframe sees.
 
-On this 2-core VM replays of the same work differ by 6-20 % in one run and 20-59 % in another (the keyframe
-section's rounds, 2026-12-20), more than *full - cut*. So the benchmark
+On this 2-core VM replays of the same work differ by 6-20 % in one run and up to 123 % in another (the
+keyframe section's rounds, four runs on 2026-12-20), more than *full - cut*. So the benchmark
 also reports the mapper's own timer of the steps that walk the whole map (``MapperStats.map_wide_s``:
 selecting what touches the views, writing it back, pruning), whose difference between the two variants
 is that same cost, timed directly.
