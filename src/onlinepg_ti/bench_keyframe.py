@@ -54,12 +54,6 @@ class _Probe:
     keyframes: list  # the mapper's keyframe views just before it
 
 
-def _params_of(p, m: np.ndarray):
-    from .mapping.rasterizer import GaussianParams
-
-    return GaussianParams(*(getattr(p, k)[m] for k in ("means", "log_scales", "quats", "opacity_logits", "colors")))
-
-
 def _first_render(mapper, view):
     """The map's params, the Gaussians ``view``'s first iteration keeps (those touching it, less those
     ``mapping.depth_cull`` finds behind its depth, as ``GaussianMapper.optimize`` keeps them) and its render
@@ -70,8 +64,8 @@ def _first_render(mapper, view):
     keep = mapper.touching_each([view])[0]
     if mapper.cfg.depth_cull:
         rows = np.nonzero(keep)[0]
-        keep[rows[behind_observed_depth(_params_of(p, rows), view.camera, view.depth, mapper.depth_cull)]] = False
-    return p, keep, mapper.rasterizer.render(_params_of(p, keep), view.camera)
+        keep[rows[behind_observed_depth(p.take(rows), view.camera, view.depth, mapper.depth_cull)]] = False
+    return p, keep, mapper.rasterizer.render(p.take(keep), view.camera)
 
 
 def first_render_pairs(mapper, view) -> int:
@@ -91,9 +85,9 @@ def view_load(mapper, view) -> dict:
     hidden = keep & behind_centre_depth(p, view.camera, view.depth, mapper.depth_cull)
     walked = np.zeros(len(p), bool)
     walked[np.nonzero(keep)[0][mapper.rasterizer.walked(out)]] = True
-    rest = mapper.rasterizer.render(_params_of(p, keep & ~hidden), view.camera)
+    rest = mapper.rasterizer.render(p.take(keep & ~hidden), view.camera)
     off = keep & ~centre_pixels(p, view.camera)[4]  # touching with its centre off the image: no cull tests it
-    inside = mapper.rasterizer.render(_params_of(p, keep & ~off), view.camera)
+    inside = mapper.rasterizer.render(p.take(keep & ~off), view.camera)
     return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx["pairs"]), hidden=int(hidden.sum()),
                 hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]),
                 off_image=int(off.sum()), off_image_pairs=int(out.ctx["pairs"] - inside.ctx["pairs"]))

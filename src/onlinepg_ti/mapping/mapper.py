@@ -52,7 +52,7 @@ from .depth_cull import DepthCullConfig, behind_observed_depth
 from .free_space import FreeSpaceConfig, in_observed_free_space
 from .gaussians import AdamConfig, GaussianStore
 from .insertion import InsertionConfig, gaussians_from_depth, hole_fill_depth, unexplained_pixels
-from .rasterizer import Camera, GaussianParams, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
+from .rasterizer import Camera, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 
 log = logging.getLogger("onlinepg_ti")
 
@@ -178,11 +178,6 @@ def _accumulate(total: Optional[Gradients], g: Gradients, w: float, rows: Option
 def _take(g: Gradients, idx: np.ndarray) -> Gradients:
     """The rows ``idx`` of a total built by ``_accumulate`` (always packed)."""
     return Gradients.from_packed(*(a[idx] for a in g.packed))
-
-
-def _rows_of(p: GaussianParams, rows: np.ndarray) -> GaussianParams:
-    """The Gaussians ``rows`` of ``p`` (copies)."""
-    return GaussianParams(*(np.take(getattr(p, k), rows, axis=0) for k in _PARAMS))  # 4x faster than []
 
 
 def _finite(g: Gradients) -> bool:
@@ -324,7 +319,7 @@ class GaussianMapper:
         store = self.store if store is None else store
         params = store.params()
         if rows is not None:
-            params = _rows_of(params, rows)
+            params = params.take(rows)
             limit = None if limit is None else np.take(limit, rows)
         out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median", cull_limit=limit)
         self._pairs += out.ctx["pairs"]
@@ -373,7 +368,7 @@ class GaussianMapper:
             behind = []
             for j, v in enumerate(views):  # tested among the Gaussians the view renders
                 r = rows[j]
-                b = behind_observed_depth(sp if r is None else _rows_of(sp, r), v.camera, v.depth, self.depth_cull)
+                b = behind_observed_depth(sp if r is None else sp.take(r), v.camera, v.depth, self.depth_cull)
                 behind.append(int(b.sum()))
                 if b.any():
                     rows[j] = np.nonzero(~b)[0] if r is None else r[~b]
@@ -451,8 +446,7 @@ class GaussianMapper:
                 test = np.ones(len(keep), bool) if self.cfg.free_space_prune == "batch" else source == number
                 if test.any():
                     sub = np.nonzero(test)[0]
-                    g = GaussianParams(*(getattr(p, k)[sub] for k in _PARAMS))
-                    free[sub[in_observed_free_space(g, v.full_camera, v.full_depth, self.free_space)]] = True
+                    free[sub[in_observed_free_space(p.take(sub), v.full_camera, v.full_depth, self.free_space)]] = True
             self.stats.free_space_pruned += int((free & keep).sum())
             keep &= ~free
         removed = self.store.prune(keep) if not keep.all() else 0

@@ -115,6 +115,13 @@ class GaussianParams:
     def __len__(self) -> int:
         return len(self.means)
 
+    def take(self, rows: np.ndarray) -> "GaussianParams":
+        """Copies of the Gaussians ``rows`` (indices, or a bool mask over all of them); np.take, about 4x faster
+        than fancy indexing here."""
+        rows = np.nonzero(rows)[0] if rows.dtype == bool else rows
+        fields = (self.means, self.log_scales, self.quats, self.opacity_logits, self.colors)
+        return GaussianParams(*(np.take(a, rows, axis=0) for a in fields))
+
     @staticmethod
     def cast(means, log_scales, quats, opacity_logits, colors) -> "GaussianParams":
         f = lambda a: np.ascontiguousarray(a, dtype=np.float32)
