@@ -128,3 +128,58 @@ def test_replay_spread_is_max_over_min_of_each_probe_s_rounds():
     rows = [dict(optimize_full_all_s=[2.0, 2.2, 2.1], optimize_cut_all_s=[1.0, 1.5]),
             dict(optimize_full_all_s=[4.0, 4.0], optimize_cut_all_s=[3.0, 3.3])]
     assert replay_spread(rows) == "0-50 %"
+
+
+def test_speed_summary_over_rounds():
+    """Three room rounds (one below the 2 FPS target) building the same map, two Redwood rounds building
+    different ones; ns per pair = optimise time over the pairs every keyframe's renders composited."""
+    from make_results import speed_summary
+
+    def run(fps, gaussians, optimize_s):
+        per = [dict(renders=20, pairs_per_render=1000), dict(renders=120, pairs_per_render=500),
+               dict(renders=0, pairs_per_render=-1)]  # a keyframe skipped: no renders, no pairs
+        return dict(fps=fps, gaussians=gaussians, stages_s=dict(optimize=optimize_s), per_keyframe=per)
+
+    rows = {"room/0": run(1.6, 90874, 8e-5), "redwood/0": run(2.5, 33000, 4e-5),
+            "room/1": run(2.6, 90874, 8e-5), "redwood/1": run(2.7, 33001, 4e-5), "room/2": run(2.1, 90874, 1.6e-4)}
+    s = speed_summary(rows)
+    room, red = s["room"], s["redwood"]
+    assert (room["median"], room["min"], room["max"], room["rounds"], room["reach"]) == (2.1, 1.6, 2.6, 3, 2)
+    assert room["gaussians"] == [90874] and red["gaussians"] == [33000, 33001]
+    assert (red["median"], red["reach"]) == (2.6, 2)
+    # 20 x 1000 + 120 x 500 = 80,000 pairs
+    np.testing.assert_allclose(room["ns_per_pair"], [1.0, 1.0, 2.0])
+    np.testing.assert_allclose(red["ns_per_pair"], [0.5, 0.5])
+    assert speed_summary(rows, target=2.65)["room"]["reach"] == 0
+
+
+def test_speed_section_runs_the_scenes_in_alternation_and_prints_every_round(monkeypatch, tmp_path):
+    """The section's commands and table, with the runs themselves replaced by recorded timings."""
+    import make_results as mr
+
+    calls = []
+
+    def fake_run(src, run, *extra):
+        calls.append((Path(src).name, Path(run).name, extra))
+        fps = 1.5 + 0.5 * len(calls)
+        per = [dict(renders=20, pairs_per_render=1000)]
+        return {"timings": dict(frames=300, keyframes=15, gaussians=90874, wall_s=300 / fps, fps=fps, per_keyframe=per,
+                                stages_s=dict(preprocess=1.0, optimize=2e-5 * len(calls), cluster=3.0, fuse=4.0)),
+                "quality": None}
+
+    (tmp_path / "redwood").mkdir()
+    monkeypatch.setattr(mr, "_mapping_run", fake_run)
+    monkeypatch.setattr(mr, "ensure_scene", lambda *a: (tmp_path / "room", None))
+    monkeypatch.setattr(mr, "REDWOOD", tmp_path / "redwood")
+    (tmp_path / "room").mkdir()
+    md, rows = mr.speed_section(tmp_path, 512, False)
+    assert [c[:2] for c in calls] == [("room", "speed_room_0"), ("redwood", "speed_redwood_0"),
+                                      ("room", "speed_room_1"), ("redwood", "speed_redwood_1"),
+                                      ("room", "speed_room_2"), ("redwood", "speed_redwood_2")]
+    assert all(c[2] == ("--set", "mapping.quality_views=0") for c in calls)
+    assert sorted(rows) == ["redwood/0", "redwood/1", "redwood/2", "room/0", "room/1", "room/2"]
+    table = [l for l in md.splitlines() if l.startswith("| room |") or l.startswith("| Redwood |")]
+    assert len(table) == 6
+    assert table[0].split(" | ")[6] == "2.00" and table[0].split(" | ")[-1] == "1 |"  # fps, ns per pair
+    # room rounds ran at 2.0, 3.0 and 4.0 FPS: all reach the target
+    assert "room: 3.00 FPS median (2.00 - 4.00), >= 2 FPS in 3 of 3 runs, the same map every round" in md

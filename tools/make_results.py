@@ -8,9 +8,10 @@ runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the mach
 on 2 CPU cores with the defaults (the stamps of the 2026-12 results, 2-core Xeon and EPYC VMs): the mapping
 section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 45; the
 keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
-runs about 14; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
-section, the full system and its ablations, about 21; the archs section 35-50, its Vulkan runs going through
-Mesa's software driver where no GPU is present; the rest about 15 together.
+runs about 14-21; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
+section, the full system and its ablations, about 21; the repeated speed runs about 13; the archs section
+35-50, its Vulkan runs going through Mesa's software driver where no GPU is present; the rest about 15
+together.
 """
 from __future__ import annotations
 
@@ -751,6 +752,73 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
+SPEED_ROUNDS = 3  # runs of each scene; one slow stretch of this VM then cannot decide the speed figure alone
+FPS_TARGET = 2.0  # issue 4: >= 2 FPS over the 300-frame room on 2 CPU cores
+
+
+def speed_summary(rows: dict, target: float = FPS_TARGET) -> dict:
+    """Per scene, over its rounds (``rows["scene/round"]``: a run's timings): FPS median, min and max, how many
+    rounds reach ``target``, the map sizes (one value if every round built the same map), and the time per
+    composited pair (optimise s / sum of renders x pairs per render: the VM's speed in each round, since the
+    rounds composite the same work)."""
+    import statistics
+
+    out = {}
+    for name, t in rows.items():
+        key = name.split("/")[0]
+        pairs = sum(k["renders"] * k["pairs_per_render"] for k in t["per_keyframe"] if k["pairs_per_render"] >= 0)
+        s = out.setdefault(key, {"fps": [], "gaussians": set(), "ns_per_pair": []})
+        s["fps"].append(t["fps"])
+        s["gaussians"].add(t["gaussians"])
+        s["ns_per_pair"].append(1e9 * t["stages_s"]["optimize"] / pairs if pairs else float("nan"))
+    for s in out.values():
+        fps = s["fps"]
+        s.update(median=statistics.median(fps), min=min(fps), max=max(fps), rounds=len(fps),
+                 reach=sum(f >= target for f in fps), gaussians=sorted(s["gaussians"]))
+    return out
+
+
+def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 4's speed target: the paper's schedule at render_scale 0.5 on the room and Redwood, each run
+    ``SPEED_ROUNDS`` times in alternation (room, Redwood, room, ...), without the quality renders."""
+    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    sources = {"room": room, "redwood": REDWOOD}
+    rows = {}
+    for r in range(SPEED_ROUNDS):
+        for key, src in sources.items():
+            if src.is_dir():
+                rows[f"{key}/{r}"] = _mapping_run(src, work / "runs" / f"speed_{key}_{r}", "--set",
+                                                  "mapping.quality_views=0")["timings"]
+    summary = speed_summary(rows)
+    lines = ["## Mapping speed, repeated (issue 4)", "",
+             f"The mapping section's default run (`onlinepg-ti run DATASET --no-eval --set mapping.render_scale=0.5 "
+             f"--set mapping.quality_views=0`: the paper's schedule, CPU arch, quality renders skipped; they are not "
+             f"in the wall time either way) {SPEED_ROUNDS} times per scene, the scenes in alternation, because this "
+             "VM's speed drifts within a session by tens of percent and a single run (each row of the mapping "
+             f"section) can land in a slow stretch. Target: >= {FPS_TARGET:g} FPS on the 300-frame room. *ns per "
+             "pair* = optimise time / the tile-Gaussian pairs its renders composited: the rounds composite the same "
+             "work, so it shows the machine's speed in each round.", "",
+             "| scene | round | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
+             "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | ns per pair |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, t in rows.items():
+        key, r = name.split("/")
+        st = t["stages_s"]
+        lines.append(f"| {ARCH_LABELS.get(key, key)} | {int(r) + 1} | {t['frames']} | {t['keyframes']} | "
+                     f"{t['gaussians']} | {t['wall_s']:.1f} | {t['fps']:.2f} | {st['preprocess']:.1f} | "
+                     f"{st['optimize']:.1f} | {st['cluster']:.1f} | {st['fuse']:.1f} | "
+                     f"{summary[key]['ns_per_pair'][int(r)]:.0f} |")
+    lines.append("")
+    lines.append("; ".join(
+        f"{ARCH_LABELS.get(k, k)}: {s['median']:.2f} FPS median ({s['min']:.2f} - {s['max']:.2f}), "
+        f">= {FPS_TARGET:g} FPS in {s['reach']} of {s['rounds']} runs, "
+        + (f"the same map every round ({s['gaussians'][0]} Gaussians)" if len(s["gaussians"]) == 1 else
+           f"maps of {', '.join(map(str, s['gaussians']))} Gaussians")
+        for k, s in summary.items()) + ".")
+    lines.append("")
+    return "\n".join(lines), rows
+
+
 def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 4's first criterion: the same ``onlinepg-ti run`` on every Taichi arch this machine has, room and
     Redwood, each arch's map measured as the mapping section measures it."""
@@ -1218,7 +1286,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
 
 
 SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
-            "splatdepth", "archs",
+            "splatdepth", "speed", "archs",
             "clustering", "panoptic", "fusion", "query")
 
 
@@ -1256,6 +1324,8 @@ def main() -> int:
             md, rows = free_space_section(work, args.dim, args.fresh)
         elif name == "splatdepth":
             md, rows = splat_depth_section(work, args.dim, args.fresh)
+        elif name == "speed":
+            md, rows = speed_section(work, args.dim, args.fresh)
         elif name == "archs":
             md, rows = archs_section(work, args.dim, args.fresh)
         elif name == "clustering":
@@ -1275,8 +1345,8 @@ def main() -> int:
     head = ["# Results", "", "Every figure below is produced by `python tools/make_results.py` (see each section's "
             "stamp for the command, date and machine). Timings are wall-clock on that machine; the metrics are "
             "deterministic for a seed on one machine and package set; across machines they can move in the last "
-            "digits (the room's default map has 90,857 Gaussians in the archs section's cpu run, on a Xeon VM, and "
-            "90,859 in the mapping section, on an AMD EPYC VM).", ""]
+            "digits (a map's size by a few Gaussians in 90,000), and the same VM's speed drifts between sessions by "
+            "tens of percent, so compare times only within one section.", ""]
     body = [(parts / f"{name}.md").read_text() for name in SECTIONS if (parts / f"{name}.md").exists()]
     Path(args.out).write_text("\n".join(head) + "\n" + "\n".join(body))
     print(f"wrote {args.out} ({', '.join(args.sections) or 'none'} regenerated)")
