@@ -53,46 +53,66 @@ def write_replica(root: Path, n: int = 3, cam_in_parent: bool = False, scale: fl
         rgb, d = frame_images(i)
         cv2.imwrite(str(root / "results" / f"frame{i:06d}.jpg"), rgb[..., ::-1])
         cv2.imwrite(str(root / "results" / f"depth{i:06d}.png"), np.round(d * scale).astype(np.uint16))
-        rows.append(pose_of(i).reshape(-1))
-    np.savetxt(root / "traj.txt", np.array(rows))
-    cam = {"camera": {"w": W, "h": H, "fx": 6.0, "fy": 6.0, "cx": 3.5, "cy": 2.5, "scale": scale}}
-    (root.parent if cam_in_parent else root).joinpath("cam_params.json").write_text(json.dumps(cam))
+        rows.append(pose_of(i))
+    cam = {"w": W, "h": H, "fx": 6.0, "fy": 6.0, "cx": 3.5, "cy": 2.5, "scale": scale}
+    _replica_meta(root, rows, cam, root.parent if cam_in_parent else root)
     return root
+
+
+def _replica_meta(root: Path, poses, cam: dict, cam_dir: Path) -> None:
+    """Replica's trajectory (one flattened 4x4 pose per line) and camera file."""
+    np.savetxt(root / "traj.txt", np.array([P.reshape(-1) for P in poses]))
+    (cam_dir / "cam_params.json").write_text(json.dumps({"camera": cam}))
 
 
 def write_redwood(root: Path, n: int = 3, color_dir: str = "image") -> Path:
     (root / color_dir).mkdir(parents=True, exist_ok=True)
     (root / "depth").mkdir(parents=True, exist_ok=True)
-    lines = []
     for i in range(n):
         rgb, d = frame_images(i)
         cv2.imwrite(str(root / color_dir / f"{i:05d}.jpg"), rgb[..., ::-1])
         cv2.imwrite(str(root / "depth" / f"{i:05d}.png"), np.round(d * 1000).astype(np.uint16))
-        lines.append(f"{i} {i} {i + 1}")
-        lines += [" ".join(f"{v:.8f}" for v in row) for row in pose_of(i)]
-    (root / "trajectory.log").write_text("\n".join(lines) + "\n")
-    intr = {"width": W, "height": H, "intrinsic_matrix": [7.0, 0, 0, 0, 8.0, 0, 3.5, 2.5, 1]}
-    (root / "camera_intrinsic.json").write_text(json.dumps(intr))
+    _redwood_meta(root, [pose_of(i) for i in range(n)], W, H, (7.0, 8.0, 3.5, 2.5))
     return root
+
+
+def _redwood_meta(root: Path, poses, w: int, h: int, fxfycxcy) -> None:
+    """Redwood's trajectory.log (a 'i i i+1' line, then the 4x4 pose) and camera_intrinsic.json
+    (column-major K)."""
+    lines = []
+    for i, P in enumerate(poses):
+        lines += [f"{i} {i} {i + 1}"] + [" ".join(f"{v:.9f}" for v in row) for row in P]
+    (root / "trajectory.log").write_text("\n".join(lines) + "\n")
+    fx, fy, cx, cy = fxfycxcy
+    intr = {"width": w, "height": h, "intrinsic_matrix": [fx, 0, 0, 0, fy, 0, cx, cy, 1]}
+    (root / "camera_intrinsic.json").write_text(json.dumps(intr))
 
 
 def write_tum(root: Path, n: int = 4) -> Path:
     (root / "rgb").mkdir(parents=True, exist_ok=True)
     (root / "depth").mkdir(parents=True, exist_ok=True)
-    rgb_lines, depth_lines, gt_lines = ["# rgb"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+    rgb_stamps, depth_stamps, gt_rows = [], [], []
     for i in range(n):
         t = 100.0 + i * 0.1
         rgb, d = frame_images(i)
         cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), rgb[..., ::-1])
         cv2.imwrite(str(root / "depth" / f"{t + 0.005:.6f}.png"), np.round(d * 5000).astype(np.uint16))
-        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.png")
-        depth_lines.append(f"{t + 0.005:.6f} depth/{t + 0.005:.6f}.png")
+        rgb_stamps.append(f"{t:.6f}")
+        depth_stamps.append(f"{t + 0.005:.6f}")
         # 90 degrees about z: q = (0, 0, sin 45, cos 45)
-        gt_lines.append(f"{t + 0.003:.6f} {0.1 * i} 0 0 0 0 0.7071068 0.7071068")
-    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
-    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
-    (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+        gt_rows.append(f"{t + 0.003:.6f} {0.1 * i} 0 0 0 0 0.7071068 0.7071068")
+    _tum_lists(root, rgb_stamps, depth_stamps, gt_rows)
     return root
+
+
+def _tum_lists(root: Path, rgb_stamps, depth_stamps, gt_rows) -> None:
+    """TUM's rgb.txt and depth.txt (stamp, then rgb/STAMP.png or depth/STAMP.png) and groundtruth.txt
+    (rows 'stamp tx ty tz qx qy qz qw')."""
+    for name, rows in (("rgb", [f"{t} rgb/{t}.png" for t in rgb_stamps]),
+                       ("depth", [f"{t} depth/{t}.png" for t in depth_stamps]),
+                       ("groundtruth", gt_rows)):
+        head = "# timestamp tx ty tz qx qy qz qw" if name == "groundtruth" else f"# {name}"
+        (root / f"{name}.txt").write_text("\n".join([head, *rows]) + "\n")
 
 
 def relayout(src: Path, dst: Path, fmt: str) -> Path:
@@ -115,37 +135,30 @@ def relayout(src: Path, dst: Path, fmt: str) -> Path:
             shutil.copy(src / "color" / f"{i}.jpg", dst / "results" / f"frame{i:06d}.jpg")
             cv2.imwrite(str(dst / "results" / f"depth{i:06d}.png"), np.round(depth(i) * 6553.5).astype(np.uint16))
             stems.append(f"frame{i:06d}")
-        np.savetxt(dst / "traj.txt", np.array([P.reshape(-1) for P in poses]))
         cam = {"w": w, "h": h, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "scale": 6553.5}
-        (dst / "cam_params.json").write_text(json.dumps({"camera": cam}))
+        _replica_meta(dst, poses, cam, dst)
     elif fmt == "redwood":
         (dst / "image").mkdir(parents=True)
         (dst / "depth").mkdir()
-        lines = []
-        for i, P in enumerate(poses):
+        for i in range(n):
             shutil.copy(src / "color" / f"{i}.jpg", dst / "image" / f"{i:05d}.jpg")
             shutil.copy(src / "depth" / f"{i}.png", dst / "depth" / f"{i:05d}.png")  # millimetres in both
             stems.append(f"{i:05d}")
-            lines += [f"{i} {i} {i + 1}"] + [" ".join(f"{v:.9f}" for v in row) for row in P]
-        (dst / "trajectory.log").write_text("\n".join(lines) + "\n")
-        intr = {"width": w, "height": h, "intrinsic_matrix": [K[0, 0], 0, 0, 0, K[1, 1], 0, K[0, 2], K[1, 2], 1]}
-        (dst / "camera_intrinsic.json").write_text(json.dumps(intr))
+        _redwood_meta(dst, poses, w, h, tum_intrinsics(src))
     elif fmt == "tum":
         (dst / "rgb").mkdir(parents=True)
         (dst / "depth").mkdir()
-        rgb_lines, depth_lines, gt_lines = ["# rgb"], ["# depth"], ["# timestamp tx ty tz qx qy qz qw"]
+        depth_stamps, gt_rows = [], []
         for i, P in enumerate(poses):
             t = f"{1305031102.0 + i / 30:.6f}"  # TUM's stems are timestamps, dots included
             td = f"{1305031102.0 + i / 30 + 0.004:.6f}"
             cv2.imwrite(str(dst / "rgb" / f"{t}.png"), cv2.imread(str(src / "color" / f"{i}.jpg")))
             cv2.imwrite(str(dst / "depth" / f"{td}.png"), np.round(depth(i) * 5000).astype(np.uint16))
             stems.append(t)
-            rgb_lines.append(f"{t} rgb/{t}.png")
-            depth_lines.append(f"{td} depth/{td}.png")
+            depth_stamps.append(td)
             q = Rotation.from_matrix(P[:3, :3]).as_quat()  # x y z w, TUM's order
-            gt_lines.append(f"{1305031102.0 + i / 30 + 0.002:.6f} " + " ".join(f"{v:.9f}" for v in [*P[:3, 3], *q]))
-        for name, rows in (("rgb", rgb_lines), ("depth", depth_lines), ("groundtruth", gt_lines)):
-            (dst / f"{name}.txt").write_text("\n".join(rows) + "\n")
+            gt_rows.append(f"{1305031102.0 + i / 30 + 0.002:.6f} " + " ".join(f"{v:.9f}" for v in [*P[:3, 3], *q]))
+        _tum_lists(dst, stems, depth_stamps, gt_rows)
     else:
         raise ValueError(fmt)
     for sub in ("masks", "features", "confidence"):
