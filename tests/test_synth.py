@@ -169,3 +169,82 @@ def test_drifts_are_per_instance_and_deterministic():
     assert a == b and 0.15 < len(a) / len(cls) < 0.35
     assert all(c2 != cls[m] and 0.35 <= w <= 0.65 for m, (c2, w) in a.items())
     assert instance_drifts(cls, E, NOISE_PRESETS["clean"], np.random.default_rng(1)) == {}
+
+
+# -- the hard preset and the cluttered scene (issue 29) -----------------------------------------------
+def test_cluttered_scene_has_rows_of_touching_objects_and_objects_on_objects():
+    sc = build_scene("cluttered", 0)
+    by_id = {i.id: i for i in sc.instances}
+    classes = [i.cls for i in sc.instances]
+    assert classes.count("chair") >= 6 and classes.count("bookshelf") >= 2 and classes.count("cabinet") >= 2
+    # same-class neighbours that touch: the rows the issue asks for
+    same = [(i.cls, by_id[j].cls) for i in sc.instances if not i.stuff for j in i.touches
+            if j in by_id and by_id[j].cls == i.cls]
+    assert {"chair", "bookshelf"} <= {a for a, _ in same}
+    # objects on objects: a sink on the counter, monitors (otherfurniture: ScanNet-20 has no monitor) on desks
+    on = {(i.cls, by_id[j].cls) for i in sc.instances for j in i.touches if j in by_id}
+    assert {("sink", "counter"), ("otherfurniture", "desk")} <= on
+
+
+def test_hard_masks_split_big_objects_in_parts_independently_per_view():
+    m, stuff, touch = block_map()
+    rng = np.random.default_rng(11)
+    still = dict(boundary_px=0.0, spurious=0.0, merge_touching=0.0, drop_any=0.0, drop_small=0.0)
+    hard = dataclasses.replace(NOISE_PRESETS["hard"], bleed_prob=0.0, **still)  # the splits alone
+    real = dataclasses.replace(NOISE_PRESETS["realistic"], **still)
+    parts = lambda out: len(np.unique(out[52:98, 32:58]))  # masks over the inside of chair 3
+    h = [parts(noisy_masks(m, stuff, touch, hard, rng)) for _ in range(80)]
+    r = [parts(noisy_masks(m, stuff, touch, real, rng)) for _ in range(80)]
+    # chair 3 covers 7.8 % of the image: "big" for hard (3 %), and for realistic (6 %) too, but hard splits
+    # about half the views, into up to 4 parts, and a view is split or not independently of the others
+    split = np.mean(np.array(h) > 1)
+    assert 0.3 < split < 0.85 and max(h) >= 3 and np.mean(h) > np.mean(r)
+
+
+def test_bleed_grows_or_shrinks_a_mask_by_a_few_pixels():
+    from onlinepg_ti.synth.noise import _bleed
+
+    m, _, _ = block_map()
+    model = dataclasses.replace(NOISE_PRESETS["clean"], bleed_px=3, bleed_prob=1.0)
+    rng = np.random.default_rng(2)
+    out = _bleed(m.astype(np.int64), model, rng)
+    changed = out != m
+    assert changed.any()
+    # only pixels within bleed_px of a boundary move
+    edge = np.zeros_like(m, bool)
+    edge[:, 1:] |= m[:, 1:] != m[:, :-1]
+    edge[1:] |= m[1:] != m[:-1]
+    near = cv2.dilate(edge.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert not (changed & ~near).any()
+
+
+def test_hard_features_mix_a_confusable_class_inside_objects_only():
+    from onlinepg_ti.synth.noise import _random_unit, instance_mixes, modality_offset
+
+    D = 128
+    E = text_prototypes(D)
+    cls = {i: CLASSES.index("table") for i in range(1, 400)}
+    stuff = {i: i % 2 == 0 for i in cls}
+    mixes = instance_mixes(cls, stuff, {}, E, NOISE_PRESETS["hard"], np.random.default_rng(0))
+    assert mixes and all(not stuff[k] for k in mixes)
+    assert 0.2 < len(mixes) / 200 < 0.5  # about mix_field of the objects
+    assert instance_mixes(cls, stuff, {}, E, NOISE_PRESETS["realistic"], np.random.default_rng(0)) == {}
+    # a mixed table reads as its partner over part of it, in some views more than in others
+    m = np.ones((30, 40), np.int32)
+    partner = next(iter(mixes.values()))
+    rng = np.random.default_rng(3)
+    inst = {1: _random_unit(rng, (), D)}
+    share = []
+    for _ in range(12):
+        f, _ = noisy_features(m, {1: cls[1]}, E, modality_offset(D), inst, NOISE_PRESETS["hard"], rng,
+                              None, {1: partner})
+        pred = np.argmax(f.astype(np.float32).reshape(-1, D) @ E.T, 1)
+        share.append(np.mean(pred == partner))
+    assert max(share) > 0.2 and max(share) - min(share) > 0.1
+
+
+def test_replica_camera_writes_its_intrinsics(tmp_path):
+    out = tiny(tmp_path, "rep", camera="replica", width=0, height=0, frames=2)
+    seq = open_sequence(out)
+    K = seq.intrinsics if hasattr(seq, "intrinsics") else seq[0].intrinsics
+    assert (K.width, K.height) == (640, 360) and K.fx == pytest.approx(320.0)

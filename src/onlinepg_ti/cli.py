@@ -54,10 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render a procedural indoor scene as a posed RGB-D stream in the ScanNet "
                                    "layout, with noisy 2D priors and ground truth (DATA.md).")
     p.add_argument("out", help="output scene folder")
-    p.add_argument("--scene", choices=["small", "room", "apartment"], default="room",
-                   help="small (~60 frames, tests), room (300, benchmark), apartment (1200, scale)")
-    p.add_argument("--noise", choices=["clean", "realistic", "harsh"], default="realistic",
-                   help="prior noise preset; clean is the oracle")
+    p.add_argument("--scene", choices=["small", "room", "cluttered", "apartment"], default="room",
+                   help="small (~60 frames, tests), room (300, benchmark), cluttered (300: rows of touching "
+                        "objects, objects on objects), apartment (1200, scale)")
+    p.add_argument("--noise", choices=["clean", "realistic", "hard", "harsh"], default="realistic",
+                   help="prior noise preset (docs/benchmark.md); clean is the oracle")
+    p.add_argument("--camera", choices=["scannet", "replica"], default="scannet",
+                   help="intrinsics: ScanNet's 640x480 or Replica's 640x360 (90 degrees across)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frames", type=int, default=0, help="number of frames (default: the scene's)")
     p.add_argument("--dim", type=int, default=512, help="language feature dimension D (CLIP ViT-B: 512)")
@@ -193,7 +196,7 @@ def cmd_synth(args, cfg: Config) -> int:
 
     arch = backend.init(cfg.runtime.arch)
     opts = SynthOptions(scene=args.scene, noise=args.noise, seed=args.seed, frames=args.frames, dim=args.dim,
-                        prior_every=args.prior_every, gt_from=args.gt_from)
+                        prior_every=args.prior_every, gt_from=args.gt_from, camera=args.camera)
     prog, update = _progress("synth")
     with prog:
         summary = synthesize(args.out, opts, progress=lambda d, t: update(d, t))

@@ -34,6 +34,15 @@ class NoiseModel:
     drift: float = 0.0  # P(an instance is seen, in every view, as partly a similar class: LSeg's systematic errors)
     blur: int = 0  # box-blur radius of the feature map, in feature cells
     confidence: bool = False  # write confidence maps
+    # CropFormer-like extras, off in the older presets so their scenes stay byte-identical.
+    big_fraction: float = 0.06  # masks above this fraction of the image are "big" (split candidates)
+    split_parts: int = 0  # 0: 2-3 parts (2-4 above a quarter of the image); n: 2..n parts
+    bleed_px: int = 0  # a mask grows or shrinks by 1..bleed_px pixels ...
+    bleed_prob: float = 0.0  # ... with this probability per (view, mask)
+    # LSeg-like extras: confusable classes mixed inside one object, and per-view shifts of every feature.
+    mix_field: float = 0.0  # P(an instance has a confusable partner class mixed in by a smooth per-view field)
+    mix_max: float = 0.0  # the field's peak weight of the partner's prototype (> 0.5 flips the argmax there)
+    view_shift: float = 0.0  # norm of one random offset per view, added to every feature of that view
 
 
 NOISE_PRESETS: Dict[str, NoiseModel] = {
@@ -44,8 +53,13 @@ NOISE_PRESETS: Dict[str, NoiseModel] = {
     "harsh": NoiseModel(boundary_px=5.0, split_big=0.6, split_stuff=0.85, merge_touching=0.55, drop_small=0.7,
                         drop_any=0.08, spurious=3.0, feat_instance=0.5, feat_view=0.4, feat_pixel=0.5,
                         modality=0.8, confusion=0.2, drift=0.45, blur=2, confidence=True),
+    # Real-room rates (issue 29): big objects split into 2-4 parts in half the views, touching neighbours merged
+    # now and then, bleeding boundaries; features blurred across edges, confusable classes mixed within objects.
+    "hard": NoiseModel(boundary_px=2.0, split_big=0.5, split_stuff=0.7, merge_touching=0.25, drop_small=0.5,
+                       drop_any=0.04, spurious=1.5, feat_instance=0.35, feat_view=0.3, feat_pixel=0.35,
+                       modality=0.6, confusion=0.06, drift=0.2, blur=2, confidence=True, big_fraction=0.03,
+                       split_parts=4, bleed_px=4, bleed_prob=0.5, mix_field=0.35, mix_max=0.8, view_shift=0.15),
 }
-BIG_FRACTION = 0.06  # masks above this fraction of the image are "big"
 SMALL_FRACTION = 0.004
 FEATURE_DOWNSAMPLE = 4
 
@@ -127,6 +141,32 @@ def _smooth_field(rng, h, w, amp, cells=12) -> np.ndarray:
     return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC) * amp
 
 
+def _bleed(lab: np.ndarray, model: NoiseModel, rng: np.random.Generator) -> np.ndarray:
+    """Boundaries that bleed: per mask, with ``bleed_prob``, grow into neighbours or shrink, by 1..bleed_px px."""
+    import cv2
+
+    out = lab.copy()
+    for m in np.unique(lab[lab > 0]).tolist():
+        if rng.random() >= model.bleed_prob:
+            continue
+        r = int(rng.integers(1, model.bleed_px + 1))
+        kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        mask = (lab == m).astype(np.uint8)
+        if rng.random() < 0.5:
+            out[(cv2.dilate(mask, kernel) > 0) & (out != m)] = m
+        else:
+            out[(mask > 0) & (cv2.erode(mask, kernel) == 0) & (out == m)] = 0
+    return out
+
+
+def instance_mixes(class_of: Dict[int, int], stuff_of: Dict[int, bool], drifts: Dict[int, Tuple[int, float]],
+                   protos: np.ndarray, model: NoiseModel, rng: np.random.Generator) -> Dict[int, int]:
+    """Per object (not stuff, not drifted), with probability ``model.mix_field``: the confusable class mixed
+    into it in every view (table/desk, cabinet/counter, sofa/chair: ``SIMILAR``)."""
+    return {m: similar_class(protos, c, rng) for m, c in sorted(class_of.items())
+            if model.mix_field > 0 and not stuff_of.get(m) and m not in drifts and rng.random() < model.mix_field}
+
+
 def noisy_masks(inst_map: np.ndarray, stuff_of: Dict[int, bool], touches: Dict[int, List[int]],
                 model: NoiseModel, rng: np.random.Generator) -> np.ndarray:
     """One keyframe's 2D instance masks (uint16, 0 = none) from the exact instance map (H, W)."""
@@ -152,10 +192,11 @@ def noisy_masks(inst_map: np.ndarray, stuff_of: Dict[int, bool], touches: Dict[i
     for m, cnt in zip(ids.tolist(), counts.tolist()):
         frac = cnt / (H * W)
         p = model.split_stuff if stuff_of.get(m) else model.split_big
-        if frac < BIG_FRACTION or rng.random() >= p:
+        if frac < model.big_fraction or rng.random() >= p:
             continue
         vs, us = np.nonzero(lab == m)
-        for _ in range(int(rng.integers(1, 3 if frac < 0.25 else 4))):
+        cuts = model.split_parts if model.split_parts else (3 if frac < 0.25 else 4)
+        for _ in range(int(rng.integers(1, cuts))):
             k = rng.integers(len(vs))
             ang = rng.uniform(0, np.pi)
             side = (us - us[k]) * np.cos(ang) + (vs - vs[k]) * np.sin(ang) > 0
@@ -163,6 +204,8 @@ def noisy_masks(inst_map: np.ndarray, stuff_of: Dict[int, bool], touches: Dict[i
             sel = side & (cur == cur[k])
             lab[vs[sel], us[sel]] = next_id
             next_id += 1
+    if model.bleed_px > 0 and model.bleed_prob > 0:
+        lab = _bleed(lab, model, rng)
     # Dropped masks (mostly small ones): those pixels get no segment.
     ids, counts = np.unique(lab[lab > 0], return_counts=True)
     for m, cnt in zip(ids.tolist(), counts.tolist()):
@@ -190,7 +233,7 @@ def noisy_masks(inst_map: np.ndarray, stuff_of: Dict[int, bool], touches: Dict[i
 
 def noisy_features(inst_small: np.ndarray, class_of: Dict[int, int], protos: np.ndarray, offset: np.ndarray,
                    instance_noise: Dict[int, np.ndarray], model: NoiseModel, rng: np.random.Generator,
-                   drifts: Optional[Dict[int, Tuple[int, float]]] = None):
+                   drifts: Optional[Dict[int, Tuple[int, float]]] = None, mixes: Optional[Dict[int, int]] = None):
     """Dense features (h, w, D) float16 and confidence (h, w) float32 or None, from a 1/4-res instance map."""
     import cv2
 
@@ -217,6 +260,14 @@ def noisy_features(inst_small: np.ndarray, class_of: Dict[int, int], protos: np.
             f += model.feat_view * _random_unit(rng, (), D)
         table[m] = f
     feat = table[np.maximum(inst_small, 0)]
+    if mixes and model.mix_max > 0:  # a smooth field in [0, mix_max]: the partner class wins where it passes 1/2
+        field = np.clip(_smooth_field(rng, h, w, 0.5, cells=6) + 0.5, 0.0, 1.0) * model.mix_max
+        for m, c2 in mixes.items():
+            sel = inst_small == m
+            if sel.any():
+                feat[sel] += field[sel, None] * (protos[c2] - protos[class_of[m]])
+    if model.view_shift:
+        feat += model.view_shift * _random_unit(rng, (), D)
     if model.feat_pixel:
         feat += model.feat_pixel * _random_unit(rng, (h, w), D)
     if model.blur:

@@ -418,17 +418,112 @@ def furnish(sc: Scene, rng, room: Room, blocked_walls=()) -> None:
             sc.touch(sink, cab)
 
 
+def _row(sc: Scene, rng, slots: WallSlots, cls: str, n: int, width: float, depth: float, height: float,
+         z0: float = 0.0) -> List[Instance]:
+    """``n`` pieces of ``cls`` side by side against one wall, each touching the next (one block each)."""
+    got = _take_any(slots, rng, n * width + 0.02)
+    if got is None:
+        return []
+    x, y, yaw = slots.place(got[0], got[1], depth / 2 + 0.005)
+    out = []
+    for k in range(n):
+        dx, dy = _rot(yaw, (k - (n - 1) / 2) * width, 0.0)
+        out.append(add_block(sc, rng, cls, x + dx, y + dy, yaw, width / 2 - 0.002, depth / 2, height, z0))
+    for a, b in zip(out, out[1:]):
+        sc.touch(a, b)
+    return out
+
+
+def furnish_cluttered(sc: Scene, rng, room: Room) -> None:
+    """A room as ScanNet rooms are: rows of touching same-class pieces, objects on objects, furniture against
+    every wall. Bookshelves in a row; a kitchenette (cabinet | counter with a sink on it and a wall cabinet
+    above | cabinet | refrigerator, all touching); two desks side by side with a monitor on each and a chair
+    tucked against each; a sofa with a coffee table; a dining table with six chairs, touching it and, along
+    its long sides, each other."""
+    slots = WallSlots(room)
+    c = room.center
+    _wall_item(sc, slots, rng, "door", 0.9, 0.0, 2.05, 0.05)
+    # the kitchenette: the longest row first, while every wall is free
+    got = _take_any(slots, rng, 3.6)
+    if got:
+        w, s = got
+        x, y, yaw = slots.place(w, s, 0.3)
+        pieces = []
+        for cls, width, depth, height, off in (("cabinet", 0.6, 0.45, 0.9, -1.5), ("counter", 1.6, 0.6, 0.9, -0.4),
+                                               ("cabinet", 0.6, 0.45, 0.9, 0.7), ("refrigerator", 0.75, 0.7, 1.8, 1.375)):
+            dx, dy = _rot(yaw, off, -0.3 + depth / 2)
+            pieces.append(add_block(sc, rng, cls, x + dx, y + dy, yaw, width / 2 - 0.002, depth / 2, height))
+        for a, b in zip(pieces, pieces[1:]):
+            sc.touch(a, b)
+        counter = pieces[1]
+        dx, dy = _rot(yaw, -0.4, 0.02)
+        sink = add_block(sc, rng, "sink", x + dx, y + dy, yaw, 0.28, 0.2, 0.1, z0=0.9)
+        sc.touch(sink, counter)
+        dx, dy = _rot(yaw, -0.4, -0.3 + 0.17)
+        upper = add_block(sc, rng, "cabinet", x + dx, y + dy, yaw, 0.78, 0.17, 0.6, z0=1.5)
+        sc.touch(upper, counter)
+    shelves = _row(sc, rng, slots, "bookshelf", 3, 0.8, 0.35, float(rng.uniform(1.7, 2.0)))
+    got = _take_any(slots, rng, 2.44)
+    if got:
+        w, s = got
+        x, y, yaw = slots.place(w, s, 0.3)
+        desks = []
+        for off in (-0.61, 0.61):
+            dx, dy = _rot(yaw, off, 0.0)
+            desk, hw, hl = add_table(sc, rng, x + dx, y + dy, yaw, cls="desk", hw=0.6, hl=0.3)
+            mx, my = _rot(yaw, off + rng.uniform(-0.2, 0.2), -0.12)
+            monitor = add_block(sc, rng, "otherfurniture", x + mx, y + my, yaw, 0.27, 0.03, 0.35, z0=0.75)
+            sc.touch(monitor, desk)
+            cx_, cy_ = _rot(yaw, off, hl + 0.2)
+            chair = add_chair(sc, rng, x + cx_, y + cy_, yaw - np.pi / 2)
+            sc.touch(chair, desk)
+            desks.append(desk)
+        sc.touch(*desks)
+    got = _take_any(slots, rng, 2.3)
+    if got:
+        x, y, yaw = slots.place(got[0], got[1], 0.43)
+        add_sofa(sc, rng, x, y, yaw)
+        tx, ty = _rot(yaw, 0.0, 0.85)
+        add_table(sc, rng, x + tx, y + ty, yaw, hw=0.5, hl=0.28, height=0.42)
+    win = _wall_item(sc, slots, rng, "window", 1.0, 0.9, 1.2, 0.04)
+    if win:
+        inst, w, s = win
+        for off in (-0.68, 0.68):
+            cur = _wall_item(sc, slots, rng, "curtain", 0.3, 0.15, 2.35, 0.08, wall=w, at=s + off)
+            if cur:
+                sc.touch(cur[0], inst)
+    for _ in range(2):
+        _wall_item(sc, slots, rng, "picture", rng.uniform(0.4, 0.7), 1.4, rng.uniform(0.35, 0.5), 0.03)
+    # dining: two chairs per long side, side by side and touching, one at each end
+    yaw = float(rng.uniform(-0.25, 0.25))
+    table, hw, hl = add_table(sc, rng, c[0], c[1], yaw, hw=0.8, hl=0.45)
+    chairs = []
+    for sy, cyaw in ((-1, np.pi / 2), (1, -np.pi / 2)):
+        side = []
+        for sx in (-0.235, 0.235):
+            dx, dy = _rot(yaw, sx, sy * (hl + 0.2))
+            side.append(add_chair(sc, rng, c[0] + dx, c[1] + dy, yaw + cyaw))
+        sc.touch(*side)
+        chairs += side
+    for sx, cyaw in ((-1, 0.0), (1, np.pi)):
+        dx, dy = _rot(yaw, sx * (hw + 0.2), 0.0)
+        chairs.append(add_chair(sc, rng, c[0] + dx, c[1] + dy, yaw + cyaw))
+    for ch in chairs:
+        sc.touch(ch, table)
+
+
 SCENE_KINDS = {
     "small": [("living", 4.2, 3.6)],
     "room": [("living", 6.0, 4.8)],
+    "cluttered": [("cluttered", 6.6, 5.6)],
     "apartment": [("living", 6.0, 4.8), ("kitchen", 4.2, 4.8), ("bedroom", 4.6, 4.8), ("office", 4.4, 4.8),
                   ("bath", 3.2, 4.8)],
 }
-DEFAULT_FRAMES = {"small": 60, "room": 300, "apartment": 1200}
+DEFAULT_FRAMES = {"small": 60, "room": 300, "cluttered": 300, "apartment": 1200}
 
 
 def build_scene(kind: str, seed: int) -> Scene:
-    """A deterministic procedural scene of ``kind`` (small | room | apartment) for ``seed``."""
+    """A deterministic procedural scene of ``kind`` (small | room | cluttered | apartment) for ``seed``."""
     if kind not in SCENE_KINDS:
         raise ValueError(f"unknown scene {kind!r}; choose one of {', '.join(SCENE_KINDS)}")
     rng = np.random.default_rng([seed, 17])
@@ -445,5 +540,8 @@ def build_scene(kind: str, seed: int) -> Scene:
             blocked.append(3)
         if k < len(sc.rooms) - 1:
             blocked.append(1)
-        furnish(sc, rng, room, blocked)
+        if room.kind == "cluttered":
+            furnish_cluttered(sc, rng, room)
+        else:
+            furnish(sc, rng, room, blocked)
     return sc

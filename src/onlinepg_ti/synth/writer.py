@@ -21,7 +21,7 @@ from ..io.frame import Intrinsics
 from ..io.groundtruth import write_points_gt
 from ..labels import STUFF_CLASSES
 from .noise import FEATURE_DOWNSAMPLE, NOISE_PRESETS, _random_unit, instance_drifts, modality_offset, \
-    noisy_features, noisy_masks, text_prototypes, vocabulary
+    instance_mixes, noisy_features, noisy_masks, text_prototypes, vocabulary
 from .render import NO_HIT, raycast, shade_points
 from .scene import CLASSES, DEFAULT_FRAMES, build_scene
 from .trajectory import make_trajectory
@@ -30,6 +30,9 @@ log = logging.getLogger("onlinepg_ti")
 
 # ScanNet scene0000's depth intrinsics at 640x480.
 SCANNET_K = Intrinsics(577.59, 578.73, 318.91, 242.68, 640, 480)
+# Replica's renders (1200x680, 90 degrees across) as the outside Replica scenes come: 640x360.
+REPLICA_K = Intrinsics(600.0, 600.0, 599.5, 339.5, 1200, 680).scaled(640, 360)
+CAMERAS = {"scannet": SCANNET_K, "replica": REPLICA_K}
 GT_VOXEL = 0.02  # GT point spacing (m)
 GT_PIXEL_STEP = 3  # GT points come from every 3rd pixel of every frame, then a 2 cm grid
 MAX_SENSOR_DEPTH = 8.0
@@ -43,8 +46,9 @@ class SynthOptions:
     frames: int = 0  # 0 = the scene's default
     dim: int = 512
     prior_every: int = 20
-    width: int = 640
-    height: int = 480
+    width: int = 0  # 0 = the camera's own size
+    height: int = 0
+    camera: str = "scannet"  # scannet (640x480, 58 degrees across) or replica (640x360, 90 degrees)
     gt_from: str = "keyframes"  # keyframes: GT = surfaces seen by the frames with priors; all: by every frame
 
 
@@ -80,7 +84,10 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
     prims = scene.arrays()
     n_frames = opts.frames or DEFAULT_FRAMES[opts.scene]
     poses = make_trajectory(scene, n_frames, opts.seed)
-    K = SCANNET_K.scaled(opts.width, opts.height)
+    if opts.camera not in CAMERAS:
+        raise ValueError(f"unknown camera {opts.camera!r}; choose one of {', '.join(CAMERAS)}")
+    K0 = CAMERAS[opts.camera]
+    K = K0.scaled(opts.width or K0.width, opts.height or K0.height)
 
     insts = {i.id: i for i in scene.instances}
     n_inst = max(insts) + 1
@@ -106,6 +113,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
     rng_inst = np.random.default_rng([opts.seed, 101])
     inst_noise = {i.id: _random_unit(rng_inst, (), opts.dim) for i in scene.instances}
     drifts = instance_drifts(class_of, protos, model, rng_inst)
+    mixes = instance_mixes(class_of, stuff_of, drifts, protos, model, np.random.default_rng([opts.seed, 103]))
 
     intr = np.eye(4)
     intr[0, 0], intr[1, 1], intr[0, 2], intr[1, 2] = K.fx, K.fy, K.cx, K.cy
@@ -165,7 +173,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
             cv2.imwrite(str(out / "priors" / "masks" / f"{stem}.png"), masks)
             s = FEATURE_DOWNSAMPLE
             small = inst_map[s // 2::s, s // 2::s]
-            feat, conf = noisy_features(small, class_of, protos, offset, inst_noise, model, rng, drifts)
+            feat, conf = noisy_features(small, class_of, protos, offset, inst_noise, model, rng, drifts, mixes)
             np.save(out / "priors" / "features" / f"{stem}.npy", feat)
             if conf is not None:
                 np.save(out / "priors" / "confidence" / f"{stem}.npy", conf)
@@ -181,6 +189,7 @@ def synthesize(out: os.PathLike | str, opts: SynthOptions, progress: Optional[Ca
                     np.concatenate(gt_ins)[first], labels)
     summary = dict(options=asdict(opts), frames=n_frames, prior_frames=n_prior, gt_points=int(len(pts)),
                    drifted_instances={str(k): CLASSES[c] for k, (c, _) in drifts.items()},
+                   mixed_instances={str(k): CLASSES[c] for k, c in mixes.items()},
                    instances=len(scene.instances),
                    things=sum(1 for i in scene.instances if not i.stuff), seconds=round(time.time() - t0, 2))
     atomic_write_text(out / "scene.json", json.dumps(dict(summary=summary, scene=scene.to_json()), indent=1))
