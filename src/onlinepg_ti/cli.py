@@ -127,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text", metavar="NPZ", help="text embeddings (default: <run>/text_embeddings.npz)")
     p.add_argument("--out", metavar="JSON", help="write the metrics here (default: <run>/metrics.json for one run)")
     p.add_argument("--per-class", action="store_true", help="print the per-class table too")
+    p.add_argument("--instances", nargs="?", type=int, const=0, default=None, metavar="N",
+                   help="print the per-GT-instance table (fragments, best IoU, merges; the N worst, default all) "
+                        "and keep its rows in metrics.json")
     _common(p, arch=False)
     p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
                        description="Time Taichi kernels and their numpy references side by side in one run.")
@@ -343,6 +346,7 @@ def cmd_query(args, cfg: Config) -> int:
 
 def cmd_eval(args, cfg: Config) -> int:
     from .eval.evaluate import evaluate_run, format_per_class, format_table, mean_over_scenes
+    from .eval.instances import format_instances
     from .io.outputs import write_json
 
     if len(args.runs) != len(args.gt):
@@ -352,7 +356,8 @@ def cmd_eval(args, cfg: Config) -> int:
         name = Path(gt_dir).resolve().name
         if name in scenes:
             name = f"{name}@{Path(run_dir).name}"
-        scenes[name] = evaluate_run(run_dir, gt_dir, cfg.eval.radius, cfg.eval.exclude_classes, args.text)
+        scenes[name] = evaluate_run(run_dir, gt_dir, cfg.eval.radius, cfg.eval.exclude_classes, args.text,
+                                    instance_rows=args.instances is not None)
     metrics = {"scenes": scenes, "mean": mean_over_scenes(scenes)}
     out = args.out or (str(Path(args.runs[0]) / "metrics.json") if len(args.runs) == 1 else None)
     if out:
@@ -364,6 +369,9 @@ def cmd_eval(args, cfg: Config) -> int:
     if args.per_class:
         for name, m in scenes.items():
             print(f"\n{name}\n{format_per_class(m)}")
+    if args.instances is not None:
+        for name, m in scenes.items():
+            print(f"\n{name}: GT instances\n{format_instances(m['instances'], args.instances)}")
     return 0
 
 

@@ -25,23 +25,42 @@ def label_embeddings(gt: GroundTruth, text: TextEmbeddings, source: str) -> np.n
     return text.embeddings[rows]
 
 
-def project_to_points(centers: np.ndarray, values: List[np.ndarray], points: np.ndarray, radius: float):
-    """Each point takes the values of the nearest voxel centre within ``radius``, else -1 (void)."""
+def project_to_points(centers: np.ndarray, values: List[np.ndarray], points: np.ndarray, radius: float,
+                      with_hit: bool = False):
+    """Each point takes the values of the nearest voxel centre within ``radius``, else -1 (void); with
+    ``with_hit`` also which points have a voxel within the radius."""
     from scipy.spatial import cKDTree
 
     out = [np.full(len(points), -1, np.int64) for _ in values]
-    if len(centers) == 0:
-        return out
-    dist, idx = cKDTree(centers).query(points, k=1, distance_upper_bound=radius)
-    hit = np.isfinite(dist)
-    for o, v in zip(out, values):
-        o[hit] = v[idx[hit]]
-    return out
+    hit = np.zeros(len(points), bool)
+    if len(centers):
+        dist, idx = cKDTree(centers).query(points, k=1, distance_upper_bound=radius)
+        hit = np.isfinite(dist)
+        for o, v in zip(out, values):
+            o[hit] = v[idx[hit]]
+    return (out, hit) if with_hit else out
+
+
+def gt_instance_diagnostics(gt: GroundTruth, pred_sem: np.ndarray, pred_inst: np.ndarray, hit: np.ndarray,
+                            pano: dict, with_rows: bool = False) -> dict:
+    """``eval/instances.py`` on the GT points: every GT thing instance against the predicted instances."""
+    from .instances import instance_diagnostics
+
+    thing = (gt.semantic >= 0) & (gt.instance >= 0) & ~gt.stuff[np.maximum(gt.semantic, 0)]
+    gi = np.where(thing, gt.instance, -1).astype(np.int64)
+    pairs, cnt = np.unique(np.stack([gi[thing], gt.semantic[thing]], 1), axis=0, return_counts=True)
+    gt_class = {}
+    for (g, c), n in sorted(zip(map(tuple, pairs.tolist()), cnt.tolist()), key=lambda x: x[1]):
+        gt_class[g] = c  # the class with most points last
+    matched = {g: v for c in pano.values() for g, _, v in c.get("matches", ()) if g >= 0}
+    d = instance_diagnostics(gi, pred_inst, hit, gt_class, pred_sem, gt.semantic, matched, gt.names)
+    return d if with_rows else {"totals": d["totals"]}
 
 
 def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radius: float = 0.05,
-                 exclude: Sequence[str] = (), text_path: Optional[str] = None) -> dict:
-    """Metrics (percent) of one run against one scene's GT, per DATA.md §5."""
+                 exclude: Sequence[str] = (), text_path: Optional[str] = None, instance_rows: bool = False) -> dict:
+    """Metrics (percent) of one run against one scene's GT, per DATA.md §5, with the per-instance diagnostics'
+    totals in ``instances`` (and their rows with ``instance_rows``)."""
     run_dir = Path(run_dir)
     grid = read_grid(run_dir / "grid.npz")
     gt = read_ground_truth(scene_dir)
@@ -56,14 +75,15 @@ def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radiu
         has = (grid["C"] > 0) & (np.abs(F).sum(1) > 0)
         pred_sem_vox[has] = np.argmax(F[has] @ E.T, axis=1)
     centers = (grid["coords"].astype(np.float64) + 0.5) * grid["voxel_size"]
-    pred_sem, pred_inst = project_to_points(centers, [pred_sem_vox, grid["T"].astype(np.int64)],
-                                            gt.points.astype(np.float64), radius)
+    (pred_sem, pred_inst), hit = project_to_points(centers, [pred_sem_vox, grid["T"].astype(np.int64)],
+                                                   gt.points.astype(np.float64), radius, with_hit=True)
     sem = semantic_scores(gt.semantic, pred_sem, len(gt.labels))
     pano = panoptic_scores(gt.semantic, gt.instance, pred_sem, pred_inst, gt.stuff)
     res = summarize(sem, pano, gt.names, exclude)
     valid = gt.semantic >= 0
     res["coverage"] = round(100.0 * float(np.mean(pred_sem[valid] >= 0)) if valid.any() else 0.0, 2)
     res["gt_points"] = int(valid.sum())
+    res["instances"] = gt_instance_diagnostics(gt, pred_sem, pred_inst, hit, pano, instance_rows)
     return res
 
 

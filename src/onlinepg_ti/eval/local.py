@@ -53,3 +53,20 @@ def local_map_scores(units: Sequence[np.ndarray], gt_keys: np.ndarray, gt_inst: 
     coverage = counts.max(0)[big] / inside[big]
     return {"units": len(units), "purity": purity,
             "coverage": float(coverage.mean()) if big.any() else float("nan"), "gt_instances": int(big.sum())}
+
+
+def global_map_diagnostics(map_keys: np.ndarray, map_T: np.ndarray, gt_keys: np.ndarray,
+                           gt_inst: np.ndarray) -> Dict[str, float]:
+    """``eval/instances.py``'s totals on the GT thing voxels against the global map's instances T so far
+    (``map_keys`` sorted; a GT voxel the map lacks is not *hit*): per window in ``windows.json``."""
+    from .instances import instance_diagnostics
+
+    n = len(map_keys)
+    pos = np.minimum(np.searchsorted(map_keys, gt_keys), max(n - 1, 0))
+    hit = (map_keys[pos] == gt_keys) if n else np.zeros(len(gt_keys), bool)
+    pred = np.where(hit, map_T[pos] if n else -1, -1)
+    d = instance_diagnostics(gt_inst, pred, hit)
+    seen = np.unique(gt_inst[hit & (gt_inst >= 0)])
+    t = d["totals"]
+    return {"gt_instances_seen": int(len(seen)), "labelled_share": t["labelled_share"], "split": t["split"],
+            "merges": t["merges"], "unlabelled": t["unlabelled"], "mean_best_iou": t["mean_best_iou"]}

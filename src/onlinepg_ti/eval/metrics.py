@@ -28,17 +28,18 @@ def semantic_scores(gt_sem: np.ndarray, pred_sem: np.ndarray, n_classes: int) ->
     return out
 
 
-def _segments(mask_points: np.ndarray, ids: np.ndarray) -> List[np.ndarray]:
-    """Point index sets of each id (ids >= 0) among ``mask_points``."""
+def _segments(mask_points: np.ndarray, ids: np.ndarray, with_ids: bool = False):
+    """Point index sets of each id (ids >= 0) among ``mask_points``, in id order (and the ids)."""
     idx = np.nonzero(mask_points)[0]
     sub = ids[idx]
     idx, sub = idx[sub >= 0], sub[sub >= 0]
     if not len(idx):
-        return []
+        return ([], []) if with_ids else []
     order = np.argsort(sub, kind="stable")
     idx, sub = idx[order], sub[order]
     cuts = np.nonzero(np.diff(sub))[0] + 1
-    return np.split(idx, cuts)
+    segs = np.split(idx, cuts)
+    return (segs, [int(sub[0])] + sub[cuts].tolist()) if with_ids else segs
 
 
 def match_segments(gt_segs: Sequence[np.ndarray], pred_segs: Sequence[np.ndarray], n_points: int,
@@ -79,6 +80,8 @@ def panoptic_scores(gt_sem: np.ndarray, gt_inst: np.ndarray, pred_sem: np.ndarra
     Thing class c: GT segments are its instances; predicted segments are the points predicted c, grouped by
     predicted instance (points predicted c with no instance form no segment). Stuff class c: one GT segment
     (all its points) and one predicted segment (all points predicted c), so PRQ_c is that IoU if > 0.25.
+    ``matches`` lists a thing class's matched (GT instance id, predicted instance id, IoU); the GT points of
+    the class without an instance id are one segment of id -1.
     """
     keep = gt_sem >= 0
     gs, gi, ps, pi = gt_sem[keep], gt_inst[keep], pred_sem[keep], pred_inst[keep]
@@ -90,12 +93,13 @@ def panoptic_scores(gt_sem: np.ndarray, gt_inst: np.ndarray, pred_sem: np.ndarra
             p = np.nonzero(ps == c)[0]
             pred_segs = [p] if len(p) else []
         else:
-            gt_segs = _segments(gs == c, np.where(gi >= 0, gi, -1))
+            gt_segs, gt_ids = _segments(gs == c, np.where(gi >= 0, gi, -1), with_ids=True)
             # GT thing points without an instance id still belong to the class: one segment of their own.
             loose = np.nonzero((gs == c) & (gi < 0))[0]
             if len(loose):
                 gt_segs.append(loose)
-            pred_segs = _segments(ps == c, pi)
+                gt_ids.append(-1)
+            pred_segs, pred_ids = _segments(ps == c, pi, with_ids=True)
         matches = match_segments(gt_segs, pred_segs, n)
         tp = len(matches)
         fp = len(pred_segs) - tp
@@ -104,6 +108,8 @@ def panoptic_scores(gt_sem: np.ndarray, gt_inst: np.ndarray, pred_sem: np.ndarra
         denom = tp + 0.5 * fp + 0.5 * fn
         out[c] = dict(prq=iou_sum / denom if denom > 0 else 0.0, tp=tp, fp=fp, fn=fn,
                       sq=iou_sum / tp if tp else 0.0, stuff=bool(stuff[c]))
+        if not stuff[c]:
+            out[c]["matches"] = [(gt_ids[k], pred_ids[j], v) for k, j, v in matches]
     return out
 
 
