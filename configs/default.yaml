@@ -7,6 +7,7 @@ input:
   priors: null          # folder of 2D priors; null = <scene>/priors
   intrinsics: null      # [fx, fy, cx, cy]; TUM only (else its fr1/fr2/fr3 defaults)
   bad_priors: error     # error | skip: what a keyframe with broken priors does
+  layout_defaults: true # apply replica.yaml to a Replica folder, scannet.yaml to ScanNet's own GT (printed)
 runtime:
   arch: cpu             # cpu | cuda | vulkan | auto
   seed: 0

@@ -107,3 +107,43 @@ def test_raster_section_reaches_the_rasterizer():
     assert RasterConfig.from_settings(load_config([], ["raster.bin_cull=box"]).raster).bin_cull == "box"
     with pytest.raises(ValueError, match="bin_cull"):
         RasterConfig(bin_cull="circle")
+
+
+# -- layout defaults (issue 29) -----------------------------------------------------------------------
+def _layered(argv, capsys):
+    from onlinepg_ti.cli import _overrides, _with_layout_defaults, build_parser
+
+    args = build_parser().parse_args([str(a) for a in argv])
+    cfg = _with_layout_defaults(args, load_config(args.config, _overrides(args)))
+    return cfg, capsys.readouterr().err
+
+
+def test_layout_defaults_apply_to_a_replica_folder_printed_and_overridable(tmp_path, capsys):
+    from fixtures import write_replica
+
+    rep = write_replica(tmp_path / "rep")
+    cfg, err = _layered(["run", rep, "--out", tmp_path / "o"], capsys)
+    assert cfg.grid.max_depth == 8.0 and cfg.input.format == "replica"
+    assert "layout defaults" in err and "replica.yaml" in err and "grid.max_depth=8.0" in err
+    cfg, _ = _layered(["run", rep, "--out", tmp_path / "o", "--set", "grid.max_depth=5"], capsys)
+    assert cfg.grid.max_depth == 5.0  # the user's --set wins over the layout's file
+    cfg, err = _layered(["run", rep, "--out", tmp_path / "o", "--set", "input.layout_defaults=false"], capsys)
+    assert cfg.grid.max_depth == load_config().grid.max_depth and "layout defaults" not in err
+
+
+def test_scannet_protocol_only_with_scannet_ground_truth(tmp_path, capsys):
+    from fixtures import write_scannet
+
+    from onlinepg_ti.config import layout_config
+
+    scene = write_scannet(tmp_path / "scene0000_00")
+    assert layout_config(str(scene)) is None  # no GT: nothing to evaluate, nothing to change
+    (scene / "gt").mkdir()
+    (scene / "gt" / "points.ply").write_bytes(b"")
+    assert layout_config(str(scene)) is None  # DATA.md GT keeps every class
+    (scene / "gt" / "points.ply").unlink()
+    (scene / "scene0000_00_vh_clean_2.labels.ply").write_bytes(b"")
+    assert layout_config(str(scene)) == "scannet.yaml"
+    cfg, err = _layered(["eval", tmp_path / "run", "--gt", scene], capsys)
+    assert cfg.eval.exclude_classes == ["otherfurniture"] and "scannet.yaml" in err
+

@@ -177,6 +177,28 @@ def _overrides(args) -> List[str]:
     return ov
 
 
+def _with_layout_defaults(args, cfg: Config) -> Config:
+    """``run`` and ``eval``: layer the detected layout's packaged config under the user's (printed)."""
+    from .config import layout_config, packaged_config
+
+    if args.cmd == "run":
+        dataset, gt = args.dataset, args.gt
+    elif args.cmd == "eval":
+        dataset = gt = args.gt[0] if args.gt else None
+    else:
+        return cfg
+    name = layout_config(dataset, cfg.input.format, gt) if cfg.input.layout_defaults else None
+    if not name or any(Path(c).name == name for c in args.config):
+        return cfg
+    layered = load_config([name, *args.config], _overrides(args))
+    before, after = cfg.to_dict(), layered.to_dict()
+    changed = [f"{sec}.{k}={after[sec][k]}" for sec in after for k in after[sec]
+               if before.get(sec, {}).get(k) != after[sec][k]]
+    print(f"layout defaults: {packaged_config(name)} ({', '.join(changed) or 'nothing new'}); "
+          f"override with --set, or --set input.layout_defaults=false", file=sys.stderr)
+    return layered
+
+
 def _progress(desc: str):
     """A rich progress bar on stderr; returns (context manager, update(done, total, info))."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -443,6 +465,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                         format="%(levelname)s: %(message)s", stream=sys.stderr, force=True)
     try:
         cfg = load_config(args.config, _overrides(args))
+        cfg = _with_layout_defaults(args, cfg)
         return COMMANDS[args.cmd](args, cfg)
     except DataError as exc:
         print(f"error: {exc}", file=sys.stderr)

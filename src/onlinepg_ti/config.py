@@ -25,6 +25,7 @@ class InputConfig:
     priors: Optional[str] = None  # folder of priors; None = <scene>/priors
     intrinsics: Optional[list] = None  # [fx, fy, cx, cy] for TUM
     bad_priors: str = "error"  # error | skip
+    layout_defaults: bool = True  # apply the packaged config of the detected layout (``layout_config``)
 
 
 @dataclass
@@ -311,6 +312,27 @@ def _read_yaml(path: Path) -> dict:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from None
     return data or {}
+
+
+def layout_config(dataset: Optional[str], fmt: str = "auto", gt: Optional[str] = None) -> Optional[str]:
+    """The packaged config a dataset's layout calls for, or None: ``replica.yaml`` for the Replica layout (its
+    depth range); ``scannet.yaml`` where the ground truth is ScanNet's own (its 19-class protocol: the
+    exclusion belongs to ScanNet's labels, not to the folder layout, so DATA.md-style GT keeps every class)."""
+    from .errors import DataError
+    from .io.detect import detect_format
+    from .io.groundtruth import find_ground_truth
+
+    if not dataset:
+        return None
+    try:
+        layout = detect_format(dataset) if fmt == "auto" else fmt
+    except DataError:
+        return None  # the command itself reports the bad folder
+    if layout == "replica":
+        return "replica.yaml"
+    if layout == "scannet" and (find_ground_truth(gt or dataset) or "").startswith("scannet native"):
+        return "scannet.yaml"
+    return None
 
 
 def load_config(paths: Iterable[str] = (), overrides: Iterable[str] = ()) -> Config:
