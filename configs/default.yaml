@@ -89,7 +89,10 @@ fusion:
   min_instance_voxels: 20   # instances with fewer voxels are left out of the outputs
   feature_grid: true    # false: one language feature per instance instead of per voxel (paper Table 3 #2)
   feature_voxels: all   # all | instances: the voxels whose features eq. 12 fuses
-  split_instances: class    # none | class: one class per instance, voxels of another class leave it
+  split_instances: class    # none | class: one class per instance, voxels of another class leave it (paper layer)
+  instances: completed      # completed | paper: instances completed over the class map (panoptic/output.py)
+  consensus: 0.3            # completed: touching same-class instances whose keyframe masks join them above this merge (0 = off)
+  fragment_ratio: 0.0       # experimental: an instance < this x its touching same-class neighbour joins it (0 = off)
 eval:
   radius: 0.05          # GT point -> nearest voxel centre within this radius (m)
   exclude_classes: []   # classes left out of the means (ScanNet: otherfurniture)

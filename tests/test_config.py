@@ -147,3 +147,10 @@ def test_scannet_protocol_only_with_scannet_ground_truth(tmp_path, capsys):
     cfg, err = _layered(["eval", tmp_path / "run", "--gt", scene], capsys)
     assert cfg.eval.exclude_classes == ["otherfurniture"] and "scannet.yaml" in err
 
+
+def test_paper_config_is_one_switch_from_the_defaults():
+    """``--config paper.yaml`` is the paper's method exactly: it changes the output instance layer only."""
+    d, p = load_config().to_dict(), load_config(["paper.yaml"]).to_dict()
+    diff = {(s, k) for s in d for k in d[s] if d[s][k] != p[s][k]}
+    assert diff == {("fusion", "instances")} and p["fusion"]["instances"] == "paper"
+    assert d["fusion"]["instances"] == "completed"

@@ -205,6 +205,11 @@ def test_output_grid_one_class_per_instance_and_small_ones_dropped():
     assert np.all(out.T[-3:] == -1)  # the 3-voxel instance is too small
     none = g.grid(text, min_instance_voxels=4, split="none")
     assert np.all(none.T[out.semantic == 1] >= 0)
+    # the default output layer (panoptic/output.py): the 5 class-1 voxels lie inside the instance and are
+    # small beside it, a class flip: they stay, and read as the instance's class
+    done = g.grid(text, min_instance_voxels=4, split="class", instances="completed")
+    assert len(set(done.T[:35].tolist())) == 1 and done.T[0] >= 0 and np.all(done.semantic[:35] == 0)
+    assert np.all(done.T[-3:] == -1) and g.last_output.absorbed == 5
 
 
 def test_state_dict_roundtrip_continues_identically():

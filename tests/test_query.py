@@ -31,6 +31,12 @@ def test_full_run_outputs_and_fusion_stage(full_run):
     windows = json.loads((full_run / "windows.json").read_text())
     assert windows and all("matched" in w and "fuse_s" in w for w in windows)
     assert sum(w["matched"] for w in windows[1:]) > 0  # later windows find the instances of earlier ones
+    # the global instances so far against the GT objects, per window (eval/instances.py)
+    seen = [w["global_instances"]["gt_instances_seen"] for w in windows]
+    assert seen == sorted(seen) and seen[-1] > 0
+    assert all(0 < w["global_instances"]["labelled_share"] <= 1 for w in windows)
+    scene = next(iter(json.loads((full_run / "metrics.json").read_text())["scenes"].values()))
+    assert scene["instances"]["totals"]["gt_instances"] > 0 and "rows" not in scene["instances"]
     m = json.loads((full_run / "metrics.json").read_text())["mean"]
     assert m["mIoU"] >= 90 and m["PRQ_S"] >= 85 and m["PRQ_T"] >= 60, m  # exact priors
     inst = json.loads((full_run / "instances.json").read_text())["instances"]

@@ -187,7 +187,11 @@ class FusionConfig:
     min_instance_voxels: int = 20
     feature_grid: bool = True  # false: one feature per instance (paper Table 3 #2)
     feature_voxels: str = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
-    split_instances: str = "class"  # onlinepg outputs: none | class (see GlobalMap.grid)
+    split_instances: str = "class"  # paper outputs: none | class (see GlobalMap.grid)
+    instances: str = "completed"  # completed | paper: the output instance layer (panoptic/output.py)
+    consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
+    fragment_ratio: float = 0.0  # experimental (completed): an instance under this share of its touching same-class
+    # neighbour joins it; measured below the consensus merge (docs/results/instances_dev.json)
 
 
 @dataclass
@@ -220,6 +224,7 @@ _CHOICES = {
     ("fusion", "method"): {"reference", "onlinepg"},
     ("fusion", "feature_voxels"): {"all", "instances"},
     ("fusion", "split_instances"): {"none", "class"},
+    ("fusion", "instances"): {"completed", "paper"},
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
     ("mapping", "batch"): {"all", "one"},
     ("mapping", "depth_render"): {"expected", "normalized", "median"},
@@ -390,6 +395,8 @@ def validate(cfg: Config) -> None:
         (cfg.clustering.vis_stride >= 1, "clustering.vis_stride must be >= 1"),
         (0 < cfg.clustering.visible_ratio <= 1 and 0 < cfg.clustering.contained_ratio <= 1,
          "clustering.visible_ratio and contained_ratio must be in (0, 1]"),
+        (0 <= cfg.fusion.fragment_ratio <= 1, "fusion.fragment_ratio must be in [0, 1]"),
+        (0 <= cfg.fusion.consensus <= 1, "fusion.consensus must be in [0, 1] (0 = off)"),
     ]
     if cfg.input.intrinsics is not None:
         checks.append((len(cfg.input.intrinsics) == 4, "input.intrinsics must be [fx, fy, cx, cy]"))

@@ -17,6 +17,11 @@ def canonical_name(name: str) -> str:
     return "".join(ch for ch in name.lower() if ch.isalnum())
 
 
+def is_stuff(name: str) -> bool:
+    """Whether a class is scored as stuff (one segment per class) rather than as instances."""
+    return canonical_name(name) in STUFF_CLASSES
+
+
 def scannet20_labels() -> list:
     """labels.json entries for ScanNet-20."""
     return [{"id": i, "name": n, "stuff": n in STUFF_CLASSES} for i, (n, _) in enumerate(SCANNET20)]

@@ -119,10 +119,20 @@ class _Loop:
     kf_times: List[List[float]] = field(default_factory=list)
 
 
-def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, mapper, local=None) -> None:
+def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, mapper, local=None,
+                    views: Optional[dict] = None) -> None:
     """The whole state of a run after ``loop.next_step`` keyframes, written atomically. ``fusion`` is the
-    ``ReferenceFusion`` or the ``GlobalMap``: both have ``state_dict``/``load_state``."""
+    ``ReferenceFusion`` or the ``GlobalMap``: both have ``state_dict``/``load_state``; ``views`` the keyframe
+    views kept for ``fusion.consensus``."""
     d = {f"fusion/{k}": v for k, v in fusion.state_dict().items()}
+    if views:
+        vs = list(views.values())
+        d["views/keyframes"] = np.array(list(views), np.int64)
+        d["views/pose"] = np.stack([v.pose for v in vs])
+        d["views/intrinsics"] = np.array([[v.intrinsics.fx, v.intrinsics.fy, v.intrinsics.cx, v.intrinsics.cy,
+                                           v.intrinsics.width, v.intrinsics.height, v.vis_stride] for v in vs])
+        d["views/depth"] = np.stack([v.depth_small for v in vs])
+        d["views/mask"] = np.stack([v.mask_small for v in vs])
     if local is not None:
         d["local/state"] = np.array(json.dumps(local.state()))
     if mapper is not None:
@@ -137,8 +147,9 @@ def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, m
 
 
 def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
-                    priors: Optional[PriorsReader] = None) -> _Loop:
-    """Restore a checkpoint into ``fusion`` and ``mapper``; the keyframe images are re-read from ``seq``."""
+                    priors: Optional[PriorsReader] = None, views: Optional[dict] = None) -> _Loop:
+    """Restore a checkpoint into ``fusion``, ``mapper`` and ``views``; the keyframe images are re-read from
+    ``seq``."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
@@ -148,6 +159,14 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
         raise DataError(path, "checkpoint was written with another configuration; resume with the same "
                               "--config/--set options, or delete it to start again")
     fusion.load_state({k[7:]: v for k, v in d.items() if k.startswith("fusion/")})
+    if views is not None and "views/keyframes" in d:
+        from .io.frame import Intrinsics
+        from .panoptic.output import KeyframeView
+
+        for k, P, (fx, fy, cx, cy, w, h, st), dep, msk in zip(d["views/keyframes"], d["views/pose"],
+                                                              d["views/intrinsics"], d["views/depth"],
+                                                              d["views/mask"]):
+            views[int(k)] = KeyframeView(P, Intrinsics(fx, fy, cx, cy, int(w), int(h)), int(st), dep, msk)
     if mapper is not None:
         md = {k[7:]: v for k, v in d.items() if k.startswith("mapper/")}
         def reread(indices, make) -> list:
@@ -296,10 +315,12 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                              max_depth=cfg.grid.max_depth) if cfg.mapping.enabled else None)
     gt_dir = gt or (dataset if find_ground_truth(dataset) else None)
     local = None
+    views: dict = {}  # keyframe -> KeyframeView, for fusion.consensus
     if priors.exists:
         from .panoptic.local_map import LocalMapStage
+        from .panoptic.output import KeyframeView
 
-        gt_vox = None
+        gt_vox = gt_things = None
         if gt_dir and evaluate:
             from .eval.local import gt_voxel_instances
             from .io.groundtruth import read_ground_truth
@@ -307,6 +328,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             try:
                 g = read_ground_truth(gt_dir)
                 gt_vox = gt_voxel_instances(g.points, g.instance, cfg.grid.voxel_size)
+                thing = (g.semantic >= 0) & ~g.stuff[np.maximum(g.semantic, 0)]
+                gt_things = gt_voxel_instances(g.points, np.where(thing, g.instance, -1), cfg.grid.voxel_size)
             except DataError as exc:  # reported again (and decided on) by the evaluation at the end
                 log.warning("window scores skipped: %s", exc)
         tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
@@ -314,13 +337,22 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         if method == "onlinepg":
             def on_local_map(win, inst, grid):  # stage #4, once per window
                 row = fusion.fuse(grid)
+                if cfg.fusion.consensus > 0:  # the keyframe masks the output layer's consensus reads
+                    for o in win:
+                        views.setdefault(o.keyframe, KeyframeView(o.pose, o.intrinsics, o.vis_stride, o.depth_small,
+                                                                  o.mask_small))
                 loop.stages["fuse"] += row["fuse_s"]
+                if gt_things is not None:  # the global instances so far against the GT objects (not timed)
+                    from .eval.local import global_map_diagnostics
+                    r = fusion.sorted_rows[:fusion.n]
+                    row["global_instances"] = global_map_diagnostics(fusion.sorted_keys[:fusion.n], fusion.T[r],
+                                                                     *gt_things)
                 return row
         local = LocalMapStage(cfg, gt_vox, on_local_map=on_local_map, gaussian_tags=tags)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
     loop = _Loop()
     if resume and ck_path.exists():
-        loop = load_checkpoint(ck_path, cfg, seq, fusion, mapper, local, priors)
+        loop = load_checkpoint(ck_path, cfg, seq, fusion, mapper, local, priors, views)
         log.info("resuming after keyframe %d of %d from %s", loop.next_step, len(kf_idx), ck_path)
     elif resume:
         log.warning("--resume: no %s in %s, starting from the beginning", CHECKPOINT, out_dir)
@@ -344,7 +376,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                     error = exc
                     if checkpoint_every:  # resume retries this keyframe once the prior is fixed
                         save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
-                                        fusion, mapper, local)
+                                        fusion, mapper, local, views)
                     break
             t_ins = time.perf_counter()
             if mapper is not None:
@@ -376,7 +408,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         loop.next_step = step + 1
         elapsed = loop.wall_before + time.perf_counter() - t_start
         if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
-            save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local)
+            save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local, views)
         if progress:
             frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
             info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
@@ -396,7 +428,10 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         log.warning(msg)
         warnings.append(msg)
     t2 = time.perf_counter()
-    grid = (fusion.grid(text, cfg.fusion.min_instance_voxels, cfg.fusion.split_instances) if method == "onlinepg"
+    fc = cfg.fusion
+    grid = (fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
+                        fc.consensus, list(views.values()))
+            if method == "onlinepg"
             else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None
     instances, inst_ids, inst_feat = instance_table(grid.centers, grid.voxel_size, grid.F, grid.C, grid.T, names,

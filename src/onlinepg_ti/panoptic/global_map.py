@@ -26,6 +26,7 @@ import numpy as np
 
 from ..reference.fusion import Grid, classify_voxels, unpack_keys
 from .grids import LocalGrid
+from .output import INSTANCE_MODES, complete_instances
 from .matching import (MODES, block_rows, instance_feature_sums, instance_sums, match_instances, padded_dim,
                        padded_rows, unit_rows)
 
@@ -54,6 +55,7 @@ class GlobalMap:
         self.sorted_rows = np.zeros(0, np.int64)
         self.inst_sum = np.zeros((0, 0), np.float64)  # feature_grid = False: sum C F per global id
         self.inst_w = np.zeros(0, np.float64)
+        self.last_output = None  # the CompletedInstances of the last ``grid(instances="completed")``
 
     def __len__(self) -> int:
         return self.n
@@ -205,8 +207,13 @@ class GlobalMap:
                 "match_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4), "fuse_s": round(t2 - t0, 4)}
 
     # -- outputs ----------------------------------------------------------------------------------------
-    def grid(self, text, min_instance_voxels: int = 20, split: str = "class") -> Grid:
+    def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
+             fragment_ratio: float = 0.0, consensus: float = 0.3, views=()) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
+
+        ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
+        replaces the split and the size floor by the completion of the instances over the class map
+        (``fragment_ratio``, ``consensus`` and the keyframe ``views`` its steps 5-6 use).
 
         The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
           - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
@@ -220,6 +227,8 @@ class GlobalMap:
         """
         if split not in ("none", "class"):
             raise ValueError(f"fusion.split_instances {split!r}: choose none or class")
+        if instances not in INSTANCE_MODES:
+            raise ValueError(f"fusion.instances {instances!r}: choose one of {INSTANCE_MODES}")
         r = self.sorted_rows[:self.n]
         keys = self.sorted_keys[:self.n]
         T = self.T[r].astype(np.int64)
@@ -229,6 +238,18 @@ class GlobalMap:
             C = np.where(T >= 0, C, 0).astype(np.float32)
         F = np.ascontiguousarray(F, np.float16)
         sem = classify_voxels(F, C, text)
+        if instances == "completed" and text is not None and self.D:
+            from ..labels import is_stuff
+            done = complete_instances(keys, sem, T, F, C, text.embeddings, [is_stuff(nm) for nm in text.names],
+                                      min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
+                                      consensus=consensus, voxel_size=self.voxel_size)
+            self.last_output = done
+            T = done.T
+            if done.F is not F:
+                F = done.F
+                sem = classify_voxels(F, C, text)
+            return Grid(self.voxel_size, unpack_keys(keys).astype(np.int32), F, C, T,
+                        np.where(T >= 0, self.K[r], 0).astype(np.float32), sem)
         has = T >= 0
         if split == "class" and text is not None and self.D and has.any():
             ids = np.unique(T[has])

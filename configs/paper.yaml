@@ -1,0 +1,5 @@
+# The paper's method exactly as written (OnlinePG §3): its output instances (eq. 12-15, one class per instance
+# by dropping the voxels of another class), instead of the default completion over the class map
+# (panoptic/output.py, docs/panoptic.md).
+fusion:
+  instances: paper

@@ -1,0 +1,296 @@
+"""The output instance layer: from the fused global grid (F, C, T) to the panoptic segments a user gets.
+
+Two ways, ``fusion.instances``:
+  - ``paper``: T as fused (eq. 12-15), one class per instance by dropping the voxels whose class differs from
+    their instance's (``GlobalMap.grid`` with ``split_instances``), instances under the size floor removed.
+  - ``completed`` (default): the fused instances decide which objects exist and where touching objects part;
+    the per-voxel classes decide which voxels belong to an object at all. Measured on the benchmark
+    (docs/panoptic.md): the paper's layer leaves a quarter of the object voxels without an instance (masks
+    dropped as under-segmented, voxels fused into a floor or wall instance, class disagreements), where a
+    same-class component of the class map covers them. So:
+      1. each instance's class is the argmax of its mean feature;
+      2. an instance voxel of another class stays in the instance when its same-class component lies mostly
+         inside the instance and is small beside the instance's own-class part (a class flip inside one
+         object), and its output feature becomes the instance's, so its class agrees; otherwise (a neighbour the masks bled
+         into, a floor under a chair) it leaves;
+      3. every object voxel still without an instance joins the nearest instance of its own class inside its
+         same-class component (multi-source shortest paths over the 26-neighbourhood);
+      4. a same-class component that no instance reaches becomes an instance of its own, as the reference
+         fusion would make it;
+      5. (``consensus`` > 0) touching same-class instances whose keyframe masks hold them together join;
+      6. (``fragment_ratio`` > 0) an instance smaller than that share of the same-class instance it touches
+         most joins it: the pieces one window's masks cut off an object (eq. 14 keeps them apart for good);
+      7. instances under ``fusion.min_instance_voxels`` are left out.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..reference.fusion import HALF_NEIGHBOURS, KEY_BITS, same_class_components
+from .matching import instance_feature_sums, unit_rows
+
+INSTANCE_MODES = ("completed", "paper")
+
+
+@dataclass
+class KeyframeView:
+    """What step 5 reads of a kept keyframe: its pose, camera and subsampled depth and compact mask ids."""
+
+    pose: np.ndarray  # camera-to-world
+    intrinsics: object  # Intrinsics of the full image
+    vis_stride: int
+    depth_small: np.ndarray
+    mask_small: np.ndarray
+
+
+@dataclass
+class CompletedInstances:
+    T: np.ndarray  # int32 (n,) output instance per voxel, -1 none
+    F: np.ndarray  # float16 (n, D) output features (instance feature at the absorbed class flips)
+    absorbed: int  # voxels of another class kept in their instance (step 2)
+    left: int  # instance voxels that left their instance (step 2)
+    grown: int  # unlabelled object voxels that joined an instance (step 3)
+    new_instances: int  # components that became instances (step 4)
+    fragments_merged: int = 0  # instances absorbed by a bigger neighbour of their class (step 5)
+
+
+def instance_classes(F: np.ndarray, C: np.ndarray, T: np.ndarray, E: np.ndarray):
+    """Step 1: ids of the instances, their unit mean features z and classes argmax_c z . e_c."""
+    ids = np.unique(T[T >= 0])
+    z = unit_rows(instance_feature_sums(F, C, T, ids)) if len(ids) else np.zeros((0, F.shape[1]))
+    cls = np.argmax(z @ E.T.astype(np.float64), axis=1) if len(ids) else np.zeros(0, np.int64)
+    return ids, z, cls
+
+
+def _edges(keys: np.ndarray, comp: np.ndarray):
+    """Undirected 26-neighbour edges (i, j) between voxels of one component (sorted ``keys``)."""
+    n = len(keys)
+    rows, cols = [], []
+    for dx, dy, dz in HALF_NEIGHBOURS:
+        nb = keys + (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) + dz
+        pos = np.minimum(np.searchsorted(keys, nb), n - 1)
+        ok = (keys[pos] == nb) & (comp[pos] == comp) & (comp >= 0)
+        rows.append(np.nonzero(ok)[0])
+        cols.append(pos[ok])
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def nearest_source(n: int, edges, sources: np.ndarray) -> np.ndarray:
+    """Per voxel, the source voxel nearest along the graph (hops), -1 where none is reachable."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    out = np.full(n, -1, np.int64)
+    if not len(sources):
+        return out
+    r, c = edges
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n)).tocsr()
+    dist, _, src = dijkstra(graph, directed=False, indices=sources, min_only=True, return_predecessors=True,
+                            unweighted=True)
+    ok = np.isfinite(dist)
+    out[ok] = src[ok]
+    return out
+
+
+def absorb_fragments(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, ratio: float):
+    """Step 6: an instance smaller than ``ratio`` times the same-class instance it touches most (26-neighbour
+    voxel pairs inside one same-class component) joins it, smallest first. Returns (T, instances merged)."""
+    r, c = _edges(keys, comp)
+    a, b = T[r], T[c]
+    ok = (a >= 0) & (b >= 0) & (a != b)
+    if not ok.any():
+        return T, 0
+    a, b = np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])
+    pairs, contact = np.unique(np.stack([a, b], 1), axis=0, return_counts=True)
+    ids, size = np.unique(T[T >= 0], return_counts=True)
+    parent = {int(i): int(i) for i in ids}
+    cur = dict(zip(ids.tolist(), size.tolist()))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    nbrs: dict = {}
+    for (x, y), n in zip(pairs.tolist(), contact.tolist()):
+        nbrs.setdefault(x, []).append((n, y))
+        nbrs.setdefault(y, []).append((n, x))
+    merged = 0
+    for x in ids[np.argsort(size, kind="stable")].tolist():
+        if x not in nbrs or find(x) != x:
+            continue
+        best = {}
+        for n, y in nbrs[x]:
+            ry = find(y)
+            if ry != x:
+                best[ry] = best.get(ry, 0) + n
+        if not best:
+            continue
+        y = max(best, key=lambda k: (best[k], -k))
+        if cur[x] < ratio * cur[y]:
+            parent[x] = y
+            cur[y] += cur[x]
+            merged += 1
+    if merged:
+        lut = np.full(int(ids.max()) + 1, -1, np.int64)
+        lut[ids] = [find(int(i)) for i in ids]
+        T = np.where(T >= 0, lut[np.maximum(T, 0)], -1)
+    return T, merged
+
+
+def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.ndarray, C: np.ndarray,
+                       E: np.ndarray, stuff: Sequence[bool], min_voxels: int,
+                       comp: Optional[np.ndarray] = None, absorb_share: float = 0.5,
+                       fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
+                       consensus: float = 0.0, voxel_size: float = 0.03) -> CompletedInstances:
+    """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class)."""
+    n = len(keys)
+    T = T.astype(np.int64).copy()
+    F_out = F
+    stuff = np.asarray(stuff, bool)
+    thing = (sem >= 0) & ~stuff[np.maximum(sem, 0)]
+    if comp is None:
+        comp = same_class_components(keys, sem) if n else np.zeros(0, np.int64)
+    comp = np.where(sem >= 0, comp, -1)
+    has = T >= 0
+    ids, z, cls = instance_classes(F, C, T, E)
+    own = np.full(n, -1, np.int64)
+    own[has] = cls[np.searchsorted(ids, T[has])]
+    absorbed = left = 0
+    other = has & (sem != own)
+    if other.any():
+        # Step 2: a flip stays when its component lies mostly inside the instance.
+        both_thing = other & thing & ~stuff[np.maximum(own, 0)]
+        idx = np.nonzero(both_thing)[0]
+        keep = np.zeros(n, bool)
+        if len(idx):
+            comp_size = np.bincount(comp[comp >= 0], minlength=int(comp.max()) + 1)
+            pair = comp[idx] * (int(T.max()) + 1) + T[idx]  # (component, instance) of each flipped voxel
+            _, inv, cnt = np.unique(pair, return_inverse=True, return_counts=True)
+            share = cnt[inv] / comp_size[comp[idx]]
+            # ... and is small beside the instance's own-class part: a mask that merged a sofa into a chair
+            # must not turn the sofa into chair
+            own_n = np.bincount(T[has & (sem == own)], minlength=int(T.max()) + 1)
+            small = comp_size[comp[idx]] <= absorb_max * own_n[T[idx]]
+            keep[idx[(share >= absorb_share) & small]] = True
+        absorbed = int(keep.sum())
+        leave = other & ~keep
+        left = int(leave.sum())
+        T[leave] = -1
+        if absorbed:
+            F_out = F.copy()
+            k = np.nonzero(keep)[0]
+            F_out[k] = z[np.searchsorted(ids, T[k])].astype(F.dtype)
+    # Step 3: unlabelled object voxels join the nearest instance voxel of their own class and component.
+    src_ok = (T >= 0) & thing & (sem == own)
+    todo = thing & (T < 0)
+    grown = new = 0
+    if todo.any():
+        active = np.where(thing, comp, -1)
+        src = nearest_source(n, _edges(keys, active), np.nonzero(src_ok)[0])
+        reach = todo & (src >= 0)
+        T[reach] = T[src[reach]]
+        grown = int(reach.sum())
+        # Step 4: components no instance reached become instances.
+        rest = todo & (src < 0)
+        if rest.any():
+            u, inv = np.unique(comp[rest], return_inverse=True)
+            base = int(T.max()) + 1
+            T[np.nonzero(rest)[0]] = base + inv
+            new = len(u)
+    merged = 0
+    if consensus > 0 and len(views) and np.any(T >= 0):
+        T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus)
+    if fragment_ratio > 0 and np.any(T >= 0):
+        T, m2 = absorb_fragments(keys, np.where(thing, comp, -1), T, fragment_ratio)
+        merged += m2
+    if np.any(T >= 0):
+        _, inv, counts = np.unique(T[T >= 0], return_inverse=True, return_counts=True)
+        small = np.nonzero(T >= 0)[0][counts[inv] < min_voxels]
+        T[small] = -1
+        new_ids, first = np.unique(T[T >= 0], return_index=True)
+        new = int(np.sum(new_ids >= (int(ids.max()) + 1 if len(ids) else 0)))
+    return CompletedInstances(T.astype(np.int32), F_out, absorbed, left, grown, new, merged)
+
+
+def mask_histograms(units: Sequence[np.ndarray], views: Sequence, voxel_size: float, occlusion_abs: float,
+                    occlusion_rel: float):
+    """Per unit (sorted voxel keys) and keyframe view: visible voxels ``vis`` (U, K) and how many of them fall
+    in each of the view's compact masks ``hist`` (U, K, n_mask); the kernel of ``segment_visibility``."""
+    from onlinepg_ti.kernels.visibility import visibility_kernel
+
+    from .clustering import voxel_centers
+
+    U, K = len(units), len(views)
+    centers = np.concatenate([voxel_centers(u, voxel_size) for u in units]).astype(np.float32)
+    seg = np.repeat(np.arange(U, dtype=np.int32), [len(u) for u in units])
+    w2c = np.zeros((K, 3, 4), np.float32)
+    intr = np.zeros((K, 4), np.float32)
+    for k, o in enumerate(views):
+        R = o.pose[:3, :3].T
+        w2c[k, :, :3], w2c[k, :, 3] = R, -R @ o.pose[:3, 3]
+        s = o.vis_stride
+        intr[k] = (o.intrinsics.fx / s, o.intrinsics.fy / s, o.intrinsics.cx / s, o.intrinsics.cy / s)
+    depth = np.ascontiguousarray(np.stack([o.depth_small for o in views]), np.float32)
+    masks = np.ascontiguousarray(np.stack([o.mask_small for o in views]), np.int32)
+    n_mask = int(masks.max()) + 1
+    vis = np.zeros((U, K), np.int32)
+    hist = np.zeros(U * K * n_mask, np.int32)
+    visibility_kernel(centers, seg, w2c, intr, depth, masks, occlusion_abs, occlusion_rel, n_mask, vis, hist)
+    return vis, hist.reshape(U, K, n_mask)
+
+
+def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   visible_ratio: float = 0.3) -> np.ndarray:
+    """Over the views that see both units of a pair (``visible_ratio`` of each), the mean share of their visible
+    voxels that one mask holds for both: sum_m min(p_a(m), p_b(m)), p = a unit's mask distribution. Two parts
+    of one object that some views' masks cut apart score the views that keep it whole; two touching objects
+    score only the views that merge them. NaN where no view sees both."""
+    seen = (vis > 0) & (vis >= visible_ratio * sizes[:, None])
+    p = hist[:, :, 1:] / np.maximum(vis, 1)[:, :, None]
+    out = np.full(len(a), np.nan)
+    for i, (x, y) in enumerate(zip(a.tolist(), b.tolist())):
+        both = seen[x] & seen[y]
+        if both.any():
+            out[i] = float(np.minimum(p[x, both], p[y, both]).sum(axis=1).mean())
+    return out
+
+
+def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Sequence, voxel_size: float,
+                    threshold: float, occlusion_abs: float = 0.06, occlusion_rel: float = 0.02):
+    """Step 5: touching same-class instances whose keyframe masks hold them together (``pair_consensus`` above
+    ``threshold``) become one. Returns (T, instances merged)."""
+    r, c = _edges(keys, comp)
+    a, b = T[r], T[c]
+    ok = (a >= 0) & (b >= 0) & (a != b)
+    if not ok.any() or not len(views):
+        return T, 0
+    pairs = np.unique(np.stack([np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])], 1), axis=0)
+    ids = np.unique(pairs)
+    order = np.argsort(T, kind="stable")
+    st = np.searchsorted(T[order], ids)
+    en = np.searchsorted(T[order], ids, side="right")
+    units = [np.sort(keys[order[x:y]]) for x, y in zip(st, en)]
+    vis, hist = mask_histograms(units, views, voxel_size, occlusion_abs, occlusion_rel)
+    pa, pb = np.searchsorted(ids, pairs[:, 0]), np.searchsorted(ids, pairs[:, 1])
+    score = pair_consensus(vis, hist, (en - st).astype(np.float64), pa, pb)
+    join = np.nan_to_num(score, nan=0.0) > threshold
+    if not join.any():
+        return T, 0
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(int(join.sum())), (pa[join], pb[join])), shape=(len(ids), len(ids)))
+    n, lab = connected_components(g, directed=False)
+    lut = np.arange(int(T.max()) + 1, dtype=np.int64)
+    first = np.full(n, -1, np.int64)
+    for i, l in enumerate(lab.tolist()):
+        if first[l] < 0:
+            first[l] = ids[i]
+    lut[ids] = first[lab]
+    T = np.where(T >= 0, lut[np.maximum(T, 0)], -1)
+    return T, len(ids) - n

@@ -1,0 +1,157 @@
+"""The completed output instance layer (panoptic/output.py) on small hand-built grids with known answers."""
+import numpy as np
+import pytest
+
+from onlinepg_ti.panoptic.output import absorb_fragments, complete_instances, nearest_source, _edges
+from onlinepg_ti.reference.fusion import pack_keys, same_class_components
+
+FLOOR, CHAIR, SOFA, TABLE = range(4)
+STUFF = [True, False, False, False]
+E = np.eye(4, dtype=np.float32)
+
+
+def line_grid(classes, insts):
+    """A row of voxels along x (26-neighbours in sequence), one-hot features of their classes."""
+    n = len(classes)
+    ijk = np.stack([np.arange(n) + 5, np.full(n, 5), np.full(n, 5)], 1)
+    keys = pack_keys(ijk)
+    order = np.argsort(keys)
+    sem = np.asarray(classes, np.int64)[order]
+    T = np.asarray(insts, np.int64)[order]
+    F = E[np.maximum(sem, 0)].astype(np.float16)
+    F[sem < 0] = 0
+    C = np.ones(n, np.float32)
+    return keys[order], sem, T, F, C
+
+
+def run(classes, insts, **kw):
+    keys, sem, T, F, C = line_grid(classes, insts)
+    kw.setdefault("min_voxels", 1)
+    return keys, sem, complete_instances(keys, sem, T, F, C, E, STUFF, **kw)
+
+
+def test_class_flip_inside_an_object_stays_and_takes_the_instance_feature():
+    # a chair of 10 voxels, 2 of which read as sofa: the sofa component lies wholly inside the instance
+    cls = [CHAIR] * 4 + [SOFA] * 2 + [CHAIR] * 4
+    keys, sem, out = run(cls, [0] * 10)
+    assert (out.T == 0).all()
+    assert out.absorbed == 2 and out.left == 0
+    # the absorbed voxels now carry the instance's (chair) feature
+    assert np.argmax(out.F.astype(np.float32)[sem == SOFA], axis=1).tolist() == [CHAIR, CHAIR]
+
+
+def test_a_neighbour_the_mask_bled_into_leaves_and_becomes_its_own_instance():
+    # instance 0 holds a chair (14) and most of a table (8 of 10): the table is bigger than half the chair,
+    # so it is a neighbour, not a flip; its voxels leave, and the table becomes an instance of its own
+    cls = [CHAIR] * 14 + [TABLE] * 10
+    ins = [0] * 22 + [-1] * 2
+    keys, sem, out = run(cls, ins)
+    chair, table = out.T[sem == CHAIR], out.T[sem == TABLE]
+    assert (chair == 0).all()
+    assert len(np.unique(table)) == 1 and table[0] not in (0, -1)
+    assert out.left == 8 and out.new_instances == 1 and out.absorbed == 0
+
+
+def test_unlabelled_object_voxels_join_the_nearest_instance_of_their_class():
+    # two chairs touching in one chair component, seeds at both ends, the middle unlabelled
+    cls = [CHAIR] * 9
+    ins = [1, 1, -1, -1, -1, -1, -1, 2, 2]
+    keys, sem, out = run(cls, ins)
+    assert out.T.tolist() == [1, 1, 1, 1, 1, 2, 2, 2, 2] or out.T.tolist() == [1, 1, 1, 1, 2, 2, 2, 2, 2]
+    assert out.grown == 5
+
+
+def test_stuff_voxels_never_grow_into_an_instance():
+    cls = [FLOOR] * 5 + [CHAIR] * 3
+    ins = [-1] * 5 + [0] * 3
+    keys, sem, out = run(cls, ins)
+    assert (out.T[sem == FLOOR] == -1).all() and (out.T[sem == CHAIR] == 0).all()
+
+
+def test_fragment_joins_its_bigger_same_class_neighbour_only_below_the_ratio():
+    cls = [CHAIR] * 13
+    ins = [0] * 3 + [1] * 10
+    _, _, a = run(cls, ins, fragment_ratio=0.5)
+    assert len(np.unique(a.T)) == 1 and a.fragments_merged == 1
+    _, _, b = run(cls, ins, fragment_ratio=0.2)
+    assert len(np.unique(b.T)) == 2 and b.fragments_merged == 0
+
+
+def test_size_floor_and_paper_inputs_unchanged_when_everything_agrees():
+    cls = [CHAIR] * 5 + [-1] + [SOFA] * 30
+    ins = [0] * 5 + [-1] + [1] * 30
+    _, sem, out = run(cls, ins, min_voxels=10)
+    assert (out.T[sem == CHAIR] == -1).all() and (out.T[sem == SOFA] == 1).all()
+    assert out.absorbed == out.left == out.grown == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nearest_source_matches_breadth_first_search(seed):
+    rng = np.random.default_rng(seed)
+    ijk = np.unique(rng.integers(0, 6, size=(120, 3)), axis=0)
+    keys = np.sort(pack_keys(ijk))
+    lab = rng.integers(0, 2, len(keys))
+    comp = same_class_components(keys, lab)
+    src = rng.choice(len(keys), 6, replace=False)
+    got = nearest_source(len(keys), _edges(keys, comp), src)
+    # oracle: BFS hop distance from every source, over the same graph
+    r, c = _edges(keys, comp)
+    adj = [[] for _ in keys]
+    for x, y in zip(r.tolist(), c.tolist()):
+        adj[x].append(y)
+        adj[y].append(x)
+    dist = np.full((len(src), len(keys)), np.inf)
+    for i, s in enumerate(src.tolist()):
+        dist[i, s] = 0
+        frontier = [s]
+        while frontier:
+            nxt = []
+            for u in frontier:
+                for v in adj[u]:
+                    if dist[i, v] == np.inf:
+                        dist[i, v] = dist[i, u] + 1
+                        nxt.append(v)
+            frontier = nxt
+    best = dist.min(0)
+    reach = np.isfinite(best)
+    assert ((got >= 0) == reach).all(), f"seed {seed}"
+    pos = {int(s): i for i, s in enumerate(src.tolist())}
+    got_d = np.array([dist[pos[int(g)], v] if g >= 0 else np.inf for v, g in enumerate(got)])
+    assert np.array_equal(got_d[reach], best[reach]), f"seed {seed}"
+
+
+def test_absorb_fragments_smallest_first_chain():
+    # 2 + 5 + 20 in a row, one class: 2 < 0.5*5 joins 5 first, then 7 < 0.5*20 joins 20
+    keys, sem, T, F, C = line_grid([CHAIR] * 27, [0] * 2 + [1] * 5 + [2] * 20)
+    comp = same_class_components(keys, sem)
+    T2, merged = absorb_fragments(keys, comp, T, 0.5)
+    assert merged == 2 and len(np.unique(T2)) == 1
+
+
+def _views(kinds):
+    """Keyframes looking down +z at a row of voxels 1 m away: mask 1 over everything ("whole") or masks 1 and
+    2 meeting between voxel 9 and voxel 10 ("split")."""
+    from onlinepg_ti.io.frame import Intrinsics
+    from onlinepg_ti.panoptic.output import KeyframeView
+
+    K = Intrinsics(100.0, 100.0, 2.0, 8.0, 64, 16)
+    out = []
+    for kind in kinds:
+        mask = np.ones((16, 64), np.int32)
+        if kind == "split":
+            mask[:, 31:] = 2
+        out.append(KeyframeView(np.eye(4), K, 1, np.full((16, 64), 1.005, np.float32), mask))
+    return out
+
+
+@pytest.mark.parametrize("threshold, parts", [(0.3, 1), (0.4, 2)])
+def test_consensus_merge_joins_what_the_masks_hold_together(threshold, parts):
+    from onlinepg_ti.panoptic.output import consensus_merge
+
+    ijk = np.stack([np.arange(20), np.zeros(20, int), np.full(20, 33)], 1)
+    keys = pack_keys(ijk)
+    T = np.array([1] * 10 + [2] * 10)
+    comp = np.zeros(20, np.int64)
+    # one view in three keeps the two halves in one mask: consensus 1/3
+    T2, merged = consensus_merge(keys, comp, T, _views(["whole", "split", "split"]), 0.03, threshold)
+    assert len(np.unique(T2)) == parts and merged == 2 - parts
