@@ -155,3 +155,28 @@ def test_consensus_merge_joins_what_the_masks_hold_together(threshold, parts):
     # one view in three keeps the two halves in one mask: consensus 1/3
     T2, merged = consensus_merge(keys, comp, T, _views(["whole", "split", "split"]), 0.03, threshold)
     assert len(np.unique(T2)) == parts and merged == 2 - parts
+
+
+def test_checkpoint_keeps_the_keyframe_views(tmp_path):
+    """The views ``fusion.consensus`` reads are part of a run's state: a resumed run merges as an unbroken one."""
+    from onlinepg_ti.config import load_config
+    from onlinepg_ti.io.frame import Intrinsics
+    from onlinepg_ti.panoptic.global_map import GlobalMap
+    from onlinepg_ti.panoptic.output import KeyframeView
+    from onlinepg_ti.pipeline import _Loop, load_checkpoint, save_checkpoint
+
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    cfg = load_config()
+    views = {k: KeyframeView(np.eye(4) + rng.normal(size=(4, 4)), Intrinsics(500.0 + k, 501.0, 320.5, 240.5, 640, 480), 4,
+                             rng.random((120, 160)).astype(np.float32), rng.integers(0, 9, (120, 160)).astype(np.int32))
+             for k in (0, 20, 40)}
+    path = tmp_path / "checkpoint.npz"
+    save_checkpoint(path, cfg, _Loop(next_step=3), 1.0, GlobalMap(0.03), None, views=views)
+    back: dict = {}
+    load_checkpoint(path, cfg, None, GlobalMap(0.03), None, views=back)
+    assert list(back) == list(views), seed
+    for k, v in views.items():
+        b = back[k]
+        assert np.array_equal(b.pose, v.pose) and b.intrinsics == v.intrinsics and b.vis_stride == v.vis_stride, seed
+        assert np.array_equal(b.depth_small, v.depth_small) and np.array_equal(b.mask_small, v.mask_small), seed
