@@ -4,12 +4,13 @@
     python tools/make_results.py [--work runs/results] [--dim 512] [--seeds 0 1 2] [--fresh]
 
 It synthesises the benchmark scenes (reusing ones already rendered with the same options unless --fresh),
-runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 4.5 hours
+runs ``onlinepg-ti run`` on each, evaluates, and writes the tables with the machine and date. About 6 hours
 on 2 CPU cores with the defaults (the stamps of the 2026-12 results, 2-core Xeon and EPYC VMs): the mapping
 section about 70 min, most of it the 1000-frame apartment; the frames-between-keyframes section about 45; the
 keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
 runs about 14-21; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
-section, the full system and its ablations, about 21; the repeated speed runs about 13; the archs section
+section (128 runs: the defaults, the paper-exact mode, the reference and the ablations on 10 seeds of two
+presets, with the scenes' synthesis about 70 more) about 36; the repeated speed runs about 13; the archs section
 35-50, its Vulkan runs going through Mesa's software driver where no GPU is present; the rest about 15
 together.
 """
@@ -939,101 +940,153 @@ def clustering_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), {"runs": rows, "bench": bench}
 
 
-PANOPTIC_VARIANTS = [  # (name, what it is, --set options): the paper's Tables 1-3 and Fig. 6
-    ("full", "OnlinePG (bidirectional matching, feature grid, clustering)", []),
-    ("reference", "reference fusion baseline (no masks: same-class components)", ["fusion.method=reference"]),
-    ("nn", "Table 2 #1: NN matching on M_l->g", ["matching.mode=nn"]),
-    ("forward", "Table 2 #2: forward matching only", ["matching.mode=forward"]),
-    ("backward", "Table 2 #3: backward matching only", ["matching.mode=backward"]),
-    ("no_clustering", "Table 3 #1: w/o segment clustering", ["clustering.enabled=false"]),
-    ("no_feature_grid", "Table 3 #2: w/o feature grid (one feature per instance)", ["fusion.feature_grid=false"]),
-    ("no_class_split", "outputs: instances keep voxels of other classes", ["fusion.split_instances=none"]),
-    ("visible_overlap", "option: eq. 4 terms only from views where the segment is visible",
-     ["clustering.overlap_visible_only=true"]),
-    ("z_all_voxels", "option: z of eq. 10 over all of an instance's voxels (default: 512 evenly spaced)",
-     ["matching.feature_samples=0"]),
+PANOPTIC_PRESETS = {  # preset -> (scene, noise, camera): docs/benchmark.md
+    "realistic": ("room", "realistic", "scannet"),
+    "hard": ("cluttered", "hard", "replica"),
+}
+PANOPTIC_DEV_SEEDS = (0, 1, 2, 3, 4)  # the instance layer was developed on these ...
+PANOPTIC_HELD_OUT = (5, 6, 7, 8, 9)  # ... and is reported on these too
+PANOPTIC_VARIANTS = [  # (name, what it is, run options, on the dev seeds too)
+    ("default", "**onlinepg-ti defaults** (completed instances, `panoptic/output.py`)", [], True),
+    ("paper", "paper-exact (`--config paper.yaml`: the fused instances, one class each)", ["--config", "paper.yaml"], True),
+    ("reference", "reference fusion (no masks: same-class components)", ["--set", "fusion.method=reference"], True),
+    ("nn", "Table 2 #1: NN matching on M_l->g", ["--set", "matching.mode=nn"], False),
+    ("forward", "Table 2 #2: forward matching only", ["--set", "matching.mode=forward"], False),
+    ("backward", "Table 2 #3: backward matching only", ["--set", "matching.mode=backward"], False),
+    ("no_clustering", "Table 3 #1: w/o segment clustering", ["--set", "clustering.enabled=false"], False),
+    ("no_feature_grid", "Table 3 #2: w/o feature grid (one feature per instance)", ["--set", "fusion.feature_grid=false"], False),
+    ("no_consensus", "defaults w/o the view-consensus merge (`fusion.consensus=0`)", ["--set", "fusion.consensus=0"], False),
 ]
-VOXEL_SIZES = (0.02, 0.05)  # Fig. 6 (right), besides the default 0.03
+DIAG_KEYS = ("labelled_share", "split", "merged", "merges", "unlabelled", "matched", "gt_instances")
 
 
-def _panoptic_run(scene: Path, run: Path, sets) -> dict:
-    args = ["run", scene, "--out", run, "--set", "mapping.enabled=false"]  # the grids do not use the Gaussians
-    for o in sets:
-        args += ["--set", o]
+def scene_path(work: Path, scene: str, noise: str, seed: int, dim: int, camera: str = "scannet") -> Path:
+    cam = "" if camera == "scannet" else f"_{camera}"
+    return work / "scenes" / f"{scene}_{noise}{cam}_s{seed}_d{dim}"
+
+
+def ensure_camera_scene(work: Path, scene: str, noise: str, seed: int, dim: int, camera: str, fresh: bool) -> Path:
+    out = scene_path(work, scene, noise, seed, dim, camera)
+    meta = out / "scene.json"
+    if not fresh and meta.exists():
+        o = json.loads(meta.read_text())["summary"]["options"]
+        if (o["dim"], o["noise"], o["scene"], o.get("camera", "scannet")) == (dim, noise, scene, camera):
+            return out
+    cli("synth", out, "--scene", scene, "--noise", noise, "--seed", seed, "--dim", dim, "--camera", camera)
+    return out
+
+
+def _panoptic_run(scene: Path, run: Path, opts, mapping: bool = False) -> dict:
+    args = ["run", scene, "--out", run, *([] if mapping else ["--set", "mapping.enabled=false"]), *opts]
     cli(*args)
     m = next(iter(json.loads((run / "metrics.json").read_text())["scenes"].values()))
     t = json.loads((run / "timings.json").read_text())
     row = {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
-    row.update(wall_s=t["wall_s"], rss=t["peak_rss_mb"], stages=t["stages_s"])
-    if (run / "windows.json").exists() and t.get("fusion") == "onlinepg":
-        w = json.loads((run / "windows.json").read_text())
-        warm = w[1:] or w  # the first window also compiles the kernels
-        row["fuse_ms"] = 1000 * sum(r["fuse_s"] for r in warm) / len(warm)
-        row["fuse_ms_max"] = 1000 * max(r["fuse_s"] for r in warm)
-        row["matched"] = sum(r["matched"] for r in w[1:])
-        row["new"] = sum(r["new_instances"] for r in w[1:])
+    row["instances"] = {k: m["instances"]["totals"].get(k) for k in DIAG_KEYS}
+    row.update(wall_s=t["wall_s"], stages=t["stages_s"], windows=t.get("windows"),
+               cluster_s_per_window=t.get("cluster_s_per_window"), fuse_s_per_window=t.get("fuse_s_per_window"))
+    (run / "grid.npz").unlink(missing_ok=True)  # hundreds of MB per run; the metrics are kept
     return row
 
 
-def panoptic_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
-    """Issue 6: the full system against the reference fusion and each ablation (paper Tables 1-3, Fig. 6)."""
-    bench = [("realistic", s) for s in seeds] + [("harsh", seeds[0])]
-    rows = []
-    for noise, seed in bench:
-        scene, _ = ensure_scene(work, "room", noise, seed, dim, fresh)
-        for name, _, sets in PANOPTIC_VARIANTS:
-            run = work / "runs" / f"panoptic_{name}_{scene.name}"
-            rows.append(dict(variant=name, noise=noise, seed=seed, **_panoptic_run(scene, run, sets)))
-    for seed in seeds:  # the clean oracle: the issue's targets
-        scene, _ = ensure_scene(work, "room", "clean", seed, dim, fresh)
-        for name in ("full", "reference"):
-            sets = next(v[2] for v in PANOPTIC_VARIANTS if v[0] == name)
-            run = work / "runs" / f"panoptic_{name}_{scene.name}"
-            rows.append(dict(variant=name, noise="clean", seed=seed, **_panoptic_run(scene, run, sets)))
-    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
-    for vs in VOXEL_SIZES:
-        run = work / "runs" / f"panoptic_voxel{vs}_{scene.name}"
-        rows.append(dict(variant=f"voxel {vs}", noise="realistic", seed=seeds[0],
-                         **_panoptic_run(scene, run, [f"grid.voxel_size={vs}"])))
+def _parallel(jobs, fn):
+    """Run ``fn(*job)`` over ``jobs`` on as many workers as cores (each is a CLI subprocess)."""
+    from concurrent.futures import ThreadPoolExecutor
 
-    def mean(variant, noises, key):
-        vals = [r[key] for r in rows if r["variant"] == variant and r["noise"] in noises]
-        return sum(vals) / len(vals) if vals else float("nan")
+    with ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1))) as pool:
+        return list(pool.map(lambda j: fn(*j), jobs))
 
-    desc = {v[0]: v[1] for v in PANOPTIC_VARIANTS}
-    lines = ["## Panoptic mapping: the full system, the baseline and the ablations (issue 6)", "",
-             "`onlinepg-ti run` with `mapping.enabled=false` (the grids, and so every metric, do not depend on the "
-             "Gaussians; the mapping section runs the whole system with them) on the `room` scenes (300 frames, "
-             f"15 keyframes, 3 windows, D = {dim}). Metrics in percent on the GT points (DATA.md §5). "
-             "*realistic* = mean over seeds " + ", ".join(map(str, seeds)) + f"; *harsh* = seed {seeds[0]}.", "",
-             "| variant | realistic mIoU | mAcc | PRQ(T) | PRQ(S) | PRQ(T)+PRQ(S) | harsh PRQ(T) | harsh PRQ(S) |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, _, _ in PANOPTIC_VARIANTS:
-        r = {k: mean(name, ("realistic",), k) for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
-        h = {k: mean(name, ("harsh",), k) for k in ("PRQ_T", "PRQ_S")}
-        lines.append(f"| {desc[name]} | {r['mIoU']:.2f} | {r['mAcc']:.2f} | {r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} | "
-                     f"{r['PRQ_T'] + r['PRQ_S']:.2f} | {h['PRQ_T']:.2f} | {h['PRQ_S']:.2f} |")
-    lines += ["", "Per scene:", "", "| variant | priors | seed | mIoU | mAcc | PRQ(T) | PRQ(S) |", "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['variant']} | {r['noise']} | {r['seed']} | {r['mIoU']:.2f} | {r['mAcc']:.2f} | "
-                     f"{r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} |")
-    full = [r for r in rows if r["variant"] == "full" and "fuse_ms" in r]
-    lines += ["", "Clean priors (the oracle; issue targets mIoU >= 95, PRQ(T) >= 85, PRQ(S) >= 90): full system "
-              f"mIoU {mean('full', ('clean',), 'mIoU'):.2f}, PRQ(T) {mean('full', ('clean',), 'PRQ_T'):.2f}, "
-              f"PRQ(S) {mean('full', ('clean',), 'PRQ_S'):.2f}; reference fusion "
-              f"{mean('reference', ('clean',), 'mIoU'):.2f} / {mean('reference', ('clean',), 'PRQ_T'):.2f} / "
-              f"{mean('reference', ('clean',), 'PRQ_S'):.2f} (mean over seeds).", "",
-              "Local-to-global fusion in these runs (stage #4 as `timings.json` counts it: matching, the eq. 12-15 "
-              "update, and writing the outputs at the end): "
-              f"{sum(r['stages']['fuse'] for r in full) / len(full):.1f} s per run (3 windows) on average; later "
-              f"windows matched {sum(r['matched'] for r in full)} local instances to global ones and added "
-              f"{sum(r['new'] for r in full)} new over the {len(full)} full runs. Per window, warm, see the fusion "
-              "benchmark below.",
-              "", "Voxel size (Fig. 6 right; realistic seed " + str(seeds[0]) + "):", "",
-              "| voxel (m) | mIoU | PRQ(T) | PRQ(S) | run wall (s) | peak RSS (MB) |", "|---|---|---|---|---|---|"]
-    full0 = next(r for r in rows if r["variant"] == "full" and r["noise"] == "realistic" and r["seed"] == seeds[0])
-    for vs, r in [(0.03, full0)] + [(vs, next(x for x in rows if x["variant"] == f"voxel {vs}")) for vs in VOXEL_SIZES]:
-        lines.append(f"| {vs} | {r['mIoU']:.2f} | {r['PRQ_T']:.2f} | {r['PRQ_S']:.2f} | {r['wall_s']:.1f} | {r['rss']:.0f} |")
+
+def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 29: the default instance layer against the paper-exact mode, the reference fusion and the paper's
+    ablations, on the realistic and hard presets, dev and held-out seeds; per-instance diagnostics; clean
+    priors; the stage shares of a default run with mapping."""
+    import statistics
+
+    seeds = PANOPTIC_DEV_SEEDS + PANOPTIC_HELD_OUT
+    scenes = {(p, sd): (p, *PANOPTIC_PRESETS[p], sd) for p in PANOPTIC_PRESETS for sd in seeds}
+    clean = [("clean", "room", "clean", "scannet", sd) for sd in PANOPTIC_HELD_OUT[:2]]
+    paths = dict(zip(list(scenes) + [("clean", c[4]) for c in clean],
+                     _parallel([(work, sc, nz, sd, dim, cam, fresh) for _, sc, nz, cam, sd in list(scenes.values()) + clean],
+                               ensure_camera_scene)))
+    jobs = []
+    for (preset, sd), scene in paths.items():
+        for name, _, opts, dev in PANOPTIC_VARIANTS:
+            if preset == "clean" and name not in ("default", "paper", "reference"):
+                continue
+            if preset != "clean" and sd in PANOPTIC_DEV_SEEDS and not dev:
+                continue
+            jobs.append((name, preset, sd, scene, opts, False))
+    for preset in PANOPTIC_PRESETS:  # the whole system, Gaussians included: the stage shares
+        jobs.append(("default_mapping", preset, PANOPTIC_HELD_OUT[0], paths[(preset, PANOPTIC_HELD_OUT[0])], [], True))
+
+    def one(name, preset, sd, scene, opts, mapping):
+        run = work / "runs" / f"panoptic_{name}_{scene.name}"
+        return dict(variant=name, preset=preset, seed=sd, **_panoptic_run(scene, run, opts, mapping))
+
+    rows = _parallel(jobs, one)
+
+    def pick(variant, preset, seed_set):
+        return [r for r in rows if r["variant"] == variant and r["preset"] == preset and r["seed"] in seed_set]
+
+    def ms(variant, preset, key, seed_set=PANOPTIC_HELD_OUT):
+        v = [r[key] for r in pick(variant, preset, seed_set)]
+        if not v:
+            return "-"
+        return f"{statistics.mean(v):.1f} ± {statistics.pstdev(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}"
+
+    presets = list(PANOPTIC_PRESETS)
+    lines = ["## Panoptic mapping: the instance layer, the paper-exact mode, the baseline and the ablations (issue 29)", "",
+             "`onlinepg-ti run` with `mapping.enabled=false` (the grids do not use the Gaussians) on two presets "
+             "(docs/benchmark.md): *realistic* (the `room` scene, ScanNet camera) and *hard* (the `cluttered` scene: "
+             "rows of touching objects, objects on objects; Replica's camera; CropFormer/LSeg-like noise), 300 "
+             f"frames, 15 keyframes, D = {dim}. Metrics in percent on the GT points (DATA.md §5), mean ± spread "
+             "(population std) over the held-out seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT)) +
+             "; *dev* = mean over seeds " + ", ".join(map(str, PANOPTIC_DEV_SEEDS)) +
+             ", on which the instance layer was developed. Ablations are the defaults with one option changed.", "",
+             "| variant | " + " | ".join(f"{p} mIoU | {p} PRQ(T) | {p} PRQ(S) | {p} dev PRQ(T)" for p in presets) + " |",
+             "|---|" + "---|---|---|---|" * len(presets)]
+    for name, desc, _, _ in PANOPTIC_VARIANTS:
+        cells = []
+        for p in presets:
+            cells += [ms(name, p, "mIoU"), ms(name, p, "PRQ_T"), ms(name, p, "PRQ_S"),
+                      ms(name, p, "PRQ_T", PANOPTIC_DEV_SEEDS)]
+        lines.append(f"| {desc} | " + " | ".join(cells) + " |")
+
+    def diag(variant, preset):
+        rs = pick(variant, preset, PANOPTIC_HELD_OUT)
+        tot = {k: sum(r["instances"][k] for r in rs) for k in DIAG_KEYS if k != "labelled_share"}
+        lab = statistics.mean(r["instances"]["labelled_share"] for r in rs)
+        return (f"{100 * lab:.0f} % | {tot['split']} | {tot['merged']} ({tot['merges']}) | {tot['unlabelled']} | "
+                f"{tot['matched']} / {tot['gt_instances']}")
+
+    lines += ["", "Per-instance diagnostics (`onlinepg-ti eval --instances`), summed over the held-out seeds: GT object "
+              "points (with a voxel within 5 cm) that carry an instance; GT objects split (two or more predicted "
+              "instances holding >= 10 % each); GT objects merged (a predicted instance holds >= 10 % of two or more "
+              "of them; in brackets, such predicted instances); GT objects no instance holds 10 % of; GT objects "
+              "PRQ matched (IoU > 0.25, class and instance).", "",
+              "| variant | preset | labelled | split | merged (merging instances) | unlabelled | matched |",
+              "|---|---|---|---|---|---|---|"]
+    for name in ("default", "paper", "reference", "no_consensus"):
+        for p in presets:
+            if pick(name, p, PANOPTIC_HELD_OUT):
+                lines.append(f"| {name} | {p} | {diag(name, p)} |")
+    cl = lambda v, k: ms(v, "clean", k, PANOPTIC_HELD_OUT)
+    lines += ["", "Clean priors (the oracle: the `room` scene, seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT[:2])) +
+              "; targets mIoU >= 95, PRQ(T) >= 90, PRQ(S) >= 90): "
+              + "; ".join(f"{v} {cl(v, 'mIoU')} / {cl(v, 'PRQ_T')} / {cl(v, 'PRQ_S')}" for v in ("default", "paper", "reference")) + ".", ""]
+    lines += ["The whole system with mapping (`onlinepg-ti run SCENE`, defaults, seed " + str(PANOPTIC_HELD_OUT[0]) +
+              "): seconds per stage and the share of clustering + fusion (fusion includes the output layer at the "
+              "end) in the run's wall time.", "",
+              "| preset | wall (s) | preprocess | optimize | cluster | fuse | cluster + fuse share | PRQ(T) | mIoU |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for p in presets:
+        for r in pick("default_mapping", p, PANOPTIC_HELD_OUT[:1]):
+            st = r["stages"]
+            share = 100 * (st.get("cluster", 0) + st.get("fuse", 0)) / r["wall_s"]
+            lines.append(f"| {p} | {r['wall_s']:.0f} | {st.get('preprocess', 0):.1f} | {st.get('optimize', 0):.1f} | "
+                         f"{st.get('cluster', 0):.1f} | {st.get('fuse', 0):.1f} | {share:.1f} % | {r['PRQ_T']:.1f} | "
+                         f"{r['mIoU']:.1f} |")
     lines.append("")
     return "\n".join(lines), rows
 
@@ -1290,6 +1343,29 @@ SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride
             "clustering", "panoptic", "fusion", "query")
 
 
+def headline(parts: Path) -> list:
+    """The table RESULTS.md opens with: the panoptic section's held-out means of the defaults, the paper-exact
+    mode and the mask-free reference (from docs/results/panoptic.json, so it moves only with that section)."""
+    import statistics
+
+    path = parts / "panoptic.json"
+    if not path.exists():
+        return []
+    rows = [r for r in json.loads(path.read_text()) if r["seed"] in PANOPTIC_HELD_OUT]
+    out = ["Headline: panoptic metrics (%) of `onlinepg-ti run` on the synthetic benchmark's held-out seeds "
+           + ", ".join(map(str, PANOPTIC_HELD_OUT)) + " (mean; the panoptic section below has the spread, the "
+           "ablations and the dev seeds).", "",
+           "| method | " + " | ".join(f"{p} mIoU | {p} PRQ(T) | {p} PRQ(S)" for p in PANOPTIC_PRESETS) + " |",
+           "|---|" + "---|---|---|" * len(PANOPTIC_PRESETS)]
+    for name, desc, _, _ in PANOPTIC_VARIANTS[:3]:
+        cells = []
+        for p in PANOPTIC_PRESETS:
+            rs = [r for r in rows if r["variant"] == name and r["preset"] == p]
+            cells += [f"{statistics.mean(r[k] for r in rs):.1f}" if rs else "-" for k in ("mIoU", "PRQ_T", "PRQ_S")]
+        out.append(f"| {desc} | " + " | ".join(cells) + " |")
+    return out + [""]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default=str(ROOT / "runs" / "results"))
@@ -1331,7 +1407,7 @@ def main() -> int:
         elif name == "clustering":
             md, rows = clustering_section(work, args.dim, args.seeds, args.fresh)
         elif name == "panoptic":
-            md, rows = panoptic_section(work, args.dim, args.seeds, args.fresh)
+            md, rows = panoptic_section(work, args.dim, args.fresh)
         elif name == "fusion":
             md, rows = fusion_section(work, args.dim, args.seeds, args.fresh)
         elif name == "query":
@@ -1347,6 +1423,7 @@ def main() -> int:
             "deterministic for a seed on one machine and package set; across machines they can move in the last "
             "digits (a map's size by a few Gaussians in 90,000), and the same VM's speed drifts between sessions by "
             "tens of percent, so compare times only within one section.", ""]
+    head += headline(parts)
     body = [(parts / f"{name}.md").read_text() for name in SECTIONS if (parts / f"{name}.md").exists()]
     Path(args.out).write_text("\n".join(head) + "\n" + "\n".join(body))
     print(f"wrote {args.out} ({', '.join(args.sections) or 'none'} regenerated)")
