@@ -3,6 +3,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,6 +109,29 @@ def test_bad_features_error_names_file_and_keeps_work(clean_small, tmp_path, cap
     code, _, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY,
                             "--set", "input.bad_priors=skip"], capsys)
     assert code == 0 and "20.npy" in err and not (out / "PARTIAL.json").exists()
+
+
+def test_degraded_keyframes_are_named(clean_small, tmp_path, capsys):
+    """A keyframe without priors, one with a mask but no features, one whose bad prior is skipped: each a
+    warning naming its file, a row of timings.json's ``degraded`` and a count in the summary line."""
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    pri = scene / "priors"
+    (pri / "masks" / "10.png").unlink()
+    next((pri / "features").glob("10.np*")).unlink()
+    next((pri / "features").glob("25.np*")).unlink()
+    f = np.load(pri / "features" / "20.npy")
+    f[0, 0, 0] = np.inf
+    np.save(pri / "features" / "20.npy", f)
+    out = tmp_path / "run"
+    code, text, err = run_cli(["run", scene, "--out", out, "--set", "mapping.keyframe_every=5", *FUSION_ONLY,
+                               "--set", "input.bad_priors=skip"], capsys)
+    assert code == 0, err
+    rows = json.loads((out / "timings.json").read_text())["degraded"]
+    assert [(r["frame"], Path(r["file"]).name) for r in rows] == [(10, "10.png"), (20, "20.npy"), (25, "25.npy")]
+    assert "no priors" in rows[0]["reason"] and "bad prior" in rows[1]["reason"] and "without features" in rows[2]["reason"]
+    assert all(f"frame {r['frame']} degraded: {r['file']}" in err for r in rows), err
+    assert "(5 with priors, 3 degraded frames)" in text and "degraded: 10 (10.png: no priors" in text, text
 
 
 def test_feature_dimension_change_is_an_error(clean_small, tmp_path, capsys):

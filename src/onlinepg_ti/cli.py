@@ -306,9 +306,14 @@ def cmd_run(args, cfg: Config) -> int:
                   checkpoint_every=args.checkpoint_every, resume=args.resume)
     t = res.timings
     gauss = f", {t['gaussians']} Gaussians" if "gaussians" in t else ""
-    print(f"{res.frames} frames, {res.keyframes} keyframes ({res.keyframes_with_priors} with priors), "
+    deg = f", {len(res.degraded)} degraded frames" if res.degraded else ""
+    print(f"{res.frames} frames, {res.keyframes} keyframes ({res.keyframes_with_priors} with priors{deg}), "
           f"{res.voxels} voxels, {res.instances} instances{gauss} in {t['wall_s']:.1f} s "
           f"({t['fps']:.2f} FPS, arch {arch})")
+    if res.degraded:  # each was a warning as it happened; the list is timings.json's "degraded"
+        shown = "; ".join(f"{d['frame']} ({Path(d['file']).name}: {d['reason']})" for d in res.degraded[:3])
+        more = f"; {len(res.degraded) - 3} more" if len(res.degraded) > 3 else ""
+        print(f"degraded: {shown}{more} (all in timings.json)")
     if res.quality:
         q = res.quality
         for name in ("keyframes", "non_keyframes"):

@@ -55,6 +55,7 @@ class RunResult:
     partial: bool = False
     warnings: list = field(default_factory=list)
     quality: Optional[dict] = None
+    degraded: list = field(default_factory=list)  # timings.json's ``degraded``
 
 
 def gap_frames(keyframe: int, keyframe_every: int, insert_every: int, n_frames: int) -> List[int]:
@@ -117,6 +118,13 @@ class _Loop:
     # tile-Gaussian pairs per render, renders, Gaussians behind a view's observed depth (mean over its views),
     # seconds of the optimisation in its map-wide steps (MapperStats.map_wide_s)
     kf_times: List[List[float]] = field(default_factory=list)
+    # frames mapped with less than they should have (no priors, half of them, skipped): frame, file, reason
+    degraded: List[dict] = field(default_factory=list)
+
+    def degrade(self, frame: int, path, reason: str) -> None:
+        """Name a degraded frame: a warning now, a row of ``timings.json``'s ``degraded`` at the end."""
+        log.warning("frame %d degraded: %s: %s", frame, path, reason)
+        self.degraded.append({"frame": int(frame), "file": str(path), "reason": reason})
 
 
 def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, mapper, local=None,
@@ -141,6 +149,7 @@ def save_checkpoint(path: Path, cfg: Config, loop: _Loop, wall: float, fusion, m
     d["loop/stages"] = np.array([loop.stages[s] for s in STAGES], np.float64)
     d["loop/wall"] = np.array(wall, np.float64)
     d["loop/warnings"] = np.array(loop.warnings, dtype=str)
+    d["loop/degraded"] = np.array(json.dumps(loop.degraded))
     d["loop/kf_times"] = np.array(loop.kf_times, np.float64).reshape(-1, KF_TIME_COLUMNS)
     d["config"] = np.array(_config_text(cfg))
     write_npz(path, **d)
@@ -186,33 +195,48 @@ def load_checkpoint(path: Path, cfg: Config, seq, fusion, mapper, local=None,
     loop = _Loop(int(ints[0]), int(ints[1]), int(ints[2]), float(d["loop/wall"]))
     loop.stages = {s: float(v) for s, v in zip(STAGES, d["loop/stages"])}
     loop.warnings = [str(w) for w in d["loop/warnings"]]
+    loop.degraded = json.loads(str(d["loop/degraded"])) if "loop/degraded" in d else []
     kt = d["loop/kf_times"]  # older checkpoints have fewer columns; the missing ones read as unknown (-1)
     loop.kf_times = np.pad(kt, ((0, 0), (0, KF_TIME_COLUMNS - kt.shape[1])), constant_values=-1).tolist()
     return loop
 
 
-def _load_or_skip(seq, i: int, kind: str, warnings: List[str]):
-    """Frame ``i``, or None (with a warning logged and kept) if it cannot be read or has no valid depth."""
+def _load_or_skip(seq, i: int, kind: str, loop: _Loop):
+    """Frame ``i``, or None (named in ``loop.degraded``) if it cannot be read or has no valid depth."""
     try:
         frame = seq.load(i)
     except DataError as exc:
-        log.warning("skipping %s %s: %s", kind, seq.refs[i].stem, exc)
-        warnings.append(str(exc))
+        loop.warnings.append(str(exc))
+        loop.degrade(i, exc.path or seq.refs[i].depth, f"{kind} skipped: {exc.problem}")
         return None
     if not np.any(frame.depth > 0):
-        log.warning("skipping %s %s: no valid depth", kind, frame.stem)
-        warnings.append(f"{seq.refs[i].depth}: no valid depth")
+        loop.warnings.append(f"{seq.refs[i].depth}: no valid depth")
+        loop.degrade(i, seq.refs[i].depth, f"{kind} skipped: no valid depth")
         return None
     return frame
 
 
-def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, warnings: List[str]) -> float:
+def _check_priors(loop: _Loop, frame, pri, priors: PriorsReader) -> None:
+    """Name a keyframe that gets less than both priors from a folder that has priors (``loop.degraded``)."""
+    stem = frame.stem
+    if pri is None:
+        loop.degrade(frame.index, priors.root / "masks" / f"{stem}.png",
+                     "no priors (no mask, no features): mapped for geometry only")
+    elif pri.masks is None:
+        loop.degrade(frame.index, priors.root / "masks" / f"{stem}.png",
+                     "features without a mask: no segments from this keyframe")
+    elif pri.dim is None:
+        loop.degrade(frame.index, priors.root / "features" / f"{stem}.npy",
+                     "mask without features: its segments get no language features")
+
+
+def _insert_gap_frames(seq, mapper, keyframe: int, cfg: Config, loop: _Loop) -> float:
     """Stage #1 for the ``gap_frames`` after ``keyframe`` (``mapping.insert_every``): each inserts what the map
     misses. A frame that fails to load or has no valid depth is skipped with a warning. Returns the seconds."""
     t0 = time.perf_counter()
     m = cfg.mapping
     for j in gap_frames(keyframe, m.keyframe_every, m.insert_every, len(seq)):
-        f = _load_or_skip(seq, j, "frame", warnings)
+        f = _load_or_skip(seq, j, "frame", loop)
         if f is not None:
             mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics, f.index, f.stem)
     return time.perf_counter() - t0
@@ -362,22 +386,25 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     for step in range(loop.next_step, len(kf_idx)):
         i = kf_idx[step]
         t0 = time.perf_counter()
-        frame = _load_or_skip(seq, i, "keyframe", warnings)
+        frame = _load_or_skip(seq, i, "keyframe", loop)
         if frame is not None:
             H, W = frame.depth.shape
+            named = False  # the keyframe's degradation is named already
             try:
                 pri = priors.read(frame.stem, H, W) if priors.exists else None
             except DataError as exc:
                 if cfg.input.bad_priors == "skip":
-                    log.warning("keyframe %s mapped for geometry only: %s", frame.stem, exc)
                     warnings.append(str(exc))
-                    pri = None
+                    loop.degrade(frame.index, exc.path, f"bad prior skipped ({exc.problem}): mapped for geometry only")
+                    pri, named = None, True
                 else:
                     error = exc
                     if checkpoint_every:  # resume retries this keyframe once the prior is fixed
                         save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
                                         fusion, mapper, local, views)
                     break
+            if priors.exists and not named:
+                _check_priors(loop, frame, pri, priors)
             t_ins = time.perf_counter()
             if mapper is not None:
                 mapper.add_keyframe(frame.index, frame.stem, frame.rgb, frame.depth, frame.pose, frame.intrinsics,
@@ -404,7 +431,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
         if mapper is not None and cfg.mapping.insert_every > 0:
-            stages["preprocess"] += _insert_gap_frames(seq, mapper, i, cfg, warnings)
+            stages["preprocess"] += _insert_gap_frames(seq, mapper, i, cfg, loop)
         loop.next_step = step + 1
         elapsed = loop.wall_before + time.perf_counter() - t_start
         if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
@@ -454,7 +481,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
         "stages_s": {k: round(v, 3) for k, v in stages.items()},
         "stages_run": [st for st, on in (("preprocess", True), ("optimize", mapper is not None),
                                          ("cluster", local is not None), ("fuse", True)) if on],
-        "fusion": method, "partial": error is not None,
+        "fusion": method, "partial": error is not None, "degraded": loop.degraded,
     }
     if local is not None and local.windows:
         timings["windows"] = len(local.windows)
@@ -482,7 +509,8 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
                                    for r in loop.kf_times]
     write_json(out_dir / "timings.json", timings)
     result = RunResult(out_dir, int(frames_done), n_kf, n_kf_priors, len(grid.coords),
-                       len(instances), timings, partial=error is not None, warnings=warnings)
+                       len(instances), timings, partial=error is not None, warnings=warnings,
+                       degraded=loop.degraded)
     if error is not None:
         write_json(out_dir / "PARTIAL.json", {"error": str(error), "keyframes_fused": n_kf})
         raise error
