@@ -1040,7 +1040,7 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
              "`onlinepg-ti run` with `mapping.enabled=false` (the grids do not use the Gaussians) on two presets "
              "(docs/benchmark.md): *realistic* (the `room` scene, ScanNet camera) and *hard* (the `cluttered` scene: "
              "rows of touching objects, objects on objects; Replica's camera; CropFormer/LSeg-like noise), 300 "
-             f"frames, 15 keyframes, D = {dim}. Metrics in percent on the GT points (DATA.md §5), mean ± spread "
+             f"frames, 15 keyframes, D = {dim}. Metrics in percent on the GT points (docs/data.md, Evaluation), mean ± spread "
              "(population std) over the held-out seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT)) +
              "; *dev* = mean over seeds " + ", ".join(map(str, PANOPTIC_DEV_SEEDS)) +
              ", on which the instance layer was developed. Ablations are the defaults with one option changed.", "",
