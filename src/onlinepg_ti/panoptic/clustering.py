@@ -112,30 +112,41 @@ def count_overlaps(segments: Sequence[Segment]) -> np.ndarray:
     return up + up.T
 
 
-def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObservation], cfg: ClusterConfig):
-    """Per segment and window keyframe: visible voxel count ``vis`` (S, K) and the containing mask (S, K)."""
+def mask_histograms(units: Sequence[np.ndarray], views: Sequence, voxel_size: float, occlusion_abs: float,
+                    occlusion_rel: float):
+    """Per unit (sorted voxel keys) and keyframe view (pose, intrinsics, vis_stride, depth_small, mask_small):
+    visible voxels ``vis`` (U, K) and how many of them fall in each of the view's compact masks ``hist``
+    (U, K, n_mask), by the visibility kernel."""
     from onlinepg_ti.kernels.visibility import visibility_kernel
 
-    S, K = len(segments), len(obs)
-    vis = np.zeros((S, K), np.int32)
-    contain = np.full((S, K), -1, np.int32)
-    if S == 0 or K == 0:
-        return vis, contain
-    centers = np.concatenate([voxel_centers(s.keys, cfg.voxel_size) for s in segments])
-    seg = np.repeat(np.arange(S, dtype=np.int32), [len(s.keys) for s in segments])
+    U, K = len(units), len(views)
+    centers = np.concatenate([voxel_centers(u, voxel_size) for u in units])
+    seg = np.repeat(np.arange(U, dtype=np.int32), [len(u) for u in units])
     w2c = np.zeros((K, 3, 4), np.float32)
     intr = np.zeros((K, 4), np.float32)
-    for k, o in enumerate(obs):
+    for k, o in enumerate(views):
         R = o.pose[:3, :3].T
         w2c[k, :, :3], w2c[k, :, 3] = R, -R @ o.pose[:3, 3]
         s = o.vis_stride
         intr[k] = (o.intrinsics.fx / s, o.intrinsics.fy / s, o.intrinsics.cx / s, o.intrinsics.cy / s)
-    depth = np.ascontiguousarray(np.stack([o.depth_small for o in obs]), np.float32)
-    masks = np.ascontiguousarray(np.stack([o.mask_small for o in obs]), np.int32)
+    depth = np.ascontiguousarray(np.stack([o.depth_small for o in views]), np.float32)
+    masks = np.ascontiguousarray(np.stack([o.mask_small for o in views]), np.int32)
     n_mask = int(masks.max()) + 1
-    hist = np.zeros(S * K * n_mask, np.int32)
-    visibility_kernel(centers, seg, w2c, intr, depth, masks, cfg.occlusion_abs, cfg.occlusion_rel, n_mask, vis, hist)
-    hist = hist.reshape(S, K, n_mask)
+    vis = np.zeros((U, K), np.int32)
+    hist = np.zeros(U * K * n_mask, np.int32)
+    visibility_kernel(centers, seg, w2c, intr, depth, masks, occlusion_abs, occlusion_rel, n_mask, vis, hist)
+    return vis, hist.reshape(U, K, n_mask)
+
+
+def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObservation], cfg: ClusterConfig):
+    """Per segment and window keyframe: visible voxel count ``vis`` (S, K) and the containing mask (S, K)."""
+    S, K = len(segments), len(obs)
+    if S == 0 or K == 0:
+        return np.zeros((S, K), np.int32), np.full((S, K), -1, np.int32)
+    contain = np.full((S, K), -1, np.int32)
+    vis, hist = mask_histograms([s.keys for s in segments], obs, cfg.voxel_size, cfg.occlusion_abs,
+                                cfg.occlusion_rel)
+    n_mask = hist.shape[2]
     best = hist[:, :, 1:].argmax(axis=2) + 1 if n_mask > 1 else np.zeros((S, K), np.int64)
     best_n = np.take_along_axis(hist, best[..., None], axis=2)[..., 0] if n_mask > 1 else np.zeros((S, K))
     ok = (vis > 0) & (best_n >= cfg.contained_ratio * np.maximum(vis, 1))

@@ -30,6 +30,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..reference.fusion import HALF_NEIGHBOURS, KEY_BITS, same_class_components
+from .clustering import mask_histograms
 from .matching import instance_feature_sums, unit_rows
 
 INSTANCE_MODES = ("completed", "paper")
@@ -215,33 +216,6 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
         new_ids, first = np.unique(T[T >= 0], return_index=True)
         new = int(np.sum(new_ids >= (int(ids.max()) + 1 if len(ids) else 0)))
     return CompletedInstances(T.astype(np.int32), F_out, absorbed, left, grown, new, merged)
-
-
-def mask_histograms(units: Sequence[np.ndarray], views: Sequence, voxel_size: float, occlusion_abs: float,
-                    occlusion_rel: float):
-    """Per unit (sorted voxel keys) and keyframe view: visible voxels ``vis`` (U, K) and how many of them fall
-    in each of the view's compact masks ``hist`` (U, K, n_mask); the kernel of ``segment_visibility``."""
-    from onlinepg_ti.kernels.visibility import visibility_kernel
-
-    from .clustering import voxel_centers
-
-    U, K = len(units), len(views)
-    centers = np.concatenate([voxel_centers(u, voxel_size) for u in units]).astype(np.float32)
-    seg = np.repeat(np.arange(U, dtype=np.int32), [len(u) for u in units])
-    w2c = np.zeros((K, 3, 4), np.float32)
-    intr = np.zeros((K, 4), np.float32)
-    for k, o in enumerate(views):
-        R = o.pose[:3, :3].T
-        w2c[k, :, :3], w2c[k, :, 3] = R, -R @ o.pose[:3, 3]
-        s = o.vis_stride
-        intr[k] = (o.intrinsics.fx / s, o.intrinsics.fy / s, o.intrinsics.cx / s, o.intrinsics.cy / s)
-    depth = np.ascontiguousarray(np.stack([o.depth_small for o in views]), np.float32)
-    masks = np.ascontiguousarray(np.stack([o.mask_small for o in views]), np.int32)
-    n_mask = int(masks.max()) + 1
-    vis = np.zeros((U, K), np.int32)
-    hist = np.zeros(U * K * n_mask, np.int32)
-    visibility_kernel(centers, seg, w2c, intr, depth, masks, occlusion_abs, occlusion_rel, n_mask, vis, hist)
-    return vis, hist.reshape(U, K, n_mask)
 
 
 def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.ndarray, b: np.ndarray,
