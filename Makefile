@@ -18,7 +18,7 @@ install: $(BIN)/python
 # Synthesise the default benchmark room, map it (3DGS at half resolution + reference fusion), evaluate, print the table.
 demo: install
 	$(BIN)/onlinepg-ti synth $(SCENE) --scene room --noise realistic --seed 0
-	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --set mapping.render_scale=0.5
+	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --overwrite --set mapping.render_scale=0.5
 	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
 
 test: install

@@ -256,3 +256,41 @@ def test_profile_kernels_splits_first_calls(tmp_path):
     assert fwd["first_ms"] > fwd["ms_per_call"]  # the first call compiled (or loaded) the kernel
     assert "backward_rows_kernel" in rows and "first ms" in proc.stdout
     assert prof["kernels_s"] <= prof["wall_s"]
+
+
+def test_one_run_per_output_folder(clean_small, tmp_path, capsys):
+    """A live run's lock refuses a second run; a killed run's stale lock is taken over; a finished run of
+    another config or dataset is replaced only with --overwrite; the same run again goes ahead."""
+    import os
+    import socket
+
+    out = tmp_path / "run"
+    args = ["run", clean_small, "--out", out, "--no-eval", "--set", "mapping.keyframe_every=10", *FUSION_ONLY]
+    out.mkdir()
+    lock = out / "run.lock"
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname(), "started": "then"}))
+        code, _, err = run_cli(args, capsys)
+        assert code == 2 and "run.lock" in err and f"pid {sleeper.pid}" in err and "Traceback" not in err
+        assert not (out / "config.yaml").exists()  # nothing of the live run's folder was touched
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    code, _, err = run_cli(args, capsys)  # its process is gone: a stale lock
+    assert code == 0 and "taking over the lock" in err, err
+    assert not lock.exists()  # released at the end
+    code, _, err = run_cli(args, capsys)  # the same run again
+    assert code == 0, err
+    code, _, err = run_cli([*args, "--set", "grid.voxel_size=0.05"], capsys)
+    assert code == 2 and "other settings (grid.voxel_size)" in err and "--overwrite" in err
+    assert json.loads((out / "timings.json").read_text())["keyframes"] == 4  # the finished run is intact
+    other = tmp_path / "other"
+    shutil.copytree(clean_small, other)
+    code, _, err = run_cli(["run", other, *args[2:]], capsys)
+    assert code == 2 and "another dataset" in err
+    code, _, err = run_cli([*args, "--set", "grid.voxel_size=0.05", "--overwrite"], capsys)
+    assert code == 0, err
+    lock.write_text(json.dumps({"pid": os.getpid(), "host": "elsewhere", "started": "then"}))
+    code, _, err = run_cli(args, capsys)
+    assert code == 2 and "host elsewhere" in err and "delete" in err

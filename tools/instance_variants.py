@@ -65,7 +65,7 @@ def capture(scene: Path, work: Path) -> dict:
     global_map.GlobalMap.grid = grab
     try:  # a consensus above 0 keeps the keyframe views; the variants choose their own
         pipeline.run(str(scene), str(work / "run"), load_config([], ["mapping.enabled=false", "fusion.consensus=0.99"]),
-                     evaluate=False)
+                     evaluate=False, overwrite=True)
     finally:
         global_map.GlobalMap.grid = real
     state.write_bytes(pickle.dumps(got))

@@ -51,7 +51,8 @@ def machine() -> str:
 
 
 def cli(*args) -> None:
-    cmd = [sys.executable, "-m", "onlinepg_ti.cli", *map(str, args)]
+    # a section regenerates its runs: a folder holding one made with an older default is replaced
+    cmd = [sys.executable, "-m", "onlinepg_ti.cli", *map(str, args), *(["--overwrite"] if args[0] == "run" else [])]
     print("$", "onlinepg-ti", *map(str, args), flush=True)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
@@ -338,7 +339,8 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     prof_json = work / "runs" / "profile_room.json"
     print("$ python tools/profile_kernels.py --json", prof_json, "-- run", room, "...", flush=True)
     subprocess.run([sys.executable, str(ROOT / "tools" / "profile_kernels.py"), "--json", str(prof_json), "--", "run",
-                    str(room), "--out", str(work / "runs" / "profile_room"), "--no-eval", *MAPPING_SPEED, "--set",
+                    str(room), "--out", str(work / "runs" / "profile_room"), "--no-eval", "--overwrite",
+                    *MAPPING_SPEED, "--set",
                     "mapping.quality_views=0"], check=True, stdout=subprocess.DEVNULL)
     rows["profile"] = json.loads(prof_json.read_text())
     rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")

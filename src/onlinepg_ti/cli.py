@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="do not evaluate even if GT is found")
     p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
                    help="write the whole state to OUT/checkpoint.npz every N keyframes (atomically)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a finished run of another dataset or config in --out (otherwise an error)")
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint.npz (same options); ends with the same map as an "
                         "uninterrupted run")
@@ -303,7 +305,7 @@ def cmd_run(args, cfg: Config) -> int:
     with prog:
         res = run(args.dataset, args.out, cfg, gt=args.gt, evaluate=not args.no_eval,
                   progress=lambda d, t, info: update(d, t, info), command=sys.argv,
-                  checkpoint_every=args.checkpoint_every, resume=args.resume)
+                  checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.overwrite)
     t = res.timings
     gauss = f", {t['gaussians']} Gaussians" if "gaussians" in t else ""
     deg = f", {len(res.degraded)} degraded frames" if res.degraded else ""

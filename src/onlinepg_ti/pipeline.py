@@ -300,15 +300,29 @@ def _quality(seq, mapper, cfg: Config) -> dict:
 
 def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate: bool = True,
         progress: Optional[Callable[[int, int, dict], None]] = None, command: Optional[list] = None,
-        checkpoint_every: int = 0, resume: bool = False) -> RunResult:
+        checkpoint_every: int = 0, resume: bool = False, overwrite: bool = False) -> RunResult:
     """Map ``dataset`` into ``out``. Bad priors either stop the run (after saving what was mapped) or are
-    skipped (``input.bad_priors = skip``); unreadable frames are always skipped with a warning."""
+    skipped (``input.bad_priors = skip``); unreadable frames are always skipped with a warning. The run holds
+    ``out``'s lock; a folder with a finished run of another dataset or config needs ``overwrite``."""
+    import yaml
+
+    from .io.run_folder import check_replace, run_lock
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with run_lock(out_dir):
+        if not resume:
+            check_replace(out_dir, dataset, yaml.safe_load(yaml.safe_dump(cfg.to_dict())), overwrite)
+        return _run(dataset, out_dir, cfg, gt, evaluate, progress, command, checkpoint_every, resume)
+
+
+def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: bool,
+         progress: Optional[Callable[[int, int, dict], None]], command: Optional[list], checkpoint_every: int,
+         resume: bool) -> RunResult:
     from .mapping.mapper import GaussianMapper
     from .mapping.rasterizer import RasterConfig
 
     t_start = time.perf_counter()
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "PARTIAL.json").unlink(missing_ok=True)
     ck_path = out_dir / CHECKPOINT
     dump_config(cfg, out_dir / "config.yaml", extra={"run": {"dataset": str(Path(dataset).resolve()),
