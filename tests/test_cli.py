@@ -111,6 +111,37 @@ def test_bad_features_error_names_file_and_keeps_work(clean_small, tmp_path, cap
     assert code == 0 and "20.npy" in err and not (out / "PARTIAL.json").exists()
 
 
+def test_a_run_stopped_by_a_bad_prior_resumes_where_it_stopped(clean_small, tmp_path, capsys):
+    """Exit 2 on a broken prior checkpoints the run there (no --checkpoint-every needed): --resume after the
+    fix ends with the map of an unbroken run; --resume with bad_priors=skip maps that keyframe without it."""
+    args = ["--set", "mapping.keyframe_every=5", *FUSION_ONLY, "--no-eval"]
+    ref = tmp_path / "ref"
+    assert run_cli(["run", clean_small, "--out", ref, *args], capsys)[0] == 0
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    bad = scene / "priors" / "features" / "20.npy"
+    good = np.load(bad)
+    broken = good.copy()
+    broken[3, 3, 0] = np.nan
+    np.save(bad, broken)
+    for fix, extra in ((True, []), (False, ["--set", "input.bad_priors=skip"])):
+        out = tmp_path / f"run_{fix}"
+        code, _, err = run_cli(["run", scene, "--out", out, *args], capsys)
+        assert code == 2 and "20.npy" in err and "keyframe 5 of 8" in err and "--resume" in err, err
+        assert (out / "checkpoint.npz").exists() and (out / "PARTIAL.json").exists()
+        if fix:
+            np.save(bad, good)
+        code, _, err = run_cli(["run", scene, "--out", out, *args, *extra, "--resume"], capsys)
+        assert code == 0 and "resuming after keyframe 4 of 8" in err, err
+        assert not (out / "PARTIAL.json").exists() and not (out / "checkpoint.npz").exists()
+        ga, gb = np.load(ref / "grid.npz"), np.load(out / "grid.npz")
+        same = all(np.array_equal(ga[k], gb[k]) for k in ("coords", "F", "C", "T"))
+        assert same == fix  # fixed: the unbroken run's map; skipped: keyframe 20 without its priors
+        rows = json.loads((out / "timings.json").read_text())["degraded"]
+        assert [Path(r["file"]).name for r in rows] == ([] if fix else ["20.npy"])
+        np.save(bad, broken)
+
+
 def test_degraded_keyframes_are_named(clean_small, tmp_path, capsys):
     """A keyframe without priors, one with a mask but no features, one whose bad prior is skipped: each a
     warning naming its file, a row of timings.json's ``degraded`` and a count in the summary line."""

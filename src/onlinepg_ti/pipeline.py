@@ -101,7 +101,11 @@ def peak_rss_mb() -> float:
 
 
 def _config_text(cfg: Config) -> str:
-    return yaml.safe_dump(cfg.to_dict(), sort_keys=True)
+    """The settings a checkpoint must be resumed with: all but ``input.bad_priors``, which decides only what
+    the keyframe a run stopped at does on resume (``--set input.bad_priors=skip`` continues past it)."""
+    d = cfg.to_dict()
+    d["input"] = {k: v for k, v in d["input"].items() if k != "bad_priors"}
+    return yaml.safe_dump(d, sort_keys=True)
 
 
 @dataclass
@@ -411,11 +415,13 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                     warnings.append(str(exc))
                     loop.degrade(frame.index, exc.path, f"bad prior skipped ({exc.problem}): mapped for geometry only")
                     pri, named = None, True
-                else:
-                    error = exc
-                    if checkpoint_every:  # resume retries this keyframe once the prior is fixed
-                        save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
-                                        fusion, mapper, local, views)
+                else:  # checkpointed where it stopped: --resume retries this keyframe once the prior is fixed
+                    save_checkpoint(ck_path, cfg, loop, loop.wall_before + time.perf_counter() - t_start,
+                                    fusion, mapper, local, views)
+                    error = DataError(exc.path, f"{exc.problem}. The run stopped at keyframe {step + 1} of "
+                                                f"{len(kf_idx)} and saved its state: fix the file and rerun with "
+                                                "--resume to continue from there (or add --set "
+                                                "input.bad_priors=skip to map that keyframe for geometry only)")
                     break
             if priors.exists and not named:
                 _check_priors(loop, frame, pri, priors)
