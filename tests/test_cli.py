@@ -325,3 +325,78 @@ def test_one_run_per_output_folder(clean_small, tmp_path, capsys):
     lock.write_text(json.dumps({"pid": os.getpid(), "host": "elsewhere", "started": "then"}))
     code, _, err = run_cli(args, capsys)
     assert code == 2 and "host elsewhere" in err and "delete" in err
+
+
+def _whole(out):
+    """Every output present in ``out`` reads back whole (a torn file fails to parse)."""
+    for f in out.iterdir():
+        if f.suffix == ".npz":
+            with np.load(f) as z:
+                for k in z.files:
+                    z[k]
+        elif f.suffix == ".json":
+            json.loads(f.read_text())
+        elif f.suffix == ".yaml":
+            yaml.safe_load(f.read_text())
+
+
+def test_full_disk_is_one_line_and_keeps_the_checkpoint(clean_small, tmp_path, capsys, monkeypatch):
+    import errno
+
+    args = ["--no-eval", "--set", "mapping.keyframe_every=5", *FUSION_ONLY]
+    ref = tmp_path / "ref"
+    assert run_cli(["run", clean_small, "--out", ref, *args], capsys)[0] == 0
+    real = np.savez
+
+    def full(fh, *a, **kw):  # the disk fills while grid.npz is written
+        if ".grid." in str(getattr(fh, "name", fh)):
+            fh.write(b"PK\x03\x04 half a zip")
+            raise OSError(errno.ENOSPC, "No space left on device", str(fh.name))
+        return real(fh, *a, **kw)
+
+    monkeypatch.setattr(np, "savez", full)
+    out = tmp_path / "run"
+    code, _, err = run_cli(["run", clean_small, "--out", out, *args, "--checkpoint-every", "1"], capsys)
+    assert code == 2 and "no space left" in err and "grid" in err and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("error:")  # one line, after any warnings
+    assert not (out / "grid.npz").exists() and not list(out.glob(".grid.*"))  # nothing torn, no temp left
+    with np.load(out / "checkpoint.npz") as z:  # the last checkpoint is whole
+        assert int(z["loop/ints"][0]) == 7
+    monkeypatch.setattr(np, "savez", real)
+    code, _, err = run_cli(["run", clean_small, "--out", out, *args, "--checkpoint-every", "1", "--resume"], capsys)
+    assert code == 0, err
+    ga, gb = np.load(ref / "grid.npz"), np.load(out / "grid.npz")
+    assert all(np.array_equal(ga[k], gb[k]) for k in ("coords", "F", "C", "T"))
+
+
+def test_killed_anywhere_leaves_whole_files_and_resumes(clean_small, tmp_path):
+    """kill -9 at random moments of a checkpointed run (seeds printed): every file left reads back whole, and
+    --resume (a stale lock taken over) ends with the uninterrupted run's grids."""
+    import random
+    import signal
+    import time
+
+    def cmd(out, *extra):
+        return [sys.executable, "-m", "onlinepg_ti", "run", str(clean_small), "--out", str(out), "--no-eval",
+                "--checkpoint-every", "1", "--set", "mapping.keyframe_every=5", *FUSION_ONLY, *extra]
+
+    ref = tmp_path / "ref"
+    t0 = time.time()
+    subprocess.run(cmd(ref), check=True, capture_output=True)
+    span = time.time() - t0
+    ga = np.load(ref / "grid.npz")
+    seed = random.randrange(2**31)
+    rng = random.Random(seed)
+    for trial in range(3):
+        out = tmp_path / f"killed{trial}"
+        delay = rng.uniform(0.3, 1.0) * span
+        proc = subprocess.Popen(cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        if out.exists():
+            _whole(out)
+        r = subprocess.run(cmd(out, "--resume"), capture_output=True, text=True)
+        assert r.returncode == 0, (seed, delay, r.stderr)
+        gb = np.load(out / "grid.npz")
+        assert all(np.array_equal(ga[k], gb[k]) for k in ("coords", "F", "C", "T")), (seed, delay)

@@ -7,6 +7,7 @@ their output folder, ``synth`` into the scene folder, any of them to ``--dump-co
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import sys
@@ -483,6 +484,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # every write is atomic: the files written before, and the last checkpoint, are whole
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}no space left on the device ({exc.strerror}); the outputs and the checkpoint "
+              "written before are intact: free space and rerun (with --resume if the run was checkpointed)",
+              file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
