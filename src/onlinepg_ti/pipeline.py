@@ -376,10 +376,11 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                 log.warning("window scores skipped: %s", exc)
         tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
         on_local_map = None
+        keep_views = cfg.fusion.instances == "completed" and cfg.fusion.consensus > 0
         if method == "onlinepg":
             def on_local_map(win, inst, grid):  # stage #4, once per window
                 row = fusion.fuse(grid)
-                if cfg.fusion.consensus > 0:  # the keyframe masks the output layer's consensus reads
+                if keep_views:  # the keyframe masks the output layer's consensus reads
                     for o in win:
                         views.setdefault(o.keyframe, KeyframeView(o.pose, o.intrinsics, o.vis_stride, o.depth_small,
                                                                   o.mask_small))

@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..reference.fusion import HALF_NEIGHBOURS, KEY_BITS, same_class_components
+from ..reference.fusion import same_class_components, same_label_edges
 from .clustering import mask_histograms
 from .matching import instance_feature_sums, unit_rows
 
@@ -66,19 +66,6 @@ def instance_classes(F: np.ndarray, C: np.ndarray, T: np.ndarray, E: np.ndarray)
     return ids, z, cls
 
 
-def _edges(keys: np.ndarray, comp: np.ndarray):
-    """Undirected 26-neighbour edges (i, j) between voxels of one component (sorted ``keys``)."""
-    n = len(keys)
-    rows, cols = [], []
-    for dx, dy, dz in HALF_NEIGHBOURS:
-        nb = keys + (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) + dz
-        pos = np.minimum(np.searchsorted(keys, nb), n - 1)
-        ok = (keys[pos] == nb) & (comp[pos] == comp) & (comp >= 0)
-        rows.append(np.nonzero(ok)[0])
-        cols.append(pos[ok])
-    return np.concatenate(rows), np.concatenate(cols)
-
-
 def nearest_source(n: int, edges, sources: np.ndarray) -> np.ndarray:
     """Per voxel, the source voxel nearest along the graph (hops), -1 where none is reachable."""
     from scipy.sparse import coo_matrix
@@ -99,7 +86,7 @@ def nearest_source(n: int, edges, sources: np.ndarray) -> np.ndarray:
 def absorb_fragments(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, ratio: float):
     """Step 6: an instance smaller than ``ratio`` times the same-class instance it touches most (26-neighbour
     voxel pairs inside one same-class component) joins it, smallest first. Returns (T, instances merged)."""
-    r, c = _edges(keys, comp)
+    r, c = same_label_edges(keys, comp)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
     if not ok.any():
@@ -192,7 +179,7 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
     grown = new = 0
     if todo.any():
         active = np.where(thing, comp, -1)
-        src = nearest_source(n, _edges(keys, active), np.nonzero(src_ok)[0])
+        src = nearest_source(n, same_label_edges(keys, active), np.nonzero(src_ok)[0])
         reach = todo & (src >= 0)
         T[reach] = T[src[reach]]
         grown = int(reach.sum())
@@ -238,7 +225,7 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
                     threshold: float, occlusion_abs: float = 0.06, occlusion_rel: float = 0.02):
     """Step 5: touching same-class instances whose keyframe masks hold them together (``pair_consensus`` above
     ``threshold``) become one. Returns (T, instances merged)."""
-    r, c = _edges(keys, comp)
+    r, c = same_label_edges(keys, comp)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
     if not ok.any() or not len(views):

@@ -82,11 +82,8 @@ HALF_NEIGHBOURS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz
                    if (dx, dy, dz) > (0, 0, 0)]
 
 
-def same_class_components(keys: np.ndarray, label: np.ndarray) -> np.ndarray:
-    """Connected components of voxels (sorted ``keys``) joined to 26-neighbours of the same ``label`` >= 0."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
+def same_label_edges(keys: np.ndarray, label: np.ndarray):
+    """Undirected 26-neighbour edges (i, j), each once, between voxels (sorted ``keys``) of one ``label`` >= 0."""
     n = len(keys)
     rows, cols = [], []
     for dx, dy, dz in HALF_NEIGHBOURS:
@@ -95,7 +92,16 @@ def same_class_components(keys: np.ndarray, label: np.ndarray) -> np.ndarray:
         ok = (keys[pos] == nb) & (label[pos] == label) & (label >= 0)
         rows.append(np.nonzero(ok)[0])
         cols.append(pos[ok])
-    r, c = np.concatenate(rows), np.concatenate(cols)
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def same_class_components(keys: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Connected components of voxels (sorted ``keys``) joined to 26-neighbours of the same ``label`` >= 0."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(keys)
+    r, c = same_label_edges(keys, label)
     graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
     _, comp = connected_components(graph, directed=False)
     return comp
