@@ -201,3 +201,18 @@ def constructed_grid(parts, D=16, C=1.0, K=1.0):
     o = np.argsort(keys)
     return LocalGrid(0.03, keys[o], F[o].astype(np.float16), np.full(len(keys), C, np.float32), T[o],
                      np.where(T[o] >= 0, Kl[o], 0).astype(np.float32))
+
+
+def whole_outputs(out) -> None:
+    """Every output present in ``out`` reads back whole (a torn file fails to parse)."""
+    import yaml
+
+    for f in Path(out).iterdir():
+        if f.suffix == ".npz":
+            with np.load(f) as z:
+                for k in z.files:
+                    z[k]
+        elif f.suffix == ".json":
+            json.loads(f.read_text())
+        elif f.suffix == ".yaml":
+            yaml.safe_load(f.read_text())

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from conftest import ARCHS, shared_scene
-from fixtures import run_cli
+from fixtures import run_cli, whole_outputs
 from onlinepg_ti.cli import main
 
 # These tests map no Gaussians (the grids do not depend on them); tests/test_run_mapping.py runs the mapper.
@@ -327,19 +327,6 @@ def test_one_run_per_output_folder(clean_small, tmp_path, capsys):
     assert code == 2 and "host elsewhere" in err and "delete" in err
 
 
-def _whole(out):
-    """Every output present in ``out`` reads back whole (a torn file fails to parse)."""
-    for f in out.iterdir():
-        if f.suffix == ".npz":
-            with np.load(f) as z:
-                for k in z.files:
-                    z[k]
-        elif f.suffix == ".json":
-            json.loads(f.read_text())
-        elif f.suffix == ".yaml":
-            yaml.safe_load(f.read_text())
-
-
 def test_full_disk_is_one_line_and_keeps_the_checkpoint(clean_small, tmp_path, capsys, monkeypatch):
     import errno
 
@@ -395,7 +382,7 @@ def test_killed_anywhere_leaves_whole_files_and_resumes(clean_small, tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         if out.exists():
-            _whole(out)
+            whole_outputs(out)
         r = subprocess.run(cmd(out, "--resume"), capture_output=True, text=True)
         assert r.returncode == 0, (seed, delay, r.stderr)
         gb = np.load(out / "grid.npz")

@@ -108,6 +108,57 @@ def test_redwood(tmp_path, cdir):
         np.testing.assert_allclose(f.pose, pose_of(i))
 
 
+def test_a_depth_image_of_another_size_is_skipped_and_named(tmp_path, caplog):
+    """One camera per sequence: a frame whose depth differs in size from the others is broken (the sequence's
+    size is the most common of the first three, so a broken frame 0 does not set it)."""
+    import cv2
+
+    for bad in (0, 2):
+        root = write_scannet(tmp_path / f"s{bad}")
+        d = cv2.imread(str(root / "depth" / f"{bad}.png"), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(root / "depth" / f"{bad}.png"), cv2.resize(d, (2 * W, 2 * H), interpolation=cv2.INTER_NEAREST))
+        seq = open_sequence(root)
+        assert seq.intrinsics.width == W
+        with caplog.at_level(logging.WARNING, logger="onlinepg_ti"):
+            assert [f.stem for f in seq] == [s for s in ("0", "1", "2", "3") if s != str(bad)]
+        assert f"{bad}.png" in caplog.text and "differs from the sequence" in caplog.text
+
+
+@pytest.mark.parametrize("key, value", [("fx", float("nan")), ("w", 0), ("scale", float("inf"))])
+def test_replica_bad_camera_values_named(tmp_path, key, value):
+    import json
+
+    root = write_replica(tmp_path / "r")
+    cam = json.loads((root / "cam_params.json").read_text())
+    cam["camera"][key] = value
+    (root / "cam_params.json").write_text(json.dumps(cam))
+    with pytest.raises(DataError, match="cam_params.json"):
+        open_sequence(root)
+
+
+@pytest.mark.parametrize("name", ["pose/1.txt", "intrinsic/intrinsic_depth.txt"])
+def test_a_directory_in_place_of_a_text_file_is_named(tmp_path, caplog, name):
+    root = write_scannet(tmp_path / "s")
+    (root / name).unlink()
+    (root / name).mkdir()
+    if name.startswith("pose"):
+        with caplog.at_level(logging.WARNING, logger="onlinepg_ti"):
+            assert [f.stem for f in open_sequence(root)] == ["0", "2", "3"]
+        assert "1.txt" in caplog.text
+    else:
+        with pytest.raises(DataError, match="intrinsic_depth.txt: file is a directory"):
+            open_sequence(root)
+
+
+def test_tum_frames_without_depth_are_said(tmp_path, caplog):
+    root = write_tum(tmp_path / "rgbd_dataset_freiburg1_xyz")
+    lines = (root / "depth.txt").read_text().splitlines()
+    (root / "depth.txt").write_text("\n".join(lines[:-1]) + "\n")  # the last depth entry cut off
+    with caplog.at_level(logging.WARNING, logger="onlinepg_ti"):
+        assert len(open_sequence(root)) == 3
+    assert "rgb.txt: 1 of 4 colour frames have no depth" in caplog.text and "depth.txt" in caplog.text
+
+
 def test_redwood_bad_log_named(tmp_path):
     root = write_redwood(tmp_path / "r")
     (root / "trajectory.log").write_text("0 0 1\n1 0 0\n")

@@ -6,6 +6,8 @@ cost nothing and a broken frame is found, warned about and skipped only when it 
 from __future__ import annotations
 
 import abc
+import io
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -38,6 +40,17 @@ class Intrinsics:
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
 
 
+def checked_intrinsics(source: os.PathLike | str, fx, fy, cx, cy, width, height) -> Intrinsics:
+    """Intrinsics read from ``source``; non-finite or non-positive focal lengths or sizes are a DataError."""
+    vals = np.array([fx, fy, cx, cy, width, height], np.float64)
+    if not np.all(np.isfinite(vals)):
+        raise DataError(source, f"intrinsics must be finite, got fx fy cx cy w h = {vals.tolist()}")
+    if fx <= 0 or fy <= 0 or width < 1 or height < 1:
+        raise DataError(source, f"intrinsics need fx, fy > 0 and a size of at least 1x1, got fx fy cx cy w h = "
+                                f"{vals.tolist()}")
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
+
+
 @dataclass
 class Frame:
     """One RGB-D frame: colour at depth resolution, metric depth (0 = invalid), camera-to-world pose."""
@@ -61,12 +74,41 @@ class FrameRef:
     pose_source: str = ""
 
 
+def read_text(path: os.PathLike | str, what: str = "file") -> str:
+    """The text of ``path``; a missing file, a directory, an unreadable or non-UTF-8 file is a DataError naming it."""
+    path = Path(path)
+    if path.is_dir():
+        raise DataError(path, f"{what} is a directory, expected a file")
+    if not path.exists():
+        raise DataError(path, f"{what} not found")
+    try:
+        return path.read_text()
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"{what} is not text (byte {exc.start} is not UTF-8)") from None
+    except OSError as exc:
+        raise DataError(path, f"{what} could not be read ({exc.strerror or exc})") from None
+
+
+def read_json(path: os.PathLike | str, what: str = "file"):
+    """Parsed JSON of ``path``; errors name the file."""
+    try:
+        return json.loads(read_text(path, what))
+    except ValueError as exc:
+        raise DataError(path, f"{what} is not valid JSON ({exc})") from None
+
+
+def _image_file(path: Path, what: str) -> None:
+    if path.is_dir():
+        raise DataError(path, f"{what} is a directory, expected an image")
+    if not path.exists():
+        raise DataError(path, f"{what} not found")
+
+
 def read_color(path: Path, size: Optional[tuple] = None) -> np.ndarray:
     """Load an RGB uint8 image, resized (bilinear) to ``size = (W, H)`` if given."""
     import cv2
 
-    if not path.exists():
-        raise DataError(path, "colour image not found")
+    _image_file(path, "colour image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(path, "colour image could not be decoded (truncated or not an image)")
@@ -80,15 +122,14 @@ def read_depth(path: Path, scale: float) -> np.ndarray:
     """Load a uint16 depth PNG and divide by ``scale`` (1000 for mm); 0 stays invalid."""
     import cv2
 
-    if not path.exists():
-        raise DataError(path, "depth image not found")
-    raw = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+    _image_file(path, "depth image")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataError(path, "depth image could not be decoded (truncated or not an image)")
     if raw.ndim != 2:
         raise DataError(path, f"depth image must have one channel, got shape {raw.shape}")
-    if raw.dtype not in (np.uint16, np.uint8, np.float32):
-        raise DataError(path, f"depth image must be uint16, got {raw.dtype}")
+    if raw.dtype not in (np.uint16, np.float32):  # 8 bits cannot hold metric depth
+        raise DataError(path, f"depth image must be 16-bit (uint16), got {raw.dtype}")
     depth = raw.astype(np.float32) / np.float32(scale)
     depth[~np.isfinite(depth)] = 0.0
     return depth
@@ -96,10 +137,9 @@ def read_depth(path: Path, scale: float) -> np.ndarray:
 
 def read_matrix(path: Path, shape=(4, 4)) -> np.ndarray:
     """Read a whitespace-separated text matrix of ``shape``; errors name the file."""
-    if not path.exists():
-        raise DataError(path, "file not found")
+    text = read_text(path)
     try:
-        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        m = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise DataError(path, f"not a numeric matrix ({exc})") from None
     if m.size != int(np.prod(shape)):
@@ -159,11 +199,28 @@ class SequenceReader(abc.ABC):
             raise DataError(ref.pose_source or ref.color, "pose is missing or not finite (e.g. -inf)")
         depth = read_depth(ref.depth, self.depth_scale)
         K = self.intrinsics
+        h, w = self.sequence_size()
+        if depth.shape != (h, w):  # one camera per sequence: a frame of another size is broken, not rescaled
+            raise DataError(ref.depth, f"depth image of {depth.shape[1]}x{depth.shape[0]} differs from the "
+                                       f"sequence's depth images ({w}x{h})")
         if depth.shape != (K.height, K.width):
             # The depth image wins: rescale intrinsics given for another resolution.
             K = K.scaled(depth.shape[1], depth.shape[0])
         rgb = read_color(ref.color, size=(depth.shape[1], depth.shape[0]))
         return Frame(index=i, stem=ref.stem, rgb=rgb, depth=depth, pose=ref.pose.copy(), intrinsics=K)
+
+    def sequence_size(self) -> tuple:
+        """(H, W) of the sequence's depth images: the most common among the first three that decode, so one
+        broken or resized image is found instead of setting the size for the rest."""
+        if getattr(self, "_size", None) is None:
+            sizes = []
+            for ref in self.refs[:3]:
+                try:
+                    sizes.append(read_depth(ref.depth, self.depth_scale).shape)
+                except DataError:
+                    pass
+            self._size = max(sizes, key=sizes.count) if sizes else (self.intrinsics.height, self.intrinsics.width)
+        return self._size
 
     def frames(self, indices: Optional[Sequence[int]] = None) -> Iterator[Frame]:
         """Yield loadable frames; a broken frame is skipped with a warning naming the file."""

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..labels import NYU40_TO_SCANNET20, STUFF_CLASSES, scannet20_labels
+from .frame import read_json
 
 
 @dataclass
@@ -41,6 +42,8 @@ class GroundTruth:
 def _read_vertex(path: Path):
     from plyfile import PlyData
 
+    if path.is_dir():
+        raise DataError(path, "is a directory, expected a PLY file")
     try:
         ply = PlyData.read(str(path))
         return ply["vertex"].data
@@ -51,13 +54,17 @@ def _read_vertex(path: Path):
 
 
 def read_labels_json(path: Path) -> List[dict]:
-    if not path.exists():
-        raise DataError(path, "labels.json not found")
-    try:
-        labels = json.loads(path.read_text())
-        out = [{"id": int(l["id"]), "name": str(l["name"]), "stuff": bool(l["stuff"])} for l in labels]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise DataError(path, f"expected a list of {{id, name, stuff}} ({exc})") from None
+    labels = read_json(path, "labels.json")
+    form = "expected a list of {id: int, name: str, stuff: bool}"
+    if not isinstance(labels, list):
+        raise DataError(path, form)
+    out = []
+    for l in labels:
+        ok = isinstance(l, dict) and isinstance(l.get("id"), int) and not isinstance(l.get("id"), bool) \
+            and isinstance(l.get("name"), str) and isinstance(l.get("stuff"), bool)
+        if not ok:
+            raise DataError(path, f"{form}, got {str(l)[:80]}")
+        out.append({"id": l["id"], "name": l["name"], "stuff": l["stuff"]})
     ids = [l["id"] for l in out]
     if sorted(ids) != list(range(len(out))):
         raise DataError(path, "label ids must be 0..N-1 (they index the list)")
@@ -71,6 +78,10 @@ def read_points_gt(gt_dir: Path) -> GroundTruth:
     for need in ("x", "y", "z", "semantic", "instance"):
         if need not in names:
             raise DataError(path, f"vertex property {need!r} missing (has {', '.join(names)})")
+    for need, kinds in (("x", "f"), ("y", "f"), ("z", "f"), ("semantic", "iu"), ("instance", "iu")):
+        if v.dtype[need].kind not in kinds:
+            raise DataError(path, f"vertex property {need!r} must be {'float' if kinds == 'f' else 'an integer'}, "
+                                  f"got {v.dtype[need]}")
     labels = read_labels_json(gt_dir / "labels.json")
     pts = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
     if not np.all(np.isfinite(pts)):
@@ -78,7 +89,8 @@ def read_points_gt(gt_dir: Path) -> GroundTruth:
     sem = np.asarray(v["semantic"], dtype=np.int32)
     if sem.size and (sem.max() >= len(labels) or sem.min() < -1):
         raise DataError(path, f"semantic ids must be -1..{len(labels) - 1}, found {sem.min()}..{sem.max()}")
-    colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in names else None
+    rgb = all(c in names for c in ("red", "green", "blue"))
+    colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if rgb else None
     return GroundTruth(pts, colors, sem, np.asarray(v["instance"], dtype=np.int32), labels, str(path))
 
 
@@ -99,14 +111,14 @@ def read_scannet_gt(scene_dir: Path) -> GroundTruth:
     inst = np.full(len(pts), -1, np.int32)
     if agg.exists() and segs.exists():
         try:
-            seg_idx = np.asarray(json.loads(segs.read_text())["segIndices"], dtype=np.int64)
-        except (ValueError, KeyError) as exc:
+            seg_idx = np.asarray(read_json(segs)["segIndices"], dtype=np.int64)
+        except (ValueError, KeyError, TypeError) as exc:
             raise DataError(segs, f"expected a 'segIndices' list ({exc})") from None
         if len(seg_idx) != len(pts):
             raise DataError(segs, f"{len(seg_idx)} segIndices for {len(pts)} vertices in {ply.name}")
         try:
-            groups = json.loads(agg.read_text())["segGroups"]
-        except (ValueError, KeyError) as exc:
+            groups = read_json(agg)["segGroups"]
+        except (ValueError, KeyError, TypeError) as exc:
             raise DataError(agg, f"expected 'segGroups' ({exc})") from None
         seg_to_obj = {}
         for g in groups:
@@ -115,7 +127,8 @@ def read_scannet_gt(scene_dir: Path) -> GroundTruth:
         uniq, inv = np.unique(seg_idx, return_inverse=True)
         inst = np.array([seg_to_obj.get(int(s), -1) for s in uniq], np.int32)[inv]
     inst[sem < 0] = -1
-    colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in v.dtype.names else None
+    rgb = all(c in v.dtype.names for c in ("red", "green", "blue"))
+    colors = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if rgb else None
     return GroundTruth(pts, colors, sem, inst, scannet20_labels(), str(ply))
 
 

@@ -7,7 +7,6 @@ are usually 1/2 or 1/4 of the image); callers look them up per pixel with :meth:
 from __future__ import annotations
 
 import os
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Tuple
@@ -84,9 +83,30 @@ def _check_aspect(path: Path, shape, height: int, width: int, what: str) -> None
 
 def _load_npy(path: Path) -> np.ndarray:
     try:
-        return np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise DataError(path, f"could not read .npy (truncated or not a numpy file: {exc})") from None
+        a = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy raises ValueError, OSError, EOFError, SyntaxError... for a garbled file
+        raise DataError(path, f"could not read .npy (truncated or not a numpy file: {type(exc).__name__}: "
+                              f"{str(exc)[:200]})") from None
+    if not isinstance(a, np.ndarray):
+        raise DataError(path, "is an .npz archive, expected one .npy array")
+    return a
+
+
+def _load_npz(path: Path, names) -> tuple:
+    """The arrays ``names`` of an .npz; errors (missing array, garbled archive) name the file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return tuple(z[n] for n in names)
+    except KeyError as exc:
+        raise DataError(path, f"needs arrays {', '.join(names)} ({exc})") from None
+    except Exception as exc:  # a garbled zip raises BadZipFile, ValueError, OSError, EOFError, zlib.error...
+        raise DataError(path, f"could not read .npz ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _require_kind(path: Path, a: np.ndarray, kinds: str, what: str) -> None:
+    if a.dtype.kind not in kinds:
+        need = {"f": "float16 or float32", "iu": "an integer type"}.get(kinds, kinds)
+        raise DataError(path, f"{what} must be {need}, got {a.dtype}")
 
 
 class PriorsReader:
@@ -125,7 +145,7 @@ class PriorsReader:
         path = self.root / "masks" / f"{stem}.png"
         if not path.exists():
             return None
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if m is None:
             raise DataError(path, "mask image could not be decoded (truncated or not a PNG)")
         if m.ndim != 2:
@@ -154,8 +174,7 @@ class PriorsReader:
             f = _load_npy(fpath)
             if f.ndim != 3:
                 raise DataError(fpath, f"dense features must have shape (h, w, D), got {f.shape}")
-            if f.dtype not in (np.float16, np.float32, np.float64):
-                raise DataError(fpath, f"features must be float16 or float32, got {f.dtype}")
+            _require_kind(fpath, f, "f", "features")
             _check_aspect(fpath, f.shape, height, width, "feature map")
             f = f.astype(np.float32)
             if not np.all(np.isfinite(f)):
@@ -163,13 +182,9 @@ class PriorsReader:
             self._check_dim(fpath, f.shape[2])
             features = f
         elif fpath is not None:
-            try:
-                with np.load(fpath, allow_pickle=False) as z:
-                    ids, feats = z["mask_ids"], z["mask_features"]
-            except KeyError as exc:
-                raise DataError(fpath, f"per-mask features need arrays mask_ids and mask_features ({exc})") from None
-            except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-                raise DataError(fpath, f"could not read .npz ({exc})") from None
+            ids, feats = _load_npz(fpath, ("mask_ids", "mask_features"))
+            _require_kind(fpath, ids, "iu", "mask_ids")
+            _require_kind(fpath, feats, "f", "mask_features")
             if ids.ndim != 1 or feats.ndim != 2 or len(ids) != len(feats):
                 raise DataError(fpath, f"mask_ids (M,) and mask_features (M, D) disagree: {ids.shape} vs {feats.shape}")
             feats = feats.astype(np.float32)
@@ -183,6 +198,7 @@ class PriorsReader:
         cpath = self.root / "confidence" / f"{stem}.npy"
         if cpath.exists():
             c = _load_npy(cpath)
+            _require_kind(cpath, c, "f", "confidence")
             if c.ndim != 2:
                 raise DataError(cpath, f"confidence must have shape (h, w), got {c.shape}")
             _check_aspect(cpath, c.shape, height, width, "confidence map")
@@ -213,14 +229,11 @@ def read_text_embeddings(path: os.PathLike | str) -> TextEmbeddings:
     path = Path(path)
     if not path.exists():
         raise DataError(path, "text embeddings not found")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            names = [str(n) for n in z["names"]]
-            emb = np.asarray(z["embeddings"], dtype=np.float32)
-    except KeyError as exc:
-        raise DataError(path, f"needs arrays 'names' and 'embeddings' ({exc})") from None
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise DataError(path, f"could not read .npz ({exc})") from None
+    names, emb = _load_npz(path, ("names", "embeddings"))
+    if names.ndim != 1 or names.dtype.kind not in "US":
+        raise DataError(path, f"names must be a 1-D array of strings, got {names.dtype} {names.shape}")
+    _require_kind(path, emb, "f", "embeddings")
+    names, emb = [str(n) for n in names], emb.astype(np.float32)
     if emb.ndim != 2 or emb.shape[0] != len(names):
         raise DataError(path, f"embeddings must be (N, D) with N = len(names) = {len(names)}, got {emb.shape}")
     if not np.all(np.isfinite(emb)):

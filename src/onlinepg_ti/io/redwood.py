@@ -5,14 +5,13 @@
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Dict, List
 
 import numpy as np
 
 from ..errors import DataError
-from .frame import FrameRef, Intrinsics, SequenceReader, log, numeric_stem_key
+from .frame import FrameRef, Intrinsics, SequenceReader, checked_intrinsics, log, numeric_stem_key, read_json, read_text
 
 # Open3D's PrimeSense default, used (with a warning) when camera_intrinsic.json is absent.
 PRIMESENSE_DEFAULT = (525.0, 525.0, 319.5, 239.5, 640, 480)
@@ -20,9 +19,7 @@ PRIMESENSE_DEFAULT = (525.0, 525.0, 319.5, 239.5, 640, 480)
 
 def read_trajectory_log(path: Path) -> Dict[int, np.ndarray]:
     """Parse a Redwood ``.log``: frame id -> 4x4 pose. Errors name the file and line."""
-    if not path.exists():
-        raise DataError(path, "trajectory file not found")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln for ln in read_text(path, "trajectory file").splitlines() if ln.strip()]
     if len(lines) % 5:
         raise DataError(path, f"expected blocks of 5 lines (header + 4x4), found {len(lines)} lines")
     poses = {}
@@ -47,12 +44,13 @@ class RedwoodReader(SequenceReader):
         if not path.exists():
             log.warning("%s not found: using the PrimeSense default 525/525/319.5/239.5", path)
             return Intrinsics(*PRIMESENSE_DEFAULT)
+        data = read_json(path, "camera intrinsics")
         try:
-            data = json.loads(path.read_text())
             m = np.array(data["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T  # column-major
-            return Intrinsics(m[0, 0], m[1, 1], m[0, 2], m[1, 2], int(data["width"]), int(data["height"]))
-        except (KeyError, ValueError, TypeError, json.JSONDecodeError) as exc:
+            w, h = float(data["width"]), float(data["height"])
+        except (KeyError, ValueError, TypeError) as exc:
             raise DataError(path, f"not an Open3D PinholeCameraIntrinsic JSON ({exc})") from None
+        return checked_intrinsics(path, m[0, 0], m[1, 1], m[0, 2], m[1, 2], w, h)
 
     def _list_frames(self) -> List[FrameRef]:
         color_dir = next((self.root / d for d in ("image", "color") if (self.root / d).is_dir()), None)

@@ -4,14 +4,14 @@ Depth is uint16 / 6553.5 unless ``cam_params.json`` (in the scene or its parent)
 """
 from __future__ import annotations
 
-import json
+import io
 from pathlib import Path
 from typing import List
 
 import numpy as np
 
 from ..errors import DataError
-from .frame import FrameRef, Intrinsics, SequenceReader, numeric_stem_key
+from .frame import FrameRef, Intrinsics, SequenceReader, checked_intrinsics, numeric_stem_key, read_json, read_text
 
 REPLICA_DEFAULT = dict(w=1200, h=680, fx=600.0, fy=600.0, cx=599.5, cy=339.5, scale=6553.5)
 
@@ -19,12 +19,17 @@ REPLICA_DEFAULT = dict(w=1200, h=680, fx=600.0, fy=600.0, cx=599.5, cy=339.5, sc
 def read_cam_params(root: Path) -> dict:
     for cand in (root / "cam_params.json", root.parent / "cam_params.json"):
         if cand.exists():
+            data = read_json(cand, "camera file")
             try:
-                cam = json.loads(cand.read_text())["camera"]
-                return {k: float(cam[k]) for k in ("w", "h", "fx", "fy", "cx", "cy", "scale")}
+                cam = data["camera"]
+                c = {k: float(cam[k]) for k in ("w", "h", "fx", "fy", "cx", "cy", "scale")}
             except (KeyError, ValueError, TypeError) as exc:
                 raise DataError(cand, f"expected {{'camera': {{w h fx fy cx cy scale}}}} ({exc})") from None
-    return dict(REPLICA_DEFAULT)
+            if not (c["scale"] > 0 and c["scale"] < float("inf")):
+                raise DataError(cand, f"depth scale must be a positive number, got {c['scale']}")
+            c["source"] = str(cand)
+            return c
+    return dict(REPLICA_DEFAULT, source="the Replica default")
 
 
 class ReplicaReader(SequenceReader):
@@ -33,7 +38,7 @@ class ReplicaReader(SequenceReader):
     def _read_intrinsics(self) -> Intrinsics:
         c = read_cam_params(self.root)
         self._scale = c["scale"]
-        return Intrinsics(c["fx"], c["fy"], c["cx"], c["cy"], int(c["w"]), int(c["h"]))
+        return checked_intrinsics(c["source"], c["fx"], c["fy"], c["cx"], c["cy"], c["w"], c["h"])
 
     def _depth_scale(self) -> float:
         return self._scale
@@ -43,10 +48,9 @@ class ReplicaReader(SequenceReader):
         colors = sorted(results.glob("frame*.jpg"), key=numeric_stem_key) or sorted(
             results.glob("frame*.png"), key=numeric_stem_key)
         traj = self.root / "traj.txt"
-        if not traj.exists():
-            raise DataError(traj, "trajectory file not found")
+        text = read_text(traj, "trajectory file")
         try:
-            rows = np.loadtxt(traj, dtype=np.float64, ndmin=2)
+            rows = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
         except ValueError as exc:
             raise DataError(traj, f"not a numeric trajectory ({exc})") from None
         if rows.shape[1] != 16:

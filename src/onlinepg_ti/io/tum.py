@@ -12,7 +12,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from ..errors import DataError
-from .frame import FrameRef, Intrinsics, SequenceReader, log
+from .frame import FrameRef, Intrinsics, SequenceReader, checked_intrinsics, log, read_text
 
 TUM_DEFAULTS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),
@@ -22,19 +22,22 @@ TUM_DEFAULTS = {
 ROS_DEFAULT = (525.0, 525.0, 319.5, 239.5)
 
 
-def read_tum_list(path: Path) -> List[Tuple[float, List[str]]]:
-    if not path.exists():
-        raise DataError(path, "file not found")
+def read_tum_list(path: Path, fields: Optional[int] = 1) -> List[Tuple[float, List[str]]]:
+    """Rows ``stamp field...`` of a TUM list; a row without a finite stamp (and ``fields`` fields, unless None)
+    is an error naming the file and line."""
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.split()
         try:
-            out.append((float(parts[0]), parts[1:]))
+            t = float(parts[0])
         except ValueError:
             raise DataError(path, f"line {n}: timestamp is not a number: {parts[0]!r}") from None
+        if not np.isfinite(t) or (fields is not None and len(parts) - 1 != fields):
+            raise DataError(path, f"line {n}: expected a timestamp and {fields} field(s), got {line[:60]!r}")
+        out.append((t, parts[1:]))
     return out
 
 
@@ -84,24 +87,28 @@ class TUMReader(SequenceReader):
                 fx, fy, cx, cy = ROS_DEFAULT
             else:
                 fx, fy, cx, cy = TUM_DEFAULTS[key]
-        return Intrinsics(fx, fy, cx, cy, 640, 480)
+        return checked_intrinsics("--intrinsics" if self._given is not None else self.root, fx, fy, cx, cy, 640, 480)
 
     def _depth_scale(self) -> float:
         return 5000.0
 
     def _list_frames(self) -> List[FrameRef]:
-        rgb = read_tum_list(self.root / "rgb.txt")
-        depth = read_tum_list(self.root / "depth.txt")
+        rgb_path, depth_path = self.root / "rgb.txt", self.root / "depth.txt"
+        rgb = read_tum_list(rgb_path)
+        depth = read_tum_list(depth_path)
         gt_path = self.root / "groundtruth.txt"
-        gt = read_tum_list(gt_path)
+        gt = read_tum_list(gt_path, fields=None)  # a bad pose row leaves its frames without a pose
+        if not rgb:
+            raise DataError(rgb_path, "lists no colour frames")
         if not depth:
-            raise DataError(self.root / "depth.txt", "no depth entries")
+            raise DataError(depth_path, "no depth entries")
         d_times = np.array([t for t, _ in depth])
         g_times = np.array([t for t, _ in gt]) if gt else np.zeros(0)
-        refs = []
+        refs, unmatched = [], []
         for t, parts in rgb:
             j = _nearest(d_times, t)
             if abs(d_times[j] - t) > self.max_dt:
+                unmatched.append(t)
                 continue
             pose = None
             if len(g_times):
@@ -113,7 +120,14 @@ class TUMReader(SequenceReader):
                         pose = quat_to_pose(v[:3], v[3:])
                     except ValueError:
                         pose = None
-            color = self.root / parts[0]
-            refs.append(FrameRef(stem=color.stem, color=color, depth=self.root / depth[j][1][0], pose=pose,
+            color, dpath = self.root / parts[0], self.root / depth[j][1][0]
+            gone = next((p for p in (color, dpath) if not p.is_file()), None)
+            if gone is not None:  # the list is the likelier culprit than the folder: say both (loading skips it)
+                log.warning("%s: frame t=%.6f lists %s, which is not a file",
+                            rgb_path if gone is color else depth_path, t, gone)
+            refs.append(FrameRef(stem=color.stem, color=color, depth=dpath, pose=pose,
                                  pose_source=f"{gt_path} (t={t:.6f})"))
+        if unmatched:  # as TUM's associate.py, but said: a list cut short or a wrong stamp shows here
+            log.warning("%s: %d of %d colour frames have no depth within %.3f s in %s (first t=%.6f): skipped",
+                        rgb_path, len(unmatched), len(rgb), self.max_dt, depth_path, unmatched[0])
         return refs
