@@ -69,6 +69,19 @@ def test_stuff_voxels_never_grow_into_an_instance():
     assert (out.T[sem == FLOOR] == -1).all() and (out.T[sem == CHAIR] == 0).all()
 
 
+@pytest.mark.parametrize("floor, expect_new", [(0, 1), (5, 1), (6, 0)])
+def test_an_unreached_component_becomes_an_instance_only_from_the_floor(floor, expect_new):
+    # a chair instance (10 voxels), the floor between, and a 5-voxel chair island no instance reaches
+    cls = [CHAIR] * 10 + [FLOOR] * 3 + [CHAIR] * 5
+    ins = [0] * 10 + [-1] * 8
+    keys, sem, out = run(cls, ins, min_new_voxels=floor)
+    assert np.all(np.diff(keys) > 0)  # key order is the line's order
+    island = out.T[-5:]
+    assert (out.T[:10] == 0).all() and out.new_instances == expect_new
+    assert (island >= 1).all() if expect_new else (island == -1).all()
+    assert (out.T[10:13] == -1).all()  # stuff stays without an instance
+
+
 def test_fragment_joins_its_bigger_same_class_neighbour_only_below_the_ratio():
     cls = [CHAIR] * 13
     ins = [0] * 3 + [1] * 10

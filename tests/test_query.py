@@ -107,3 +107,43 @@ def test_relevance_and_ranking_by_hand():
     assert np.isclose(rel[2], 1 / (2 + np.exp(-np.sqrt(0.5) / 0.1)), atol=1e-6)  # ties with one negative
     ranked = rank_instances(np.array([5, 6, 5, -1]), cos, rel)
     assert [r["id"] for r in ranked] == [5, 6] and ranked[0]["voxels"] == 2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vocabulary_relevance_is_voxel_relevance_per_word(seed):
+    from onlinepg_ti.query.relevance import vocabulary_relevance
+
+    rng = np.random.default_rng(seed)
+    E = rng.standard_normal((6, 16))
+    E /= np.linalg.norm(E, axis=1, keepdims=True)
+    F = rng.standard_normal((300, 16)).astype(np.float16)
+    F[:7] = 0
+    C = (rng.random(300) > 0.1).astype(np.float32)
+    cos, rel = vocabulary_relevance(F, C, E, tau=0.05)
+    for c in range(len(E)):
+        a, b = voxel_relevance(F, C, E[c], np.delete(E, c, axis=0), tau=0.05)
+        assert np.allclose(cos[:, c], a, atol=1e-5) and np.allclose(rel[:, c], b, atol=1e-5), f"seed {seed}, word {c}"
+
+
+def test_class_queries_scored_on_the_gt_by_hand():
+    """Two chairs and a table on the GT points; the run's voxels (one per point) answer 'chair' with instances 1
+    and 2 (chair features) and 'table' with instance 3, which also covers half of chair 2's points."""
+    from onlinepg_ti.eval.queries import class_query_scores
+    from onlinepg_ti.io.groundtruth import GroundTruth
+
+    labels = [{"id": 0, "name": "floor", "stuff": True}, {"id": 1, "name": "chair", "stuff": False},
+              {"id": 2, "name": "table", "stuff": False}]
+    sem = np.array([1] * 10 + [1] * 10 + [2] * 10 + [0] * 5)
+    inst = np.array([1] * 10 + [2] * 10 + [3] * 10 + [-1] * 5)
+    gt = GroundTruth(np.zeros((35, 3), np.float32), None, sem.astype(np.int32), inst.astype(np.int32), labels)
+    E = np.eye(3)
+    pred = np.array([10] * 10 + [11] * 5 + [12] * 5 + [12] * 10 + [-1] * 5)  # chair 2 half in the table's instance
+    F = E[np.where(pred == 12, 2, np.where(pred >= 0, 1, 0))].astype(np.float16)
+    C = np.ones(35, np.float32)
+    q = class_query_scores(F, C, pred, ["floor", "chair", "table"], E, gt, pred, top=5)
+    chair, table = q["classes"]["chair"], q["classes"]["table"]
+    assert sorted(chair["highlighted"]) == [10, 11] and chair["precision"] == 100.0 and chair["recall"] == 100.0
+    assert table["highlighted"] == [12] and table["precision"] == pytest.approx(100 * 10 / 15, abs=0.01)
+    assert table["recall"] == 100.0 and q["precision"] == pytest.approx((100 + 100 * 10 / 15) / 2, abs=0.01)
+    q1 = class_query_scores(F, C, pred, ["floor", "chair", "table"], E, gt, pred, top=1)
+    assert q1["classes"]["chair"]["recall"] == 50.0  # one answer finds one of the two chairs

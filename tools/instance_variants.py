@@ -7,7 +7,7 @@ outputs from the same fused map, so a variant costs seconds instead of a run.
 Use it on development seeds only; the figures reported for held-out seeds come from full runs
 (``tools/make_results.py --sections panoptic``). A variant is ``name:key=value,key=value`` over the
 ``fusion.*`` settings read at output time (instances, fragment_ratio, consensus, min_instance_voxels,
-split_instances).
+min_new_instance_voxels, split_instances).
 """
 from __future__ import annotations
 
@@ -24,15 +24,23 @@ sys.path.insert(0, str(ROOT / "src"))
 
 VARIANTS = [  # the dev table of docs/panoptic.md (docs/results/instances_dev.json)
     "paper:instances=paper",
-    "completed:instances=completed,fragment_ratio=0,consensus=0",
-    "fragments:instances=completed,fragment_ratio=0.5,consensus=0",
-    "consensus_0.2:instances=completed,fragment_ratio=0.5,consensus=0.2",
-    "consensus_0.3:instances=completed,fragment_ratio=0.5,consensus=0.3",
-    "consensus_0.4:instances=completed,fragment_ratio=0.5,consensus=0.4",
-    "consensus_0.5:instances=completed,fragment_ratio=0.5,consensus=0.5",
-    "consensus_only_0.4:instances=completed,fragment_ratio=0,consensus=0.4",
-    "consensus_only_0.3:instances=completed,fragment_ratio=0,consensus=0.3",
-    "fragments_0.25_consensus_0.4:instances=completed,fragment_ratio=0.25,consensus=0.4",
+    "completed:instances=completed,fragment_ratio=0,consensus=0,min_new_instance_voxels=0",
+    "fragments:instances=completed,fragment_ratio=0.5,consensus=0,min_new_instance_voxels=0",
+    "consensus_0.2:instances=completed,fragment_ratio=0.5,consensus=0.2,min_new_instance_voxels=0",
+    "consensus_0.3:instances=completed,fragment_ratio=0.5,consensus=0.3,min_new_instance_voxels=0",
+    "consensus_0.4:instances=completed,fragment_ratio=0.5,consensus=0.4,min_new_instance_voxels=0",
+    "consensus_0.5:instances=completed,fragment_ratio=0.5,consensus=0.5,min_new_instance_voxels=0",
+    "consensus_only_0.4:instances=completed,fragment_ratio=0,consensus=0.4,min_new_instance_voxels=0",
+    "consensus_only_0.3:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=0",
+    "fragments_0.25_consensus_0.4:instances=completed,fragment_ratio=0.25,consensus=0.4,min_new_instance_voxels=0",
+    # step 4's floor on the instances made from components no fused instance reaches (consensus 0.3)
+    "new_60:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=60",
+    "new_150:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150",
+    "new_300:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=300",
+    "new_600:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=600",
+    "new_none:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=1000000000",
+    "new_150_floor_60:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,"
+    "min_instance_voxels=60",
 ]
 KEYS = ("mIoU", "PRQ_T", "PRQ_S")
 
@@ -80,10 +88,11 @@ def evaluate(scene: Path, work: Path, variants) -> dict:
     got = capture(scene, work)
     out = {}
     for name, kv in variants:
-        fc = FusionConfig(**{k: (int(v) if k == "min_instance_voxels" else v) for k, v in kv.items()})
+        fc = FusionConfig(**{k: (int(v) if k.startswith("min_") else v) for k, v in kv.items()})
         gmap = pickle.loads(got["gmap"])
         grid = gmap.grid(got["text"], fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                         fc.consensus, got["views"] if fc.consensus > 0 else [])
+                         fc.consensus, got["views"] if fc.consensus > 0 else [],
+                         min_new_voxels=fc.min_new_instance_voxels)
         d = work / name
         d.mkdir(parents=True, exist_ok=True)
         write_grid(d / "grid.npz", grid)

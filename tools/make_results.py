@@ -958,6 +958,8 @@ PANOPTIC_VARIANTS = [  # (name, what it is, run options, on the dev seeds too)
     ("no_clustering", "Table 3 #1: w/o segment clustering", ["--set", "clustering.enabled=false"], False),
     ("no_feature_grid", "Table 3 #2: w/o feature grid (one feature per instance)", ["--set", "fusion.feature_grid=false"], False),
     ("no_consensus", "defaults w/o the view-consensus merge (`fusion.consensus=0`)", ["--set", "fusion.consensus=0"], False),
+    ("no_new_floor", "defaults w/o step 4's floor (`fusion.min_new_instance_voxels=0`)",
+     ["--set", "fusion.min_new_instance_voxels=0"], False),
 ]
 DIAG_KEYS = ("labelled_share", "split", "merged", "merges", "unlabelled", "matched", "gt_instances")
 
@@ -985,6 +987,7 @@ def _panoptic_run(scene: Path, run: Path, opts, mapping: bool = False) -> dict:
     t = json.loads((run / "timings.json").read_text())
     row = {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
     row["instances"] = {k: m["instances"]["totals"].get(k) for k in DIAG_KEYS}
+    row["queries"] = {k: (m.get("queries") or {}).get(k) for k in ("precision", "recall")}
     row.update(wall_s=t["wall_s"], stages=t["stages_s"], windows=t.get("windows"),
                cluster_s_per_window=t.get("cluster_s_per_window"), fuse_s_per_window=t.get("fuse_s_per_window"))
     (run / "grid.npz").unlink(missing_ok=True)  # hundreds of MB per run; the metrics are kept
@@ -1069,10 +1072,25 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
               "PRQ matched (IoU > 0.25, class and instance).", "",
               "| variant | preset | labelled | split | merged (merging instances) | unlabelled | matched |",
               "|---|---|---|---|---|---|---|"]
-    for name in ("default", "paper", "reference", "no_consensus"):
+    for name in ("default", "paper", "reference", "no_consensus", "no_new_floor"):
         for p in presets:
             if pick(name, p, PANOPTIC_HELD_OUT):
                 lines.append(f"| {name} | {p} | {diag(name, p)} |")
+    def qpr(variant, preset):
+        rs = [r["queries"] for r in pick(variant, preset, PANOPTIC_HELD_OUT) if (r.get("queries") or {}).get("recall")
+              is not None]
+        if not rs:
+            return "- | -"
+        return " | ".join(f"{statistics.mean(q[k] for q in rs):.0f}" for k in ("precision", "recall"))
+
+    lines += ["", "Class queries (eval/queries.py): every GT thing class asked by name as `onlinepg-ti query RUN "
+              "\"<class>\" --top 5` answers it; precision = share of the GT points under the highlighted instances "
+              "that are of the class, recall = share of the class's GT objects they hold at least half of; mean over "
+              "classes and held-out seeds, percent.", "",
+              "| variant | " + " | ".join(f"{p} precision | {p} recall" for p in presets) + " |",
+              "|---|" + "---|---|" * len(presets)]
+    for name in ("default", "paper", "reference"):
+        lines.append(f"| {name} | " + " | ".join(qpr(name, p) for p in presets) + " |")
     cl = lambda v, k: ms(v, "clean", k, PANOPTIC_HELD_OUT)
     lines += ["", "Clean priors (the oracle: the `room` scene, seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT[:2])) +
               "; targets mIoU >= 95, PRQ(T) >= 90, PRQ(S) >= 90): "

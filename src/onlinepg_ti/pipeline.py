@@ -478,7 +478,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
     t2 = time.perf_counter()
     fc = cfg.fusion
     grid = (fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                        fc.consensus, list(views.values()))
+                        fc.consensus, list(views.values()), min_new_voxels=fc.min_new_instance_voxels)
             if method == "onlinepg"
             else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None
@@ -542,7 +542,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         result.quality["seconds"] = round(time.perf_counter() - tq, 2)
         write_json(out_dir / "quality.json", result.quality)
     if evaluate and gt_dir and text is not None:
-        from .eval.evaluate import evaluate_run
+        from .eval.evaluate import evaluate_run, mean_over_scenes
 
         name = Path(gt_dir).resolve().name
         try:
@@ -552,6 +552,6 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
             log.warning("mapping done, evaluation skipped: %s", exc)
             result.warnings.append(f"evaluation skipped: {exc}")
             return result
-        result.metrics = {"scenes": {name: m}, "mean": {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}}
+        result.metrics = {"scenes": {name: m}, "mean": mean_over_scenes({name: m})}
         write_json(out_dir / "metrics.json", result.metrics)
     return result

@@ -84,6 +84,11 @@ def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radiu
     res["coverage"] = round(100.0 * float(np.mean(pred_sem[valid] >= 0)) if valid.any() else 0.0, 2)
     res["gt_points"] = int(valid.sum())
     res["instances"] = gt_instance_diagnostics(gt, pred_sem, pred_inst, hit, pano, instance_rows)
+    if F.shape[1] and len(F):
+        from .queries import class_query_scores
+
+        res["queries"] = class_query_scores(F, grid["C"], grid["T"].astype(np.int64), text.names, text.embeddings,
+                                            gt, pred_inst)
     return res
 
 
@@ -93,6 +98,10 @@ def mean_over_scenes(scenes: dict) -> dict:
     for k in keys:
         vals = [s[k] for s in scenes.values() if s.get(k) is not None]
         out[k] = round(float(np.mean(vals)), 2) if vals else None
+    for k in ("precision", "recall"):  # class queries (eval/queries.py)
+        vals = [s["queries"][k] for s in scenes.values() if (s.get("queries") or {}).get(k) is not None]
+        if vals:
+            out[f"query_{k}"] = round(float(np.mean(vals)), 2)
     return out
 
 

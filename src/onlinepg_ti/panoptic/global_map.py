@@ -208,12 +208,13 @@ class GlobalMap:
 
     # -- outputs ----------------------------------------------------------------------------------------
     def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
-             fragment_ratio: float = 0.0, consensus: float = 0.3, views=()) -> Grid:
+             fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
 
         ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
         replaces the split and the size floor by the completion of the instances over the class map
-        (``fragment_ratio``, ``consensus`` and the keyframe ``views`` its steps 5-6 use).
+        (``min_new_voxels`` its step 4 uses; ``fragment_ratio``, ``consensus`` and the keyframe ``views`` its
+        steps 5-6).
 
         The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
           - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
@@ -242,7 +243,8 @@ class GlobalMap:
             from ..labels import is_stuff
             done = complete_instances(keys, sem, T, F, C, text.embeddings, [is_stuff(nm) for nm in text.names],
                                       min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
-                                      consensus=consensus, voxel_size=self.voxel_size)
+                                      consensus=consensus, voxel_size=self.voxel_size,
+                                      min_new_voxels=min_new_voxels)
             self.last_output = done
             T = done.T
             if done.F is not F:

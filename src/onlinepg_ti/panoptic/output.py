@@ -16,7 +16,8 @@ Two ways, ``fusion.instances``:
       3. every object voxel still without an instance joins the nearest instance of its own class inside its
          same-class component (multi-source shortest paths over the 26-neighbourhood);
       4. a same-class component that no instance reaches becomes an instance of its own, as the reference
-         fusion would make it;
+         fusion would make it, if it has at least ``fusion.min_new_instance_voxels`` voxels: the small ones are
+         mostly islands of a class flip on a floor or a wall, the false positives PRQ counts in full;
       5. (``consensus`` > 0) touching same-class instances whose keyframe masks hold them together join;
       6. (``fragment_ratio`` > 0) an instance smaller than that share of the same-class instance it touches
          most joins it: the pieces one window's masks cut off an object (eq. 14 keeps them apart for good);
@@ -134,8 +135,10 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
                        E: np.ndarray, stuff: Sequence[bool], min_voxels: int,
                        comp: Optional[np.ndarray] = None, absorb_share: float = 0.5,
                        fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
-                       consensus: float = 0.0, voxel_size: float = 0.03) -> CompletedInstances:
-    """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class)."""
+                       consensus: float = 0.0, voxel_size: float = 0.03,
+                       min_new_voxels: int = 0) -> CompletedInstances:
+    """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
+    ``min_new_voxels``: step 4's floor)."""
     n = len(keys)
     T = T.astype(np.int64).copy()
     F_out = F
@@ -186,10 +189,11 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
         # Step 4: components no instance reached become instances.
         rest = todo & (src < 0)
         if rest.any():
-            u, inv = np.unique(comp[rest], return_inverse=True)
+            u, inv, cnt = np.unique(comp[rest], return_inverse=True, return_counts=True)
             base = int(T.max()) + 1
-            T[np.nonzero(rest)[0]] = base + inv
-            new = len(u)
+            ok = cnt[inv] >= min_new_voxels
+            T[np.nonzero(rest)[0][ok]] = base + inv[ok]
+            new = int((cnt >= min_new_voxels).sum())
     merged = 0
     if consensus > 0 and len(views) and np.any(T >= 0):
         T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus)

@@ -13,7 +13,7 @@ from ..errors import DataError
 from ..io.outputs import read_grid, write_json
 from ..io.ply import write_vertex_ply
 from ..io.priors import read_text_embeddings
-from .relevance import rank_instances, voxel_relevance
+from .relevance import highlighted, rank_instances, voxel_relevance
 from .text import TextEncoder, query_embedding
 
 HIGHLIGHT = np.array([255, 225, 0], np.uint8)  # yellow: the synthetic rooms have red and blue furniture
@@ -127,8 +127,7 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
     if (run / "instances.json").exists():
         table = json.loads((run / "instances.json").read_text()).get("instances", [])
     ranked = rank_instances(grid["T"], cos, rel, table)
-    # highlighted: the top instances that answer the query (mean relevance >= 0.5), at least the first
-    chosen_ids = [r["id"] for k, r in enumerate(ranked[:top]) if k == 0 or r["relevance"] >= 0.5]
+    chosen_ids = highlighted(ranked, top)
     chosen = np.isin(grid["T"], chosen_ids) & (grid["T"] >= 0)
     centers = (grid["coords"].astype(np.float64) + 0.5) * grid["voxel_size"]
     out_dir = Path(out) if out else run / "query"

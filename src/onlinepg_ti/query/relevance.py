@@ -33,6 +33,31 @@ def voxel_relevance(F: np.ndarray, C: np.ndarray, q: np.ndarray, negatives: np.n
     return cos, rel
 
 
+def vocabulary_relevance(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float = 0.01):
+    """(cosine, relevance) per voxel and vocabulary word (n, V) at once: column c is ``voxel_relevance`` of
+    word c against all the others (one product instead of one per word)."""
+    V = len(E)
+    cos = np.zeros((len(F), V), np.float32)
+    rel = np.zeros((len(F), V), np.float32)
+    Et = np.asarray(E, np.float32).T
+    for a in range(0, len(F), CHUNK):
+        f = F[a:a + CHUNK].astype(np.float32)
+        n = np.linalg.norm(f, axis=1)
+        ok = (n > 0) & (C[a:a + CHUNK] > 0)
+        s = (f[ok] @ Et) / n[ok, None]
+        p = np.exp((s - s.max(1, keepdims=True)) / tau)
+        idx = np.nonzero(ok)[0] + a
+        cos[idx] = s
+        rel[idx] = p / p.sum(1, keepdims=True)
+    return cos, rel
+
+
+def highlighted(ranked: List[dict], top: int) -> List[int]:
+    """The instances a query highlights: of its ``top`` best, those with mean relevance >= 0.5, at least the
+    first."""
+    return [r["id"] for k, r in enumerate(ranked[:top]) if k == 0 or r["relevance"] >= 0.5]
+
+
 def rank_instances(T: np.ndarray, cos: np.ndarray, rel: np.ndarray, table: Optional[List[dict]] = None) -> List[dict]:
     """Instances by mean relevance, best first; ``table`` (instances.json rows) adds class and box."""
     info = {r["id"]: r for r in (table or [])}
