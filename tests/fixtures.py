@@ -1,4 +1,4 @@
-"""Tiny generated datasets in every layout of DATA.md §1 (a few 8x6 frames each), a scene rewritten from the ScanNet
+"""Tiny generated datasets in every layout of docs/data.md (a few 8x6 frames each), a scene rewritten from the ScanNet
 layout into the others (`relayout`), and constructed voxel grids."""
 from __future__ import annotations
 
@@ -117,7 +117,7 @@ def _tum_lists(root: Path, rgb_stamps, depth_stamps, gt_rows) -> None:
 
 def relayout(src: Path, dst: Path, fmt: str) -> Path:
     """The ScanNet-layout scene ``src`` (a synthetic one: priors and GT) rewritten in the ``fmt`` layout of
-    DATA.md §1 (``replica``, ``redwood`` or ``tum``): the same images, depths (in that layout's scale) and
+    docs/data.md (``replica``, ``redwood`` or ``tum``): the same images, depths (in that layout's scale) and
     poses, the priors renamed to that layout's file stems, the GT copied. TUM carries no intrinsics: pass
     ``tum_intrinsics(src)`` as ``--intrinsics``."""
     import shutil

@@ -140,7 +140,7 @@ def test_scannet_protocol_only_with_scannet_ground_truth(tmp_path, capsys):
     assert layout_config(str(scene)) is None  # no GT: nothing to evaluate, nothing to change
     (scene / "gt").mkdir()
     (scene / "gt" / "points.ply").write_bytes(b"")
-    assert layout_config(str(scene)) is None  # DATA.md GT keeps every class
+    assert layout_config(str(scene)) is None  # points.ply GT keeps every class
     (scene / "gt" / "points.ply").unlink()
     (scene / "scene0000_00_vh_clean_2.labels.ply").write_bytes(b"")
     assert layout_config(str(scene)) == "scannet.yaml"

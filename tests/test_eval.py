@@ -1,4 +1,4 @@
-"""The evaluator (DATA.md §5) on hand-computed cases."""
+"""The evaluator (docs/data.md) on hand-computed cases."""
 import numpy as np
 import pytest
 

@@ -1,4 +1,4 @@
-"""GT readers (DATA.md §3): points.ply + labels.json, and ScanNet's native files with NYU40 -> ScanNet-20."""
+"""GT readers (docs/data.md): points.ply + labels.json, and ScanNet's native files with NYU40 -> ScanNet-20."""
 import json
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""The priors reader (DATA.md §2): every accepted form, and a clear error naming the file for each bad one."""
+"""The priors reader (docs/data.md): every accepted form, and a clear error naming the file for each bad one."""
 import cv2
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Every layout of DATA.md §1 on tiny generated fixtures, and on the real frames in ../shared/data."""
+"""Every layout of docs/data.md on tiny generated fixtures, and on the real frames in ../shared/data."""
 import logging
 
 import numpy as np

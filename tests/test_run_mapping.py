@@ -163,7 +163,7 @@ LAYOUT_RUN = ["--set", "mapping.render_scale=0.25", "--set", "mapping.quality_vi
 @pytest.mark.parametrize("fmt", ["replica", "redwood", "tum"])
 def test_the_same_scene_in_every_layout_maps_to_the_same_metrics(realistic_small, scannet_metrics, tmp_path,
                                                                  capsys, fmt):
-    """The whole system on the realistic small scene rewritten in each other layout of DATA.md §1 (its
+    """The whole system on the realistic small scene rewritten in each other layout of docs/data.md (its
     images, depths in that layout's scale, poses, its priors under that layout's stems, its GT): the same
     frames and keyframes, and the ScanNet layout's metrics. Replica's depth scale (1/6553.5 m) rounds the
     depths differently from millimetres, so within 0.5 points; a prior missed for a stem would lose most."""

@@ -1,4 +1,4 @@
-"""The synthetic benchmark: layout per DATA.md, determinism, and the noise models doing what they claim."""
+"""The synthetic benchmark: layout per docs/data.md, determinism, and the noise models doing what they claim."""
 import dataclasses
 import json
 

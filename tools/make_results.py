@@ -88,7 +88,7 @@ def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
              "mapping section do not change them). The numpy reference fusion (`fusion.method=reference`: confidence-weighted voxel features, class by "
              "argmax cosine, instances = connected components of same-class voxels) on the `room` scene "
              f"(300 frames, 15 keyframes, D = {dim}), per prior-noise preset and seed. Metrics in percent on the "
-             "GT points (DATA.md §5, 5 cm radius); coverage = GT points with a voxel within the radius.", "",
+             "GT points (docs/data.md, 5 cm radius); coverage = GT points with a voxel within the radius.", "",
              "| noise | seed | mIoU | mAcc | PRQ(T) | PRQ(S) | coverage | run wall (s) | FPS | peak RSS (MB) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:

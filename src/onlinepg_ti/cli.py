@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("synth", help="render a labelled synthetic scene (ScanNet layout + priors + GT)",
                        description="Render a procedural indoor scene as a posed RGB-D stream in the ScanNet "
-                                   "layout, with noisy 2D priors and ground truth (DATA.md).")
+                                   "layout, with noisy 2D priors and ground truth (docs/data.md).")
     p.add_argument("out", help="output scene folder")
     p.add_argument("--scene", choices=["small", "room", "cluttered", "apartment"], default="room",
                    help="small (~60 frames, tests), room (300, benchmark), cluttered (300: rows of touching "
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     _input_flags(p)
     _common(p, arch=False)
 
-    p = sub.add_parser("run", help="map a dataset and write the panoptic map (DATA.md §4)",
+    p = sub.add_parser("run", help="map a dataset and write the panoptic map (the README's outputs)",
                        description="Map a posed RGB-D dataset with its priors: 3DGS mapping, window "
                                    "clustering, bidirectional matching and fusion into the global grids "
                                    "(fusion.method=onlinepg; reference = the numpy baseline).")
@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-render", action="store_true", help="skip the picture")
     _common(p)
 
-    p = sub.add_parser("eval", help="mIoU, mAcc, PRQ(T), PRQ(S) of run folders against GT (DATA.md §5)")
+    p = sub.add_parser("eval", help="mIoU, mAcc, PRQ(T), PRQ(S) of run folders against GT (docs/data.md)")
     p.add_argument("runs", nargs="+", help="run folder(s)")
     p.add_argument("--gt", nargs="+", required=True, metavar="SCENE", help="scene folder(s), one per run")
     p.add_argument("--radius", type=float, help="eval radius in metres (default: eval.radius, 0.05)")

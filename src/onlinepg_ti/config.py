@@ -323,7 +323,7 @@ def _read_yaml(path: Path) -> dict:
 def layout_config(dataset: Optional[str], fmt: str = "auto", gt: Optional[str] = None) -> Optional[str]:
     """The packaged config a dataset's layout calls for, or None: ``replica.yaml`` for the Replica layout (its
     depth range); ``scannet.yaml`` where the ground truth is ScanNet's own (its 19-class protocol: the
-    exclusion belongs to ScanNet's labels, not to the folder layout, so DATA.md-style GT keeps every class)."""
+    exclusion belongs to ScanNet's labels, not to the folder layout, so points.ply GT keeps every class)."""
     from .errors import DataError
     from .io.detect import detect_format
     from .io.groundtruth import find_ground_truth

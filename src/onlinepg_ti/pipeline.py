@@ -1,4 +1,4 @@
-"""``onlinepg-ti run``: stream -> keyframes -> 3DGS mapping -> fusion -> outputs (DATA.md §4).
+"""``onlinepg-ti run``: stream -> keyframes -> 3DGS mapping -> fusion -> outputs (the README's outputs).
 
 Per keyframe (every ``mapping.keyframe_every``-th frame of the strided stream, as in the paper): stage #1
 reads it, inserts Gaussians (``mapping.mapper``) and lifts its masks to 3D segments, stage #2 optimises the

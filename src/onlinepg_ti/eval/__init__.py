@@ -1,1 +1,1 @@
-"""3D panoptic evaluation on ground-truth points (DATA.md §5): mIoU, mAcc, PRQ(T), PRQ(S)."""
+"""3D panoptic evaluation on ground-truth points (docs/data.md): mIoU, mAcc, PRQ(T), PRQ(S)."""

@@ -59,7 +59,7 @@ def gt_instance_diagnostics(gt: GroundTruth, pred_sem: np.ndarray, pred_inst: np
 
 def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radius: float = 0.05,
                  exclude: Sequence[str] = (), text_path: Optional[str] = None, instance_rows: bool = False) -> dict:
-    """Metrics (percent) of one run against one scene's GT, per DATA.md §5, with the per-instance diagnostics'
+    """Metrics (percent) of one run against one scene's GT, per docs/data.md, with the per-instance diagnostics'
     totals in ``instances`` (and their rows with ``instance_rows``)."""
     run_dir = Path(run_dir)
     grid = read_grid(run_dir / "grid.npz")

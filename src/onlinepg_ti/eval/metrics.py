@@ -1,4 +1,4 @@
-"""3D semantic and panoptic metrics on GT points (DATA.md §5): mIoU, mAcc, PRQ(T), PRQ(S).
+"""3D semantic and panoptic metrics on GT points (docs/data.md): mIoU, mAcc, PRQ(T), PRQ(S).
 
 All inputs are per GT point: ``gt_sem`` (label index, -1 ignore), ``gt_inst`` (-1 none), ``pred_sem``
 (label index, -1 void) and ``pred_inst`` (-1 none). Ignored GT points are dropped before anything else.

@@ -16,7 +16,7 @@ READERS = {"scannet": ScanNetReader, "replica": ReplicaReader, "redwood": Redwoo
 
 
 def detect_format(root: os.PathLike | str) -> str:
-    """Name the layout of ``root`` from the files it holds (DATA.md §1)."""
+    """Name the layout of ``root`` from the files it holds (docs/data.md)."""
     root = Path(root)
     if not root.is_dir():
         raise DataError(root, "not a folder")

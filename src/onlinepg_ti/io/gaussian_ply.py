@@ -1,4 +1,4 @@
-"""``map.ply``: Gaussians in the standard 3DGS PLY layout (DATA.md §4), which 3DGS viewers open.
+"""``map.ply``: Gaussians in the standard 3DGS PLY layout (the README's outputs), which 3DGS viewers open.
 
 Columns ``x y z nx ny nz f_dc_0..2 opacity scale_0..2 rot_0..3`` (float32), activations as graphdeco's
 reference stores them: opacity as a logit, scales as logs, rotation as a (w, x, y, z) quaternion, colour as

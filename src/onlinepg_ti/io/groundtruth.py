@@ -1,4 +1,4 @@
-"""Ground-truth reader (DATA.md §3): ``gt/points.ply`` + ``gt/labels.json``, or ScanNet's native files.
+"""Ground-truth reader (docs/data.md): ``gt/points.ply`` + ``gt/labels.json``, or ScanNet's native files.
 
 ScanNet native: ``<scene>_vh_clean_2.labels.ply`` (vertex ``label`` = NYU40 id), ``<scene>.aggregation.json``
 (object id -> segments) and ``<scene>_vh_clean_2.0.010000.segs.json`` (vertex -> segment). NYU40 ids map to
@@ -157,7 +157,7 @@ def find_ground_truth(scene_dir: os.PathLike | str) -> Optional[str]:
 
 def write_points_gt(gt_dir: os.PathLike | str, points: np.ndarray, colors: np.ndarray, semantic: np.ndarray,
                     instance: np.ndarray, labels: List[dict]) -> None:
-    """Write ``points.ply`` + ``labels.json`` in the DATA.md §3 layout (used by the synthetic benchmark)."""
+    """Write ``points.ply`` + ``labels.json`` in the docs/data.md layout (used by the synthetic benchmark)."""
     from .atomic import atomic_write_text
     from .ply import write_vertex_ply
 

@@ -1,4 +1,4 @@
-"""What a run writes (DATA.md §4): grid.npz, panoptic.ply, instances.json, timings.json, metrics.json.
+"""What a run writes (the README's outputs): grid.npz, panoptic.ply, instances.json, timings.json, metrics.json.
 
 Every file is written atomically (temporary file + rename): a killed run leaves the previous version or none.
 """
@@ -33,7 +33,7 @@ def write_grid(path: os.PathLike | str, grid) -> None:
 
 
 def read_grid(path: os.PathLike | str) -> dict:
-    """Read a ``grid.npz``; checks the arrays DATA.md §4 requires."""
+    """Read a ``grid.npz``; checks the arrays a grid must hold."""
     path = Path(path)
     if not path.exists():
         raise DataError(path, "grid.npz not found (is this a run folder?)")

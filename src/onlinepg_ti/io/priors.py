@@ -1,4 +1,4 @@
-"""2D priors reader (DATA.md §2): instance masks, language features, confidences, text embeddings.
+"""2D priors reader (docs/data.md): instance masks, language features, confidences, text embeddings.
 
 Everything is validated where it is read, so a bad file is reported by name with what is wrong, instead
 of surfacing as a shape error deep inside the fusion. Features keep their own resolution (LSeg features

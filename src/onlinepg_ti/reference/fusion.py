@@ -47,7 +47,7 @@ def backproject(frame: Frame, max_depth: float, stride: int = 1):
 
 @dataclass
 class Grid:
-    """The spatial attribute grid, one row per occupied voxel (DATA.md §4 ``grid.npz``)."""
+    """The spatial attribute grid, one row per occupied voxel (README's outputs: ``grid.npz``)."""
 
     voxel_size: float
     coords: np.ndarray  # int32 (M, 3)

@@ -1,6 +1,6 @@
 """``onlinepg-ti synth``: render a procedural scene into the ScanNet layout, with priors and ground truth.
 
-Output (DATA.md): ``color/<i>.jpg``, ``depth/<i>.png`` (uint16 mm), ``pose/<i>.txt``, ``intrinsic/``,
+Output (docs/data.md): ``color/<i>.jpg``, ``depth/<i>.png`` (uint16 mm), ``pose/<i>.txt``, ``intrinsic/``,
 ``priors/{masks,features,confidence}/<i>.*`` for every ``prior_every``-th frame, ``priors/text_embeddings.npz``,
 ``gt/points.ply`` + ``gt/labels.json``, and ``scene.json`` (the primitives, for inspection).
 """
