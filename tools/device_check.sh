@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The GPU checks, prepared to run in one device-tool call each (the tool allows 10 minutes a command and 15
-# minutes of device time a session). What it prints goes to $OUT (the device tool's folder that comes back,
-# at most 8 files; ./device_out elsewhere): steps.log, tests.log, runs.log, bench_raster.json, mapping.json.
+# The GPU checks, for a machine with an NVIDIA GPU, each step short (under 10 minutes) and with its own time
+# limit. What it prints goes to $OUT (default ./device_out; a handful of files): steps.log, tests.log,
+# runs.log, bench_raster.json, mapping.json.
 #
-#   bash tools/device_wheels.sh                        # here, once: Taichi etc. into .whl/ (git-ignored)
-#   device run, carry [".whl"]:  bash tools/device_check.sh tests      # the kernel tests on cuda (~4 min?)
-#   device run, carry [".whl"]:  bash tools/device_check.sh bench      # raster bench, room mapped cpu vs cuda
+#   bash tools/device_wheels.sh              # once, on a machine with internet: Taichi etc. into .whl/ (git-ignored)
+#   bash tools/device_check.sh tests         # on the GPU machine, .whl/ beside the checkout: the kernel tests on cuda
+#   bash tools/device_check.sh bench         # there too: raster bench, the benchmark room mapped on cpu and cuda
 #
 # ARCH=vulkan (or cpu) runs the same steps on another arch, to try the script on a machine without CUDA;
 # PYTHON picks the interpreter (default python3), TESTS_K the tests (pytest -k; default: those of ARCH),

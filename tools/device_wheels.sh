@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Fetch, here, the wheels a GPU machine lent through the device tool lacks (it has no internet): Taichi,
-# the two small packages it and we need that its image does not hold, and a setuptools new enough to build
-# this checkout (pyproject.toml's SPDX license string needs >= 77; the image's may be older). They go to
-# .whl/ (git-ignored; about 58 MB, under the tool's 64 MiB carry limit). Then run tools/device_check.sh
-# there with carry [".whl"].
+# Fetch, on a machine with internet, the wheels a GPU machine without internet lacks: Taichi, the two small
+# packages it and we need that a bare GPU image does not hold, and a setuptools new enough to build this
+# checkout (pyproject.toml's SPDX license string needs >= 77; the image's may be older). They go to .whl/
+# (git-ignored; about 58 MB). Copy .whl/ with the checkout to the GPU machine and run tools/device_check.sh
+# there.
 #
 #   bash tools/device_wheels.sh [PYTHON_VERSION]    # default 3.12, the GPU image's python3
 set -euo pipefail
