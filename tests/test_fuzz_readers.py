@@ -178,12 +178,11 @@ def write_fault(path: Path, ft: FileType, fault: str, rnd: np.random.Generator) 
     if fault == "truncate":
         path.write_bytes(data[: int(rnd.integers(0, max(len(data), 1)))])
     elif fault == "random_bytes":
-        b = bytearray(data)
-        n = int(rnd.integers(1, max(len(b) // 8, 2)))
-        at = rnd.integers(0, len(b), n)
-        b_arr = np.frombuffer(bytes(b), np.uint8).copy()
-        b_arr[at] = rnd.integers(0, 256, n)
-        path.write_bytes(b_arr.tobytes())
+        n = int(rnd.integers(1, max(len(data) // 8, 2)))
+        at = rnd.integers(0, len(data), n)
+        b = np.frombuffer(data, np.uint8).copy()
+        b[at] = rnd.integers(0, 256, n)
+        path.write_bytes(b.tobytes())
     elif fault == "empty":
         path.write_bytes(b"")
     elif fault == "directory":
@@ -200,8 +199,6 @@ def _write_typed(path: Path, kind: str, fault: str, rnd: np.random.Generator) ->
         if fault == "wrong_dtype":  # the other bit depth / channel count than the file type needs
             if kind == "image8":
                 img = (rnd.random(img.shape[:2]) * 65535).astype(np.uint16)
-            elif kind == "depth":
-                img = np.dstack([img.astype(np.uint8)] * 3)
             else:
                 img = np.dstack([img.astype(np.uint8)] * 3)
         elif fault == "wrong_shape":  # another size and aspect ratio
@@ -256,8 +253,6 @@ def _write_typed(path: Path, kind: str, fault: str, rnd: np.random.Generator) ->
             a = a.astype(np.float32)
             a.reshape(-1)[rnd.integers(0, a.size)] = [np.nan, np.inf, -np.inf][int(rnd.integers(0, 3))]
         np.save(path, a)
-        if path.suffix != ".npy":
-            path.with_suffix(path.suffix + ".npy").replace(path)
     elif kind == "npz":
         with np.load(path) as z:
             arrays = {k: z[k] for k in z.files}

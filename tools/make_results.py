@@ -1358,6 +1358,10 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
+FUZZ_FAULTS = ("truncation", "random bytes", "wrong dtype", "wrong shape", "NaN/Inf", "empty file",
+               "a directory in place of the file")
+
+
 def fuzz_section(work: Path) -> tuple:
     """The fuzzed reader suite's long run (tests/test_fuzz_readers.py, ONLINEPG_FUZZ=long): cases and outcomes
     per file type."""
@@ -1392,9 +1396,6 @@ def fuzz_section(work: Path) -> tuple:
     lines += [f"| all | {n} | " + " | ".join(str(sum(r[o] for r in rows)) for o in outcomes) + " |", ""]
     return "\n".join(lines), {"report": data, "rows": rows}
 
-
-FUZZ_FAULTS = ("truncation", "random bytes", "wrong dtype", "wrong shape", "NaN/Inf", "empty file",
-               "a directory in place of the file")
 
 SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
             "splatdepth", "speed", "archs",

@@ -74,13 +74,19 @@ class FrameRef:
     pose_source: str = ""
 
 
-def read_text(path: os.PathLike | str, what: str = "file") -> str:
-    """The text of ``path``; a missing file, a directory, an unreadable or non-UTF-8 file is a DataError naming it."""
+def require_file(path: os.PathLike | str, what: str = "file") -> Path:
+    """``path``, which must be a file: a missing one or a directory in its place is a DataError naming it."""
     path = Path(path)
     if path.is_dir():
         raise DataError(path, f"{what} is a directory, expected a file")
     if not path.exists():
         raise DataError(path, f"{what} not found")
+    return path
+
+
+def read_text(path: os.PathLike | str, what: str = "file") -> str:
+    """The text of ``path``; a missing file, a directory, an unreadable or non-UTF-8 file is a DataError naming it."""
+    path = require_file(path, what)
     try:
         return path.read_text()
     except UnicodeDecodeError as exc:
@@ -97,18 +103,11 @@ def read_json(path: os.PathLike | str, what: str = "file"):
         raise DataError(path, f"{what} is not valid JSON ({exc})") from None
 
 
-def _image_file(path: Path, what: str) -> None:
-    if path.is_dir():
-        raise DataError(path, f"{what} is a directory, expected an image")
-    if not path.exists():
-        raise DataError(path, f"{what} not found")
-
-
 def read_color(path: Path, size: Optional[tuple] = None) -> np.ndarray:
     """Load an RGB uint8 image, resized (bilinear) to ``size = (W, H)`` if given."""
     import cv2
 
-    _image_file(path, "colour image")
+    require_file(path, "colour image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(path, "colour image could not be decoded (truncated or not an image)")
@@ -122,7 +121,7 @@ def read_depth(path: Path, scale: float) -> np.ndarray:
     """Load a uint16 depth PNG and divide by ``scale`` (1000 for mm); 0 stays invalid."""
     import cv2
 
-    _image_file(path, "depth image")
+    require_file(path, "depth image")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataError(path, "depth image could not be decoded (truncated or not an image)")
@@ -133,6 +132,18 @@ def read_depth(path: Path, scale: float) -> np.ndarray:
     depth = raw.astype(np.float32) / np.float32(scale)
     depth[~np.isfinite(depth)] = 0.0
     return depth
+
+
+def common_depth_size(paths: Sequence[Path]) -> Optional[tuple]:
+    """The most common (H, W) among the depth images ``paths`` that decode (None if none does), so that one
+    broken or resized image is found when its frame is loaded instead of setting the size for the rest."""
+    sizes = []
+    for p in paths:
+        try:
+            sizes.append(read_depth(p, 1.0).shape)
+        except DataError:
+            continue  # reported when its frame is loaded
+    return max(sizes, key=sizes.count) if sizes else None
 
 
 def read_matrix(path: Path, shape=(4, 4)) -> np.ndarray:
@@ -210,16 +221,11 @@ class SequenceReader(abc.ABC):
         return Frame(index=i, stem=ref.stem, rgb=rgb, depth=depth, pose=ref.pose.copy(), intrinsics=K)
 
     def sequence_size(self) -> tuple:
-        """(H, W) of the sequence's depth images: the most common among the first three that decode, so one
-        broken or resized image is found instead of setting the size for the rest."""
+        """(H, W) of the sequence's depth images (``common_depth_size`` of its first three; a reader that read
+        them for its intrinsics sets ``_size`` there)."""
         if getattr(self, "_size", None) is None:
-            sizes = []
-            for ref in self.refs[:3]:
-                try:
-                    sizes.append(read_depth(ref.depth, self.depth_scale).shape)
-                except DataError:
-                    pass
-            self._size = max(sizes, key=sizes.count) if sizes else (self.intrinsics.height, self.intrinsics.width)
+            size = common_depth_size([ref.depth for ref in self.refs[:3]])
+            self._size = size or (self.intrinsics.height, self.intrinsics.width)
         return self._size
 
     def frames(self, indices: Optional[Sequence[int]] = None) -> Iterator[Frame]:

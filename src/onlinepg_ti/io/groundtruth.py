@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..labels import NYU40_TO_SCANNET20, STUFF_CLASSES, scannet20_labels
-from .frame import read_json
+from .frame import read_json, require_file
 
 
 @dataclass
@@ -42,13 +42,10 @@ class GroundTruth:
 def _read_vertex(path: Path):
     from plyfile import PlyData
 
-    if path.is_dir():
-        raise DataError(path, "is a directory, expected a PLY file")
+    require_file(path, "PLY file")
     try:
         ply = PlyData.read(str(path))
         return ply["vertex"].data
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
     except Exception as exc:  # plyfile raises several types for truncated/garbled files
         raise DataError(path, f"could not read PLY vertices ({type(exc).__name__}: {exc})") from None
 

@@ -10,7 +10,8 @@ from typing import List
 
 
 from ..errors import DataError
-from .frame import FrameRef, Intrinsics, SequenceReader, checked_intrinsics, numeric_stem_key, read_matrix
+from .frame import (FrameRef, Intrinsics, SequenceReader, checked_intrinsics, common_depth_size, numeric_stem_key,
+                    read_matrix)
 
 COLOR_EXTS = (".jpg", ".png", ".jpeg")
 
@@ -32,21 +33,14 @@ class ScanNetReader(SequenceReader):
         if not path.exists():
             path = self.root / "intrinsic" / "intrinsic_depth.txt"
         K = read_matrix(path, (4, 4))
-        # Resolution is not in the file: the most common size of the first depth images (one broken or
-        # resized image among them must not set it for the whole sequence).
+        # Resolution is not in the file: the sequence's depth size (kept, so loading does not read them again).
         depth_files = sorted((base / "depth").glob("*.png"), key=numeric_stem_key)
         if not depth_files:
             raise DataError(base / "depth", "no depth PNGs found")
-        import cv2
-
-        sizes = []
-        for f in depth_files[:3]:
-            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED) if f.is_file() else None
-            if img is not None:
-                sizes.append(img.shape[:2])
-        if not sizes:
+        self._size = common_depth_size(depth_files[:3])
+        if self._size is None:
             raise DataError(depth_files[0], "depth image could not be decoded")
-        h, w = max(sizes, key=sizes.count)
+        h, w = self._size
         return checked_intrinsics(path, K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h)
 
     def _list_frames(self) -> List[FrameRef]:

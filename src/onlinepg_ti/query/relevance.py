@@ -15,30 +15,9 @@ import numpy as np
 CHUNK = 1 << 16
 
 
-def voxel_relevance(F: np.ndarray, C: np.ndarray, q: np.ndarray, negatives: np.ndarray, tau: float = 0.01):
-    """(cosine, relevance) per voxel for the unit query ``q`` against ``negatives`` (rows, unit)."""
-    cos = np.zeros(len(F), np.float32)
-    rel = np.zeros(len(F), np.float32)
-    E = np.vstack([q[None, :], negatives]).astype(np.float32).T  # (D, 1 + negatives)
-    for a in range(0, len(F), CHUNK):
-        f = F[a:a + CHUNK].astype(np.float32)
-        n = np.linalg.norm(f, axis=1)
-        ok = (n > 0) & (C[a:a + CHUNK] > 0)
-        s = (f[ok] @ E) / n[ok, None]
-        z = (s - s.max(1, keepdims=True)) / tau
-        p = np.exp(z)
-        idx = np.nonzero(ok)[0] + a
-        cos[idx] = s[:, 0]
-        rel[idx] = p[:, 0] / p.sum(1)
-    return cos, rel
-
-
-def vocabulary_relevance(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float = 0.01):
-    """(cosine, relevance) per voxel and vocabulary word (n, V) at once: column c is ``voxel_relevance`` of
-    word c against all the others (one product instead of one per word)."""
-    V = len(E)
-    cos = np.zeros((len(F), V), np.float32)
-    rel = np.zeros((len(F), V), np.float32)
+def _relevance_chunks(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float):
+    """Per chunk of voxels with a feature: (their rows, cosines (m, V) with the unit rows of ``E``, softmax of
+    those cosines at ``tau`` (m, V))."""
     Et = np.asarray(E, np.float32).T
     for a in range(0, len(F), CHUNK):
         f = F[a:a + CHUNK].astype(np.float32)
@@ -46,9 +25,25 @@ def vocabulary_relevance(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float
         ok = (n > 0) & (C[a:a + CHUNK] > 0)
         s = (f[ok] @ Et) / n[ok, None]
         p = np.exp((s - s.max(1, keepdims=True)) / tau)
-        idx = np.nonzero(ok)[0] + a
-        cos[idx] = s
-        rel[idx] = p / p.sum(1, keepdims=True)
+        yield np.nonzero(ok)[0] + a, s, p / p.sum(1, keepdims=True)
+
+
+def voxel_relevance(F: np.ndarray, C: np.ndarray, q: np.ndarray, negatives: np.ndarray, tau: float = 0.01):
+    """(cosine, relevance) per voxel for the unit query ``q`` against ``negatives`` (rows, unit)."""
+    cos = np.zeros(len(F), np.float32)
+    rel = np.zeros(len(F), np.float32)
+    for idx, s, p in _relevance_chunks(F, C, np.vstack([q[None, :], negatives]), tau):
+        cos[idx], rel[idx] = s[:, 0], p[:, 0]
+    return cos, rel
+
+
+def vocabulary_relevance(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float = 0.01):
+    """(cosine, relevance) per voxel and vocabulary word (n, V) at once: column c is ``voxel_relevance`` of
+    word c against all the others (one product instead of one per word)."""
+    cos = np.zeros((len(F), len(E)), np.float32)
+    rel = np.zeros((len(F), len(E)), np.float32)
+    for idx, s, p in _relevance_chunks(F, C, E, tau):
+        cos[idx], rel[idx] = s, p
     return cos, rel
 
 
