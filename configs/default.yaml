@@ -89,6 +89,7 @@ fusion:
   min_instance_voxels: 20   # instances with fewer voxels are left out of the outputs
   feature_grid: true    # false: one language feature per instance instead of per voxel (paper Table 3 #2)
   feature_voxels: all   # all | instances: the voxels whose features eq. 12 fuses
+  feature_keyframes: new    # new: each keyframe's features enter the map once | window: eq. 12's F_l (paper)
   split_instances: class    # none | class: one class per instance, voxels of another class leave it (paper layer)
   instances: completed      # completed | paper: instances completed over the class map (panoptic/output.py)
   consensus: 0.3            # completed: touching same-class instances whose keyframe masks join them above this merge (0 = off)

@@ -201,6 +201,7 @@ def test_local_grid_matches_reference_fusion(arch):
 
     obs_frames = []
     ref = ReferenceFusion(voxel_size=VOX)
+    last = ReferenceFusion(voxel_size=VOX)  # the last keyframe alone: what F_fuse holds with new = 1
     obs = []
     for kf, x in enumerate((-0.4, 0.0, 0.4)):
         pose, depth, inst = render_view(x)
@@ -211,8 +212,11 @@ def test_local_grid_matches_reference_fusion(arch):
         frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
         obs.append(observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3)))
         ref.integrate(frame, pri)
+        if kf == 2:
+            last.integrate(frame, pri)
     inst = cluster_window(obs, CFG)
     grid = build_local_grid(obs, inst, 0.05)
+    assert grid.F_fuse is None and grid.C_fuse is None
     rg = ref.grid(None)
     from onlinepg_ti.reference.fusion import pack_keys
 
@@ -224,6 +228,15 @@ def test_local_grid_matches_reference_fusion(arch):
     # every voxel of a kept segment is labelled with an instance, with its N_i
     labelled = grid.T >= 0
     assert labelled.mean() > 0.9 and (grid.K[labelled] == inst.observations[grid.T[labelled]]).all()
+    one = build_local_grid(obs, inst, 0.05, new=1)
+    # the window's grids unchanged (the new keyframe summed first: float16 ulps)
+    assert np.allclose(one.F.astype(np.float32), grid.F.astype(np.float32), atol=1e-3) and np.array_equal(one.T, grid.T)
+    lg = last.grid(None)
+    at = np.searchsorted(grid.keys, pack_keys(lg.coords))
+    assert np.allclose(one.C_fuse[at], lg.C, rtol=1e-5) and np.isclose(one.C_fuse.sum(), lg.C.sum(), rtol=1e-5)
+    assert np.allclose(one.F_fuse[at].astype(np.float32), lg.F.astype(np.float32), atol=2e-3)
+    every = build_local_grid(obs, inst, 0.05, new=3)
+    assert np.array_equal(every.F_fuse, grid.F) and np.array_equal(every.C_fuse, grid.C)
 
 
 def test_sliding_window_schedule():

@@ -149,8 +149,10 @@ def test_scannet_protocol_only_with_scannet_ground_truth(tmp_path, capsys):
 
 
 def test_paper_config_is_one_switch_from_the_defaults():
-    """``--config paper.yaml`` is the paper's method exactly: it changes the output instance layer only."""
+    """``--config paper.yaml`` is the paper's method exactly: it changes the output instance layer and eq. 12's
+    features (each window's F_l) only."""
     d, p = load_config().to_dict(), load_config(["paper.yaml"]).to_dict()
     diff = {(s, k) for s in d for k in d[s] if d[s][k] != p[s][k]}
-    assert diff == {("fusion", "instances")} and p["fusion"]["instances"] == "paper"
-    assert d["fusion"]["instances"] == "completed"
+    assert diff == {("fusion", "instances"), ("fusion", "feature_keyframes")}
+    assert p["fusion"]["instances"] == "paper" and p["fusion"]["feature_keyframes"] == "window"
+    assert d["fusion"]["instances"] == "completed" and d["fusion"]["feature_keyframes"] == "new"

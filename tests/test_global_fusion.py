@@ -257,3 +257,35 @@ def test_bench_fuse_prints_windows_and_ratio(clean_small, capsys):
     out = capsys.readouterr().out
     assert "window 0" in out and "numpy update" in out and "matched" in out
     assert main(["bench", "fuse", "--archs", "cpu"]) == 2
+
+
+def _run_grid(scene, out, capsys, *sets):
+    from onlinepg_ti.cli import main
+    from onlinepg_ti.io.outputs import read_grid
+
+    args = ["run", str(scene), "--out", str(out), "--set", "mapping.enabled=false", "--set", "mapping.keyframe_every=5",
+            "--set", "window.size=6", "--set", "window.step=4", "--set", "fusion.instances=paper"]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 0, capsys.readouterr().err
+    g = read_grid(out / "grid.npz")
+    from onlinepg_ti.reference.fusion import pack_keys
+
+    keys = pack_keys(g["coords"])
+    order = np.argsort(keys)
+    return keys[order], g["F"][order].astype(np.float32), g["C"][order]
+
+
+def test_each_keyframe_enters_the_global_features_once(realistic_small, tmp_path, capsys):
+    """``fusion.feature_keyframes=new``: over two windows that share keyframes, the global F and C are the
+    reference fusion's (every keyframe once); ``window`` (eq. 12 as written) counts the shared ones twice."""
+    rk, rF, rC = _run_grid(realistic_small, tmp_path / "ref", capsys, "fusion.method=reference")
+    nk, nF, nC = _run_grid(realistic_small, tmp_path / "new", capsys, "fusion.feature_keyframes=new")
+    wk, wF, wC = _run_grid(realistic_small, tmp_path / "win", capsys, "fusion.feature_keyframes=window")
+    assert np.array_equal(rk, nk) and np.array_equal(rk, wk)
+    seen = rC > 0
+    assert np.allclose(nC[seen], rC[seen], rtol=1e-4)
+    assert np.abs(nF[seen] - rF[seen]).max() < 4e-3  # float16 storage of the window means and the map
+    # the keyframes both windows hold (10, 15) weigh twice: C grows and F moves at their voxels
+    assert (wC[seen] > rC[seen] * 1.05).mean() > 0.2
+    assert np.abs(wF[seen] - rF[seen]).max() > 2e-2

@@ -2,12 +2,13 @@
 scene once: the run (mapping off) is captured just before ``GlobalMap.grid`` and every variant reads its
 outputs from the same fused map, so a variant costs seconds instead of a run.
 
-    python tools/instance_variants.py SCENE... --work DIR [--out docs/results/instances_dev.json]
+    python tools/instance_variants.py SCENE... --work DIR [--set KEY=VALUE ...] [--out docs/results/instances_dev.json]
 
 Use it on development seeds only; the figures reported for held-out seeds come from full runs
 (``tools/make_results.py --sections panoptic``). A variant is ``name:key=value,key=value`` over the
 ``fusion.*`` settings read at output time (instances, fragment_ratio, consensus, min_instance_voxels,
-min_new_instance_voxels, split_instances).
+min_new_instance_voxels, split_instances). ``--set`` changes the captured run's settings (a capture is cached
+per scene under ``--work``: give each ``--set`` its own folder).
 """
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def parse_variant(text: str):
     return name, kv
 
 
-def capture(scene: Path, work: Path) -> dict:
+def capture(scene: Path, work: Path, sets=()) -> dict:
     """The fused map, vocabulary and keyframe views of a run of ``scene`` with mapping off (cached)."""
     from onlinepg_ti import pipeline
     from onlinepg_ti.config import load_config
@@ -72,20 +73,20 @@ def capture(scene: Path, work: Path) -> dict:
 
     global_map.GlobalMap.grid = grab
     try:  # a consensus above 0 keeps the keyframe views; the variants choose their own
-        pipeline.run(str(scene), str(work / "run"), load_config([], ["mapping.enabled=false", "fusion.consensus=0.99"]),
-                     evaluate=False, overwrite=True)
+        cfg = load_config([], ["mapping.enabled=false", "fusion.consensus=0.99", *sets])
+        pipeline.run(str(scene), str(work / "run"), cfg, evaluate=False, overwrite=True)
     finally:
         global_map.GlobalMap.grid = real
     state.write_bytes(pickle.dumps(got))
     return got
 
 
-def evaluate(scene: Path, work: Path, variants) -> dict:
+def evaluate(scene: Path, work: Path, variants, sets=()) -> dict:
     from onlinepg_ti.config import FusionConfig
     from onlinepg_ti.eval.evaluate import evaluate_run
     from onlinepg_ti.io.outputs import write_grid
 
-    got = capture(scene, work)
+    got = capture(scene, work, sets)
     out = {}
     for name, kv in variants:
         fc = FusionConfig(**{k: (int(v) if k.startswith("min_") else v) for k, v in kv.items()})
@@ -109,6 +110,8 @@ def main() -> int:
     ap.add_argument("scenes", nargs="+")
     ap.add_argument("--work", required=True, help="one cached capture per scene goes here")
     ap.add_argument("--variant", action="append", help="name:key=value,...; default: the dev table's")
+    ap.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE",
+                    help="a setting of the captured run (e.g. fusion.feature_keyframes=window)")
     ap.add_argument("--out", help="write the per-scene figures and the means here (JSON)")
     args = ap.parse_args()
     from onlinepg_ti import backend
@@ -117,14 +120,15 @@ def main() -> int:
     variants = [parse_variant(v) for v in (args.variant or VARIANTS)]
     rows = {}
     for sc in map(Path, args.scenes):
-        rows[sc.name] = evaluate(sc, Path(args.work) / sc.name, variants)
+        rows[sc.name] = evaluate(sc, Path(args.work) / sc.name, variants, args.sets)
         print(sc.name, {v: r["PRQ_T"] for v, r in rows[sc.name].items()}, flush=True)
     means = {v: {k: round(statistics.mean(r[v][k] for r in rows.values()), 2) for k in KEYS} for v, _ in variants}
     print("| variant | " + " | ".join(KEYS) + " |\n|---|" + "---|" * len(KEYS))
     for v, m in means.items():
         print(f"| {v} | " + " | ".join(f"{m[k]:.2f}" for k in KEYS) + " |")
     if args.out:
-        Path(args.out).write_text(json.dumps({"variants": dict(variants), "scenes": rows, "mean": means}, indent=1))
+        Path(args.out).write_text(json.dumps({"sets": args.sets, "variants": dict(variants), "scenes": rows, "mean": means},
+                                             indent=1))
     return 0
 
 

@@ -960,6 +960,8 @@ PANOPTIC_VARIANTS = [  # (name, what it is, run options, on the dev seeds too)
     ("no_consensus", "defaults w/o the view-consensus merge (`fusion.consensus=0`)", ["--set", "fusion.consensus=0"], False),
     ("no_new_floor", "defaults w/o step 4's floor (`fusion.min_new_instance_voxels=0`)",
      ["--set", "fusion.min_new_instance_voxels=0"], False),
+    ("window_features", "defaults with eq. 12's per-window features (`fusion.feature_keyframes=window`)",
+     ["--set", "fusion.feature_keyframes=window"], False),
 ]
 DIAG_KEYS = ("labelled_share", "split", "merged", "merges", "unlabelled", "matched", "gt_instances")
 

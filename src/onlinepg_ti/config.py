@@ -187,6 +187,7 @@ class FusionConfig:
     min_instance_voxels: int = 20
     feature_grid: bool = True  # false: one feature per instance (paper Table 3 #2)
     feature_voxels: str = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
+    feature_keyframes: str = "new"  # new: each keyframe's features enter the map once; window: eq. 12's F_l
     split_instances: str = "class"  # paper outputs: none | class (see GlobalMap.grid)
     instances: str = "completed"  # completed | paper: the output instance layer (panoptic/output.py)
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
@@ -224,6 +225,7 @@ _CHOICES = {
     ("runtime", "arch"): {"cpu", "cuda", "vulkan", "auto"},
     ("fusion", "method"): {"reference", "onlinepg"},
     ("fusion", "feature_voxels"): {"all", "instances"},
+    ("fusion", "feature_keyframes"): {"new", "window"},
     ("fusion", "split_instances"): {"none", "class"},
     ("fusion", "instances"): {"completed", "paper"},
     ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},

@@ -181,10 +181,13 @@ class GlobalMap:
         T_mapped = np.where(local.T >= 0, lut[np.maximum(local.T, 0)], -1).astype(np.int32)
 
         rows = self._rows_for(local.keys, found).astype(np.int32)
+        # what enters the map: F_l, or the features of the keyframes no earlier window carried (grids.py)
+        F_in, C_in = (local.F, local.C) if local.C_fuse is None else (local.F_fuse, local.C_fuse)
         if D and self.feature_grid:
-            C_l = local.C if self.feature_voxels == "all" else np.where(local.T >= 0, local.C, 0).astype(np.float32)
+            C_l = C_in if self.feature_voxels == "all" else np.where(local.T >= 0, C_in, 0).astype(np.float32)
             C_l = np.ascontiguousarray(C_l, np.float32)
-            fuse_features_kernel(rows, block_rows(Fp, self.Dp), C_l, block_rows(self.F, self.Dp), self.C)
+            Fp_in = Fp if local.C_fuse is None else padded_rows(F_in)
+            fuse_features_kernel(rows, block_rows(Fp_in, self.Dp), C_l, block_rows(self.F, self.Dp), self.C)
             add_confidence_kernel(rows, C_l, self.C)
         elif D:  # one feature per instance: sum C F of each local instance into its global instance
             need = self.next_id
@@ -192,12 +195,12 @@ class GlobalMap:
                 grow = max(need, 2 * len(self.inst_w), 64)
                 self.inst_sum = np.vstack([self.inst_sum, np.zeros((grow - len(self.inst_w), D))])
                 self.inst_w = np.concatenate([self.inst_w, np.zeros(grow - len(self.inst_w))])
-            sums = instance_feature_sums(local.F, local.C, local.T, l_ids)
+            sums = instance_feature_sums(F_in, C_in, local.T, l_ids)
             g = lut[l_ids]
             np.add.at(self.inst_sum, g, sums)
             np.add.at(self.inst_w, g, np.bincount(np.searchsorted(l_ids, local.T[local.T >= 0]),
-                                                  weights=local.C[local.T >= 0], minlength=len(l_ids)))
-            self.C[rows] += local.C  # rows are unique
+                                                  weights=C_in[local.T >= 0], minlength=len(l_ids)))
+            self.C[rows] += C_in  # rows are unique
         before = self.T[rows].copy()
         update_labels_kernel(rows, T_mapped, np.ascontiguousarray(local.K, np.float32), self.T, self.K)
         t2 = time.perf_counter()

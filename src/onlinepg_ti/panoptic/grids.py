@@ -8,6 +8,9 @@ then one weighted row add per keyframe and window.
   - F_l, C_l (eq. 9): F_l = sum c f / C_l, C_l = sum c over the window's pixels in the voxel, features read
     at their own resolution per pixel. Summed per keyframe first (C_k, F_k), so F_l = sum C_k F_k / sum C_k;
     the per-keyframe means are kept in float16, F_l is stored in float16.
+  - F_fuse, C_fuse (``fusion.feature_keyframes = new``): the same sums over only the window's keyframes that
+    no earlier window held, which is what the global map fuses, so each keyframe's features enter it once
+    (``window``, eq. 12 as written, fuses F_l and counts the ``size - step`` shared keyframes twice).
   - T_l, K_l (eq. 8): the voxels of instance I_i get T_l = ID_i and K_l = N_i. Where segments of several
     instances share a voxel, the instance whose segments put the most pixels there wins (ties: lower id).
 """
@@ -30,6 +33,8 @@ class LocalGrid:
     C: np.ndarray  # float32 (M,)
     T: np.ndarray  # int32 (M,) local instance id, -1 none
     K: np.ndarray  # float32 (M,) N_i of that instance, 0 none
+    F_fuse: Optional[np.ndarray] = None  # float16 (M, D): F_l over the keyframes new to this window; None: F
+    C_fuse: Optional[np.ndarray] = None  # float32 (M,): their C_l
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -48,12 +53,13 @@ def _scratch(n: int) -> np.ndarray:
     return buf
 
 
-def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray):
+def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray, new: int = 0):
     """(sum c f, sum c) per grid row over the window's keyframes (eq. 9; ``kernels/grid_fuse.py``).
 
-    Returns F as a flat float32 array of rows x Dp (Dp = D padded to the kernels' block) and C.
+    Returns F as a flat float32 array of rows x Dp (Dp = D padded to the kernels' block) and C; with ``new``
+    > 0 also the normalised float16 means and C of the last ``new`` keyframes alone (else None, None).
     """
-    from onlinepg_ti.kernels.grid_fuse import combine_kernel
+    from onlinepg_ti.kernels.grid_fuse import combine_kernel, normalize_kernel
 
     dims = {o.vox_mean.shape[1] for o in obs if o.vox_mean is not None}
     if len(dims) > 1:
@@ -61,13 +67,26 @@ def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray):
     Dp = dims.pop() if dims else 0
     F = _scratch(len(keys) * Dp)
     C = np.zeros(len(keys), np.float32)
-    for o in obs:
+    new = min(max(int(new), 0), len(obs))
+    order = list(obs[len(obs) - new:]) + list(obs[:len(obs) - new])  # the new keyframes first
+    Fn_new = C_new = None
+    for j, o in enumerate(order):
+        if j == new and new:  # the sums so far are the new keyframes': keep their means
+            C_new = C.copy()
+            Fn_new = np.zeros(len(keys) * Dp, np.float16)
+            if Dp:
+                normalize_kernel(F, C_new, Dp, Fn_new)
         if o.vox_mean is None or len(o.vox_keys) == 0:
             continue
         rows = np.searchsorted(keys, o.vox_keys).astype(np.int32)
         combine_kernel(rows, o.vox_mean.reshape(-1), o.vox_conf, Dp, F)
         C[rows] += o.vox_conf  # rows are unique within a keyframe
-    return F, C, Dp
+    if new and C_new is None:  # every keyframe is new
+        C_new = C.copy()
+        Fn_new = np.zeros(len(keys) * Dp, np.float16)
+        if Dp:
+            normalize_kernel(F, C_new, Dp, Fn_new)
+    return F, C, Dp, Fn_new, C_new
 
 
 def label_voxels(keys: np.ndarray, inst: LocalInstances):
@@ -97,19 +116,23 @@ def label_voxels(keys: np.ndarray, inst: LocalInstances):
     return T, K
 
 
-def build_local_grid(obs: Sequence[KeyframeObservation], inst: LocalInstances, voxel_size: float) -> LocalGrid:
-    """The window's local grids F_l, C_l, T_l, K_l (eq. 8-9)."""
+def build_local_grid(obs: Sequence[KeyframeObservation], inst: LocalInstances, voxel_size: float,
+                     new: int = 0) -> LocalGrid:
+    """The window's local grids F_l, C_l, T_l, K_l (eq. 8-9); with ``new`` > 0 also F_fuse, C_fuse over the
+    last ``new`` keyframes."""
     parts = [o.vox_keys for o in obs] + [s.keys for s in inst.segments]
     keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
     from onlinepg_ti.kernels.grid_fuse import normalize_kernel
 
-    F, C, Dp = fuse_window_features(obs, keys)
+    F, C, Dp, Fn_new, C_new = fuse_window_features(obs, keys, new)
     Fn = np.zeros(len(keys) * Dp, np.float16)
     if Dp:
         normalize_kernel(F, C, Dp, Fn)
     D = next((o.dim for o in obs if o.dim), Dp)
-    Fn = Fn.reshape(len(keys), Dp)
-    if D != Dp:
-        Fn = np.ascontiguousarray(Fn[:, :D])
+
+    def rows(flat):
+        out = flat.reshape(len(keys), Dp)
+        return np.ascontiguousarray(out[:, :D]) if D != Dp else out
+
     T, K = label_voxels(keys, inst)
-    return LocalGrid(voxel_size, keys, Fn, C, T, K)
+    return LocalGrid(voxel_size, keys, rows(Fn), C, T, K, rows(Fn_new) if Fn_new is not None else None, C_new)

@@ -57,6 +57,8 @@ class LocalMapStage:
         self.on_local_map = on_local_map
         self.gaussian_tags = gaussian_tags  # () -> (keyframe tag, mask id tag) of the live Gaussians
         self.windows: List[dict] = []
+        self.once = cfg.fusion.feature_keyframes == "new"
+        self.fused_upto = -1  # the last keyframe (ordinal) a window's grids carried to the global map
 
     def observe(self, keyframe: int, frame, priors) -> KeyframeObservation:
         return observe_keyframe(keyframe, frame, priors, self.seg_cfg)
@@ -76,7 +78,9 @@ class LocalMapStage:
             attach_gaussians([s for o in win for s in o.segments], *self.gaussian_tags())
         inst = cluster_window(win, self.cl_cfg)
         t1 = time.perf_counter()
-        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size)
+        new = sum(o.keyframe > self.fused_upto for o in win) if self.once else 0
+        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size, new)
+        self.fused_upto = max(self.fused_upto, max(o.keyframe for o in win))
         t2 = time.perf_counter()
         row = {"window": len(self.windows), "keyframes": [o.frame_index for o in win],
                "segments": len(inst.segments), "instances": inst.n_instances, "dropped": int(inst.dropped.sum()),
@@ -101,7 +105,8 @@ class LocalMapStage:
     def state(self) -> dict:
         w = self.window
         return {"frames": [o.frame_index for o in w.items], "keyframes": [o.keyframe for o in w.items],
-                "added": w.added, "since_move": w.since_move, "windows": self.windows}
+                "added": w.added, "since_move": w.since_move, "windows": self.windows,
+                "fused_upto": self.fused_upto}
 
     def restore(self, state: dict, observations: List[KeyframeObservation]) -> None:
         w = self.window
@@ -109,3 +114,4 @@ class LocalMapStage:
         w.items.extend(observations)
         w.added, w.since_move = int(state["added"]), int(state["since_move"])
         self.windows = list(state["windows"])
+        self.fused_upto = int(state.get("fused_upto", -1))
