@@ -1113,6 +1113,53 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
+def export_section(work: Path) -> tuple:
+    """Issue 30 part 4: `onlinepg-ti export --mesh --boxes` on the mapping section's saved room run, timed, and
+    the mesh against the scene's GT points (accuracy: vertex -> nearest GT point; completeness: share of the GT
+    points with a vertex within 3 cm)."""
+    import numpy as np
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from onlinepg_ti.io.groundtruth import read_ground_truth
+
+    run = work / "runs" / "mapping_room"
+    if not (run / "map.ply").exists():
+        raise SystemExit(f"{run} has no map.ply: run `--sections mapping` first")
+    from onlinepg_ti.config import load_run_config
+
+    scene = Path(load_run_config(run / "config.yaml")[1]["dataset"])
+    gt = read_ground_truth(scene / "gt")
+    rows = []
+    for color, suffix in (("rgb", ".ply"), ("instance", ".glb")):
+        out = work / "export" / f"mesh_{color}{suffix}"
+        t0 = time.time()
+        cli("export", run, "--mesh", "--boxes", "--color", color, "--out", out)
+        dt_s = time.time() - t0
+        row = {"color": color, "file": out.name, "seconds": round(dt_s, 1), "bytes": out.stat().st_size}
+        if suffix == ".ply":
+            V = np.asarray(o3d.io.read_triangle_mesh(str(out)).vertices)
+            d_acc = cKDTree(gt.points).query(V)[0]
+            d_comp = cKDTree(V).query(gt.points)[0]
+            row.update(vertices=len(V), accuracy_median_cm=round(100 * float(np.median(d_acc)), 2),
+                       accuracy_p90_cm=round(100 * float(np.percentile(d_acc, 90)), 2),
+                       completeness_3cm=round(float((d_comp < 0.03).mean()), 4))
+        rows.append(row)
+    a = rows[0]
+    boxes = json.loads((work / "export" / "boxes.json").read_text())["instances"]
+    lines = ["## Mesh export (issue 30)", "",
+             "`onlinepg-ti export runs/results/runs/mapping_room --mesh --boxes` (the realistic room, seed 0, mapped by "
+             "the whole system in the mapping section): Open3D's TSDF fusion (1.5 cm voxels) of the Gaussian map's "
+             "renders at its 15 keyframes, cropped to the voxel grid.", "",
+             "| colour | file | seconds (with --boxes) | size (MB) |", "|---|---|---|---|"]
+    lines += [f"| {r['color']} | {r['file']} | {r['seconds']:.1f} | {r['bytes'] / 1e6:.1f} |" for r in rows]
+    lines += ["", f"The mesh has {a['vertices']:,} vertices. Against the scene's {len(gt.points):,} GT points: vertex "
+              f"to nearest GT point median {a['accuracy_median_cm']:.1f} cm, 90th percentile {a['accuracy_p90_cm']:.1f} "
+              f"cm; {100 * a['completeness_3cm']:.1f} % of the GT points have a vertex within 3 cm. `--boxes` wrote "
+              f"{len(boxes)} instance boxes.", ""]
+    return "\n".join(lines), rows
+
+
 def query_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 6: `onlinepg-ti query` on the mapping section's saved room run (it has map.ply), as a user runs
     it; the picture goes to docs/images/ for the README."""
@@ -1401,7 +1448,7 @@ def fuzz_section(work: Path) -> tuple:
 
 SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
             "splatdepth", "speed", "archs",
-            "clustering", "panoptic", "fusion", "query", "fuzz")
+            "clustering", "panoptic", "fusion", "query", "export", "fuzz")
 
 
 def headline(parts: Path) -> list:
@@ -1473,6 +1520,8 @@ def main() -> int:
             md, rows = fusion_section(work, args.dim, args.seeds, args.fresh)
         elif name == "query":
             md, rows = query_section(work, args.dim, args.fresh)
+        elif name == "export":
+            md, rows = export_section(work)
         elif name == "fuzz":
             md, rows = fuzz_section(work)
         else:

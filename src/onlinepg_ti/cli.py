@@ -104,6 +104,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
     _common(p)
 
+    p = sub.add_parser("export", help="a run's map as a mesh (PLY/OBJ/GLB), its panoptic voxels and boxes",
+                       description="--mesh: TSDF-fuse (Open3D) the Gaussian map's colour and depth renders at the "
+                                   "run's keyframes (or every n-th frame) into a triangle mesh, coloured by RGB, "
+                                   "class or instance and cropped to the voxel grid. --boxes: the panoptic voxels "
+                                   "(voxels.ply), the instances' boxes (boxes.ply line set, boxes.json).")
+    p.add_argument("run", help="run folder (config.yaml, map.ply, grid.npz, instances.json)")
+    p.add_argument("--mesh", action="store_true", help="write the mesh")
+    p.add_argument("--boxes", action="store_true", help="write the panoptic voxels and the instance boxes")
+    p.add_argument("--color", choices=["rgb", "class", "instance"], default="rgb",
+                   help="vertex colours: the rendered RGB, the voxel's class or its instance (default rgb; "
+                        "--boxes' voxels use class or instance, default instance)")
+    p.add_argument("--every", type=int, help="integrate every n-th frame (default: the run's keyframes)")
+    p.add_argument("--voxel", type=float, help="TSDF voxel in metres (default: half the grid's voxel)")
+    p.add_argument("--out", help="mesh file, by suffix .ply, .obj or .glb (default RUN/export/mesh.ply); "
+                                 "the --boxes files go beside it")
+    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
+    _common(p)
+
     p = sub.add_parser("query", help="open-vocabulary query on a saved run: relevant voxels and instances",
                        description="Score every voxel of a run's grid against a text (cosine, and softmax "
                                    "against the run's vocabulary as negatives), rank the instances, write "
@@ -347,6 +365,30 @@ def cmd_render(args, cfg: Config) -> int:
     return 0
 
 
+def cmd_export(args, cfg: Config) -> int:
+    from .export import export_boxes, export_mesh
+
+    if not (args.mesh or args.boxes):
+        raise OnlinePGError("export: choose --mesh and/or --boxes")
+    if args.every is not None and args.every < 1:
+        raise OnlinePGError("--every must be >= 1")
+    if args.mesh:
+        from . import backend
+
+        arch = backend.init(cfg.runtime.arch)
+        prog, update = _progress("frames")
+        with prog:
+            r = export_mesh(args.run, args.out, args.color, args.every, args.voxel, args.dataset,
+                            progress=lambda d, t: update(d, t))
+        print(f"mesh: {r['vertices']} vertices, {r['triangles']} triangles from {r['frames']} frames "
+              f"(TSDF voxel {100 * r['voxel']:.1f} cm, colour {r['color']}, arch {arch}) -> {r['file']}")
+    if args.boxes:
+        out_dir = str(Path(args.out).parent) if args.out else None
+        b = export_boxes(args.run, out_dir, "class" if args.color == "class" else "instance")
+        print(f"boxes: {b['instances']} instances -> {b['boxes']}; voxels -> {b['voxels']}")
+    return 0
+
+
 def cmd_query(args, cfg: Config) -> int:
     from .query.command import run_query
     from .query.text import load_text_encoder
@@ -458,7 +500,8 @@ def cmd_bench(args, cfg: Config) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "query": cmd_query,
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "export": cmd_export,
+            "query": cmd_query,
             "eval": cmd_eval,
             "bench": cmd_bench}
 
