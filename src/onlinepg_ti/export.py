@@ -125,7 +125,8 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
         raise OnlinePGError("--voxel must be > 0")
     o3c = o3d.core
     cpu = o3c.Device("CPU:0")
-    # the tensor API's sparse block grid: the legacy ScalableTSDFVolume of open3d 0.20 extracts no surface
+    # the tensor API's sparse block grid (the legacy ScalableTSDFVolume of open3d 0.20 gave an empty mesh here
+    # for a plane seen five times, where UniformTSDFVolume and this grid did not)
     vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
                                         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
                                         attr_channels=(1, 1, 3), voxel_size=voxel, block_resolution=8,
