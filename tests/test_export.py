@@ -99,8 +99,7 @@ def test_mesh_lies_on_the_plane_cropped_to_the_grid(plane_run, tmp_path, capsys)
 
 @pytest.mark.parametrize("mode", ["instance", "class"])
 def test_mesh_coloured_by_the_voxel_labels(plane_run, tmp_path, capsys, mode):
-    from onlinepg_ti.export import class_colors
-    from onlinepg_ti.io.outputs import instance_colors
+    from onlinepg_ti.io.outputs import class_colors, instance_colors
 
     out = tmp_path / f"{mode}.ply"
     assert main(["export", str(plane_run), "--mesh", "--color", mode, "--out", str(out), "--every", "2"]) == 0

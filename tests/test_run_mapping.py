@@ -73,6 +73,20 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert "frame 7" in text and "PSNR" in text
     code, _, err = run_cli(["render", out, "--frame", "400"], capsys)
     assert code == 2 and "out of range" in err
+    # every Gaussian carries the instance and class of its voxel, written with the map
+    from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
+    from onlinepg_ti.render import gaussian_labels, grid_semantic
+
+    tags = np.load(out / "map_tags.npz")
+    grid = dict(np.load(out / "grid.npz"))
+    want = gaussian_labels(read_gaussian_ply(out / "map.ply").means, grid, grid_semantic(out, grid)[0])
+    assert np.array_equal(tags["instance"], want[0]) and np.array_equal(tags["semantic"], want[1])
+    assert (tags["semantic"] >= 0).mean() > 0.9 and (tags["instance"] >= 0).any()
+    code, text, err = run_cli(["render", out, "--frame", "7", "--panoptic"], capsys)
+    assert code == 0, err
+    sem = cv2.imread(str(out / "renders" / "7_semantic.png"))
+    ins = cv2.imread(str(out / "renders" / "7_instance.png"))
+    assert sem.shape[0] == 480 and sem.shape[1] > 640 and ins.shape == (480, 640, 3) and "labelled" in text
 
 
 def test_gap_frames_and_the_held_out_quality_view():

@@ -1145,9 +1145,23 @@ def export_section(work: Path) -> tuple:
                        accuracy_p90_cm=round(100 * float(np.percentile(d_acc, 90)), 2),
                        completeness_3cm=round(float((d_comp < 0.03).mean()), 4))
         rows.append(row)
+    # the panoptic render of one frame, for the README: RGB | semantic (with its legend) | instance
+    import shutil
+
+    import cv2
+
+    frame, rdir = 150, work / "export" / "renders"
+    shutil.rmtree(rdir, ignore_errors=True)
+    cli("render", run, "--frame", frame, "--panoptic", "--out", rdir)
+    stem = next(rdir.glob("*_semantic.png")).name[:-len("_semantic.png")]
+    imgs = [cv2.imread(str(rdir / f"{stem}_{k}.png")) for k in ("rgb", "semantic", "instance")]
+    img = ROOT / "docs" / "images" / "panoptic_render.png"
+    img.parent.mkdir(parents=True, exist_ok=True)
+    small = [cv2.resize(m, (m.shape[1] // 2, m.shape[0] // 2), interpolation=cv2.INTER_AREA) for m in imgs]
+    cv2.imwrite(str(img), cv2.hconcat(small))
     a = rows[0]
     boxes = json.loads((work / "export" / "boxes.json").read_text())["instances"]
-    lines = ["## Mesh export (issue 30)", "",
+    lines = ["## Mesh export and panoptic renders (issue 30)", "",
              "`onlinepg-ti export runs/results/runs/mapping_room --mesh --boxes` (the realistic room, seed 0, mapped by "
              "the whole system in the mapping section): Open3D's TSDF fusion (1.5 cm voxels) of the Gaussian map's "
              "renders at its 15 keyframes, cropped to the voxel grid.", "",
@@ -1156,7 +1170,10 @@ def export_section(work: Path) -> tuple:
     lines += ["", f"The mesh has {a['vertices']:,} vertices. Against the scene's {len(gt.points):,} GT points: vertex "
               f"to nearest GT point median {a['accuracy_median_cm']:.1f} cm, 90th percentile {a['accuracy_p90_cm']:.1f} "
               f"cm; {100 * a['completeness_3cm']:.1f} % of the GT points have a vertex within 3 cm. `--boxes` wrote "
-              f"{len(boxes)} instance boxes.", ""]
+              f"{len(boxes)} instance boxes.", "",
+              f"`onlinepg-ti render runs/results/runs/mapping_room --frame {frame} --panoptic`: RGB, semantic (class "
+              "colours, legend) and instance images of the Gaussian map, through the rasterizer's feature path:", "",
+              "![panoptic render](images/panoptic_render.png)", ""]
     return "\n".join(lines), rows
 
 

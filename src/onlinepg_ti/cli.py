@@ -99,7 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the run mapped (same stride/max-frames), writing RGB, depth and silhouette "
                                    "PNGs, and print PSNR and depth L1 against that frame.")
     p.add_argument("run", help="run folder (with config.yaml and map.ply)")
-    p.add_argument("--frame", type=int, nargs="+", required=True, help="frame index (or indices) in the sequence")
+    p.add_argument("--frame", type=int, nargs="+", default=[], help="frame index (or indices) in the sequence")
+    p.add_argument("--pose", nargs="+", default=[], metavar="FILE",
+                   help="also render from these poses (4x4 camera-to-world text, ScanNet's pose layout): novel views")
+    p.add_argument("--panoptic", action="store_true",
+                   help="also write the semantic (class colours, legend) and instance images")
     p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
     _common(p)
@@ -357,11 +361,17 @@ def cmd_render(args, cfg: Config) -> int:
     from . import backend
     from .render import render_frames
 
+    if not (args.frame or args.pose):
+        raise OnlinePGError("render: give --frame and/or --pose")
     arch = backend.init(cfg.runtime.arch)
-    rows = render_frames(args.run, args.frame, dataset=args.dataset, out=args.out)
+    rows = render_frames(args.run, args.frame, dataset=args.dataset, out=args.out, panoptic=args.panoptic,
+                         poses=args.pose)
     for r in rows:
-        print(f"frame {r['frame']} ({r['stem']}): PSNR {r['psnr']:.2f} dB, depth L1 {r['depth_l1_cm']:.2f} cm -> "
-              f"{r['files'][0]} ... (arch {arch})")
+        what = (f"frame {r['frame']} ({r['stem']}): PSNR {r['psnr']:.2f} dB, depth L1 {r['depth_l1_cm']:.2f} cm"
+                if r["frame"] is not None else f"pose {r['pose']} (novel view)")
+        pano = f", labelled {100 * r['labelled_share']:.0f} %" if "labelled_share" in r else ""
+        print(f"{what}{pano} -> {', '.join(Path(f).name for f in r['files'])} in {Path(r['files'][0]).parent} "
+              f"(arch {arch})")
     return 0
 
 

@@ -23,14 +23,6 @@ COLOR_MODES = ("rgb", "class", "instance")
 BOX_EDGES = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
-def class_colors(ids: np.ndarray) -> np.ndarray:
-    """A stable colour per class id (grey for -1), from another hash than the instances' so the two differ."""
-    from .io.outputs import instance_colors
-
-    ids = np.asarray(ids, np.int64)
-    return np.where((ids < 0)[:, None], 128, instance_colors(ids * 40503 + 11)).astype(np.uint8)
-
-
 def _o3d():
     from .deps import import_open3d
 
@@ -56,30 +48,6 @@ def _write_atomic(path: Path, write) -> None:
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
-def voxel_lookup(grid: dict, points: np.ndarray, reach: int = 0) -> np.ndarray:
-    """Row of ``grid`` whose voxel holds each point, -1 where none does; with ``reach`` = 1, a point in no
-    voxel takes a voxel of its 26-neighbourhood (the first in a fixed order)."""
-    from .reference.fusion import pack_keys
-
-    keys = pack_keys(grid["coords"])
-    order = np.argsort(keys)
-    sk = keys[order]
-    cell = np.floor(points / float(grid["voxel_size"])).astype(np.int64)
-    rows = np.full(len(points), -1, np.int64)
-    offsets = [(0, 0, 0)] + ([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-                              if (dx, dy, dz) != (0, 0, 0)] if reach else [])
-    for off in offsets:
-        todo = rows < 0
-        if not todo.any() or not len(sk):
-            break
-        q = pack_keys(cell[todo] + np.array(off))
-        pos = np.minimum(np.searchsorted(sk, q), len(sk) - 1)
-        hit = sk[pos] == q
-        idx = np.nonzero(todo)[0][hit]
-        rows[idx] = order[pos[hit]]
-    return rows
-
-
 def export_frames(cfg, seq, run: Path, every: Optional[int]) -> list:
     """The frames to integrate: every ``every``-th frame, else the run's keyframes (map_tags.npz), else every
     ``mapping.keyframe_every``-th frame."""
@@ -99,8 +67,9 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
     the figures (frames, vertices, triangles, file)."""
     from .io.detect import open_sequence
     from .io.gaussian_ply import read_gaussian_ply
-    from .io.outputs import instance_colors, read_grid
+    from .io.outputs import class_colors, instance_colors, read_grid
     from .mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
+    from .render import grid_semantic, voxel_lookup
 
     if color not in COLOR_MODES:
         raise OnlinePGError(f"--color {color!r}: choose one of {COLOR_MODES}")
@@ -167,7 +136,7 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
         if color == "instance":
             col = instance_colors(grid["T"][rows])
         else:
-            col = class_colors(_grid_classes(run, grid)[rows])
+            col = class_colors(grid_semantic(run, grid)[0][rows])
         mesh.vertex_colors = o3d.utility.Vector3dVector(col.astype(np.float64) / 255.0)
     mesh.compute_vertex_normals()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -176,19 +145,11 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
             "triangles": len(mesh.triangles), "color": color, "voxel": voxel}
 
 
-def _grid_classes(run: Path, grid: dict) -> np.ndarray:
-    """Each voxel's class: the argmax cosine of its feature with the run's vocabulary."""
-    from .io.priors import read_text_embeddings
-    from .reference.fusion import classify_voxels
-
-    text = read_text_embeddings(run / "text_embeddings.npz")
-    return classify_voxels(grid["F"], grid["C"], text)
-
-
 def export_boxes(run_dir: str, out_dir: Optional[str] = None, color: str = "instance") -> dict:
     """The panoptic voxels as a coloured point cloud (``voxels.ply``) and every instance's axis-aligned box as
     a line set (``boxes.ply``) coloured like its instance, with ``boxes.json`` (id, class, box) beside them."""
-    from .io.outputs import instance_colors, read_grid
+    from .io.outputs import class_colors, instance_colors, read_grid
+    from .render import grid_semantic
 
     run = Path(run_dir)
     for name in ("grid.npz", "instances.json"):
@@ -208,7 +169,7 @@ def export_boxes(run_dir: str, out_dir: Optional[str] = None, color: str = "inst
     o3d = _o3d()
     centers = (grid["coords"].astype(np.float64) + 0.5) * float(grid["voxel_size"])
     if color == "class":
-        col = class_colors(_grid_classes(run, grid))
+        col = class_colors(grid_semantic(run, grid)[0])
     else:
         col = instance_colors(grid["T"])
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centers))

@@ -491,9 +491,15 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
     write_json(out_dir / "instances.json", {"vocabulary": names, "instances": instances})
     stages["fuse"] += time.perf_counter() - t2
     if mapper is not None:
-        write_gaussian_ply(out_dir / "map.ply", mapper.store.params())
+        from .render import gaussian_labels
+
+        params = mapper.store.params()
+        write_gaussian_ply(out_dir / "map.ply", params)
+        g_inst, g_cls = gaussian_labels(params.means, {"coords": grid.coords, "voxel_size": grid.voxel_size,
+                                                       "T": grid.T}, grid.semantic)
         write_npz(out_dir / "map_tags.npz", keyframe=mapper.store.tag("keyframe"), mask_id=mapper.store.tag("mask_id"),
-                  keyframe_frames=np.array([k.index for k in mapper.keyframes], np.int64))
+                  keyframe_frames=np.array([k.index for k in mapper.keyframes], np.int64), instance=g_inst,
+                  semantic=g_cls)
     wall = loop.wall_before + time.perf_counter() - t_start
     frames_done = len(seq) if error is None else kf_idx[step]  # a failed run reached keyframe `step`
     timings = {

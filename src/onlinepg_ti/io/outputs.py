@@ -61,6 +61,12 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
     return col
 
 
+def class_colors(ids: np.ndarray) -> np.ndarray:
+    """A stable colour per class id (grey for -1), from another hash than the instances' so the two differ."""
+    ids = np.asarray(ids, np.int64)
+    return np.where((ids < 0)[:, None], 128, instance_colors(ids * 40503 + 11)).astype(np.uint8)
+
+
 def write_panoptic_ply(path: os.PathLike | str, centers: np.ndarray, semantic: np.ndarray,
                        instance: np.ndarray) -> None:
     col = instance_colors(instance)

@@ -62,9 +62,11 @@ def _visible(centers: np.ndarray, pose: np.ndarray, K, depth: np.ndarray, voxel_
 
 
 def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers: np.ndarray, voxel_size: float,
-                     out_png: Path) -> dict:
-    """The map rendered (or the frame itself, without map.ply) at ``frame``, the highlighted voxels that
-    are visible there (not behind the rendered depth by more than 2 voxels) painted yellow."""
+                     out_png: Path, ids=()) -> dict:
+    """The map rendered at ``frame`` with the instances ``ids`` painted yellow where they hold the pixel: the
+    Gaussians carry their voxel's instance (``render.run_gaussian_labels``) and the indicator of ``ids`` is
+    composited through the rasterizer's feature path. Without map.ply, the frame itself with the highlighted
+    voxels that are visible there (not behind its depth by more than 2 voxels) painted."""
     import cv2
 
     from ..io.atomic import atomic_path
@@ -81,18 +83,24 @@ def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers
     if (run / "map.ply").exists():
         from ..io.gaussian_ply import read_gaussian_ply
         from ..mapping.rasterizer import Camera, RasterConfig, Rasterizer
+        from ..render import run_gaussian_labels
 
         ras = Rasterizer(RasterConfig.from_settings(cfg.raster))  # the run's splat depth
-        o = ras.render(read_gaussian_ply(run / "map.ply"), Camera.from_intrinsics(f.pose, f.intrinsics))
-        rgb, depth, base = np.clip(o.color, 0, 1), np.where(o.alpha > 0.5, o.depth, f.depth), "map"
-    H, W = depth.shape
-    _, u, v, z = _visible(centers, f.pose, f.intrinsics, depth, voxel_size)
-    mask = np.zeros((H, W), np.uint8)
-    radius = np.maximum(1, np.round(0.75 * f.intrinsics.fx * voxel_size / z)).astype(int)  # cover the voxel
-    for uu, vv, rr in zip(u, v, radius):
-        cv2.circle(mask, (int(uu), int(vv)), int(rr), 1, -1)
+        g = read_gaussian_ply(run / "map.ply")
+        inst = run_gaussian_labels(run, g)[0]
+        chosen = np.isin(inst, np.asarray(list(ids), np.int64)) & (inst >= 0)
+        o = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), features=chosen[:, None].astype(np.float32))
+        rgb, base = np.clip(o.color, 0, 1), "map"
+        m = (o.alpha > 0.5) & (o.features[..., 0] >= 0.5 * o.alpha)  # the chosen instances hold the pixel
+    else:
+        H, W = depth.shape
+        _, u, v, z = _visible(centers, f.pose, f.intrinsics, depth, voxel_size)
+        mask = np.zeros((H, W), np.uint8)
+        radius = np.maximum(1, np.round(0.75 * f.intrinsics.fx * voxel_size / z)).astype(int)  # cover the voxel
+        for uu, vv, rr in zip(u, v, radius):
+            cv2.circle(mask, (int(uu), int(vv)), int(rr), 1, -1)
+        m = mask.astype(bool)
     img = (rgb * 255).astype(np.uint8)
-    m = mask.astype(bool)
     img[m] = (0.45 * img[m] + 0.55 * HIGHLIGHT).astype(np.uint8)
     ok_png, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if not ok_png:
@@ -147,7 +155,7 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
         data = dataset or extra.get("dataset")
         if data and Path(data).exists():
             result["render"] = render_highlight(run, cfg, data, frame, centers[chosen], grid["voxel_size"],
-                                                out_dir / f"{slug}.png")
+                                                out_dir / f"{slug}.png", chosen_ids)
             result["files"]["png"] = result["render"]["file"]
         else:
             result["render"] = None
