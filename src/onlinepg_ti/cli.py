@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint.npz (same options); ends with the same map as an "
                         "uninterrupted run")
+    p.add_argument("--viewer", metavar="SPEC",
+                   help="stream the run into Rerun (extra [viewer]): rerun (spawn a viewer), rerun:FILE.rrd "
+                        "(record, for headless machines; open with `rerun FILE.rrd`), rerun+connect:HOST:PORT "
+                        "(a viewer already running)")
     _input_flags(p)
     _common(p)
 
@@ -324,11 +328,18 @@ def cmd_run(args, cfg: Config) -> int:
     arch = backend.init(cfg.runtime.arch)
     if args.checkpoint_every < 0:
         raise OnlinePGError("--checkpoint-every must be >= 0")
+    from .viewer import open_viewer
+
+    viewer = open_viewer(args.viewer)  # before the run: a viewer that cannot start stops nothing half-way
     prog, update = _progress("keyframes")
     with prog:
         res = run(args.dataset, args.out, cfg, gt=args.gt, evaluate=not args.no_eval,
                   progress=lambda d, t, info: update(d, t, info), command=sys.argv,
-                  checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.overwrite)
+                  checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.overwrite,
+                  viewer=viewer)
+    if viewer is not None:
+        print(f"viewer: {viewer.target} (logging took {res.timings.get('viewer_s', 0):.1f} s of the run's "
+              f"{res.timings['wall_s']:.1f} s)")
     t = res.timings
     gauss = f", {t['gaussians']} Gaussians" if "gaussians" in t else ""
     deg = f", {len(res.degraded)} degraded frames" if res.degraded else ""

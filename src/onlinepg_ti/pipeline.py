@@ -302,12 +302,36 @@ def _quality(seq, mapper, cfg: Config) -> dict:
     return result
 
 
+def _view_frames(viewer, seq, upto: int) -> None:
+    """Log the frames the run skips (those between keyframes) up to ``upto``, for the viewer's timeline."""
+    for j in range(viewer.last_frame + 1, upto):
+        try:
+            viewer.frame(seq.load(j))
+        except DataError:  # an unreadable frame between keyframes: the run never reads it either
+            viewer.last_frame = j
+
+
+def _view_window(viewer, fusion, text, win) -> None:
+    """The global map after a window's fusion: voxels by fused instance, boxes labelled by class."""
+    from .reference.fusion import classify_voxels, unpack_keys
+    from .viewer import instance_boxes
+
+    r = fusion.sorted_rows[:fusion.n]
+    centers = (unpack_keys(fusion.sorted_keys[:fusion.n]).astype(np.float64) + 0.5) * fusion.voxel_size
+    T = fusion.T[r]
+    cls = classify_voxels(fusion._features_at(r), fusion.C[r], text) if text is not None and fusion.D else None
+    boxes = instance_boxes(centers, T, cls, text.names if text is not None else None)
+    cams = np.array([o.pose[:3, 3] for o in win])
+    viewer.panoptic(win[-1].frame_index, centers, T, boxes, cams, [o.frame_index for o in win])
+
+
 def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate: bool = True,
         progress: Optional[Callable[[int, int, dict], None]] = None, command: Optional[list] = None,
-        checkpoint_every: int = 0, resume: bool = False, overwrite: bool = False) -> RunResult:
+        checkpoint_every: int = 0, resume: bool = False, overwrite: bool = False, viewer=None) -> RunResult:
     """Map ``dataset`` into ``out``. Bad priors either stop the run (after saving what was mapped) or are
     skipped (``input.bad_priors = skip``); unreadable frames are always skipped with a warning. The run holds
-    ``out``'s lock; a folder with a finished run of another dataset or config needs ``overwrite``."""
+    ``out``'s lock; a folder with a finished run of another dataset or config needs ``overwrite``. ``viewer``:
+    a ``viewer.RerunViewer`` the run logs into as it goes (it reads the run's state, changes nothing)."""
     import yaml
 
     from .io.run_folder import check_replace, run_lock
@@ -317,12 +341,16 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     with run_lock(out_dir):
         if not resume:
             check_replace(out_dir, dataset, yaml.safe_load(yaml.safe_dump(cfg.to_dict())), overwrite)
-        return _run(dataset, out_dir, cfg, gt, evaluate, progress, command, checkpoint_every, resume)
+        try:
+            return _run(dataset, out_dir, cfg, gt, evaluate, progress, command, checkpoint_every, resume, viewer)
+        finally:
+            if viewer is not None:
+                viewer.close()
 
 
 def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: bool,
          progress: Optional[Callable[[int, int, dict], None]], command: Optional[list], checkpoint_every: int,
-         resume: bool) -> RunResult:
+         resume: bool, viewer=None) -> RunResult:
     from .mapping.mapper import GaussianMapper
     from .mapping.rasterizer import RasterConfig
 
@@ -380,6 +408,8 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         if method == "onlinepg":
             def on_local_map(win, inst, grid):  # stage #4, once per window
                 row = fusion.fuse(grid)
+                if viewer is not None:
+                    _view_window(viewer, fusion, text, win)
                 if keep_views:  # the keyframe masks the output layer's consensus reads
                     for o in win:
                         views.setdefault(o.keyframe, KeyframeView(o.pose, o.intrinsics, o.vis_stride, o.depth_small,
@@ -404,6 +434,8 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
     step = loop.next_step
     for step in range(loop.next_step, len(kf_idx)):
         i = kf_idx[step]
+        if viewer is not None:
+            _view_frames(viewer, seq, i)
         t0 = time.perf_counter()
         frame = _load_or_skip(seq, i, "keyframe", loop)
         if frame is not None:
@@ -451,12 +483,20 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                                       float(mapper.stats.behind), mapper.stats.map_wide_s])
             loop.n_kf += 1
             loop.n_kf_priors += pri is not None and pri.dim is not None
+            if viewer is not None:
+                viewer.frame(frame, pri.masks if pri is not None else None)
+                if mapper is not None:
+                    prm = mapper.store.params()
+                    viewer.gaussians(frame.index, prm.means, prm.colors,
+                                     mapper.store.tag("keyframe") == len(mapper.keyframes) - 1)
         if mapper is not None and cfg.mapping.insert_every > 0:
             stages["preprocess"] += _insert_gap_frames(seq, mapper, i, cfg, loop)
         loop.next_step = step + 1
         elapsed = loop.wall_before + time.perf_counter() - t_start
         if checkpoint_every and loop.next_step % checkpoint_every == 0 and loop.next_step < len(kf_idx):
             save_checkpoint(ck_path, cfg, loop, elapsed, fusion, mapper, local, views)
+        if viewer is not None:
+            viewer.stats(i, stages, min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq)) / max(elapsed, 1e-9))
         if progress:
             frames = min(kf_idx[step] + cfg.mapping.keyframe_every, len(seq))
             info = {"FPS": f"{frames / max(elapsed, 1e-9):.2f}", "voxels": fusion.n}
@@ -490,6 +530,9 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
     write_panoptic_ply(out_dir / "panoptic.ply", grid.centers, grid.semantic, grid.T)
     write_json(out_dir / "instances.json", {"vocabulary": names, "instances": instances})
     stages["fuse"] += time.perf_counter() - t2
+    if viewer is not None:  # the frames after the last keyframe, and the panoptic map as written
+        _view_frames(viewer, seq, len(seq))
+        viewer.panoptic(len(seq) - 1, grid.centers, grid.T, instances)
     if mapper is not None:
         from .render import gaussian_labels
 
@@ -509,6 +552,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         "stages_run": [st for st, on in (("preprocess", True), ("optimize", mapper is not None),
                                          ("cluster", local is not None), ("fuse", True)) if on],
         "fusion": method, "partial": error is not None, "degraded": loop.degraded,
+        **({"viewer_s": round(viewer.seconds, 3)} if viewer is not None else {}),
     }
     if local is not None and local.windows:
         timings["windows"] = len(local.windows)
