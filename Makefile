@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 SCENE  ?= data/demo_room
 RUN    ?= runs/demo_room
 
-.PHONY: demo test install clean results
+.PHONY: demo test install install-extras clean results
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -15,13 +15,17 @@ $(BIN)/python:
 install: $(BIN)/python
 	$(BIN)/pip install -q '.[test]'
 
+# The optional extras the tests of `run --viewer` and `batch` need (rerun-sdk, ray).
+install-extras: install
+	$(BIN)/pip install -q '.[test,viewer,batch]'
+
 # Synthesise the default benchmark room, map it (3DGS at half resolution + reference fusion), evaluate, print the table.
 demo: install
 	$(BIN)/onlinepg-ti synth $(SCENE) --scene room --noise realistic --seed 0
 	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --overwrite --set mapping.render_scale=0.5
 	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
 
-test: install
+test: install-extras
 	$(BIN)/python -m pytest
 
 # Regenerate docs/RESULTS.md (about 4.5 h on 2 cores; tools/make_results.py lists the sections and their times).

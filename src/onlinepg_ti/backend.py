@@ -43,8 +43,11 @@ def _try_init(name: str) -> bool:
     ti = _ti()
     target = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[name]
     ti.reset()
+    kw = {}
+    if os.environ.get("ONLINEPG_TI_THREADS"):  # the CPU threads of one process (batch: the cores a scene got)
+        kw["cpu_max_num_threads"] = max(1, int(os.environ["ONLINEPG_TI_THREADS"]))
     ti.init(arch=target, offline_cache=True, log_level=os.environ.get("ONLINEPG_TI_LOG", "warn"),
-            default_fp=ti.f32, random_seed=0, fast_math=fast_math())
+            default_fp=ti.f32, random_seed=0, fast_math=fast_math(), **kw)
     got = _arch_name(ti.lang.impl.current_cfg().arch)
     return got == name
 

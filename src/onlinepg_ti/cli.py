@@ -98,6 +98,19 @@ def build_parser() -> argparse.ArgumentParser:
     _input_flags(p)
     _common(p)
 
+    p = sub.add_parser("batch", help="run many scenes on Ray, one task each; a summary table at the end",
+                       description="Run every scene (one Ray task each, in a fresh worker process) into "
+                                   "OUT/<scene name>, skip the scenes whose folder holds a finished run with the "
+                                   "same settings, report the ones that fail and finish the others; write "
+                                   "OUT/summary.json and summary.csv (extra [batch]).")
+    p.add_argument("scenes", nargs="*", help="scene folders")
+    p.add_argument("--list", metavar="FILE", help="a text file of scene folders, one per line")
+    p.add_argument("--out", required=True, help="folder for the run folders and the summary")
+    p.add_argument("--address", help="join this Ray cluster (default: start a local Ray and stop it at the end)")
+    p.add_argument("--cpus-per-scene", type=float, default=1, help="CPUs per scene (default 1)")
+    p.add_argument("--gpus-per-scene", type=float, default=0, help="GPUs per scene (default 0; 1 with --arch cuda)")
+    _common(p)
+
     p = sub.add_parser("render", help="render a run's Gaussian map at a frame of its sequence",
                        description="Render map.ply of a run folder from the pose of frame i of the sequence "
                                    "the run mapped (same stride/max-frames), writing RGB, depth and silhouette "
@@ -386,6 +399,21 @@ def cmd_render(args, cfg: Config) -> int:
     return 0
 
 
+def cmd_batch(args, cfg: Config) -> int:
+    from .batch import batch, format_summary, read_scene_list
+
+    scenes = list(args.scenes) + (read_scene_list(args.list) if args.list else [])
+    if not scenes:
+        raise OnlinePGError("batch: give scene folders or --list FILE")
+    prog, update = _progress("scenes")
+    with prog:
+        rows = batch(scenes, args.out, args.config, _overrides(args), args.address, args.cpus_per_scene,
+                     args.gpus_per_scene, args.arch, progress=lambda d, t, info: update(d, t, info))
+    print(format_summary(rows))
+    print(f"wrote {Path(args.out) / 'summary.json'} and summary.csv")
+    return 0 if all(r["status"] != "failed" for r in rows) else 1
+
+
 def cmd_export(args, cfg: Config) -> int:
     from .export import export_boxes, export_mesh
 
@@ -522,6 +550,7 @@ def cmd_bench(args, cfg: Config) -> int:
 
 
 COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "export": cmd_export,
+            "batch": cmd_batch,
             "query": cmd_query,
             "eval": cmd_eval,
             "bench": cmd_bench}

@@ -72,14 +72,13 @@ def run_lock(out_dir: Path) -> Iterator[None]:
                 path.unlink()
 
 
-def check_replace(out_dir: Path, dataset: str, settings: dict, overwrite: bool) -> None:
-    """A folder holding a finished run (config.yaml and timings.json, no PARTIAL.json) of another dataset or
-    other settings is replaced only with ``overwrite``; the same run again, or a partial one, goes ahead."""
+def finished_run(out_dir: Path, dataset: str, settings: dict) -> Optional[str]:
+    """None where ``out_dir`` holds no finished run (config.yaml and timings.json, no PARTIAL.json); else ""
+    for a finished run of ``dataset`` with ``settings``, or what differs."""
     out_dir = Path(out_dir)
     cfg_path = out_dir / "config.yaml"
-    if overwrite or not cfg_path.exists() or not (out_dir / "timings.json").exists() \
-            or (out_dir / "PARTIAL.json").exists():
-        return
+    if not cfg_path.exists() or not (out_dir / "timings.json").exists() or (out_dir / "PARTIAL.json").exists():
+        return None
     try:
         old = yaml.safe_load(cfg_path.read_text()) or {}
     except (OSError, yaml.YAMLError):
@@ -90,10 +89,16 @@ def check_replace(out_dir: Path, dataset: str, settings: dict, overwrite: bool) 
                      for k in set((settings.get(sec) or {})) | set((old.get(sec) or {}))
                      if (settings.get(sec) or {}).get(k) != (old.get(sec) or {}).get(k))
     if was != now:
-        why = f"a finished run of another dataset ({was})"
-    elif changed:
+        return f"a finished run of another dataset ({was})"
+    if changed:
         more = ", ..." if len(changed) > 5 else ""
-        why = "a finished run with other settings (" + ", ".join(changed[:5]) + more + ")"
-    else:
-        return
-    raise DataError(out_dir, f"holds {why}; pass --overwrite to replace it, or choose another --out")
+        return "a finished run with other settings (" + ", ".join(changed[:5]) + more + ")"
+    return ""
+
+
+def check_replace(out_dir: Path, dataset: str, settings: dict, overwrite: bool) -> None:
+    """A folder holding a finished run of another dataset or other settings is replaced only with
+    ``overwrite``; the same run again, or a partial one, goes ahead."""
+    why = None if overwrite else finished_run(out_dir, dataset, settings)
+    if why:
+        raise DataError(Path(out_dir), f"holds {why}; pass --overwrite to replace it, or choose another --out")
