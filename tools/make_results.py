@@ -1113,10 +1113,13 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-def export_section(work: Path) -> tuple:
-    """Issue 30 part 4: `onlinepg-ti export --mesh --boxes` on the mapping section's saved room run, timed, and
-    the mesh against the scene's GT points (accuracy: vertex -> nearest GT point; completeness: share of the GT
-    points with a vertex within 3 cm)."""
+def ecosystem_section(work: Path, dim: int, fresh: bool) -> tuple:
+    """Issue 30: `onlinepg-ti export --mesh --boxes` on the mapping section's saved room run, timed, and the
+    mesh against the scene's GT points (accuracy: vertex -> nearest GT point; completeness: share of the GT
+    points with a vertex within 3 cm); a panoptic render for the README; the cost of `--viewer` (runs with
+    and without it in turn); `batch` against the same scenes run one after another."""
+    import statistics
+
     import numpy as np
     import open3d as o3d
     from scipy.spatial import cKDTree
@@ -1161,7 +1164,7 @@ def export_section(work: Path) -> tuple:
     cv2.imwrite(str(img), cv2.hconcat(small))
     a = rows[0]
     boxes = json.loads((work / "export" / "boxes.json").read_text())["instances"]
-    lines = ["## Mesh export and panoptic renders (issue 30)", "",
+    lines = ["## Mesh export, panoptic renders, the viewer's cost and batch throughput (issue 30)", "",
              "`onlinepg-ti export runs/results/runs/mapping_room --mesh --boxes` (the realistic room, seed 0, mapped by "
              "the whole system in the mapping section): Open3D's TSDF fusion (1.5 cm voxels) of the Gaussian map's "
              "renders at its 15 keyframes, cropped to the voxel grid.", "",
@@ -1174,7 +1177,68 @@ def export_section(work: Path) -> tuple:
               f"`onlinepg-ti render runs/results/runs/mapping_room --frame {frame} --panoptic`: RGB, semantic (class "
               "colours, legend) and instance images of the Gaussian map, through the rasterizer's feature path:", "",
               "![panoptic render](images/panoptic_render.png)", ""]
+    view = _viewer_cost(work, dim, fresh)
+    lines += [f"`onlinepg-ti run` of the realistic room (seed 0, 300 frames, `--set mapping.render_scale=0.5`) with and "
+              f"without `--viewer rerun:FILE.rrd`, in turn ({len(view['with'])} each): wall "
+              f"{statistics.median(view['without']):.1f} s without, {statistics.median(view['with']):.1f} s with "
+              f"(median), ratio {view['ratio']:.3f} (median of the pairs' ratios); the run's own count of its "
+              f"logging: {view['viewer_s']:.1f} s; recording {view['rrd_mb']:.0f} MB.", ""]
+    b = _batch_throughput(work, dim, fresh)
+    lines += [f"`onlinepg-ti batch` of {b['scenes']} scenes (the `small` scene, {b['frames']} frames, seeds "
+              f"{', '.join(map(str, b['seeds']))}, mapping on) on a local Ray with `--cpus-per-scene 1`: "
+              f"{b['batch_s']:.0f} s, {60 * b['scenes'] / b['batch_s']:.2f} scenes per minute (Ray's start "
+              f"included), against {b['sequential_s']:.0f} s, {60 * b['scenes'] / b['sequential_s']:.2f} scenes per "
+              f"minute for `onlinepg-ti run` one after another; {b['cores']} cores.", ""]
+    rows.append({"viewer": view, "batch": b})
     return "\n".join(lines), rows
+
+
+def _viewer_cost(work: Path, dim: int, fresh: bool, pairs: int = 2) -> dict:
+    import statistics
+
+    scene = ensure_scene(work, "room", "realistic", 0, dim, fresh)[0]
+    out, rrd = work / "runs" / "viewer_cost", work / "runs" / "viewer_cost.rrd"
+    opts = ["--set", "mapping.render_scale=0.5", "--no-eval"]
+    walls = {"with": [], "without": []}
+    viewer_s = 0.0
+    for _ in range(pairs):
+        for side in ("without", "with"):
+            cli("run", scene, "--out", out, *opts, *(["--viewer", f"rerun:{rrd}"] if side == "with" else []))
+            t = json.loads((out / "timings.json").read_text())
+            walls[side].append(t["wall_s"])
+            viewer_s = t.get("viewer_s", viewer_s)
+    ratio = statistics.median(w / o for w, o in zip(walls["with"], walls["without"]))
+    return {**walls, "ratio": ratio, "viewer_s": viewer_s, "rrd_mb": rrd.stat().st_size / 1e6}
+
+
+def _batch_throughput(work: Path, dim: int, fresh: bool) -> dict:
+    import shutil
+
+    from onlinepg_ti.synth import SynthOptions, synthesize
+
+    seeds, frames = (0, 1, 2, 3), 60
+    scenes = []
+    for sd in seeds:
+        p = work / "scenes" / f"small_realistic_s{sd}_f{frames}_d{dim}"
+        if fresh or not (p / "scene.json").exists():
+            synthesize(p, SynthOptions(scene="small", noise="realistic", seed=sd, frames=frames, dim=dim,
+                                       prior_every=5))
+        scenes.append(p)
+    opts = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.5"]
+    seq = work / "runs" / "batch_sequential"
+    shutil.rmtree(seq, ignore_errors=True)
+    t0 = time.time()
+    for p in scenes:
+        cli("run", p, "--out", seq / p.name, *opts)
+    t_seq = time.time() - t0
+    bat = work / "runs" / "batch_ray"
+    shutil.rmtree(bat, ignore_errors=True)
+    t0 = time.time()
+    subprocess.run([sys.executable, "-m", "onlinepg_ti.cli", "batch", *map(str, scenes), "--out", str(bat), *opts],
+                   check=True, stdout=subprocess.DEVNULL)
+    t_bat = time.time() - t0
+    return {"scenes": len(scenes), "frames": frames, "seeds": list(seeds), "sequential_s": t_seq, "batch_s": t_bat,
+            "cores": os.cpu_count()}
 
 
 def query_section(work: Path, dim: int, fresh: bool) -> tuple:
@@ -1465,7 +1529,7 @@ def fuzz_section(work: Path) -> tuple:
 
 SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
             "splatdepth", "speed", "archs",
-            "clustering", "panoptic", "fusion", "query", "export", "fuzz")
+            "clustering", "panoptic", "fusion", "query", "ecosystem", "fuzz")
 
 
 def headline(parts: Path) -> list:
@@ -1537,8 +1601,8 @@ def main() -> int:
             md, rows = fusion_section(work, args.dim, args.seeds, args.fresh)
         elif name == "query":
             md, rows = query_section(work, args.dim, args.fresh)
-        elif name == "export":
-            md, rows = export_section(work)
+        elif name == "ecosystem":
+            md, rows = ecosystem_section(work, args.dim, args.fresh)
         elif name == "fuzz":
             md, rows = fuzz_section(work)
         else:
