@@ -69,7 +69,6 @@ def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers
     voxels that are visible there (not behind its depth by more than 2 voxels) painted."""
     import cv2
 
-    from ..io.atomic import atomic_path
     from ..io.detect import open_sequence
 
     seq = open_sequence(dataset, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
@@ -102,12 +101,9 @@ def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers
         m = mask.astype(bool)
     img = (rgb * 255).astype(np.uint8)
     img[m] = (0.45 * img[m] + 0.55 * HIGHLIGHT).astype(np.uint8)
-    ok_png, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    if not ok_png:
-        raise DataError(out_png, "could not be encoded as PNG")
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out_png) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    from ..render import write_png
+
+    write_png(out_png, img)
     return {"frame": int(frame), "stem": f.stem, "base": base, "highlighted_pixels": int(m.sum()),
             "file": str(out_png)}
 
