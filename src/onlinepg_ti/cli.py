@@ -91,7 +91,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/checkpoint.npz (same options); ends with the same map as an "
                         "uninterrupted run")
+    p.add_argument("--viewer", metavar="SPEC",
+                   help="stream the run into Rerun (extra [viewer]): rerun (spawn a viewer), rerun:FILE.rrd "
+                        "(record, for headless machines; open with `rerun FILE.rrd`), rerun+connect:HOST:PORT "
+                        "(a viewer already running)")
     _input_flags(p)
+    _common(p)
+
+    p = sub.add_parser("batch", help="run many scenes on Ray, one task each; a summary table at the end",
+                       description="Run every scene (one Ray task each, in a fresh worker process) into "
+                                   "OUT/<scene name>, skip the scenes whose folder holds a finished run with the "
+                                   "same settings, report the ones that fail and finish the others; write "
+                                   "OUT/summary.json and summary.csv (extra [batch]).")
+    p.add_argument("scenes", nargs="*", help="scene folders")
+    p.add_argument("--list", metavar="FILE", help="a text file of scene folders, one per line")
+    p.add_argument("--out", required=True, help="folder for the run folders and the summary")
+    p.add_argument("--address", help="join this Ray cluster (default: start a local Ray and stop it at the end)")
+    p.add_argument("--cpus-per-scene", type=float, default=1, help="CPUs per scene (default 1)")
+    p.add_argument("--gpus-per-scene", type=float, default=0, help="GPUs per scene (default 0; 1 with --arch cuda)")
     _common(p)
 
     p = sub.add_parser("render", help="render a run's Gaussian map at a frame of its sequence",
@@ -99,9 +116,31 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the run mapped (same stride/max-frames), writing RGB, depth and silhouette "
                                    "PNGs, and print PSNR and depth L1 against that frame.")
     p.add_argument("run", help="run folder (with config.yaml and map.ply)")
-    p.add_argument("--frame", type=int, nargs="+", required=True, help="frame index (or indices) in the sequence")
+    p.add_argument("--frame", type=int, nargs="+", default=[], help="frame index (or indices) in the sequence")
+    p.add_argument("--pose", nargs="+", default=[], metavar="FILE",
+                   help="also render from these poses (4x4 camera-to-world text, ScanNet's pose layout): novel views")
+    p.add_argument("--panoptic", action="store_true",
+                   help="also write the semantic (class colours, legend) and instance images")
     p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
+    _common(p)
+
+    p = sub.add_parser("export", help="a run's map as a mesh (PLY/OBJ/GLB), its panoptic voxels and boxes",
+                       description="--mesh: TSDF-fuse (Open3D) the Gaussian map's colour and depth renders at the "
+                                   "run's keyframes (or every n-th frame) into a triangle mesh, coloured by RGB, "
+                                   "class or instance and cropped to the voxel grid. --boxes: the panoptic voxels "
+                                   "(voxels.ply), the instances' boxes (boxes.ply line set, boxes.json).")
+    p.add_argument("run", help="run folder (config.yaml, map.ply, grid.npz, instances.json)")
+    p.add_argument("--mesh", action="store_true", help="write the mesh")
+    p.add_argument("--boxes", action="store_true", help="write the panoptic voxels and the instance boxes")
+    p.add_argument("--color", choices=["rgb", "class", "instance"], default="rgb",
+                   help="vertex colours: the rendered RGB, the voxel's class or its instance (default rgb; "
+                        "--boxes' voxels use class or instance, default instance)")
+    p.add_argument("--every", type=int, help="integrate every n-th frame (default: the run's keyframes)")
+    p.add_argument("--voxel", type=float, help="TSDF voxel in metres (default: half the grid's voxel)")
+    p.add_argument("--out", help="mesh file, by suffix .ply, .obj or .glb (default RUN/export/mesh.ply); "
+                                 "the --boxes files go beside it")
+    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     _common(p)
 
     p = sub.add_parser("query", help="open-vocabulary query on a saved run: relevant voxels and instances",
@@ -302,11 +341,18 @@ def cmd_run(args, cfg: Config) -> int:
     arch = backend.init(cfg.runtime.arch)
     if args.checkpoint_every < 0:
         raise OnlinePGError("--checkpoint-every must be >= 0")
+    from .viewer import open_viewer
+
+    viewer = open_viewer(args.viewer)  # before the run: a viewer that cannot start stops nothing half-way
     prog, update = _progress("keyframes")
     with prog:
         res = run(args.dataset, args.out, cfg, gt=args.gt, evaluate=not args.no_eval,
                   progress=lambda d, t, info: update(d, t, info), command=sys.argv,
-                  checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.overwrite)
+                  checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.overwrite,
+                  viewer=viewer)
+    if viewer is not None:
+        print(f"viewer: {viewer.target} (logging took {res.timings.get('viewer_s', 0):.1f} s of the run's "
+              f"{res.timings['wall_s']:.1f} s)")
     t = res.timings
     gauss = f", {t['gaussians']} Gaussians" if "gaussians" in t else ""
     deg = f", {len(res.degraded)} degraded frames" if res.degraded else ""
@@ -339,11 +385,56 @@ def cmd_render(args, cfg: Config) -> int:
     from . import backend
     from .render import render_frames
 
+    if not (args.frame or args.pose):
+        raise OnlinePGError("render: give --frame and/or --pose")
     arch = backend.init(cfg.runtime.arch)
-    rows = render_frames(args.run, args.frame, dataset=args.dataset, out=args.out)
+    rows = render_frames(args.run, args.frame, dataset=args.dataset, out=args.out, panoptic=args.panoptic,
+                         poses=args.pose)
     for r in rows:
-        print(f"frame {r['frame']} ({r['stem']}): PSNR {r['psnr']:.2f} dB, depth L1 {r['depth_l1_cm']:.2f} cm -> "
-              f"{r['files'][0]} ... (arch {arch})")
+        what = (f"frame {r['frame']} ({r['stem']}): PSNR {r['psnr']:.2f} dB, depth L1 {r['depth_l1_cm']:.2f} cm"
+                if r["frame"] is not None else f"pose {r['pose']} (novel view)")
+        pano = f", labelled {100 * r['labelled_share']:.0f} %" if "labelled_share" in r else ""
+        print(f"{what}{pano} -> {', '.join(Path(f).name for f in r['files'])} in {Path(r['files'][0]).parent} "
+              f"(arch {arch})")
+    return 0
+
+
+def cmd_batch(args, cfg: Config) -> int:
+    from .batch import batch, format_summary, read_scene_list
+
+    scenes = list(args.scenes) + (read_scene_list(args.list) if args.list else [])
+    if not scenes:
+        raise OnlinePGError("batch: give scene folders or --list FILE")
+    prog, update = _progress("scenes")
+    with prog:
+        rows = batch(scenes, args.out, args.config, _overrides(args), args.address, args.cpus_per_scene,
+                     args.gpus_per_scene, args.arch, progress=lambda d, t, info: update(d, t, info))
+    print(format_summary(rows))
+    print(f"wrote {Path(args.out) / 'summary.json'} and summary.csv")
+    return 0 if all(r["status"] != "failed" for r in rows) else 1
+
+
+def cmd_export(args, cfg: Config) -> int:
+    from .export import export_boxes, export_mesh
+
+    if not (args.mesh or args.boxes):
+        raise OnlinePGError("export: choose --mesh and/or --boxes")
+    if args.every is not None and args.every < 1:
+        raise OnlinePGError("--every must be >= 1")
+    if args.mesh:
+        from . import backend
+
+        arch = backend.init(cfg.runtime.arch)
+        prog, update = _progress("frames")
+        with prog:
+            r = export_mesh(args.run, args.out, args.color, args.every, args.voxel, args.dataset,
+                            progress=lambda d, t: update(d, t))
+        print(f"mesh: {r['vertices']} vertices, {r['triangles']} triangles from {r['frames']} frames "
+              f"(TSDF voxel {100 * r['voxel']:.1f} cm, colour {r['color']}, arch {arch}) -> {r['file']}")
+    if args.boxes:
+        out_dir = str(Path(args.out).parent) if args.out else None
+        b = export_boxes(args.run, out_dir, "class" if args.color == "class" else "instance")
+        print(f"boxes: {b['instances']} instances -> {b['boxes']}; voxels -> {b['voxels']}")
     return 0
 
 
@@ -458,7 +549,9 @@ def cmd_bench(args, cfg: Config) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "query": cmd_query,
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "render": cmd_render, "export": cmd_export,
+            "batch": cmd_batch,
+            "query": cmd_query,
             "eval": cmd_eval,
             "bench": cmd_bench}
 
