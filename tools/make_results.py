@@ -1183,6 +1183,10 @@ def ecosystem_section(work: Path, dim: int, fresh: bool) -> tuple:
               f"{statistics.median(view['without']):.1f} s without, {statistics.median(view['with']):.1f} s with "
               f"(median), ratio {view['ratio']:.3f} (median of the pairs' ratios); the run's own count of its "
               f"logging: {view['viewer_s']:.1f} s; recording {view['rrd_mb']:.0f} MB.", ""]
+    shot = _viewer_screenshot(work / "runs" / "viewer_cost.rrd", ROOT / "docs" / "images" / "rerun_view.png")
+    if shot:
+        lines += ["The recording opened in the Rerun viewer (`rerun FILE.rrd --screenshot-to PNG` under Xvfb, Mesa's "
+                  "software Vulkan), the run's default layout:", "", "![Rerun view](images/rerun_view.png)", ""]
     b = _batch_throughput(work, dim, fresh)
     lines += [f"`onlinepg-ti batch` of {b['scenes']} scenes (the `small` scene, {b['frames']} frames, seeds "
               f"{', '.join(map(str, b['seeds']))}, mapping on) on a local Ray with `--cpus-per-scene 1`: "
@@ -1211,18 +1215,42 @@ def _viewer_cost(work: Path, dim: int, fresh: bool, pairs: int = 2) -> dict:
     return {**walls, "ratio": ratio, "viewer_s": viewer_s, "rrd_mb": rrd.stat().st_size / 1e6}
 
 
-def _batch_throughput(work: Path, dim: int, fresh: bool) -> dict:
+def _viewer_screenshot(rrd: Path, png: Path) -> bool:
+    """The Rerun viewer's own screenshot of a recording, on a virtual X display (False without Xvfb)."""
     import shutil
 
-    from onlinepg_ti.synth import SynthOptions, synthesize
+    here = Path(sys.executable).parent / "rerun"  # the viewer the [viewer] extra installs beside python
+    rerun = str(here) if here.exists() else shutil.which("rerun")
+    if not (shutil.which("Xvfb") and rerun):
+        print("no Xvfb or rerun: no screenshot of the viewer", flush=True)
+        return False
+    disp = ":97"
+    xvfb = subprocess.Popen(["Xvfb", disp, "-screen", "0", "1600x1000x24"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2)
+        runtime = Path(os.environ.get("TMPDIR", "/tmp")) / "onlinepg_xdg"
+        runtime.mkdir(mode=0o700, exist_ok=True)
+        env = {**os.environ, "DISPLAY": disp, "XDG_RUNTIME_DIR": str(runtime)}
+        png.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run([rerun, str(rrd), "--window-size", "1400x800", "--screenshot-to", str(png)], env=env,
+                       check=True, timeout=300, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return png.exists()
+    finally:
+        xvfb.terminate()
+        xvfb.wait()
+
+
+def _batch_throughput(work: Path, dim: int, fresh: bool) -> dict:
+    import shutil
 
     seeds, frames = (0, 1, 2, 3), 60
     scenes = []
     for sd in seeds:
         p = work / "scenes" / f"small_realistic_s{sd}_f{frames}_d{dim}"
         if fresh or not (p / "scene.json").exists():
-            synthesize(p, SynthOptions(scene="small", noise="realistic", seed=sd, frames=frames, dim=dim,
-                                       prior_every=5))
+            cli("synth", p, "--scene", "small", "--noise", "realistic", "--seed", sd, "--frames", frames, "--dim", dim,
+                "--prior-every", 5)
         scenes.append(p)
     opts = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.5"]
     seq = work / "runs" / "batch_sequential"

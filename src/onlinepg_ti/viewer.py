@@ -55,6 +55,19 @@ def _host_port(addr: str):
     return host, int(port)
 
 
+def default_blueprint():
+    """The layout a run opens in: the 3D map large, the camera's images and the stage scalars beside it."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="map"),
+            rrb.Vertical(rrb.Spatial2DView(origin="/world/camera/image", name="camera"),
+                         rrb.TimeSeriesView(origin="/stats", name="stages (s) and FPS")),
+            column_shares=[3, 2]),
+        collapse_panels=True)
+
+
 class RerunViewer:
     """One recording per run; ``spec`` as in the module docstring."""
 
@@ -94,6 +107,7 @@ class RerunViewer:
             self.target = "spawned viewer"
         else:
             raise OnlinePGError(f"--viewer {spec!r}: use rerun, rerun:FILE.rrd or rerun+connect:HOST:PORT")
+        self.rec.send_blueprint(default_blueprint())
         self.last_frame = -1
         self.seconds = 0.0  # spent logging
 
