@@ -81,20 +81,21 @@ def test_viewer_that_cannot_start(realistic_small, tmp_path, capsys, monkeypatch
     code, _, err = run_cli(["run", realistic_small, "--out", out, "--viewer", "rerun+connect:127.0.0.1:9"], capsys)
     assert code == 2 and "no Rerun viewer listens at 127.0.0.1:9" in err and err.count("\n") <= 2
     assert not (tmp_path / "run" / "grid.npz").exists()
-    # a viewer executable that exits at once (as one does without a display): an error within the bound
-    fake = tmp_path / "bin"
-    fake.mkdir()
-    (fake / "rerun").write_text("#!/bin/sh\nexit 1\n")
-    (fake / "rerun").chmod(stat.S_IRWXU)
-    monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ['PATH']}")
-    monkeypatch.setenv("ONLINEPG_VIEWER_TIMEOUT", "2")
+    # a viewer executable that exits at once (as one does without a display), or one that never listens
     from onlinepg_ti import viewer
 
     if viewer._listening("127.0.0.1", viewer.DEFAULT_PORT, 0.5):
         pytest.skip("a Rerun viewer is running on this machine")
-    t0 = time.monotonic()
-    code, _, err = run_cli(["run", realistic_small, "--out", out, "--viewer", "rerun"], capsys)
-    assert code == 2 and "did not start within 2 s" in err and time.monotonic() - t0 < 30
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    monkeypatch.setenv("PATH", f"{fake}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("ONLINEPG_VIEWER_TIMEOUT", "2")
+    for script, words in (("exit 1", "exited with code 1"), ("exec sleep 30", "did not start within 2 s")):
+        (fake / "rerun").write_text(f"#!/bin/sh\n{script}\n")
+        (fake / "rerun").chmod(stat.S_IRWXU)
+        t0 = time.monotonic()
+        code, _, err = run_cli(["run", realistic_small, "--out", out, "--viewer", "rerun"], capsys)
+        assert code == 2 and words in err and time.monotonic() - t0 < 30, err
     for spec, words in (("rerun:rec.txt", "must end in .rrd"), ("rerun+connect:nohost", "HOST:PORT"),
                         ("bokeh", "use rerun")):
         code, _, err = run_cli(["run", realistic_small, "--out", out, "--viewer", spec], capsys)

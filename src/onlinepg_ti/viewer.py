@@ -68,6 +68,31 @@ def default_blueprint():
         collapse_panels=True)
 
 
+def _spawn_viewer() -> None:
+    """Start ``rerun`` listening on DEFAULT_PORT, detached (its own session, no inherited output: a pipe the
+    run writes to still ends with the run), and wait until it listens; a one-line error otherwise."""
+    import subprocess
+    import sys
+
+    here = Path(sys.executable).parent / "rerun"  # the viewer the [viewer] extra installs beside python
+    exe = shutil.which("rerun") or (str(here) if here.exists() else None)
+    if exe is None:
+        raise OnlinePGError("--viewer rerun: the `rerun` viewer executable is not on PATH "
+                            "(pip install 'onlinepg-ti[viewer]'), or record with --viewer rerun:FILE.rrd")
+    proc = subprocess.Popen([exe, f"--port={DEFAULT_PORT}"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    t0 = time.monotonic()
+    while not _listening("127.0.0.1", DEFAULT_PORT, 0.2):
+        if proc.poll() is not None or time.monotonic() - t0 > START_TIMEOUT_S:
+            if proc.poll() is None:
+                proc.kill()
+            how = (f"exited with code {proc.returncode}" if proc.returncode not in (None, -9)
+                   else f"did not start within {START_TIMEOUT_S:.0f} s")
+            raise OnlinePGError(f"--viewer rerun: the viewer {how} (no display?): record with "
+                                "--viewer rerun:FILE.rrd instead")
+        time.sleep(0.1)
+
+
 class RerunViewer:
     """One recording per run; ``spec`` as in the module docstring."""
 
@@ -93,16 +118,7 @@ class RerunViewer:
             if _listening("127.0.0.1", DEFAULT_PORT, 0.5):  # a viewer is up already: use it
                 self.rec.connect_grpc(f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy")
             else:
-                if shutil.which("rerun") is None:
-                    raise OnlinePGError("--viewer rerun: the `rerun` viewer executable is not on PATH "
-                                        "(pip install 'onlinepg-ti[viewer]'), or record with --viewer rerun:FILE.rrd")
-                self.rec.spawn(port=DEFAULT_PORT, connect=False)
-                t0 = time.monotonic()
-                while not _listening("127.0.0.1", DEFAULT_PORT, 0.2):
-                    if time.monotonic() - t0 > START_TIMEOUT_S:
-                        raise OnlinePGError(f"--viewer rerun: the viewer did not start within {START_TIMEOUT_S:.0f} s "
-                                            "(no display?): record with --viewer rerun:FILE.rrd instead")
-                    time.sleep(0.1)
+                _spawn_viewer()
                 self.rec.connect_grpc(f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy")
             self.target = "spawned viewer"
         else:
