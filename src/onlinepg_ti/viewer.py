@@ -28,7 +28,7 @@ import numpy as np
 from .errors import OnlinePGError
 
 DEFAULT_PORT = 9876
-START_TIMEOUT_S = 10.0  # a spawned viewer that does not listen by then did not start
+START_TIMEOUT_S = 10.0  # a spawned viewer that does not listen by then did not start (ONLINEPG_VIEWER_TIMEOUT)
 
 
 def _import_rerun():
@@ -81,13 +81,15 @@ def _spawn_viewer() -> None:
                             "(pip install 'onlinepg-ti[viewer]'), or record with --viewer rerun:FILE.rrd")
     proc = subprocess.Popen([exe, f"--port={DEFAULT_PORT}"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
+    bound = float(os.environ.get("ONLINEPG_VIEWER_TIMEOUT") or START_TIMEOUT_S)
     t0 = time.monotonic()
     while not _listening("127.0.0.1", DEFAULT_PORT, 0.2):
-        if proc.poll() is not None or time.monotonic() - t0 > START_TIMEOUT_S:
-            if proc.poll() is None:
+        code = proc.poll()
+        if code is not None or time.monotonic() - t0 > bound:
+            if code is None:
                 proc.kill()
-            how = (f"exited with code {proc.returncode}" if proc.returncode not in (None, -9)
-                   else f"did not start within {START_TIMEOUT_S:.0f} s")
+                proc.wait()
+            how = f"exited with code {code}" if code is not None else f"did not start within {bound:.0f} s"
             raise OnlinePGError(f"--viewer rerun: the viewer {how} (no display?): record with "
                                 "--viewer rerun:FILE.rrd instead")
         time.sleep(0.1)
@@ -196,13 +198,8 @@ class RerunViewer:
 
 
 def open_viewer(spec: Optional[str]) -> Optional[RerunViewer]:
-    """The viewer for ``--viewer SPEC``, or None. ``ONLINEPG_VIEWER_TIMEOUT`` (seconds) bounds a spawn."""
-    if not spec:
-        return None
-    global START_TIMEOUT_S
-    if os.environ.get("ONLINEPG_VIEWER_TIMEOUT"):
-        START_TIMEOUT_S = float(os.environ["ONLINEPG_VIEWER_TIMEOUT"])
-    return RerunViewer(spec)
+    """The viewer for ``--viewer SPEC``, or None."""
+    return RerunViewer(spec) if spec else None
 
 
 def instance_boxes(centers: np.ndarray, T: np.ndarray, classes: Optional[np.ndarray], names) -> list:
