@@ -19,10 +19,10 @@ install: $(BIN)/python
 install-extras: install
 	$(BIN)/pip install -q '.[test,viewer,batch]'
 
-# Synthesise the default benchmark room, map it (3DGS at half resolution + reference fusion), evaluate, print the table.
+# Synthesise the default benchmark room, map it with the defaults (on a CPU: 3DGS at half resolution), evaluate, print the table.
 demo: install
 	$(BIN)/onlinepg-ti synth $(SCENE) --scene room --noise realistic --seed 0
-	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --overwrite --set mapping.render_scale=0.5
+	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --overwrite
 	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
 
 test: install-extras

@@ -18,7 +18,8 @@ mapping:
   iterations: 20        # optimisation iterations per new keyframe
   history_keyframes: 5  # past keyframes drawn at random once per new keyframe
   batch: all            # all: each iteration = new + history keyframes, one Adam step; one: cycle through them
-  render_scale: 1.0     # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels)
+  render_scale: auto    # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels);
+                        # auto: 0.5 on cpu and vulkan, 1.0 on cuda (printed at start)
   drop_mixed_depth: false  # render_scale < 1: reduced depth pixels straddling a depth edge stay out of the loss
   insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
   insert_every: 0       # > 0: every n-th frame between keyframes inserts too (not the paper's)

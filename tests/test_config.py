@@ -149,10 +149,43 @@ def test_scannet_protocol_only_with_scannet_ground_truth(tmp_path, capsys):
 
 
 def test_paper_config_is_one_switch_from_the_defaults():
-    """``--config paper.yaml`` is the paper's method exactly: it changes the output instance layer and eq. 12's
-    features (each window's F_l) only."""
+    """``--config paper.yaml`` is the paper's method exactly: it changes the output instance layer, eq. 12's
+    features (each window's F_l) and the optimisation's resolution (the input's) only."""
     d, p = load_config().to_dict(), load_config(["paper.yaml"]).to_dict()
     diff = {(s, k) for s in d for k in d[s] if d[s][k] != p[s][k]}
-    assert diff == {("fusion", "instances"), ("fusion", "feature_keyframes")}
+    assert diff == {("fusion", "instances"), ("fusion", "feature_keyframes"), ("mapping", "render_scale")}
+    assert p["mapping"]["render_scale"] == 1.0 and d["mapping"]["render_scale"] == "auto"
     assert p["fusion"]["instances"] == "paper" and p["fusion"]["feature_keyframes"] == "window"
     assert d["fusion"]["instances"] == "completed" and d["fusion"]["feature_keyframes"] == "new"
+
+
+def test_render_scale_auto_resolves_per_arch_and_numbers_stay_numbers(tmp_path):
+    """``mapping.render_scale``: auto (the default) is half the input resolution on the CPU and lavapipe and the
+    full one on CUDA; a number is taken as it is; anything else is a clear error."""
+    from onlinepg_ti.config import AUTO_RENDER_SCALE, resolve_render_scale
+
+    assert load_config().mapping.render_scale == "auto"
+    assert [resolve_render_scale("auto", a) for a in ("cpu", "vulkan", "cuda", None)] == [0.5, 0.5, 1.0, 0.5]
+    assert AUTO_RENDER_SCALE["cuda"] == 1.0
+    cfg = load_config([], ["mapping.render_scale=0.25"])
+    assert cfg.mapping.render_scale == 0.25 and resolve_render_scale(cfg.mapping.render_scale, "cuda") == 0.25
+    assert load_config([], ["mapping.render_scale=1"]).mapping.render_scale == 1.0
+    for bad, msg in (("fast", "auto or a number"), ("true", "auto or a number"), ("0.01", "auto or in")):
+        with pytest.raises(ConfigError, match=msg):
+            load_config([], [f"mapping.render_scale={bad}"])
+
+
+def test_the_mapper_optimises_at_the_resolved_scale():
+    """A mapper built with render_scale auto keeps views at the running arch's scale (cpu: half size)."""
+    import numpy as np
+
+    from onlinepg_ti import backend
+    from onlinepg_ti.io.frame import Intrinsics
+    from onlinepg_ti.mapping.mapper import GaussianMapper
+
+    backend.init("cpu")
+    m = GaussianMapper(load_config().mapping)
+    assert m.cfg.render_scale == 0.5
+    v = m.view(0, "0", np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), np.eye(4),
+               Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48))
+    assert (v.camera.width, v.camera.height) == (32, 24) and v.rgb.shape[:2] == (24, 32)

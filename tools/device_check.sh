@@ -60,19 +60,22 @@ if [ "$what" = bench ] || [ "$what" = all ]; then
     timeout 200 "$PY" -m onlinepg_ti.cli synth "$scene" --scene room --noise realistic --seed 0 --arch "$ARCH" \
       >>"$OUT/runs.log" 2>&1 || { tail -5 "$OUT/runs.log"; exit 4; }
   fi
-  for a in cpu "$ARCH"; do
-    log "map the room with --arch $a (render_scale 0.5, the results' speed setting)"
-    rm -rf "/tmp/onlinepg_run_$a"
-    timeout 240 "$PY" -m onlinepg_ti.cli run "$scene" --out "/tmp/onlinepg_run_$a" --no-eval --arch "$a" \
-      --set mapping.render_scale=0.5 >>"$OUT/runs.log" 2>&1
+  # cpu and $ARCH at the same half resolution (their maps compare), then $ARCH's default run (render_scale
+  # auto: the full resolution on cuda)
+  for run in "cpu cpu 0.5" "$ARCH $ARCH 0.5" "${ARCH}_default $ARCH auto"; do
+    set -- $run
+    log "map the room with --arch $2 (mapping.render_scale=$3)"
+    rm -rf "/tmp/onlinepg_run_$1"
+    timeout 240 "$PY" -m onlinepg_ti.cli run "$scene" --out "/tmp/onlinepg_run_$1" --no-eval --arch "$2" \
+      --set mapping.render_scale=$3 >>"$OUT/runs.log" 2>&1
     rc=$?
-    [ $rc -eq 0 ] || log "run --arch $a ended with exit $rc (124: past its 240 s limit; runs.log)"
+    [ $rc -eq 0 ] || log "run --arch $2 ended with exit $rc (124: past its 240 s limit; runs.log)"
   done
   "$PY" - "$ARCH" "$OUT" <<'EOF' 2>&1 | tee -a "$OUT/steps.log"
 import json, sys
 arch, out = sys.argv[1], sys.argv[2]
 rows = {}
-for a in ("cpu", arch):
+for a in ("cpu", arch, f"{arch}_default"):
     try:
         t = json.load(open(f"/tmp/onlinepg_run_{a}/timings.json"))
         q = json.load(open(f"/tmp/onlinepg_run_{a}/quality.json"))
@@ -80,13 +83,14 @@ for a in ("cpu", arch):
         print(a, "no output:", exc)
         continue
     rows[a] = dict(fps=t["fps"], wall_s=t["wall_s"], stages_s=t["stages_s"], gaussians=t["gaussians"],
+                   render_scale=t.get("render_scale"), peak_rss_mb=t.get("peak_rss_mb"),
                    kf_psnr=q["keyframes"]["psnr"], kf_depth_cm=q["keyframes"]["depth_l1_cm"],
                    nkf_psnr=q["non_keyframes"]["psnr"], nkf_depth_cm=q["non_keyframes"]["depth_l1_cm"])
     r = rows[a]
-    print(f"{a:7s} FPS {r['fps']:.2f} wall {r['wall_s']:.1f} s Gaussians {r['gaussians']} | keyframes "
-          f"{r['kf_psnr']:.2f} dB {r['kf_depth_cm']:.2f} cm | non-keyframes {r['nkf_psnr']:.2f} dB "
+    print(f"{a:12s} scale {r['render_scale']} FPS {r['fps']:.2f} wall {r['wall_s']:.1f} s Gaussians {r['gaussians']} "
+          f"| keyframes {r['kf_psnr']:.2f} dB {r['kf_depth_cm']:.2f} cm | non-keyframes {r['nkf_psnr']:.2f} dB "
           f"{r['nkf_depth_cm']:.2f} cm")
-if len(rows) == 2:
+if "cpu" in rows and arch in rows:
     c, g = rows["cpu"], rows[arch]
     print(f"{arch} - cpu: keyframes {g['kf_psnr'] - c['kf_psnr']:+.3f} dB {g['kf_depth_cm'] - c['kf_depth_cm']:+.3f} cm, "
           f"non-keyframes {g['nkf_psnr'] - c['nkf_psnr']:+.3f} dB {g['nkf_depth_cm'] - c['nkf_depth_cm']:+.3f} cm; "

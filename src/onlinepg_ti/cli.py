@@ -341,6 +341,12 @@ def cmd_run(args, cfg: Config) -> int:
     arch = backend.init(cfg.runtime.arch)
     if args.checkpoint_every < 0:
         raise OnlinePGError("--checkpoint-every must be >= 0")
+    if cfg.mapping.enabled and cfg.mapping.render_scale == "auto":
+        from .config import resolve_render_scale
+
+        print(f"mapping.render_scale auto: {resolve_render_scale('auto', arch)} on {arch} (the optimisation's "
+              "resolution, a fraction of the input's); --set mapping.render_scale=1.0 for the full resolution",
+              file=sys.stderr)
     from .viewer import open_viewer
 
     viewer = open_viewer(args.viewer)  # before the run: a viewer that cannot start stops nothing half-way

@@ -10,7 +10,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from typing import Any, Iterable, Optional, Union
 
 import yaml
 
@@ -46,7 +46,8 @@ class MappingConfig:
     # "all": an iteration sums the loss of the new keyframe and its history keyframes (one Adam step);
     # "one": an iteration optimises one of them, cycling new, h1, ..., h5, new, ...
     batch: str = "all"
-    render_scale: float = 1.0  # optimise at this fraction of the input resolution
+    # optimise at this fraction of the input resolution; "auto": AUTO_RENDER_SCALE of the arch running
+    render_scale: Union[str, float] = "auto"
     # render_scale < 1: a reduced depth pixel whose inputs straddle a depth edge is left out of the loss
     # (mapping.mapper.resize_rgbd) instead of reading the average of the two surfaces
     drop_mixed_depth: bool = False
@@ -243,6 +244,22 @@ _CHOICES = {
 }
 
 
+_NUMBER_OR_AUTO = {("mapping", "render_scale")}  # a number, or "auto" (resolved when the arch is known)
+
+# mapping.render_scale = auto, per arch: the CPU and lavapipe (Vulkan here is Mesa's CPU driver) optimise at
+# half the input resolution, which keeps a 2-core run near 3 FPS (docs/RESULTS.md, speed section); a GPU
+# optimises at full resolution, as the paper does.
+AUTO_RENDER_SCALE = {"cpu": 0.5, "vulkan": 0.5, "cuda": 1.0}
+
+
+def resolve_render_scale(value: Union[str, float], arch: Optional[str]) -> float:
+    """``mapping.render_scale`` as a number: ``value`` itself, or for "auto" the arch's AUTO_RENDER_SCALE
+    (cpu's when no arch is running yet)."""
+    if value != "auto":
+        return float(value)
+    return AUTO_RENDER_SCALE.get(arch or "cpu", AUTO_RENDER_SCALE["cpu"])
+
+
 def packaged_config(name: str) -> Path:
     """Path of a YAML file shipped in ``onlinepg_ti.configs`` (e.g. ``default.yaml``)."""
     return Path(str(resources.files("onlinepg_ti.configs") / name))
@@ -251,6 +268,12 @@ def packaged_config(name: str) -> Path:
 def _coerce(section: str, key: str, value: Any, template: Any, source: str) -> Any:
     if template is None or value is None:
         return value
+    if (section, key) in _NUMBER_OR_AUTO:
+        if value == "auto":
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{source}: {section}.{key} must be auto or a number, got {value!r}")
     if isinstance(template, bool):
         if isinstance(value, bool):
             return value
@@ -371,7 +394,8 @@ def validate(cfg: Config) -> None:
         (0.0 <= cfg.mapping.alpha <= 1.0, "mapping.alpha must be in [0, 1]"),
         (cfg.mapping.iterations >= 0 and cfg.mapping.history_keyframes >= 0,
          "mapping.iterations and mapping.history_keyframes must be >= 0"),
-        (0.05 <= cfg.mapping.render_scale <= 1.0, "mapping.render_scale must be in [0.05, 1]"),
+        (cfg.mapping.render_scale == "auto" or 0.05 <= cfg.mapping.render_scale <= 1.0,
+         "mapping.render_scale must be auto or in [0.05, 1]"),
         (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
         (cfg.mapping.insert_every >= 0, "mapping.insert_every must be >= 0 (0: insert at keyframes only)"),
         (not cfg.mapping.gap_history or cfg.mapping.insert_every > 0,

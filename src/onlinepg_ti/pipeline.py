@@ -562,6 +562,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
             timings["fuse_s_per_window"] = round(float(np.mean([w["fuse_s"] for w in local.windows])), 4)
     if mapper is not None:
         timings["gaussians"] = len(mapper)
+        timings["render_scale"] = mapper.cfg.render_scale  # mapping.render_scale as it ran (auto resolved)
         timings["rejected_steps"] = mapper.stats.rejected_steps
         if cfg.mapping.insert_every > 0:
             timings["gap_frames"] = mapper.stats.gap_frames

@@ -39,6 +39,7 @@ A step whose gradients or result are not finite is undone and counted, so NaN or
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -189,7 +190,11 @@ class GaussianMapper:
 
     def __init__(self, cfg: MappingConfig, seed: int = 0, raster: Optional[RasterConfig] = None,
                  max_depth: float = 6.0):
-        self.cfg = cfg
+        from .. import backend
+        from ..config import resolve_render_scale
+
+        # "auto" becomes the running arch's scale here, so every view below reads a number
+        self.cfg = dataclasses.replace(cfg, render_scale=resolve_render_scale(cfg.render_scale, backend.current()))
         self.seed = int(seed)
         self.store = GaussianStore()
         self.rasterizer = Rasterizer(raster or RasterConfig())
