@@ -237,6 +237,16 @@ def test_local_grid_matches_reference_fusion(arch):
     assert np.allclose(one.F_fuse[at].astype(np.float32), lg.F.astype(np.float32), atol=2e-3)
     every = build_local_grid(obs, inst, 0.05, new=3)
     assert np.array_equal(every.F_fuse, grid.F) and np.array_equal(every.C_fuse, grid.C)
+    # the float32 sums run over blocks of rows: any block size, even one that splits every keyframe's voxels,
+    # gives the same bits
+    from onlinepg_ti.panoptic.grids import fuse_window_features
+
+    for new in (0, 1, 3):
+        whole = fuse_window_features(obs, grid.keys, new, block_rows=len(grid.keys))
+        for block in (1, 7, 64):
+            part = fuse_window_features(obs, grid.keys, new, block_rows=block)
+            for a, b in zip(whole, part):
+                assert (a is None and b is None) or np.array_equal(a, b), (new, block)
 
 
 def test_sliding_window_schedule():

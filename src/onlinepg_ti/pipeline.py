@@ -28,6 +28,7 @@ import numpy as np
 import yaml
 
 from .config import Config, dump_config
+from .memory import array_mb
 from .errors import DataError
 from .io.detect import open_sequence
 from .io.groundtruth import find_ground_truth
@@ -560,6 +561,15 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         timings["local_grid_s_per_window"] = round(float(np.mean([w["local_grid_s"] for w in local.windows])), 4)
         if method == "onlinepg":
             timings["fuse_s_per_window"] = round(float(np.mean([w["fuse_s"] for w in local.windows])), 4)
+    # what holds the memory (MB of numpy arrays; the rest of peak_rss_mb is Taichi, Python and transients):
+    # the map's parts at the end, and the largest window's observations and local grids
+    memory = {"global_map": fusion.memory_mb() if hasattr(fusion, "memory_mb") else array_mb(fusion)}
+    if mapper is not None:
+        memory.update(gaussians=array_mb(mapper.store), keyframe_views=array_mb(mapper.keyframes))
+    if local is not None and local.windows:
+        for k in ("observations", "local_grid"):
+            memory[f"window_{k}"] = max(w.get("memory_mb", {}).get(k, 0.0) for w in local.windows)
+    timings["memory_mb"] = memory
     if mapper is not None:
         timings["gaussians"] = len(mapper)
         timings["render_scale"] = mapper.cfg.render_scale  # mapping.render_scale as it ran (auto resolved)

@@ -83,6 +83,12 @@ class GlobalMap:
         if self.D:
             self.F = grow(self.F, cap * self.Dp)
 
+    def memory_mb(self) -> float:
+        """MB the map's n rows hold (the arrays' headroom beyond n is reserved by ``_grow`` but not touched)."""
+        per_row = sum(a.itemsize for a in (self.keys, self.C, self.T, self.K, self.sorted_keys, self.sorted_rows))
+        return round((self.n * (per_row + self.Dp * self.F.itemsize) + self.inst_sum.nbytes + self.inst_w.nbytes)
+                     / 2**20, 1)
+
     def lookup(self, keys: np.ndarray) -> np.ndarray:
         """Row of each key, -1 where the voxel is not in the map."""
         rows = np.full(len(keys), -1, np.int64)

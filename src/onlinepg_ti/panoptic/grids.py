@@ -40,24 +40,19 @@ class LocalGrid:
         return len(self.keys)
 
 
-_SCRATCH = [np.zeros(0, np.float32)]
+# Window rows summed per block: the float32 sums of a block of rows x D stay small (16 MB at D = 512), where
+# one buffer for all the window's rows took 600 MB of a run's peak memory at D = 512.
+BLOCK_ROWS = 8192
 
 
-def _scratch(n: int) -> np.ndarray:
-    """A zeroed float32 buffer of n, reused across windows: a fresh one costs more in page faults (first
-    touch of ~300 MB at D = 512) than the kernels spend adding into it."""
-    if len(_SCRATCH[0]) < n:
-        _SCRATCH[0] = np.zeros(int(n * 1.25), np.float32)
-    buf = _SCRATCH[0][:n]
-    buf.fill(0.0)
-    return buf
+def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray, new: int = 0,
+                         block_rows: int = BLOCK_ROWS):
+    """F_l, C_l per grid row over the window's keyframes (eq. 9; ``kernels/grid_fuse.py``).
 
-
-def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray, new: int = 0):
-    """(sum c f, sum c) per grid row over the window's keyframes (eq. 9; ``kernels/grid_fuse.py``).
-
-    Returns F as a flat float32 array of rows x Dp (Dp = D padded to the kernels' block) and C; with ``new``
-    > 0 also the normalised float16 means and C of the last ``new`` keyframes alone (else None, None).
+    Returns F_l as a flat float16 array of rows x Dp (Dp = D padded to the kernels' block), C_l and Dp; with
+    ``new`` > 0 also the same means and C over the last ``new`` keyframes alone (else None, None). The float32
+    sums run over ``block_rows`` rows at a time, each element summed in the same keyframe order whatever the
+    block, so the result does not depend on it.
     """
     from onlinepg_ti.kernels.grid_fuse import combine_kernel, normalize_kernel
 
@@ -65,28 +60,38 @@ def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray, n
     if len(dims) > 1:
         raise ValueError(f"feature dimensions differ inside the window: {sorted(dims)}")
     Dp = dims.pop() if dims else 0
-    F = _scratch(len(keys) * Dp)
-    C = np.zeros(len(keys), np.float32)
+    M = len(keys)
     new = min(max(int(new), 0), len(obs))
     order = list(obs[len(obs) - new:]) + list(obs[:len(obs) - new])  # the new keyframes first
-    Fn_new = C_new = None
-    for j, o in enumerate(order):
-        if j == new and new:  # the sums so far are the new keyframes': keep their means
-            C_new = C.copy()
-            Fn_new = np.zeros(len(keys) * Dp, np.float16)
-            if Dp:
-                normalize_kernel(F, C_new, Dp, Fn_new)
-        if o.vox_mean is None or len(o.vox_keys) == 0:
-            continue
-        rows = np.searchsorted(keys, o.vox_keys).astype(np.int32)
-        combine_kernel(rows, o.vox_mean.reshape(-1), o.vox_conf, Dp, F)
+    parts = [(o, np.searchsorted(keys, o.vox_keys).astype(np.int32)) for o in order
+             if o.vox_mean is not None and len(o.vox_keys)]  # rows ascend: the keys of both are sorted
+    C = np.zeros(M, np.float32)
+    for j, (o, rows) in enumerate(parts):
         C[rows] += o.vox_conf  # rows are unique within a keyframe
-    if new and C_new is None:  # every keyframe is new
-        C_new = C.copy()
-        Fn_new = np.zeros(len(keys) * Dp, np.float16)
-        if Dp:
-            normalize_kernel(F, C_new, Dp, Fn_new)
-    return F, C, Dp, Fn_new, C_new
+    n_new = sum(1 for o in order[:new] if o.vox_mean is not None and len(o.vox_keys))
+    C_new = np.zeros(M, np.float32) if new else None
+    for o, rows in parts[:n_new]:
+        C_new[rows] += o.vox_conf
+    Fn = np.zeros(M * Dp, np.float16)
+    Fn_new = np.zeros(M * Dp, np.float16) if new else None
+    if not Dp or not M:
+        return Fn, C, Dp, Fn_new, C_new
+    step = max(int(block_rows), 1)
+    F = np.zeros(min(step, M) * Dp, np.float32)
+    for lo in range(0, M, step):
+        hi = min(lo + step, M)
+        Fb = F[:(hi - lo) * Dp]
+        Fb.fill(0.0)
+        for j, (o, rows) in enumerate(parts):
+            if j == n_new and new:  # the sums so far are the new keyframes': keep their means
+                normalize_kernel(Fb, C_new[lo:hi], Dp, Fn_new[lo * Dp:hi * Dp])
+            a, b = np.searchsorted(rows, (lo, hi))
+            if a < b:
+                combine_kernel(rows[a:b] - np.int32(lo), o.vox_mean[a:b].reshape(-1), o.vox_conf[a:b], Dp, Fb)
+        if new and n_new == len(parts):  # every keyframe with features is new
+            normalize_kernel(Fb, C_new[lo:hi], Dp, Fn_new[lo * Dp:hi * Dp])
+        normalize_kernel(Fb, C[lo:hi], Dp, Fn[lo * Dp:hi * Dp])
+    return Fn, C, Dp, Fn_new, C_new
 
 
 def label_voxels(keys: np.ndarray, inst: LocalInstances):
@@ -122,12 +127,7 @@ def build_local_grid(obs: Sequence[KeyframeObservation], inst: LocalInstances, v
     last ``new`` keyframes."""
     parts = [o.vox_keys for o in obs] + [s.keys for s in inst.segments]
     keys = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-    from onlinepg_ti.kernels.grid_fuse import normalize_kernel
-
-    F, C, Dp, Fn_new, C_new = fuse_window_features(obs, keys, new)
-    Fn = np.zeros(len(keys) * Dp, np.float16)
-    if Dp:
-        normalize_kernel(F, C, Dp, Fn)
+    Fn, C, Dp, Fn_new, C_new = fuse_window_features(obs, keys, new)
     D = next((o.dim for o in obs if o.dim), Dp)
 
     def rows(flat):

@@ -15,6 +15,7 @@ from typing import Callable, List, Optional
 import numpy as np
 
 from ..config import Config
+from ..memory import array_mb
 from .clustering import ClusterConfig, LocalInstances, cluster_window
 from .grids import LocalGrid, build_local_grid
 from .segments import KeyframeObservation, SegmentConfig, observe_keyframe
@@ -85,7 +86,8 @@ class LocalMapStage:
         row = {"window": len(self.windows), "keyframes": [o.frame_index for o in win],
                "segments": len(inst.segments), "instances": inst.n_instances, "dropped": int(inst.dropped.sum()),
                "voxels": len(grid), "cluster_s": round(t1 - t0, 4), "local_grid_s": round(t2 - t1, 4),
-               "steps_s": {k: round(v, 4) for k, v in inst.seconds.items()}}
+               "steps_s": {k: round(v, 4) for k, v in inst.seconds.items()},
+               "memory_mb": {"observations": array_mb(win), "local_grid": array_mb(grid)}}
         if self.gaussian_tags is not None:
             row["gaussians"] = int(sum(len(s.gaussians) for s in inst.segments))
         if self.gt_voxels is not None:
