@@ -175,13 +175,16 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, arch=False)
     p = sub.add_parser("bench", help="kernel microbenchmarks against their numpy references",
                        description="Time Taichi kernels and their numpy references side by side in one run.")
-    p.add_argument("what", choices=["raster", "cluster", "fuse", "keyframe"],
+    p.add_argument("what", choices=["raster", "cluster", "fuse", "keyframe", "run"],
                    help="raster: Gaussian splat forward and forward+backward; cluster: one window's clustering "
                         "and local grids, and the overlap kernel against numpy (needs --scene); fuse: the "
                         "local-to-global fusion per window, and its update against numpy (needs --scene); "
                         "keyframe: one keyframe's insertion and optimisation at probe keyframes through the "
                         "stream, replayed alternately, on the full map and on the map cut to what its views "
-                        "touch (needs --scene; any dataset layout, priors not needed)")
+                        "touch (needs --scene; any dataset layout, priors not needed); run: whole `onlinepg-ti "
+                        "run`s of --scene in fresh processes, the defaults (with --config/--set) and each "
+                        "--against in turn, --repeat rounds: FPS median and range, stages, peak RSS, memory, "
+                        "quality, metrics")
     p.add_argument("--scene", help="cluster, fuse: a scene with priors (e.g. one made by `onlinepg-ti synth`); "
                                    "keyframe: any dataset")
     p.add_argument("--archs", nargs="+", default=None,
@@ -202,6 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bin-cull", nargs="+", default=["ellipse"], choices=["ellipse", "box"],
                    help="raster: which bins list a Gaussian (raster.bin_cull) to time, e.g. ellipse box side by "
                         "side (default: ellipse)")
+    p.add_argument("--against", nargs="+", action="append", default=[], metavar="KEY=VALUE",
+                   help="run: settings of a side timed against the defaults (repeatable: one side each), e.g. "
+                        "--against mapping.render_scale=1.0")
+    p.add_argument("--work", default="bench_runs", help="run: folder for the runs (default bench_runs/)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     _common(p, arch=False)
     return ap
@@ -509,6 +516,18 @@ def cmd_bench(args, cfg: Config) -> int:
 
     if args.dump_config:
         dump_config(cfg, args.dump_config)
+    if args.what == "run":
+        from .bench_run import bench_run, format_bench_run
+
+        if not args.scene:
+            raise OnlinePGError("bench run needs --scene DIR (any dataset `onlinepg-ti run` reads)")
+        sets = list(args.overrides) + ([f"runtime.arch={args.archs[0]}"] if args.archs else [])
+        rows = bench_run(args.scene, args.work, sets, args.against, rounds=args.repeat if args.repeat is not None else 3, configs=args.config,
+                         log=lambda s: print(s, flush=True))
+        print(format_bench_run(rows))
+        if args.json:
+            write_json(args.json, rows)
+        return 0
     archs = args.archs or (["cpu"] if args.what == "keyframe" else backend.available())
     for a in archs:
         backend.init(a)  # an unavailable arch is an error here too
