@@ -10,7 +10,7 @@ section about 70 min, most of it the 1000-frame apartment; the frames-between-ke
 keyframe-cost benchmark on that apartment about 18 (with the apartment's synthesis); the insertion-density
 runs about 14-21; the stretch-clearance runs about 42; the free-space-pruning runs about 37; the panoptic
 section (128 runs: the defaults, the paper-exact mode, the reference and the ablations on 10 seeds of two
-presets, with the scenes' synthesis about 70 more) about 36; the repeated speed runs about 13; the archs section
+presets, with the scenes' synthesis about 70 more) about 36; the speed section (the default room against the previous default, 3 rounds, and the apartment) about 25; the archs section
 35-50, its Vulkan runs going through Mesa's software driver where no GPU is present; the fuzzed reader suite's
 long run (``--sections fuzz``) about 15-25; the rest about 15 together.
 """
@@ -755,70 +755,61 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-SPEED_ROUNDS = 3  # runs of each scene; one slow stretch of this VM then cannot decide the speed figure alone
-FPS_TARGET = 2.0  # issue 4: >= 2 FPS over the 300-frame room on 2 CPU cores
-
-
-def speed_summary(rows: dict, target: float = FPS_TARGET) -> dict:
-    """Per scene, over its rounds (``rows["scene/round"]``: a run's timings): FPS median, min and max, how many
-    rounds reach ``target``, the map sizes (one value if every round built the same map), and the time per
-    composited pair (optimise s / sum of renders x pairs per render: the VM's speed in each round, since the
-    rounds composite the same work)."""
-    import statistics
-
-    out = {}
-    for name, t in rows.items():
-        key = name.split("/")[0]
-        pairs = sum(k["renders"] * k["pairs_per_render"] for k in t["per_keyframe"] if k["pairs_per_render"] >= 0)
-        s = out.setdefault(key, {"fps": [], "gaussians": set(), "ns_per_pair": []})
-        s["fps"].append(t["fps"])
-        s["gaussians"].add(t["gaussians"])
-        s["ns_per_pair"].append(1e9 * t["stages_s"]["optimize"] / pairs if pairs else float("nan"))
-    for s in out.values():
-        fps = s["fps"]
-        s.update(median=statistics.median(fps), min=min(fps), max=max(fps), rounds=len(fps),
-                 reach=sum(f >= target for f in fps), gaussians=sorted(s["gaussians"]))
-    return out
+SPEED_ROUNDS = 3  # rounds per side; one slow stretch of this VM then cannot decide the speed figure alone
+FPS_TARGET = 4.0  # issue 31: the default run of the 300-frame room at >= 4 FPS on 2 CPU cores
+PREVIOUS_DEFAULT = ["mapping.render_scale=1.0"]  # the default before render_scale auto (the same code otherwise)
+MEMORY_TARGETS_MB = {"room": 2048, "apartment": 3072}  # issue 31: peak RSS on the room / the 1000-frame apartment
 
 
 def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
-    """Issue 4's speed target: the paper's schedule at render_scale 0.5 on the room and Redwood, each run
-    ``SPEED_ROUNDS`` times in alternation (room, Redwood, room, ...), without the quality renders."""
+    """Issue 31: the default run of the room against the previous default (`bench run`, sides in turn), and the
+    default run of the 1000-frame apartment once, for its memory."""
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    sources = {"room": room, "redwood": REDWOOD}
-    rows = {}
-    for r in range(SPEED_ROUNDS):
-        for key, src in sources.items():
-            if src.is_dir():
-                rows[f"{key}/{r}"] = _mapping_run(src, work / "runs" / f"speed_{key}_{r}", "--set",
-                                                  "mapping.quality_views=0")["timings"]
-    summary = speed_summary(rows)
-    lines = ["## Mapping speed, repeated (issue 4)", "",
-             f"The mapping section's default run (`onlinepg-ti run DATASET --no-eval --set mapping.render_scale=0.5 "
-             f"--set mapping.quality_views=0`: the paper's schedule, CPU arch, quality renders skipped; they are not "
-             f"in the wall time either way) {SPEED_ROUNDS} times per scene, the scenes in alternation, because this "
-             "VM's speed drifts within a session by tens of percent and a single run (each row of the mapping "
-             f"section) can land in a slow stretch. Target: >= {FPS_TARGET:g} FPS on the 300-frame room. *ns per "
-             "pair* = optimise time / the tile-Gaussian pairs its renders composited: the rounds composite the same "
-             "work, so it shows the machine's speed in each round.", "",
-             "| scene | round | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
-             "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | ns per pair |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, t in rows.items():
-        key, r = name.split("/")
-        st = t["stages_s"]
-        lines.append(f"| {ARCH_LABELS.get(key, key)} | {int(r) + 1} | {t['frames']} | {t['keyframes']} | "
-                     f"{t['gaussians']} | {t['wall_s']:.1f} | {t['fps']:.2f} | {st['preprocess']:.1f} | "
-                     f"{st['optimize']:.1f} | {st['cluster']:.1f} | {st['fuse']:.1f} | "
-                     f"{summary[key]['ns_per_pair'][int(r)]:.0f} |")
+    apt = ensure_apartment(work, dim, fresh)
+    from onlinepg_ti.bench_run import STAGES, bench_run, format_bench_run
+
+    sides = bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT], rounds=SPEED_ROUNDS)
+    apt_side = bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1, evaluate=False)["defaults"]
+    d, prev = sides["defaults"], sides[" ".join(PREVIOUS_DEFAULT)]
+    rows = {"room": sides, "apartment": apt_side}
+    lines = ["## Speed and memory of the default run (issue 31)", "",
+             f"`onlinepg-ti bench run --scene <room, 300 frames> --against {' '.join(PREVIOUS_DEFAULT)} --repeat "
+             f"{SPEED_ROUNDS}`: the default `onlinepg-ti run` (the paper's schedule, 20 iterations x 6 views per "
+             "keyframe; CPU arch, whose `mapping.render_scale: auto` is 0.5) and the previous default (the full "
+             "640x480) in turn, each in a fresh process, so a drift of this VM hits both sides alike. FPS = frames "
+             "/ wall time of the run (the quality renders and the evaluation are outside it); stages are medians "
+             "over the rounds; *ns per pair* = optimise time / the tile-Gaussian pairs its renders composited; "
+             "quality on 10 keyframes and 10 frames half-way between them, at the full resolution; the metrics "
+             "are the room's GT.", "", format_bench_run(sides), ""]
+    speedup = d["fps_median"] / prev["fps_median"]
+    reach = sum(f >= FPS_TARGET for f in d["fps"])
+    short = (f" (not reached: the optimise stage takes {d['stages_s_median']['optimize']:.0f} s of "
+             f"{d['wall_s_median']:.0f}, most of it in the compositing kernels)" if reach < d["rounds"] else "")
+    same = d["metrics"] == prev["metrics"]
+    lines.append(f"The default runs at {d['fps_median']:.2f} FPS median ({d['fps_min']:.2f} - {d['fps_max']:.2f}), "
+                 f"x{speedup:.2f} the previous default's {prev['fps_median']:.2f}; >= {FPS_TARGET:g} FPS in "
+                 f"{reach} of {d['rounds']} runs{short}. Half the resolution costs "
+                 f"{prev['quality']['keyframes']['psnr'] - d['quality']['keyframes']['psnr']:.2f} dB keyframe PSNR "
+                 f"and {prev['quality']['non_keyframes']['psnr'] - d['quality']['non_keyframes']['psnr']:.2f} dB "
+                 "between keyframes against the full one; the panoptic metrics "
+                 + ("are identical (the grids are fused from the depth and the priors, not from the Gaussians)."
+                    if same else "differ as the table shows."))
     lines.append("")
-    lines.append("; ".join(
-        f"{ARCH_LABELS.get(k, k)}: {s['median']:.2f} FPS median ({s['min']:.2f} - {s['max']:.2f}), "
-        f">= {FPS_TARGET:g} FPS in {s['reach']} of {s['rounds']} runs, "
-        + (f"the same map every round ({s['gaussians'][0]} Gaussians)" if len(s["gaussians"]) == 1 else
-           f"maps of {', '.join(map(str, s['gaussians']))} Gaussians")
-        for k, s in summary.items()) + ".")
-    lines.append("")
+
+    def mem_row(name, s, target):
+        m = s["memory_mb"]
+        return (f"| {name} | {s['frames']} | {s['keyframes']} | {s['fps_median']:.2f} | {s['peak_rss_mb_max']:.0f} "
+                f"| {target} | {m.get('global_map', 0):.0f} | {m.get('gaussians', 0):.0f} | "
+                f"{m.get('keyframe_views', 0):.0f} | {m.get('window_observations', 0):.0f} | "
+                f"{m.get('window_local_grid', 0):.0f} |")
+
+    lines += ["Peak memory of the default run and what holds it (`timings.json`'s `memory_mb`: MB of the arrays "
+              "at the end of the run; the window's observations and local grids at the largest window; the rest "
+              "of the peak is Taichi, Python and the transients of the outputs), D = 512 features:", "",
+              "| scene | frames | keyframes | FPS | peak RSS (MB) | target (MB) | global map | Gaussians | "
+              "keyframe views | window observations | window local grids |", "|---|---|---|---|---|---|---|---|---|---|---|",
+              mem_row("room (max over the rounds)", d, MEMORY_TARGETS_MB["room"]),
+              mem_row("apartment (one run)", apt_side, MEMORY_TARGETS_MB["apartment"]), ""]
     return "\n".join(lines), rows
 
 
@@ -1555,8 +1546,8 @@ def fuzz_section(work: Path) -> tuple:
     return "\n".join(lines), {"report": data, "rows": rows}
 
 
-SECTIONS = ("reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
-            "splatdepth", "speed", "archs",
+SECTIONS = ("speed", "reference", "real", "raster", "mapping", "gap", "keyframe", "stride", "stretch", "freespace",
+            "splatdepth", "archs",
             "clustering", "panoptic", "fusion", "query", "ecosystem", "fuzz")
 
 
