@@ -210,6 +210,14 @@ def test_output_grid_one_class_per_instance_and_small_ones_dropped():
     done = g.grid(text, min_instance_voxels=4, split="class", instances="completed")
     assert len(set(done.T[:35].tolist())) == 1 and done.T[0] >= 0 and np.all(done.semantic[:35] == 0)
     assert np.all(done.T[-3:] == -1) and g.last_output.absorbed == 5
+    # the end of a run: the same grid, bit for bit, and the map's feature rows freed; it takes no more windows
+    again = g.grid(text, min_instance_voxels=4, split="class", instances="completed")  # completion is inplace
+    assert np.array_equal(again.F, done.F) and np.array_equal(again.T, done.T)
+    last = g.grid(text, min_instance_voxels=4, split="class", instances="completed", release=True)
+    assert all(np.array_equal(getattr(last, k), getattr(done, k)) for k in ("F", "C", "T", "K", "semantic"))
+    assert g.released and g.F.size == 0
+    with pytest.raises(RuntimeError, match="release"):
+        g.fuse(grid([(range(0, 5), 0, 0)]))
 
 
 def test_state_dict_roundtrip_continues_identically():

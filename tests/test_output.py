@@ -39,6 +39,12 @@ def test_class_flip_inside_an_object_stays_and_takes_the_instance_feature():
     assert out.absorbed == 2 and out.left == 0
     # the absorbed voxels now carry the instance's (chair) feature
     assert np.argmax(out.F.astype(np.float32)[sem == SOFA], axis=1).tolist() == [CHAIR, CHAIR]
+    # inplace (the global map's grid(), which owns its copy): the same result, written into F itself
+    keys, sem, T, F, C = line_grid(cls, [0] * 10)
+    before = F.copy()
+    own = complete_instances(keys, sem, T, F, C, E, STUFF, min_voxels=1, inplace=True)
+    assert own.F is F and np.array_equal(F, out.F) and np.array_equal(own.T, out.T) and not np.array_equal(F, before)
+    assert complete_instances(keys, sem, T, before, C, E, STUFF, min_voxels=1).F is not before
 
 
 def test_a_neighbour_the_mask_bled_into_leaves_and_becomes_its_own_instance():

@@ -518,8 +518,9 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         warnings.append(msg)
     t2 = time.perf_counter()
     fc = cfg.fusion
+    map_mb = fusion.memory_mb() if hasattr(fusion, "memory_mb") else array_mb(fusion)  # before grid() frees it
     grid = (fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                        fc.consensus, list(views.values()), min_new_voxels=fc.min_new_instance_voxels)
+                        fc.consensus, list(views.values()), min_new_voxels=fc.min_new_instance_voxels, release=True)
             if method == "onlinepg"
             else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None
@@ -563,7 +564,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
             timings["fuse_s_per_window"] = round(float(np.mean([w["fuse_s"] for w in local.windows])), 4)
     # what holds the memory (MB of numpy arrays; the rest of peak_rss_mb is Taichi, Python and transients):
     # the map's parts at the end, and the largest window's observations and local grids
-    memory = {"global_map": fusion.memory_mb() if hasattr(fusion, "memory_mb") else array_mb(fusion)}
+    memory = {"global_map": map_mb}
     if mapper is not None:
         memory.update(gaussians=array_mb(mapper.store), keyframe_views=array_mb(mapper.keyframes))
     if local is not None and local.windows:

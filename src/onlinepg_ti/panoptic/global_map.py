@@ -56,6 +56,7 @@ class GlobalMap:
         self.inst_sum = np.zeros((0, 0), np.float64)  # feature_grid = False: sum C F per global id
         self.inst_w = np.zeros(0, np.float64)
         self.last_output = None  # the CompletedInstances of the last ``grid(instances="completed")``
+        self.released = False  # grid(release=True) freed the feature rows: no more windows
 
     def __len__(self) -> int:
         return self.n
@@ -158,6 +159,8 @@ class GlobalMap:
         from onlinepg_ti.kernels.global_fuse import (add_confidence_kernel, fuse_features_kernel,
                                                      update_labels_kernel)
 
+        if self.released:
+            raise RuntimeError("GlobalMap.fuse after grid(release=True): the map's features were freed")
         t0 = time.perf_counter()
         D = local.F.shape[1] if local.F.ndim == 2 else 0
         if D and self.D is None:
@@ -217,7 +220,8 @@ class GlobalMap:
 
     # -- outputs ----------------------------------------------------------------------------------------
     def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
-             fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0) -> Grid:
+             fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0,
+             release: bool = False) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
 
         ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
@@ -234,6 +238,9 @@ class GlobalMap:
           the voxels that leave an instance same-class components of their own; both add more fragments
           than they recover on the realistic rooms, docs/panoptic.md.)
         Then segments with fewer than ``min_instance_voxels`` voxels get no instance.
+
+        ``release``: the map's own feature rows are freed once the grid has its copy in key order (the end of a
+        run: the map then holds only one copy of the features at a time, and takes no more windows).
         """
         if split not in ("none", "class"):
             raise ValueError(f"fusion.split_instances {split!r}: choose none or class")
@@ -243,6 +250,8 @@ class GlobalMap:
         keys = self.sorted_keys[:self.n]
         T = self.T[r].astype(np.int64)
         F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
+        if release:
+            self.F, self.released = np.zeros(0, np.float16), True
         C = self.C[r]
         if self.D and not self.feature_grid:
             C = np.where(T >= 0, C, 0).astype(np.float32)
@@ -253,10 +262,10 @@ class GlobalMap:
             done = complete_instances(keys, sem, T, F, C, text.embeddings, [is_stuff(nm) for nm in text.names],
                                       min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
                                       consensus=consensus, voxel_size=self.voxel_size,
-                                      min_new_voxels=min_new_voxels)
+                                      min_new_voxels=min_new_voxels, inplace=True)  # F is this call's copy
             self.last_output = done
             T = done.T
-            if done.F is not F:
+            if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature
                 F = done.F
                 sem = classify_voxels(F, C, text)
             return Grid(self.voxel_size, unpack_keys(keys).astype(np.int32), F, C, T,

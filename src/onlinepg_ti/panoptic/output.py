@@ -136,9 +136,10 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
                        comp: Optional[np.ndarray] = None, absorb_share: float = 0.5,
                        fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
                        consensus: float = 0.0, voxel_size: float = 0.03,
-                       min_new_voxels: int = 0) -> CompletedInstances:
+                       min_new_voxels: int = 0, inplace: bool = False) -> CompletedInstances:
     """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
-    ``min_new_voxels``: step 4's floor)."""
+    ``min_new_voxels``: step 4's floor). ``inplace``: step 2 writes the absorbed voxels' features into ``F``
+    itself (a caller that owns F saves a copy of the whole grid's features) instead of into a copy."""
     n = len(keys)
     T = T.astype(np.int64).copy()
     F_out = F
@@ -173,7 +174,7 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
         left = int(leave.sum())
         T[leave] = -1
         if absorbed:
-            F_out = F.copy()
+            F_out = F if inplace else F.copy()
             k = np.nonzero(keep)[0]
             F_out[k] = z[np.searchsorted(ids, T[k])].astype(F.dtype)
     # Step 3: unlabelled object voxels join the nearest instance voxel of their own class and component.
