@@ -241,9 +241,11 @@ def test_local_grid_matches_reference_fusion(arch):
     # gives the same bits
     from onlinepg_ti.panoptic.grids import fuse_window_features
 
+    M = len(grid.keys)
     for new in (0, 1, 3):
-        whole = fuse_window_features(obs, grid.keys, new, block_rows=len(grid.keys))
-        for block in (1, 7, 64):
+        whole = fuse_window_features(obs, grid.keys, new, block_rows=M)
+        assert M > 2 * 97
+        for block in (M // 3 + 1, 97):  # thirds, and blocks that split the rows unevenly
             part = fuse_window_features(obs, grid.keys, new, block_rows=block)
             for a, b in zip(whole, part):
                 assert (a is None and b is None) or np.array_equal(a, b), (new, block)

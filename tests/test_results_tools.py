@@ -130,56 +130,54 @@ def test_replay_spread_is_max_over_min_of_each_probe_s_rounds():
     assert replay_spread(rows) == "0-50 %"
 
 
-def test_speed_summary_over_rounds():
-    """Three room rounds (one below the 2 FPS target) building the same map, two Redwood rounds building
-    different ones; ns per pair = optimise time over the pairs every keyframe's renders composited."""
-    from make_results import speed_summary
-
-    def run(fps, gaussians, optimize_s):
-        per = [dict(renders=20, pairs_per_render=1000), dict(renders=120, pairs_per_render=500),
-               dict(renders=0, pairs_per_render=-1)]  # a keyframe skipped: no renders, no pairs
-        return dict(fps=fps, gaussians=gaussians, stages_s=dict(optimize=optimize_s), per_keyframe=per)
-
-    rows = {"room/0": run(1.6, 90874, 8e-5), "redwood/0": run(2.5, 33000, 4e-5),
-            "room/1": run(2.6, 90874, 8e-5), "redwood/1": run(2.7, 33001, 4e-5), "room/2": run(2.1, 90874, 1.6e-4)}
-    s = speed_summary(rows)
-    room, red = s["room"], s["redwood"]
-    assert (room["median"], room["min"], room["max"], room["rounds"], room["reach"]) == (2.1, 1.6, 2.6, 3, 2)
-    assert room["gaussians"] == [90874] and red["gaussians"] == [33000, 33001]
-    assert (red["median"], red["reach"]) == (2.6, 2)
-    # 20 x 1000 + 120 x 500 = 80,000 pairs
-    np.testing.assert_allclose(room["ns_per_pair"], [1.0, 1.0, 2.0])
-    np.testing.assert_allclose(red["ns_per_pair"], [0.5, 0.5])
-    assert speed_summary(rows, target=2.65)["room"]["reach"] == 0
+def _timings(fps, gaussians, optimize_s, rss=1000.0):
+    per = [dict(renders=20, pairs_per_render=1000), dict(renders=120, pairs_per_render=500),
+           dict(renders=0, pairs_per_render=-1)]  # a keyframe skipped: no renders, no pairs
+    return dict(frames=300, keyframes=15, fps=fps, wall_s=300 / fps, gaussians=gaussians, peak_rss_mb=rss,
+                render_scale=0.5, memory_mb={"global_map": 300.0},
+                stages_s=dict(preprocess=1.0, optimize=optimize_s, cluster=3.0, fuse=4.0), per_keyframe=per)
 
 
-def test_speed_section_runs_the_scenes_in_alternation_and_prints_every_round(monkeypatch, tmp_path):
-    """The section's commands and table, with the runs themselves replaced by recorded timings."""
+def test_bench_run_summary_over_rounds():
+    """Three rounds of one side: FPS median and range, stage medians, the largest peak RSS, and ns per pair =
+    optimise time over the pairs every keyframe's renders composited (20 x 1000 + 120 x 500 = 80,000)."""
+    from onlinepg_ti.bench_run import summarise
+
+    runs = [{"timings": _timings(f, 90874, o, r), "quality": {"q": i}, "metrics": {"mIoU": 1.0}}
+            for i, (f, o, r) in enumerate([(1.6, 8e-5, 900.0), (2.6, 8e-5, 1100.0), (2.1, 1.6e-4, 1000.0)])]
+    s = summarise(runs)
+    assert (s["fps_median"], s["fps_min"], s["fps_max"], s["rounds"]) == (2.1, 1.6, 2.6, 3)
+    assert s["peak_rss_mb_max"] == 1100.0 and s["gaussians"] == [90874] and s["render_scale"] == 0.5
+    assert s["stages_s_median"]["optimize"] == 8e-5 and s["stages_s_median"]["fuse"] == 4.0
+    np.testing.assert_allclose(s["ns_per_pair_median"], 1.0)
+    assert s["quality"] == {"q": 0} and s["memory_mb"] == {"global_map": 300.0}  # the first round's
+
+
+def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatch, tmp_path):
+    """The section's calls and prose, with bench run replaced by recorded sides."""
     import make_results as mr
+    import onlinepg_ti.bench_run as br
 
     calls = []
 
-    def fake_run(src, run, *extra):
-        calls.append((Path(src).name, Path(run).name, extra))
-        fps = 1.5 + 0.5 * len(calls)
-        per = [dict(renders=20, pairs_per_render=1000)]
-        return {"timings": dict(frames=300, keyframes=15, gaussians=90874, wall_s=300 / fps, fps=fps, per_keyframe=per,
-                                stages_s=dict(preprocess=1.0, optimize=2e-5 * len(calls), cluster=3.0, fuse=4.0)),
-                "quality": None}
+    def side(fps, rss, psnr):
+        t = _timings(fps, 90874, 50.0, rss)
+        q = {"keyframes": {"psnr": psnr, "depth_l1_cm": 2.0}, "non_keyframes": {"psnr": psnr - 15, "depth_l1_cm": 20.0}}
+        return br.summarise([{"timings": t, "quality": q, "metrics": {"mIoU": 60.0, "PRQ_T": 50.0, "PRQ_S": 55.0}}])
 
-    (tmp_path / "redwood").mkdir()
-    monkeypatch.setattr(mr, "_mapping_run", fake_run)
+    def fake_bench(scene, work, sets=(), against=(), rounds=3, evaluate=True, **kw):
+        calls.append((Path(scene).name, [list(a) for a in against], rounds, evaluate))
+        if not against:
+            return {"defaults": side(2.4, 2900.0, 34.0)}
+        return {"defaults": side(3.3, 1900.0, 35.0), " ".join(against[0]): side(1.6, 2500.0, 36.0)}
+
+    monkeypatch.setattr(br, "bench_run", fake_bench)
     monkeypatch.setattr(mr, "ensure_scene", lambda *a: (tmp_path / "room", None))
-    monkeypatch.setattr(mr, "REDWOOD", tmp_path / "redwood")
-    (tmp_path / "room").mkdir()
+    monkeypatch.setattr(mr, "ensure_apartment", lambda *a: tmp_path / "apartment")
     md, rows = mr.speed_section(tmp_path, 512, False)
-    assert [c[:2] for c in calls] == [("room", "speed_room_0"), ("redwood", "speed_redwood_0"),
-                                      ("room", "speed_room_1"), ("redwood", "speed_redwood_1"),
-                                      ("room", "speed_room_2"), ("redwood", "speed_redwood_2")]
-    assert all(c[2] == ("--set", "mapping.quality_views=0") for c in calls)
-    assert sorted(rows) == ["redwood/0", "redwood/1", "redwood/2", "room/0", "room/1", "room/2"]
-    table = [l for l in md.splitlines() if l.startswith("| room |") or l.startswith("| Redwood |")]
-    assert len(table) == 6
-    assert table[0].split(" | ")[6] == "2.00" and table[0].split(" | ")[-1] == "1 |"  # fps, ns per pair
-    # room rounds ran at 2.0, 3.0 and 4.0 FPS: all reach the target
-    assert "room: 3.00 FPS median (2.00 - 4.00), >= 2 FPS in 3 of 3 runs, the same map every round" in md
+    assert calls == [("room", [["mapping.render_scale=1.0"]], 3, True), ("apartment", [], 1, False)]
+    assert set(rows) == {"room", "apartment"}
+    assert "3.30 FPS median (3.30 - 3.30), x2.06 the previous default's 1.60; >= 4 FPS in 0 of 1 runs (not reached" in md
+    assert "costs 1.00 dB keyframe PSNR" in md and "are identical" in md
+    mem = [l for l in md.splitlines() if l.startswith("| room (max") or l.startswith("| apartment")]
+    assert mem[0].split(" | ")[4:6] == ["1900", "2048"] and mem[1].split(" | ")[4:6] == ["2900", "3072"]

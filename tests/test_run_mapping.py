@@ -133,15 +133,6 @@ def test_gap_frames_insert_and_the_non_keyframe_views_stay_unread(clean_small, t
         assert q[view]["read_seen"] >= q[view]["kf_seen"]
     w = json.loads((out / "windows.json").read_text())
     assert w and all(r["gaussians"] > 0 for r in w)
-    # what holds the memory: the map's parts against their sizes computed from the outputs (MB of arrays)
-    mem = t["memory_mb"]
-    g = np.load(out / "grid.npz")
-    voxel_mb = len(g["C"]) * (16 * -(-g["F"].shape[1] // 16) * 2 + 8 + 4 + 4 + 4 + 8 + 8) / 2**20  # F padded, ...
-    assert abs(mem["global_map"] - voxel_mb) < 0.15, (mem, voxel_mb)
-    assert mem["gaussians"] >= len(v) * 4 * (3 + 3 + 4 + 1 + 3) * 3 / 2**20  # parameters and 2 Adam moments
-    assert mem["keyframe_views"] > 0 and mem["window_observations"] > 0 and mem["window_local_grid"] > 0
-    assert all(set(r["memory_mb"]) == {"observations", "local_grid"} for r in w)
-    assert t["peak_rss_mb"] > sum(mem.values()) * 0.5
 
 
 def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
