@@ -297,3 +297,23 @@ def test_each_keyframe_enters_the_global_features_once(realistic_small, tmp_path
     # the keyframes both windows hold (10, 15) weigh twice: C grows and F moves at their voxels
     assert (wC[seen] > rC[seen] * 1.05).mean() > 0.2
     assert np.abs(wF[seen] - rF[seen]).max() > 2e-2
+
+
+def test_feature_rows_grow_in_place_and_keep_their_values():
+    """F grows without holding old and new rows at once (a resized private mmap where the OS has one); the rows
+    survive every growth, also the one that must copy because a view of F is alive."""
+    rng = np.random.default_rng(0)
+    g = GlobalMap(0.03)
+    g.D = 16
+    g._grow(10)
+    first = rng.standard_normal(10 * 16).astype(np.float16)
+    g.F[:len(first)] = first
+    for need in (5000, 20000, 70000):
+        view = g.F[:16] if need == 20000 else None  # a live view: this growth takes the copying path
+        g._grow(need)
+        assert len(g.F) >= need * 16 and np.array_equal(g.F[:len(first)], first) and not g.F[len(first):].any()
+        assert g.F.flags.writeable and g.F.flags.c_contiguous
+        if view is not None:
+            assert np.array_equal(view, first[:16])
+    if hasattr(__import__("mmap"), "MAP_PRIVATE"):
+        assert g._F_map is not None and np.shares_memory(g.F, np.frombuffer(g._F_map, np.float16))

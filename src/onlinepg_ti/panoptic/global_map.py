@@ -19,6 +19,7 @@ Choices where the paper is terse (see also ``matching.py``):
 """
 from __future__ import annotations
 
+import mmap
 import time
 from typing import Callable, Dict, Optional
 
@@ -47,7 +48,8 @@ class GlobalMap:
         self.n = 0
         self.next_id = 0
         self.keys = np.zeros(0, np.int64)
-        self.F = np.zeros(0, np.float16)  # (capacity * Dp,)
+        self.F = np.zeros(0, np.float16)  # (capacity * Dp,), a view of _F_map once it has grown
+        self._F_map: Optional[mmap.mmap] = None
         self.C = np.zeros(0, np.float32)
         self.T = np.zeros(0, np.int32)
         self.K = np.zeros(0, np.float32)
@@ -82,7 +84,29 @@ class GlobalMap:
         self.C, self.K = grow(self.C, cap), grow(self.K, cap)
         self.T = grow(self.T, cap, -1)
         if self.D:
-            self.F = grow(self.F, cap * self.Dp)
+            self._grow_features(cap * self.Dp)
+
+    def _grow_features(self, size: int) -> None:
+        """F to ``size`` float16 numbers, its rows kept. F lives in a private anonymous mmap where the OS has one
+        (Linux, macOS): resizing it moves the pages (mremap) instead of copying them, so the map does not hold
+        its old and its new rows at once (a copy did: on the 1000-frame apartment that was the run's peak). A
+        map that cannot move (another view of F alive, no mremap) is copied into a new one, as numpy would."""
+        if self._F_map is not None:
+            try:
+                self.F = None  # our view would block the resize
+                self._F_map.resize(max(size, 1) * 2)
+                self.F = np.frombuffer(self._F_map, np.float16)
+                return
+            except (BufferError, ValueError, OSError, SystemError):
+                self.F = np.frombuffer(self._F_map, np.float16)
+        old = self.F
+        try:
+            mm = mmap.mmap(-1, max(size, 1) * 2, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+            F = np.frombuffer(mm, np.float16)
+        except (AttributeError, OSError, ValueError):  # no anonymous private maps here
+            mm, F = None, np.zeros(max(size, 1), np.float16)
+        F[:len(old)] = old
+        self._F_map, self.F = mm, F
 
     def memory_mb(self) -> float:
         """MB the map's n rows hold (the arrays' headroom beyond n is reserved by ``_grow`` but not touched)."""
@@ -251,7 +275,7 @@ class GlobalMap:
         T = self.T[r].astype(np.int64)
         F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
         if release:
-            self.F, self.released = np.zeros(0, np.float16), True
+            self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
         C = self.C[r]
         if self.D and not self.feature_grid:
             C = np.where(T >= 0, C, 0).astype(np.float32)
@@ -298,7 +322,7 @@ class GlobalMap:
         self.D = None if D < 0 else D
         self.n = len(d["keys"])
         self.keys, self.C, self.T, self.K = (np.array(d[k]) for k in ("keys", "C", "T", "K"))
-        self.F = np.array(d["F"])
+        self.F, self._F_map = np.array(d["F"]), None
         self.inst_sum, self.inst_w = np.array(d["inst_sum"]), np.array(d["inst_w"])
         order = np.argsort(self.keys, kind="stable")
         self.sorted_keys, self.sorted_rows = self.keys[order], order
