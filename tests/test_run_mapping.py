@@ -279,10 +279,12 @@ def test_resume_refuses_another_config(clean_small, tmp_path):
 @pytest.mark.skipif("vulkan" not in ARCHS, reason="Taichi arch vulkan is not available on this machine")
 def test_run_on_vulkan(clean_small, tmp_path, capsys):
     out = tmp_path / "run"
-    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--arch", "vulkan", *FAST], capsys)
+    # one quality view each: a 640x480 render with its median and surface passes is slow on lavapipe
+    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--arch", "vulkan", *FAST,
+                            "--set", "mapping.quality_views=1"], capsys)
     assert code == 0, err
     q = json.loads((out / "quality.json").read_text())
-    assert q["keyframes"]["psnr"] > 18, q
+    assert q["keyframes"]["views"] == 1 and q["keyframes"]["psnr"] > 18, q
 
 
 def test_run_on_real_frames(tmp_path, capsys):
