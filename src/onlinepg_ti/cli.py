@@ -522,7 +522,8 @@ def cmd_bench(args, cfg: Config) -> int:
         if not args.scene:
             raise OnlinePGError("bench run needs --scene DIR (any dataset `onlinepg-ti run` reads)")
         sets = list(args.overrides) + ([f"runtime.arch={args.archs[0]}"] if args.archs else [])
-        rows = bench_run(args.scene, args.work, sets, args.against, rounds=args.repeat if args.repeat is not None else 3, configs=args.config,
+        rounds = args.repeat if args.repeat is not None else 3
+        rows = bench_run(args.scene, args.work, sets, args.against, rounds=rounds, configs=args.config,
                          log=lambda s: print(s, flush=True))
         print(format_bench_run(rows))
         if args.json:
