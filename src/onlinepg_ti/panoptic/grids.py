@@ -65,13 +65,15 @@ def fuse_window_features(obs: Sequence[KeyframeObservation], keys: np.ndarray, n
     order = list(obs[len(obs) - new:]) + list(obs[:len(obs) - new])  # the new keyframes first
     parts = [(o, np.searchsorted(keys, o.vox_keys).astype(np.int32)) for o in order
              if o.vox_mean is not None and len(o.vox_keys)]  # rows ascend: the keys of both are sorted
-    C = np.zeros(M, np.float32)
-    for j, (o, rows) in enumerate(parts):
-        C[rows] += o.vox_conf  # rows are unique within a keyframe
     n_new = sum(1 for o in order[:new] if o.vox_mean is not None and len(o.vox_keys))
-    C_new = np.zeros(M, np.float32) if new else None
-    for o, rows in parts[:n_new]:
-        C_new[rows] += o.vox_conf
+    C = np.zeros(M, np.float32)
+    C_new = None
+    for j, (o, rows) in enumerate(parts):
+        if j == n_new and new:  # the sums so far are the new keyframes'
+            C_new = C.copy()
+        C[rows] += o.vox_conf  # rows are unique within a keyframe
+    if new and C_new is None:  # every keyframe with features is new
+        C_new = C.copy()
     Fn = np.zeros(M * Dp, np.float16)
     Fn_new = np.zeros(M * Dp, np.float16) if new else None
     if not Dp or not M:
