@@ -317,3 +317,23 @@ def test_feature_rows_grow_in_place_and_keep_their_values():
             assert np.array_equal(view, first[:16])
     if hasattr(__import__("mmap"), "MAP_PRIVATE"):
         assert g._F_map is not None and np.shares_memory(g.F, np.frombuffer(g._F_map, np.float16))
+
+
+def test_a_grown_map_pickles_and_continues_identically():
+    """tools/instance_variants.py pickles the map: the mmap-backed rows travel as a plain array."""
+    import pickle
+
+    windows = [grid([(range(0, 100), 0, 0), (range(100, 200), 1, 1)]),
+               grid([(range(50, 250), 0, 0), (range(300, 340), 1, 2)], K=2.0),
+               grid([(range(0, 60), 0, 3), (range(200, 320), 1, 2)], K=4.0)]
+    a = GlobalMap(0.03)
+    a.fuse(windows[0])
+    a._grow(5000)  # past the first capacity, so F lives in the mmap where the OS has one
+    b = pickle.loads(pickle.dumps(a))
+    assert b._F_map is None and np.array_equal(b.F, a.F)
+    for w in windows[1:]:
+        a.fuse(w)
+        b.fuse(w)
+    ga, gb = a.grid(None, 1), b.grid(None, 1)
+    for k in ("coords", "F", "C", "T", "K"):
+        assert np.array_equal(getattr(ga, k), getattr(gb, k)), k

@@ -317,6 +317,12 @@ class GlobalMap:
                 "inst_w": self.inst_w.copy(),
                 "ints": np.array([-1 if self.D is None else self.D, self.next_id], np.int64)}
 
+    def __getstate__(self) -> dict:
+        """Pickling copies the feature rows out of the mmap (which cannot be pickled) into a plain array."""
+        d = self.__dict__.copy()
+        d["F"], d["_F_map"] = np.array(self.F), None
+        return d
+
     def load_state(self, d: dict) -> None:
         D, self.next_id = (int(x) for x in d["ints"])
         self.D = None if D < 0 else D
