@@ -94,6 +94,7 @@ fusion:
   split_instances: class    # none | class: one class per instance, voxels of another class leave it (paper layer)
   instances: completed      # completed | paper: instances completed over the class map (panoptic/output.py)
   consensus: 0.3            # completed: touching same-class instances whose keyframe masks join them above this merge (0 = off)
+  split_consensus: 0.25      # completed: an instance the keyframe masks hold together below this is split (0 = off)
   min_new_instance_voxels: 150  # completed: a same-class component no fused instance reaches becomes one from this size
   fragment_ratio: 0.0       # experimental: an instance < this x its touching same-class neighbour joins it (0 = off)
 eval:

@@ -200,3 +200,110 @@ def test_checkpoint_keeps_the_keyframe_views(tmp_path):
         b = back[k]
         assert np.array_equal(b.pose, v.pose) and b.intrinsics == v.intrinsics and b.vis_stride == v.vis_stride, seed
         assert np.array_equal(b.depth_small, v.depth_small) and np.array_equal(b.mask_small, v.mask_small), seed
+
+
+def test_voxel_view_masks_agree_with_the_visibility_kernel(arch):
+    """The per-voxel projection of the split is the visibility kernel's, one voxel at a time: summed per unit,
+    its visible counts and mask histograms are the kernel's, on random poses, depths and masks."""
+    from onlinepg_ti.io.frame import Intrinsics
+    from onlinepg_ti.panoptic.clustering import mask_histograms, voxel_centers
+    from onlinepg_ti.panoptic.output import KeyframeView, voxel_view_masks
+
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    ijk = np.unique(rng.integers(-30, 30, (3000, 3)) + np.array([0, 0, 90]), axis=0)
+    keys = np.sort(pack_keys(ijk))
+    views = []
+    for _ in range(4):
+        pose = np.eye(4)
+        pose[:3, 3] = rng.normal(0, 0.2, 3)
+        d = rng.uniform(1.5, 4.0, (30, 40)).astype(np.float32)
+        d[rng.random(d.shape) < 0.1] = 0
+        views.append(KeyframeView(pose, Intrinsics(160.0, 160.0, 80.0, 60.0, 160, 120), 4, d,
+                                  rng.integers(0, 6, (30, 40)).astype(np.int32)))
+    units = np.array_split(keys, 5)
+    vis, hist = mask_histograms(units, views, 0.03, 0.06, 0.02)
+    M = voxel_view_masks(voxel_centers(keys, 0.03), views)
+    at = 0
+    for u, unit in enumerate(units):
+        m = M[:, at:at + len(unit)]
+        at += len(unit)
+        assert np.array_equal((m >= 0).sum(axis=1), vis[u]), seed
+        for k in range(len(views)):
+            assert np.array_equal(np.bincount(m[k][m[k] >= 0], minlength=hist.shape[2]), hist[u, k]), seed
+
+
+def _strip_views(cuts, merged):
+    """Keyframes looking down +z at a strip of voxels 1 m away (x = voxel 0..39, y = 0..9), in a 64 x 16 image
+    where voxel column i lands on pixel column ~ i + 2. Two objects meet between voxel columns 19 and 20; the
+    views in ``merged`` hold both in one mask, the others part them there, and in every view a random cut at
+    ``cuts[k]`` (a pixel column, or None) splits the mask it crosses."""
+    from onlinepg_ti.io.frame import Intrinsics
+    from onlinepg_ti.panoptic.output import KeyframeView
+
+    K = Intrinsics(100 / 3, 100 / 3, 1.5, 0.5, 64, 16)
+    out = []
+    for k, cut in enumerate(cuts):
+        mask = np.ones((16, 64), np.int32)
+        if k not in merged:
+            mask[:, 22:] = 2
+        if cut is not None:
+            mask[:, cut:] += 2
+        out.append(KeyframeView(np.eye(4), K, 1, np.full((16, 64), 1.02, np.float32), mask))
+    return out
+
+
+def _strip():
+    ijk = np.stack(np.meshgrid(np.arange(40), np.arange(10), [33], indexing="ij"), -1).reshape(-1, 3)
+    order = np.argsort(pack_keys(ijk))
+    return pack_keys(ijk)[order], ijk[order]
+
+
+def test_consensus_split_parts_two_objects_the_views_keep_apart():
+    """Two touching objects fused into one instance: five views of six part them at the same place, so the
+    instance is split there; each half is one instance."""
+    from onlinepg_ti.panoptic.output import consensus_split
+
+    keys, ijk = _strip()
+    T = np.zeros(len(keys), np.int64)
+    T2, added = consensus_split(keys, T, np.ones(len(keys), bool), _strip_views([None] * 6, merged={0}), 0.03,
+                                0.25, min_part=50)
+    assert added == 1
+    left, right = ijk[:, 0] <= 19, ijk[:, 0] >= 20
+    assert len(np.unique(T2[left])) == 1 and len(np.unique(T2[right])) == 1 and T2[left][0] != T2[right][0]
+    assert T2[left][0] == 0 or T2[right][0] == 0  # the larger part (here either) keeps the id
+
+
+def test_consensus_split_keeps_an_object_cut_at_random():
+    """One object whose masks are cut at a different place in half of the views (a segmenter's over-
+    segmentation): no boundary is seen apart in most views, so it stays one instance; so does an object that
+    too few views see."""
+    from onlinepg_ti.panoptic.output import consensus_split
+
+    keys, _ = _strip()
+    T = np.zeros(len(keys), np.int64)
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    cuts = [int(c) if k % 2 else None for k, c in enumerate(rng.integers(8, 38, 8))]
+    views = _strip_views(cuts, merged=set(range(8)))  # every view holds the strip in one mask but for the cut
+    T2, added = consensus_split(keys, T, np.ones(len(keys), bool), views, 0.03, 0.25, min_part=50)
+    assert added == 0 and np.all(T2 == 0), (seed, cuts)
+    # apart in both views that see it, but two views are too few to tell (min_views = 3)
+    T3, added = consensus_split(keys, T, np.ones(len(keys), bool), _strip_views([None] * 2, merged=set()), 0.03,
+                                0.25, min_part=50)
+    assert added == 0 and np.all(T3 == 0)
+
+
+def test_consensus_split_leaves_inactive_voxels_and_small_parts():
+    from onlinepg_ti.panoptic.output import consensus_split
+
+    keys, ijk = _strip()
+    T = np.zeros(len(keys), np.int64)
+    views = _strip_views([None] * 6, merged={0})
+    # the right object inactive (e.g. a stuff class): nothing to part
+    active = ijk[:, 0] <= 19
+    T2, added = consensus_split(keys, T, active, views, 0.03, 0.25, min_part=50)
+    assert added == 0 and np.array_equal(T2, T)
+    # parts under min_part stay in the instance
+    T3, added = consensus_split(keys, T, np.ones(len(keys), bool), views, 0.03, 0.25, min_part=250)
+    assert added == 0 and np.all(T3 == 0)

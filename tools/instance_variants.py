@@ -42,6 +42,11 @@ VARIANTS = [  # the dev table of docs/panoptic.md (docs/results/instances_dev.js
     "new_none:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=1000000000",
     "new_150_floor_60:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,"
     "min_instance_voxels=60",
+    # step 7's split of instances the masks keep apart (consensus 0.3, floor 150)
+    "split_0.2:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,split_consensus=0.2",
+    "split_0.25:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,split_consensus=0.25",
+    "split_0.3:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,split_consensus=0.3",
+    "split_0.35:instances=completed,fragment_ratio=0,consensus=0.3,min_new_instance_voxels=150,split_consensus=0.35",
 ]
 KEYS = ("mIoU", "PRQ_T", "PRQ_S")
 
@@ -92,8 +97,8 @@ def evaluate(scene: Path, work: Path, variants, sets=()) -> dict:
         fc = FusionConfig(**{k: (int(v) if k.startswith("min_") else v) for k, v in kv.items()})
         gmap = pickle.loads(got["gmap"])
         grid = gmap.grid(got["text"], fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                         fc.consensus, got["views"] if fc.consensus > 0 else [],
-                         min_new_voxels=fc.min_new_instance_voxels)
+                         fc.consensus, got["views"] if max(fc.consensus, fc.split_consensus) > 0 else [],
+                         min_new_voxels=fc.min_new_instance_voxels, split_consensus=fc.split_consensus)
         d = work / name
         d.mkdir(parents=True, exist_ok=True)
         write_grid(d / "grid.npz", grid)

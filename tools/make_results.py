@@ -949,6 +949,8 @@ PANOPTIC_VARIANTS = [  # (name, what it is, run options, on the dev seeds too)
     ("no_clustering", "Table 3 #1: w/o segment clustering", ["--set", "clustering.enabled=false"], False),
     ("no_feature_grid", "Table 3 #2: w/o feature grid (one feature per instance)", ["--set", "fusion.feature_grid=false"], False),
     ("no_consensus", "defaults w/o the view-consensus merge (`fusion.consensus=0`)", ["--set", "fusion.consensus=0"], False),
+    ("no_split", "defaults w/o the view-consensus split (`fusion.split_consensus=0`)", ["--set", "fusion.split_consensus=0"],
+     False),
     ("no_new_floor", "defaults w/o step 4's floor (`fusion.min_new_instance_voxels=0`)",
      ["--set", "fusion.min_new_instance_voxels=0"], False),
     ("window_features", "defaults with eq. 12's per-window features (`fusion.feature_keyframes=window`)",
@@ -1065,7 +1067,7 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
               "PRQ matched (IoU > 0.25, class and instance).", "",
               "| variant | preset | labelled | split | merged (merging instances) | unlabelled | matched |",
               "|---|---|---|---|---|---|---|"]
-    for name in ("default", "paper", "reference", "no_consensus", "no_new_floor"):
+    for name in ("default", "paper", "reference", "no_consensus", "no_split", "no_new_floor"):
         for p in presets:
             if pick(name, p, PANOPTIC_HELD_OUT):
                 lines.append(f"| {name} | {p} | {diag(name, p)} |")

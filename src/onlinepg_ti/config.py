@@ -192,6 +192,7 @@ class FusionConfig:
     split_instances: str = "class"  # paper outputs: none | class (see GlobalMap.grid)
     instances: str = "completed"  # completed | paper: the output instance layer (panoptic/output.py)
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
+    split_consensus: float = 0.25  # completed: an instance whose keyframe masks hold its parts together below this splits
     min_new_instance_voxels: int = 150  # completed: a same-class component no instance reaches needs this many voxels
     fragment_ratio: float = 0.0  # experimental (completed): an instance under this share of its touching same-class
     # neighbour joins it; measured below the consensus merge (docs/results/instances_dev.json)
@@ -424,6 +425,7 @@ def validate(cfg: Config) -> None:
          "clustering.visible_ratio and contained_ratio must be in (0, 1]"),
         (0 <= cfg.fusion.fragment_ratio <= 1, "fusion.fragment_ratio must be in [0, 1]"),
         (0 <= cfg.fusion.consensus <= 1, "fusion.consensus must be in [0, 1] (0 = off)"),
+        (0 <= cfg.fusion.split_consensus <= 1, "fusion.split_consensus must be in [0, 1] (0 = off)"),
         (cfg.fusion.min_new_instance_voxels >= 0, "fusion.min_new_instance_voxels must be >= 0"),
     ]
     if cfg.input.intrinsics is not None:

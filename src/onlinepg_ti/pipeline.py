@@ -405,13 +405,13 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                 log.warning("window scores skipped: %s", exc)
         tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
         on_local_map = None
-        keep_views = cfg.fusion.instances == "completed" and cfg.fusion.consensus > 0
+        keep_views = cfg.fusion.instances == "completed" and max(cfg.fusion.consensus, cfg.fusion.split_consensus) > 0
         if method == "onlinepg":
             def on_local_map(win, inst, grid):  # stage #4, once per window
                 row = fusion.fuse(grid)
                 if viewer is not None:
                     _view_window(viewer, fusion, text, win)
-                if keep_views:  # the keyframe masks the output layer's consensus reads
+                if keep_views:  # the keyframe masks the output layer's consensus merge and split read
                     for o in win:
                         views.setdefault(o.keyframe, KeyframeView(o.pose, o.intrinsics, o.vis_stride, o.depth_small,
                                                                   o.mask_small))
@@ -520,7 +520,8 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
     fc = cfg.fusion
     map_mb = fusion.memory_mb() if hasattr(fusion, "memory_mb") else array_mb(fusion)  # before grid() frees it
     grid = (fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                        fc.consensus, list(views.values()), min_new_voxels=fc.min_new_instance_voxels, release=True)
+                        fc.consensus, list(views.values()), min_new_voxels=fc.min_new_instance_voxels, release=True,
+                        split_consensus=fc.split_consensus)
             if method == "onlinepg"
             else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None

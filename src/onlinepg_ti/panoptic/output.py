@@ -21,7 +21,10 @@ Two ways, ``fusion.instances``:
       5. (``consensus`` > 0) touching same-class instances whose keyframe masks hold them together join;
       6. (``fragment_ratio`` > 0) an instance smaller than that share of the same-class instance it touches
          most joins it: the pieces one window's masks cut off an object (eq. 14 keeps them apart for good);
-      7. instances under ``fusion.min_instance_voxels`` are left out.
+      7. (``split_consensus`` > 0) an instance whose parts the keyframe masks hold together in fewer than that
+         share of the views that see them splits there (``consensus_split``): touching objects the windows'
+         clustering or matching fused, or that step 5 joined because some views' masks merged them;
+      8. instances under ``fusion.min_instance_voxels`` are left out.
 """
 from __future__ import annotations
 
@@ -136,7 +139,8 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
                        comp: Optional[np.ndarray] = None, absorb_share: float = 0.5,
                        fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
                        consensus: float = 0.0, voxel_size: float = 0.03,
-                       min_new_voxels: int = 0, inplace: bool = False) -> CompletedInstances:
+                       min_new_voxels: int = 0, split_consensus: float = 0.0,
+                       inplace: bool = False) -> CompletedInstances:
     """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
     ``min_new_voxels``: step 4's floor). ``inplace``: step 2 writes the absorbed voxels' features into ``F``
     itself (a caller that owns F saves a copy of the whole grid's features) instead of into a copy."""
@@ -201,6 +205,8 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
     if fragment_ratio > 0 and np.any(T >= 0):
         T, m2 = absorb_fragments(keys, np.where(thing, comp, -1), T, fragment_ratio)
         merged += m2
+    if split_consensus > 0 and len(views) and np.any(T >= 0):
+        T, _ = consensus_split(keys, T, thing, views, voxel_size, split_consensus)
     if np.any(T >= 0):
         _, inv, counts = np.unique(T[T >= 0], return_inverse=True, return_counts=True)
         small = np.nonzero(T >= 0)[0][counts[inv] < min_voxels]
@@ -260,3 +266,161 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     lut[ids] = first[lab]
     T = np.where(T >= 0, lut[np.maximum(T, 0)], -1)
     return T, len(ids) - n
+
+
+def voxel_view_masks(centers: np.ndarray, views: Sequence, tol_abs: float = 0.06, tol_rel: float = 0.02):
+    """Per kept keyframe view and voxel centre: the compact mask id the centre projects onto where the view sees
+    it (0 = no mask there), -1 where it is outside the image, behind the camera or occluded. The visibility test
+    is ``kernels/visibility.py``'s, one voxel at a time."""
+    K, N = len(views), len(centers)
+    out = np.full((K, N), -1, np.int32)
+    c = centers.astype(np.float32)
+    for k, o in enumerate(views):
+        R = o.pose[:3, :3].T.astype(np.float32)
+        t = (-R @ o.pose[:3, 3]).astype(np.float32)
+        p = c @ R.T + t
+        s = o.vis_stride
+        fx, fy = np.float32(o.intrinsics.fx / s), np.float32(o.intrinsics.fy / s)
+        cx, cy = np.float32(o.intrinsics.cx / s), np.float32(o.intrinsics.cy / s)
+        h, w = o.depth_small.shape
+        z = p[:, 2]
+        front = z > 0.05
+        zs = np.where(front, z, 1)
+        fu = fx * p[:, 0] / zs + cx + np.float32(0.5)
+        fv = fy * p[:, 1] / zs + cy + np.float32(0.5)
+        inside = front & (fu >= 0) & (fv >= 0) & (fu < w) & (fv < h)
+        i = np.nonzero(inside)[0]
+        u, v = fu[i].astype(np.int64), fv[i].astype(np.int64)
+        d = o.depth_small[v, u]
+        ok = (d > 0) & (z[i] <= d + tol_abs + tol_rel * z[i])
+        out[k, i[ok]] = o.mask_small[v[ok], u[ok]]
+    return out
+
+
+def block_consensus(masks: np.ndarray, block: np.ndarray, n_blocks: int):
+    """Per view and pair of voxel blocks: the voxel pairs one mask holds (``tog``) and the voxel pairs seen
+    inside masks (``both``), each (K, B, B). ``masks`` (K, N) mask id per view and voxel (> 0 inside a mask),
+    ``block`` (N,) the voxel's block."""
+    K = masks.shape[0]
+    tog = np.zeros((K, n_blocks, n_blocks))
+    both = np.zeros((K, n_blocks, n_blocks))
+    for k in range(K):
+        m = masks[k]
+        ok = m > 0
+        if not ok.any():
+            continue
+        mu, mi = np.unique(m[ok], return_inverse=True)
+        H = np.zeros((n_blocks, len(mu)))
+        np.add.at(H, (block[ok], mi), 1)
+        v = H.sum(axis=1)
+        tog[k] = H @ H.T
+        both[k] = np.outer(v, v)
+    return tog, both
+
+
+def pooled_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, threshold: float, min_views: int,
+                   min_share: float = 0.1):
+    """Average-linkage clustering of blocks by view consensus: two clusters' consensus is, over the views that
+    see both inside masks, the mean share of their voxel pairs one mask holds; the most consistent pair joins
+    while its consensus is at least ``threshold`` and ``min_views`` views see it. The clusters holding
+    ``min_share`` of the ``weight`` are the parts, two of which fewer than ``min_views`` views see together
+    are not told apart (nothing says they are two objects). Returns a part per block (-1: in no part)."""
+    from scipy.sparse.csgraph import connected_components
+
+    K, B, _ = tog.shape
+    tog, both = tog.copy(), both.copy()
+    alive = np.ones(B, bool)
+    label = np.arange(B)
+    w = weight.astype(np.float64).copy()
+
+    def scores():
+        seen = both > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            share = np.where(seen, tog / np.where(seen, both, 1), 0).sum(axis=0)
+        n = seen.sum(axis=0)
+        return np.where(n > 0, share / np.maximum(n, 1), 0), n
+
+    ratio, nv = scores()
+    while alive.sum() > 1:
+        r = np.where((nv >= min_views) & alive[:, None] & alive[None, :], ratio, -1.0)
+        np.fill_diagonal(r, -1.0)
+        i, j = np.unravel_index(np.argmax(r), r.shape)
+        if r[i, j] < threshold:
+            break
+        for a in (tog, both):
+            a[:, i] += a[:, j]
+            a[:, :, i] += a[:, :, j]
+        w[i] += w[j]
+        alive[j] = False
+        label[label == j] = i
+        seen = both[:, i] > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            share = np.where(seen, tog[:, i] / np.where(seen, both[:, i], 1), 0).sum(axis=0)
+        n = seen.sum(axis=0)
+        ratio[i] = ratio[:, i] = np.where(n > 0, share / np.maximum(n, 1), 0)
+        nv[i] = nv[:, i] = n
+    ids = np.nonzero(alive & (w >= min_share * weight.sum()))[0]
+    weak = nv[np.ix_(ids, ids)] < min_views
+    np.fill_diagonal(weak, False)
+    _, comp = connected_components(weak, directed=False)
+    lut = np.full(B, -1)
+    lut[ids] = comp
+    return lut[label]
+
+
+def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: Sequence, voxel_size: float,
+                    threshold: float, min_part: int = 300, max_blocks: int = 200, min_views: int = 3):
+    """Split an instance where the keyframe masks consistently part it: its voxels, in cubic blocks (as small
+    as keeps ``max_blocks``), are clustered by how often the views put them in one mask (``pooled_linkage``);
+    the parts' blocks keep their part and every other voxel takes the part of its nearest such voxel inside
+    the instance. A segmenter's random per-view cuts keep the parts of one object together in most views; two
+    touching objects are together only in the views that merge them. Parts of at least ``min_part`` voxels
+    become instances (the largest keeps the id). Only ``active`` voxels take part. Returns (T, instances
+    added)."""
+    from .clustering import voxel_centers
+    from ..reference.fusion import unpack_keys
+
+    lab = np.nonzero((T >= 0) & active)[0]
+    if not len(lab) or not len(views):
+        return T, 0
+    Ta = np.where(active, T, -1)
+    ids, inv, size = np.unique(Ta[lab], return_inverse=True, return_counts=True)
+    order = np.argsort(inv, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(size)])
+    out = T.copy()
+    next_id = int(T.max()) + 1
+    added = 0
+    for u in np.nonzero(size >= 2 * min_part)[0].tolist():
+        vox = lab[order[starts[u]:starts[u + 1]]]  # key order
+        masks = voxel_view_masks(voxel_centers(keys[vox], voxel_size), views)
+        xyz = unpack_keys(keys[vox]).astype(np.int64)
+        b = 1
+        while True:
+            _, block = np.unique(xyz // b, axis=0, return_inverse=True)
+            block = block.ravel()
+            if block.max() < max_blocks:
+                break
+            b += 1
+        nb = int(block.max()) + 1
+        tog, both = block_consensus(masks, block, nb)
+        cl = pooled_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
+        if cl.max() < 1:
+            continue
+        vpart = cl[block]
+        loc = np.full(len(keys), -1, np.int64)
+        loc[vox] = np.arange(len(vox))
+        r, c = same_label_edges(keys, np.where(Ta == ids[u], 0, -1))
+        src = np.nonzero(vpart >= 0)[0]
+        near = nearest_source(len(vox), (loc[r], loc[c]), src)
+        part = np.where(near >= 0, vpart[np.maximum(near, 0)], -1)
+        pu, pc = np.unique(part[part >= 0], return_counts=True)
+        keep = pu[pc >= min_part]
+        if len(keep) < 2:
+            continue
+        largest = pu[np.argmax(pc)]
+        for p_ in keep.tolist():
+            if p_ != largest:
+                out[vox[part == p_]] = next_id
+                next_id += 1
+                added += 1
+    return out, added
