@@ -111,9 +111,10 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
 
 
 def threshold_tie_references(monkeypatch, g, cam, rel=1e-5, **kw) -> list:
-    """float64 references rendered with the alpha >= 1/255 and T >= 1e-4 thresholds moved by ``rel`` either
-    way: at a pixel where a slot's alpha (or T) lies within float32 rounding of its threshold the kernel may
-    take or skip that slot, and then it must agree with one of these instead of the reference itself."""
+    """float64 references rendered with the alpha >= 1/255 and T >= 1e-4 thresholds, and the surface band's
+    edges where one is given, moved by ``rel`` either way: at a pixel where a slot's alpha (or T, or its depth's
+    distance from the median) lies within float32 rounding of its threshold the kernel may take or skip that
+    slot, and then it must agree with one of these instead of the reference itself."""
     from onlinepg_ti.reference import raster as ref_raster
 
     out = []
@@ -123,6 +124,10 @@ def threshold_tie_references(monkeypatch, g, cam, rel=1e-5, **kw) -> list:
             monkeypatch.setattr(ref_raster, name, base * f)
             out.append(render_reference(*as64(g), cam, **kw))
         monkeypatch.setattr(ref_raster, name, base)
+    if kw.get("surface_band") is not None:
+        band, band_rel = kw["surface_band"]
+        for f in (1 - rel, 1 + rel):
+            out.append(render_reference(*as64(g), cam, **{**kw, "surface_band": (band * f, band_rel * f)}))
     return out
 
 
@@ -183,6 +188,14 @@ def test_surface_depth_matches_reference(arch, forward, splat_depth, monkeypatch
         normalized = ref["depth"] / np.maximum(ref["alpha"], 1e-12)
         assert np.mean(np.abs(ref["surface"] - normalized)[has] > 1e-3) > 0.1
         assert np.mean(np.abs(ref["surface"] - ref["median"])[has] > 1e-4) > 0.1
+
+
+def test_surface_depth_band_edge_tie(arch, monkeypatch):
+    """The draw CI met: on vulkan, pixel (21, 20) composites a Gaussian whose depth lies within float32 rounding
+    of the band's edge (band 0.02, 0.01 x median); the kernel takes it, the reference does not (surface 1e-5
+    relative off), and the reference with the band's edges moved by 1e-5 agrees with the kernel."""
+    test_surface_depth_matches_reference(arch, "rows", "affine", monkeypatch,
+                                         seed=331179664302956487720964852063703899777)
 
 
 def test_surface_depth_reads_the_near_surface_at_an_edge(arch):
