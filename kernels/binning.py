@@ -28,7 +28,7 @@ sum over tiles of n_t log n_t comparisons.
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import BIN
+from .constants import BIN
 
 
 @ti.func

@@ -10,7 +10,7 @@ an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` 
 import taichi as ti
 
 
-from onlinepg_ti.reference.raster import ALPHA_MIN, BIN, EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
+from .constants import ALPHA_MIN, BIN, EPS2D, FOV_CLAMP, LAMBDA_FLOOR, TILE
 
 SUB = TILE // BIN
 

@@ -14,7 +14,7 @@ and each Gaussian's output row is stored once.
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import FOV_CLAMP
+from .constants import FOV_CLAMP
 
 from .project import Vec3, Vec4, quat_to_rotmat
 from .raster_backward import Grad

@@ -28,7 +28,7 @@ dL/dmedian d).
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN
+from .constants import ALPHA_MAX, ALPHA_MIN, BIN
 
 from .raster_forward import TILE_PIXELS, Row, exp_neg, gaussian_power, tile_pixel
 

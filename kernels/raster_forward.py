@@ -18,7 +18,7 @@ bin, and the rows kernel keeps a bin row in SIMD registers.
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, BIN, MEDIAN_T, T_MIN
+from .constants import ALPHA_MAX, ALPHA_MIN, BIN, MEDIAN_T, T_MIN
 
 PACK = 15  # mx, my, a, b, c, sigma, r, g, b, z, log(1/(255 sigma)), half extents ex, ey of alpha >= 1/255,
 #           depth slope gx, gy

@@ -5,10 +5,11 @@ patterns, fixed light direction); float32 here, float64 there.
 """
 import taichi as ti
 
-from onlinepg_ti.synth.render import (HASH_ADD, HASH_MUL1, HASH_MUL2, HASH_SEED, HASH_X, HASH_Y, HASH_Z,
-                                      LIGHT_DIR)
+import numpy as np
 
-_LX, _LY, _LZ = (float(v) for v in LIGHT_DIR)
+from .constants import HASH_ADD, HASH_MUL1, HASH_MUL2, HASH_SEED, HASH_X, HASH_Y, HASH_Z, LIGHT
+
+_LX, _LY, _LZ = (float(v) for v in np.array(LIGHT) / np.linalg.norm(LIGHT))  # as synth.render.LIGHT_DIR
 
 
 @ti.func

@@ -10,7 +10,7 @@ optimiser's loop: the quality views and ``onlinepg-ti render`` call it, so it ha
 """
 import taichi as ti
 
-from onlinepg_ti.reference.raster import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
 
 from .raster_forward import Row, exp_neg, gaussian_power, tile_pixel, TILE_PIXELS
 

@@ -8,7 +8,7 @@ from fixtures import run_cli
 from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, expected_pairs_per_view, probe_numbers
 from onlinepg_ti.config import load_config
 from onlinepg_ti.mapping.gaussians import GaussianStore
-from onlinepg_ti.mapping.rasterizer import GaussianParams
+from onlinepg_ti.raster.rasterizer import GaussianParams
 from test_mapping import behind_the_wall, small_mapper
 
 TINY = ["mapping.keyframe_every=8", "mapping.iterations=2", "mapping.render_scale=0.25", "mapping.insert_stride=8",

@@ -41,7 +41,7 @@ def test_visibility_kernel_vs_numpy(arch):
     sets = [np.unique(rng.integers(0, 4000, int(rng.integers(1, 200)))).astype(np.int64) for _ in range(S)]
     cfg = ClusterConfig(voxel_size=VOX)
     from onlinepg_ti.panoptic.clustering import voxel_centers
-    from onlinepg_ti.reference.fusion import pack_keys
+    from onlinepg_ti.panoptic.voxels import pack_keys
 
     segs = []
     for ks in sets:  # voxels in a 1 m cube 2 m in front of the cameras
@@ -197,7 +197,7 @@ def test_cue_switches():
 
 
 def test_local_grid_matches_reference_fusion(arch):
-    from onlinepg_ti.reference.fusion import ReferenceFusion
+    from onlinepg_ti.panoptic.baseline import ReferenceFusion
 
     obs_frames = []
     ref = ReferenceFusion(voxel_size=VOX)
@@ -218,7 +218,7 @@ def test_local_grid_matches_reference_fusion(arch):
     grid = build_local_grid(obs, inst, 0.05)
     assert grid.F_fuse is None and grid.C_fuse is None
     rg = ref.grid(None)
-    from onlinepg_ti.reference.fusion import pack_keys
+    from onlinepg_ti.panoptic.voxels import pack_keys
 
     rkeys = pack_keys(rg.coords)
     assert np.array_equal(np.sort(rkeys), grid.keys)

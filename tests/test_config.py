@@ -93,7 +93,7 @@ def test_peak_rss_counts_this_process_not_the_parent():
 
 def test_raster_section_reaches_the_rasterizer():
     """`--set raster.*` picks the rasterizer's schedules; auto leaves each arch its own."""
-    from onlinepg_ti.mapping.rasterizer import RasterConfig
+    from onlinepg_ti.raster.rasterizer import RasterConfig
 
     r = RasterConfig.from_settings(load_config([], ["raster.backward=tiles", "raster.near=0.05"]).raster)
     assert (r.schedule, r.near, r.forward, r.sort) == ("tiles", 0.05, "auto", "auto")

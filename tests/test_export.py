@@ -37,7 +37,7 @@ def _plane_run(tmp: Path) -> Path:
     from onlinepg_ti.config import dump_config, load_config
     from onlinepg_ti.io.gaussian_ply import write_gaussian_ply
     from onlinepg_ti.io.outputs import write_npz
-    from onlinepg_ti.mapping.rasterizer import GaussianParams
+    from onlinepg_ti.raster.rasterizer import GaussianParams
 
     data = _dataset(tmp / "data")
     run = tmp / "run"

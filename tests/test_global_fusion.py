@@ -220,20 +220,29 @@ def test_output_grid_one_class_per_instance_and_small_ones_dropped():
         g.fuse(grid([(range(0, 5), 0, 0)]))
 
 
-def test_state_dict_roundtrip_continues_identically():
-    windows = [grid([(range(0, 100), 0, 0), (range(100, 200), 1, 1)]),
-               grid([(range(50, 250), 0, 0), (range(300, 340), 1, 2)], K=2.0),
-               grid([(range(0, 60), 0, 3), (range(200, 320), 1, 2)], K=4.0)]
-    a = GlobalMap(0.03)
-    a.fuse(windows[0])
-    b = GlobalMap(0.03)
-    b.load_state(a.state_dict())
-    for w in windows[1:]:
+def three_windows():
+    return [grid([(range(0, 100), 0, 0), (range(100, 200), 1, 1)]),
+            grid([(range(50, 250), 0, 0), (range(300, 340), 1, 2)], K=2.0),
+            grid([(range(0, 60), 0, 3), (range(200, 320), 1, 2)], K=4.0)]
+
+
+def assert_continue_alike(a, b, windows):
+    """``a`` and ``b`` fuse ``windows`` and end with the same grids."""
+    for w in windows:
         a.fuse(w)
         b.fuse(w)
     ga, gb = a.grid(None, 1), b.grid(None, 1)
     for k in ("coords", "F", "C", "T", "K"):
         assert np.array_equal(getattr(ga, k), getattr(gb, k)), k
+
+
+def test_state_dict_roundtrip_continues_identically():
+    windows = three_windows()
+    a = GlobalMap(0.03)
+    a.fuse(windows[0])
+    b = GlobalMap(0.03)
+    b.load_state(a.state_dict())
+    assert_continue_alike(a, b, windows[1:])
 
 
 def test_vectorised_numpy_update_matches_the_loops():
@@ -277,7 +286,7 @@ def _run_grid(scene, out, capsys, *sets):
         args += ["--set", s]
     assert main(args) == 0, capsys.readouterr().err
     g = read_grid(out / "grid.npz")
-    from onlinepg_ti.reference.fusion import pack_keys
+    from onlinepg_ti.panoptic.voxels import pack_keys
 
     keys = pack_keys(g["coords"])
     order = np.argsort(keys)
@@ -323,17 +332,10 @@ def test_a_grown_map_pickles_and_continues_identically():
     """tools/instance_variants.py pickles the map: the mmap-backed rows travel as a plain array."""
     import pickle
 
-    windows = [grid([(range(0, 100), 0, 0), (range(100, 200), 1, 1)]),
-               grid([(range(50, 250), 0, 0), (range(300, 340), 1, 2)], K=2.0),
-               grid([(range(0, 60), 0, 3), (range(200, 320), 1, 2)], K=4.0)]
+    windows = three_windows()
     a = GlobalMap(0.03)
     a.fuse(windows[0])
     a._grow(5000)  # past the first capacity, so F lives in the mmap where the OS has one
     b = pickle.loads(pickle.dumps(a))
     assert b._F_map is None and np.array_equal(b.F, a.F)
-    for w in windows[1:]:
-        a.fuse(w)
-        b.fuse(w)
-    ga, gb = a.grid(None, 1), b.grid(None, 1)
-    for k in ("coords", "F", "C", "T", "K"):
-        assert np.array_equal(getattr(ga, k), getattr(gb, k)), k
+    assert_continue_alike(a, b, windows[1:])

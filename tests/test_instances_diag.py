@@ -7,7 +7,7 @@ import pytest
 
 from onlinepg_ti.eval.instances import format_instances, instance_diagnostics
 from onlinepg_ti.eval.local import global_map_diagnostics
-from onlinepg_ti.reference.fusion import pack_keys
+from onlinepg_ti.panoptic.voxels import pack_keys
 
 
 def test_fragments_merges_and_best_iou_by_hand():

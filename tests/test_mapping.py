@@ -6,7 +6,7 @@ from onlinepg_ti.config import MappingConfig
 from onlinepg_ti.io.frame import Intrinsics
 from onlinepg_ti.mapping.insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
 from onlinepg_ti.mapping.mapper import GaussianMapper, resize_rgbd, scaled_camera
-from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, Gradients, RenderOutput
+from onlinepg_ti.raster.rasterizer import Camera, GaussianParams, Gradients, RenderOutput
 from onlinepg_ti.synth.trajectory import look_at
 
 K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
@@ -559,7 +559,7 @@ def test_gaussian_ply_round_trip(tmp_path):
 
 def test_store_and_fusion_state_round_trip():
     from onlinepg_ti.mapping.gaussians import GaussianStore
-    from onlinepg_ti.reference.fusion import ReferenceFusion
+    from onlinepg_ti.panoptic.baseline import ReferenceFusion
 
     rng = np.random.default_rng()
     m, *_ = small_mapper(rng, iterations=3)
@@ -660,7 +660,7 @@ def test_keyframe_seen_checks_frustum_validity_and_occlusion():
     """keyframe_seen against hand-made cases: a wall at 2 m seen by a keyframe that sees half of it, has a hole
     and an occluder; at another resolution."""
     from onlinepg_ti.mapping.quality import keyframe_seen
-    from onlinepg_ti.mapping.rasterizer import Camera
+    from onlinepg_ti.raster.rasterizer import Camera
 
     W, H = 40, 30
     view = Camera(np.eye(4), 30.0, 30.0, (W - 1) / 2, (H - 1) / 2, W, H)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from onlinepg_ti.mapping.gaussians import AdamConfig, GaussianStore
-from onlinepg_ti.mapping.rasterizer import (Camera, GaussianParams, Gradients, Rasterizer, RenderOutput, l1_rgbd_loss,
+from onlinepg_ti.raster.rasterizer import (Camera, GaussianParams, Gradients, Rasterizer, RenderOutput, l1_rgbd_loss,
                                             rendered_depth)
 
 
@@ -133,7 +133,7 @@ def test_optimisation_converges(arch, depth_render):
 
 def test_l1_loss_gradient():
     rng = np.random.default_rng()
-    from onlinepg_ti.mapping.rasterizer import RenderOutput
+    from onlinepg_ti.raster.rasterizer import RenderOutput
 
     H, W = 5, 6
     out = RenderOutput(rng.uniform(0, 1, (H, W, 3)), rng.uniform(1, 2, (H, W)), np.ones((H, W)))

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from onlinepg_ti.panoptic.output import absorb_fragments, complete_instances, nearest_source
-from onlinepg_ti.reference.fusion import pack_keys, same_class_components
-from onlinepg_ti.reference.fusion import same_label_edges as _edges
+from onlinepg_ti.panoptic.voxels import pack_keys, same_class_components
+from onlinepg_ti.panoptic.voxels import same_label_edges as _edges
 
 FLOOR, CHAIR, SOFA, TABLE = range(4)
 STUFF = [True, False, False, False]

@@ -87,7 +87,7 @@ def test_label_passes_agree(plane_run, monkeypatch):
     """Labels composited one channel per pass give the same image as all in one pass."""
     from onlinepg_ti import backend, render
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
-    from onlinepg_ti.mapping.rasterizer import Camera, RasterConfig, Rasterizer
+    from onlinepg_ti.raster.rasterizer import Camera, RasterConfig, Rasterizer
     from onlinepg_ti.io.frame import Intrinsics
 
     backend.init("cpu")

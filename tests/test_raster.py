@@ -3,7 +3,7 @@ against central finite differences of the reference, and an optimisation that mu
 import numpy as np
 import pytest
 
-from onlinepg_ti.mapping.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer
+from onlinepg_ti.raster.rasterizer import Camera, GaussianParams, RasterConfig, Rasterizer
 from onlinepg_ti.reference.raster import ALPHA_MIN, BIN, project_reference, render_reference
 from onlinepg_ti.synth.trajectory import look_at
 
@@ -202,7 +202,7 @@ def test_surface_depth_reads_the_near_surface_at_an_edge(arch):
     """A near layer of flat Gaussians (noisy depths around 1 m) half over a far one (2 m): where a pixel blends
     the two, the surface depth is the near layer's weighted mean depth, and the normalized reading lies between
     the layers."""
-    from onlinepg_ti.mapping.rasterizer import rendered_depth
+    from onlinepg_ti.raster.rasterizer import rendered_depth
 
     rng = np.random.default_rng()
     cam = small_camera(64, 48)
@@ -226,7 +226,7 @@ def test_surface_depth_reads_the_near_surface_at_an_edge(arch):
 
 
 def test_surface_depth_needs_the_median(arch):
-    from onlinepg_ti.mapping.rasterizer import l1_rgbd_loss, rendered_depth
+    from onlinepg_ti.raster.rasterizer import l1_rgbd_loss, rendered_depth
 
     g = random_gaussians(np.random.default_rng(), 50)
     cam = small_camera()
@@ -248,7 +248,7 @@ def test_surface_depth_needs_the_median(arch):
 
 def test_projection_matches_reference(arch):
     from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
-    from onlinepg_ti.mapping.rasterizer import _w2c
+    from onlinepg_ti.raster.rasterizer import _w2c
 
     rng = np.random.default_rng()
     g = random_gaussians(rng, 300, spread=4.0, center=(0, 0, 1.5))  # some behind the camera, some off-screen
@@ -288,7 +288,7 @@ def test_projection_matches_reference(arch):
 def test_binning_vs_numpy(arch, sort):
     """Per-tile lists equal a numpy bucketing sorted by (depth, index), on every arch (integer atomics);
     the CPU-only ordered scheme on the CPU."""
-    from onlinepg_ti.mapping.rasterizer import bin_gaussians
+    from onlinepg_ti.raster.rasterizer import bin_gaussians
 
     if sort == "ordered" and arch != "cpu":
         pytest.skip("the ordered binning is a serial pass: CPU only")
@@ -716,7 +716,7 @@ backend.init("cpu")
 import taichi as ti
 assert ti.lang.impl.current_cfg().fast_math is False
 from test_raster import anisotropic_room
-from onlinepg_ti.mapping.rasterizer import RasterConfig, Rasterizer
+from onlinepg_ti.raster.rasterizer import RasterConfig, Rasterizer
 rng = np.random.default_rng()
 g, cam = anisotropic_room(4000, 101, 77, int(rng.integers(100)), rng)
 feats = rng.standard_normal((len(g), 5)).astype(np.float32)
@@ -761,7 +761,7 @@ def test_cpu_and_other_archs_give_the_same_images():
     from conftest import ARCHS
     from onlinepg_ti import backend
     from onlinepg_ti.bench_scene import room_gaussians
-    from onlinepg_ti.mapping.rasterizer import loss_and_backward
+    from onlinepg_ti.raster.rasterizer import loss_and_backward
 
     others = [a for a in ARCHS if a != "cpu"]
     if not others:
@@ -843,8 +843,9 @@ def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
     """raster.bin_cull=ellipse: each bin's list is the box list with entries dropped, in the same order; no
     bin where some pixel centre lies in a Gaussian's alpha >= 1/255 ellipse (brute force, float64, unwidened
     threshold) is dropped; pairs and slots stay consistent; and on an anisotropic room a good share goes."""
-    from onlinepg_ti.mapping.rasterizer import _w2c, bin_gaussians
-    from onlinepg_ti.reference.raster import bin_cull_limit, bins_meeting_ellipse, sigmoid
+    from onlinepg_ti.raster.rasterizer import _w2c, bin_gaussians
+    from onlinepg_ti.raster.camera import bin_cull_limit
+    from onlinepg_ti.reference.raster import bins_meeting_ellipse, sigmoid
 
     if sort == "ordered" and arch != "cpu":
         pytest.skip("the ordered binning is a serial pass: CPU only")
@@ -907,7 +908,7 @@ def test_bin_cull_renders_the_same(arch, forward):
 def test_depth_order_is_a_stable_argsort():
     """``depth_order`` (the ordered binning's front-to-back order) against numpy's stable argsort: many exact
     ties, a sparse visible set, and depths that make it fall back (0, negative, NaN, float64)."""
-    from onlinepg_ti.mapping.rasterizer import depth_order
+    from onlinepg_ti.raster.rasterizer import depth_order
 
     rng = np.random.default_rng()
     n = 5000

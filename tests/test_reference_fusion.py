@@ -6,7 +6,8 @@ import pytest
 
 from onlinepg_ti.io.frame import Frame, Intrinsics
 from onlinepg_ti.io.priors import Priors, TextEmbeddings
-from onlinepg_ti.reference.fusion import (ReferenceFusion, pack_keys, same_class_components, unpack_keys)
+from onlinepg_ti.panoptic.baseline import ReferenceFusion
+from onlinepg_ti.panoptic.voxels import pack_keys, same_class_components, unpack_keys
 
 
 def random_frame(rng, i, H=12, W=16):

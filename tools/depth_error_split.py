@@ -48,7 +48,7 @@ def main() -> int:
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
     from onlinepg_ti.mapping.insertion import surface_frames
-    from onlinepg_ti.mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
+    from onlinepg_ti.raster.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
     from onlinepg_ti.synth.render import raycast
     from onlinepg_ti.synth.scene import build_scene
 

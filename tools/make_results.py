@@ -248,7 +248,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
     from onlinepg_ti.config import load_run_config
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply
-    from onlinepg_ti.mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
+    from onlinepg_ti.raster.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
     from onlinepg_ti.synth.render import raycast
     from onlinepg_ti.synth.scene import build_scene
 
@@ -766,7 +766,7 @@ def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
     default run of the 1000-frame apartment once, for its memory."""
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
     apt = ensure_apartment(work, dim, fresh)
-    from onlinepg_ti.bench_run import STAGES, bench_run, format_bench_run
+    from onlinepg_ti.bench_run import bench_run, format_bench_run
 
     sides = bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT], rounds=SPEED_ROUNDS)
     apt_side = bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1, evaluate=False)["defaults"]

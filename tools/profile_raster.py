@@ -26,7 +26,7 @@ def main() -> None:
     import onlinepg_ti.kernels.raster_backward as krb
     import onlinepg_ti.kernels.raster_forward as kf
     from onlinepg_ti.bench_scene import room_gaussians
-    from onlinepg_ti.mapping.rasterizer import Rasterizer
+    from onlinepg_ti.raster.rasterizer import Rasterizer
 
     g, cam = room_gaussians(args.gaussians, w, h)
     r = Rasterizer()

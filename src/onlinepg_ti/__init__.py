@@ -1,6 +1,7 @@
 """onlinepg-ti: Taichi-accelerated OnlinePG (online open-vocabulary panoptic mapping with 3D Gaussian Splatting).
 
-Pipeline, in the order of the package tree: io (readers) -> synth (benchmark) -> reference (numpy fusion
-baseline) -> eval (mIoU, mAcc, PRQ). Taichi kernels live in ``onlinepg_ti.kernels``.
+Layers, lowest first (README, "Layout of the code"; tests/test_layers.py): kernels (``onlinepg_ti.kernels``)
+-> raster -> io (readers) -> config -> synth (benchmark) -> mapping -> panoptic -> render -> query -> eval ->
+pipeline; ``reference`` holds the numpy oracles for the tests and benchmarks.
 """
 __version__ = "0.1.0"

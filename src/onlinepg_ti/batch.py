@@ -77,10 +77,9 @@ def run_figures(run_dir: Path) -> dict:
     return row
 
 
-def run_one(scene: str, run_dir: str, argv: Sequence[str], threads: int) -> dict:
-    """One scene, in the worker: the CLI's ``run``; returns its status, figures or its one-line error."""
-    from .cli import main
-
+def run_one(scene: str, run_dir: str, argv: Sequence[str], threads: int, main: Callable[[List[str]], int]) -> dict:
+    """One scene, in the worker: the CLI's ``run`` (``main``, the CLI entry the caller passes, so this layer does
+    not import the CLI above it); returns its status, figures or its one-line error."""
     os.environ["ONLINEPG_TI_THREADS"] = str(max(1, int(threads)))
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
@@ -136,8 +135,10 @@ def format_summary(rows: List[dict]) -> str:
 
 def batch(scenes: Sequence[str], out: str, config_files: Sequence[str] = (), overrides: Sequence[str] = (),
           address: Optional[str] = None, cpus_per_scene: float = 1, gpus_per_scene: float = 0,
-          arch: Optional[str] = None, progress: Optional[Callable[[int, int, dict], None]] = None) -> List[dict]:
-    """Run ``scenes`` (module docstring); returns the summary rows (also written to OUT)."""
+          arch: Optional[str] = None, progress: Optional[Callable[[int, int, dict], None]] = None,
+          *, main: Callable[[List[str]], int]) -> List[dict]:
+    """Run ``scenes`` (module docstring), each through the CLI entry ``main`` (``onlinepg_ti.cli.main``, passed in
+    by the CLI so that this module does not import it); returns the summary rows (also written to OUT)."""
     import yaml
 
     from .config import load_config
@@ -176,7 +177,7 @@ def batch(scenes: Sequence[str], out: str, config_files: Sequence[str] = (), ove
         task = ray.remote(max_calls=1, max_retries=MAX_RETRIES, retry_exceptions=False)(run_one).options(
             num_cpus=cpus_per_scene, num_gpus=gpus_per_scene)
         pending = {task.remote(rows[k]["path"], str(out_dir / rows[k]["scene"]), argv,
-                               max(1, int(cpus_per_scene))): k for k in todo}
+                               max(1, int(cpus_per_scene)), main): k for k in todo}
         done = len(rows) - len(todo)
         if progress:
             progress(done, len(rows), {"failed": 0})

@@ -39,7 +39,7 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
     within an arch (``_interleaved_ms``), so their ratios are not a drift of the machine."""
     from . import backend
     from .bench_scene import room_gaussians
-    from .mapping.rasterizer import RasterConfig, Rasterizer
+    from .raster.rasterizer import RasterConfig, Rasterizer
     from .reference.raster_tiles import NumpyTileRasterizer
 
     rows = []

@@ -130,7 +130,7 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
     from .io.detect import open_sequence
     from .errors import DataError
     from .mapping.mapper import GaussianMapper
-    from .mapping.rasterizer import RasterConfig
+    from .raster.rasterizer import RasterConfig
 
     seq = open_sequence(scene, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))

@@ -5,7 +5,7 @@ from typing import Tuple
 
 import numpy as np
 
-from .mapping.rasterizer import Camera, GaussianParams
+from .raster.rasterizer import Camera, GaussianParams
 
 
 def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -> Tuple[GaussianParams, Camera]:

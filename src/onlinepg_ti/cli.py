@@ -421,7 +421,7 @@ def cmd_batch(args, cfg: Config) -> int:
     prog, update = _progress("scenes")
     with prog:
         rows = batch(scenes, args.out, args.config, _overrides(args), args.address, args.cpus_per_scene,
-                     args.gpus_per_scene, args.arch, progress=lambda d, t, info: update(d, t, info))
+                     args.gpus_per_scene, args.arch, progress=lambda d, t, info: update(d, t, info), main=main)
     print(format_summary(rows))
     print(f"wrote {Path(args.out) / 'summary.json'} and summary.csv")
     return 0 if all(r["status"] != "failed" for r in rows) else 1

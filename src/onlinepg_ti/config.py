@@ -96,7 +96,7 @@ class MappingConfig:
     depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
     depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
     depth_cull_max_window: int = 33  # wider footprints get wider boxes (doubling half-widths) up to this one
-    # the depth eq. 2 compares (mapping.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
+    # the depth eq. 2 compares (raster.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
     # max(silhouette, depth_alpha_floor) (2DGS), "expected", the sum itself (SplaTAM, MonoGS; short by
     # T_final x depth where a pixel is not saturated), or "median", the depth where T crosses 0.5. The paper
     # does not say; docs/mapping.md
@@ -118,7 +118,7 @@ class MappingConfig:
 
 @dataclass
 class RasterSettings:
-    """The Gaussian rasterizer's schedules (``mapping.rasterizer.RasterConfig``, docs/rasterizer.md). "auto" takes
+    """The Gaussian rasterizer's schedules (``raster.rasterizer.RasterConfig``, docs/rasterizer.md). "auto" takes
     each arch's own: rows / rows / ordered on cpu, pixels / pixels / heap elsewhere. Same images and gradients
     up to float rounding whichever is chosen (which, at a pixel within an ulp of a compositing threshold,
     can take or skip one slot there; docs/rasterizer.md); only the speed differs. ``splat_depth`` is the one

@@ -68,7 +68,7 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
     from .io.detect import open_sequence
     from .io.gaussian_ply import read_gaussian_ply
     from .io.outputs import class_colors, instance_colors, read_grid
-    from .mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
+    from .raster.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
     from .render import grid_semantic, voxel_lookup
 
     if color not in COLOR_MODES:

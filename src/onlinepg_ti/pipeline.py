@@ -33,9 +33,9 @@ from .errors import DataError
 from .io.detect import open_sequence
 from .io.groundtruth import find_ground_truth
 from .io.gaussian_ply import write_gaussian_ply
-from .io.outputs import instance_table, write_grid, write_json, write_npz, write_panoptic_ply
+from .io.outputs import write_grid, write_json, write_npz, write_panoptic_ply
 from .io.priors import PriorsReader, read_text_embeddings
-from .reference.fusion import ReferenceFusion
+from .panoptic.baseline import ReferenceFusion
 
 log = logging.getLogger("onlinepg_ti")
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
@@ -255,7 +255,7 @@ def _quality(seq, mapper, cfg: Config) -> dict:
     it read (``read_seen``, ``psnr_read_seen_exact``: keyframes and those frames at the optimisation
     resolution, as the keyframes are kept; the frames are re-read here unless ``gap_history`` kept them)."""
     from .mapping.quality import keyframe_seen, seen_bound, summarize_views, view_quality
-    from .mapping.rasterizer import Camera
+    from .raster.rasterizer import Camera
 
     def pick(idx: List[int]) -> List[int]:
         k = cfg.mapping.quality_views
@@ -314,7 +314,7 @@ def _view_frames(viewer, seq, upto: int) -> None:
 
 def _view_window(viewer, fusion, text, win) -> None:
     """The global map after a window's fusion: voxels by fused instance, boxes labelled by class."""
-    from .reference.fusion import classify_voxels, unpack_keys
+    from .panoptic.voxels import classify_voxels, unpack_keys
     from .viewer import instance_boxes
 
     r = fusion.sorted_rows[:fusion.n]
@@ -353,7 +353,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
          progress: Optional[Callable[[int, int, dict], None]], command: Optional[list], checkpoint_every: int,
          resume: bool, viewer=None) -> RunResult:
     from .mapping.mapper import GaussianMapper
-    from .mapping.rasterizer import RasterConfig
+    from .raster.rasterizer import RasterConfig
 
     t_start = time.perf_counter()
     (out_dir / "PARTIAL.json").unlink(missing_ok=True)
@@ -422,7 +422,13 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                     row["global_instances"] = global_map_diagnostics(fusion.sorted_keys[:fusion.n], fusion.T[r],
                                                                      *gt_things)
                 return row
-        local = LocalMapStage(cfg, gt_vox, on_local_map=on_local_map, gaussian_tags=tags)
+        score_window = None
+        if gt_vox is not None:
+            from .eval.local import window_scores
+
+            def score_window(inst):
+                return window_scores(inst, *gt_vox)
+        local = LocalMapStage(cfg, score_window, on_local_map=on_local_map, gaussian_tags=tags)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))
     loop = _Loop()
     if resume and ck_path.exists():
@@ -525,6 +531,8 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
             if method == "onlinepg"
             else fusion.grid(text, cfg.fusion.min_instance_voxels))
     names = text.names if text else None
+    from .panoptic.output import instance_table
+
     instances, inst_ids, inst_feat = instance_table(grid.centers, grid.voxel_size, grid.F, grid.C, grid.T, names,
                                                     text.embeddings if text else None)
     write_npz(out_dir / "instance_features.npz", ids=inst_ids.astype(np.int32), features=inst_feat,

@@ -51,7 +51,7 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
     from .io.detect import open_sequence
     from .io.gaussian_ply import read_gaussian_ply
     from .mapping.quality import view_quality
-    from .mapping.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
+    from .raster.rasterizer import Camera, RasterConfig, Rasterizer, rendered_depth
 
     run = Path(run_dir)
     need = ("config.yaml", "map.ply") + (("grid.npz", "text_embeddings.npz") if panoptic else ())
@@ -97,7 +97,7 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
 def voxel_lookup(grid: dict, points: np.ndarray, reach: int = 0) -> np.ndarray:
     """Row of ``grid`` whose voxel holds each point, -1 where none does; with ``reach`` = 1, a point in no
     voxel takes a voxel of its 26-neighbourhood (the first in a fixed order)."""
-    from .reference.fusion import pack_keys
+    from .panoptic.voxels import pack_keys
 
     keys = pack_keys(grid["coords"])
     order = np.argsort(keys)
@@ -132,7 +132,7 @@ def gaussian_labels(means: np.ndarray, grid: dict, semantic: np.ndarray):
 def grid_semantic(run: Path, grid: dict):
     """Each voxel's class (the argmax cosine of its feature with the run's vocabulary), and the names."""
     from .io.priors import read_text_embeddings
-    from .reference.fusion import classify_voxels
+    from .panoptic.voxels import classify_voxels
 
     text = read_text_embeddings(run / "text_embeddings.npz")
     return classify_voxels(grid["F"], grid["C"], text), text.names

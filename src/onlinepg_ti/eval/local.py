@@ -13,7 +13,7 @@ from typing import Dict, Sequence
 
 import numpy as np
 
-from ..reference.fusion import pack_keys
+from ..panoptic.voxels import pack_keys
 
 
 def gt_voxel_instances(points: np.ndarray, instance: np.ndarray, voxel_size: float):
@@ -53,6 +53,15 @@ def local_map_scores(units: Sequence[np.ndarray], gt_keys: np.ndarray, gt_inst: 
     coverage = counts.max(0)[big] / inside[big]
     return {"units": len(units), "purity": purity,
             "coverage": float(coverage.mean()) if big.any() else float("nan"), "gt_instances": int(big.sum())}
+
+
+def window_scores(inst, gt_keys: np.ndarray, gt_inst: np.ndarray) -> Dict[str, dict]:
+    """A window's row of windows.json: ``local_map_scores`` of its raw segments and of its clustered instances
+    (``LocalInstances``: each instance the union of its segments' voxels)."""
+    units = [np.unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
+             for i in range(inst.n_instances)]
+    return {"raw_segments": local_map_scores([s.keys for s in inst.segments], gt_keys, gt_inst),
+            "instances_score": local_map_scores(units, gt_keys, gt_inst)}
 
 
 def global_map_diagnostics(map_keys: np.ndarray, map_T: np.ndarray, gt_keys: np.ndarray,

@@ -11,7 +11,7 @@ import os
 import numpy as np
 
 from ..errors import DataError
-from ..mapping.rasterizer import GaussianParams
+from ..raster.rasterizer import GaussianParams
 from .ply import write_vertex_ply
 
 SH_C0 = 0.28209479177387814

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import List, Optional
 
 import numpy as np
 
@@ -77,33 +76,3 @@ def write_panoptic_ply(path: os.PathLike | str, centers: np.ndarray, semantic: n
         ("red", col[:, 0]), ("green", col[:, 1]), ("blue", col[:, 2]),
     ])
 
-
-def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.ndarray, T: np.ndarray,
-                   names: Optional[List[str]], embeddings: Optional[np.ndarray]):
-    """Per instance: id, class (argmax cosine of its feature with the text embeddings), score (that cosine),
-    voxel count and axis-aligned box [min xyz, max xyz] in metres. Also returns (ids, features): each
-    instance's feature, the confidence-weighted mean of F over its voxels, L2-normalised."""
-    from ..panoptic.matching import instance_features
-
-    ids = np.unique(T[T >= 0]) if len(T) else np.zeros(0, np.int64)
-    Z = instance_features(F, C, T, ids) if len(ids) and F.ndim == 2 and F.shape[1] else np.zeros((len(ids), 0))
-    out = []
-    if not len(ids):
-        return out, ids, Z.astype(np.float32)
-    E = embeddings.astype(np.float64) if embeddings is not None else None
-    order = np.argsort(T, kind="stable")
-    Ts = T[order]
-    starts = np.searchsorted(Ts, ids)
-    ends = np.searchsorted(Ts, ids, side="right")
-    for k, (tid, a, b) in enumerate(zip(ids.tolist(), starts, ends)):
-        rows = order[a:b]
-        cls, score = -1, None
-        if E is not None and Z.shape[1] and np.any(Z[k]):
-            cos = E @ Z[k]
-            cls, score = int(np.argmax(cos)), float(np.max(cos))
-        lo = centers[rows].min(0) - voxel_size / 2
-        hi = centers[rows].max(0) + voxel_size / 2
-        out.append(dict(id=int(tid), class_id=cls, class_name=names[cls] if (names and cls >= 0) else None,
-                        score=None if score is None else round(score, 4), voxels=int(b - a),
-                        box=[[round(float(x), 4) for x in lo], [round(float(x), 4) for x in hi]]))
-    return out, ids, Z.astype(np.float32)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rasterizer import Camera, GaussianParams
+from ..raster.rasterizer import Camera, GaussianParams
 
 
 @dataclass

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .depth_cull import centre_pixels
-from .rasterizer import Camera, GaussianParams
+from ..raster.rasterizer import Camera, GaussianParams
 
 
 @dataclass

@@ -13,7 +13,7 @@ from typing import Dict, Optional
 import numpy as np
 
 from ..config import MappingConfig
-from .rasterizer import GaussianParams, Gradients
+from ..raster.rasterizer import GaussianParams, Gradients
 
 GROUPS = {"means": 3, "log_scales": 3, "quats": 4, "opacity_logits": 1, "colors": 3}
 TAGS = {"keyframe": np.int32, "mask_id": np.int32}

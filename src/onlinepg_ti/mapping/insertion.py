@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-from .rasterizer import GaussianParams, RenderOutput, rendered_depth
+from ..raster.rasterizer import GaussianParams, RenderOutput, rendered_depth
 
 INIT_OPACITY = 0.5  # SplaTAM
 EDGE_ABS = 0.05  # metres: neighbouring depths further apart than max(EDGE_ABS, EDGE_REL x depth) are an edge

@@ -48,12 +48,12 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from ..config import MappingConfig
-from ..reference.raster import bin_cull_limit
+from ..raster.camera import bin_cull_limit
 from .depth_cull import DepthCullConfig, behind_observed_depth
 from .free_space import FreeSpaceConfig, in_observed_free_space
 from .gaussians import AdamConfig, GaussianStore
 from .insertion import InsertionConfig, gaussians_from_depth, hole_fill_depth, unexplained_pixels
-from .rasterizer import Camera, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
+from ..raster.rasterizer import Camera, Gradients, RasterConfig, Rasterizer, RenderOutput, l1_rgbd_loss
 
 log = logging.getLogger("onlinepg_ti")
 

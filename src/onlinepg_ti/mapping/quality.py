@@ -5,7 +5,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .rasterizer import DEPTH_READS, Camera, RenderOutput, rendered_depth
+from ..raster.rasterizer import DEPTH_READS, Camera, RenderOutput, rendered_depth
 
 SEEN_TOLERANCE_M = 0.05  # a keyframe saw a point if its depth there agrees within max(5 cm, 3 % of the depth)
 SEEN_TOLERANCE_REL = 0.03

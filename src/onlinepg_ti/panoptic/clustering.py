@@ -31,7 +31,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..reference.fusion import unpack_keys
+from .voxels import unpack_keys
 from .segments import KeyframeObservation, Segment
 
 

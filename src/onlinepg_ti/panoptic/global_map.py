@@ -25,7 +25,7 @@ from typing import Callable, Dict, Optional
 
 import numpy as np
 
-from ..reference.fusion import Grid, classify_voxels, unpack_keys
+from .voxels import Grid, classify_voxels, unpack_keys
 from .grids import LocalGrid
 from .output import INSTANCE_MODES, complete_instances
 from .matching import (MODES, block_rows, instance_feature_sums, instance_sums, match_instances, padded_dim,

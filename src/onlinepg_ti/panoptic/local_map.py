@@ -3,9 +3,9 @@
 ``observe`` (stage #1, with the keyframe's preprocessing) lifts a keyframe's masks to 3D segments and pools
 its pixels; when the sliding window moves, ``LocalMapStage`` clusters the window and builds its local grids
 (stage #3). Each window's figures go to ``windows`` (written as windows.json): segments, instances, dropped
-masks, seconds per step, voxels, and, when ground truth is given, the purity and coverage of the raw
-segments and of the clustered instances (``eval/local.py``). ``on_local_map`` receives each window's local
-grids: the run fuses them into the global map there (``global_map.py``).
+masks, seconds per step, voxels, and what ``score_window`` adds (the run's: with ground truth, the purity and
+coverage of the raw segments and of the clustered instances, ``eval/local.py``). ``on_local_map`` receives each
+window's local grids: the run fuses them into the global map there (``global_map.py``).
 """
 from __future__ import annotations
 
@@ -47,14 +47,14 @@ def attach_gaussians(segments: List, keyframe_tag: np.ndarray, mask_tag: np.ndar
 
 
 class LocalMapStage:
-    def __init__(self, cfg: Config, gt_voxels: Optional[tuple] = None,
+    def __init__(self, cfg: Config, score_window: Optional[Callable[[LocalInstances], dict]] = None,
                  on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid],
                                                  Optional[dict]]] = None,
                  gaussian_tags: Optional[Callable[[], tuple]] = None):
         self.seg_cfg = segment_config(cfg)
         self.cl_cfg = cluster_config(cfg)
         self.window = SlidingWindow(cfg.window.size, cfg.window.step)
-        self.gt_voxels = gt_voxels
+        self.score_window = score_window
         self.on_local_map = on_local_map
         self.gaussian_tags = gaussian_tags  # () -> (keyframe tag, mask id tag) of the live Gaussians
         self.windows: List[dict] = []
@@ -90,14 +90,8 @@ class LocalMapStage:
                "memory_mb": {"observations": array_mb(win), "local_grid": array_mb(grid)}}
         if self.gaussian_tags is not None:
             row["gaussians"] = int(sum(len(s.gaussians) for s in inst.segments))
-        if self.gt_voxels is not None:
-            from ..eval.local import local_map_scores
-
-            gk, gi = self.gt_voxels
-            row["raw_segments"] = local_map_scores([s.keys for s in inst.segments], gk, gi)
-            units = [np.unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
-                     for i in range(inst.n_instances)]
-            row["instances_score"] = local_map_scores(units, gk, gi)
+        if self.score_window is not None:
+            row.update(self.score_window(inst))
         if self.on_local_map is not None:  # the local-to-global fusion; its figures join the window's row
             row.update(self.on_local_map(win, inst, grid) or {})
         self.windows.append(row)

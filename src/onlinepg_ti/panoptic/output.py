@@ -29,13 +29,13 @@ Two ways, ``fusion.instances``:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 
-from ..reference.fusion import same_class_components, same_label_edges
-from .clustering import mask_histograms
-from .matching import instance_feature_sums, unit_rows
+from .voxels import same_class_components, same_label_edges, unpack_keys
+from .clustering import mask_histograms, voxel_centers
+from .matching import instance_feature_sums, instance_features, unit_rows
 
 INSTANCE_MODES = ("completed", "paper")
 
@@ -377,9 +377,6 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
     touching objects are together only in the views that merge them. Parts of at least ``min_part`` voxels
     become instances (the largest keeps the id). Only ``active`` voxels take part. Returns (T, instances
     added)."""
-    from .clustering import voxel_centers
-    from ..reference.fusion import unpack_keys
-
     lab = np.nonzero((T >= 0) & active)[0]
     if not len(lab) or not len(views):
         return T, 0
@@ -424,3 +421,32 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
                 next_id += 1
                 added += 1
     return out, added
+
+
+def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.ndarray, T: np.ndarray,
+                   names: Optional[List[str]], embeddings: Optional[np.ndarray]):
+    """Per instance: id, class (argmax cosine of its feature with the text embeddings), score (that cosine),
+    voxel count and axis-aligned box [min xyz, max xyz] in metres. Also returns (ids, features): each
+    instance's feature, the confidence-weighted mean of F over its voxels, L2-normalised."""
+    ids = np.unique(T[T >= 0]) if len(T) else np.zeros(0, np.int64)
+    Z = instance_features(F, C, T, ids) if len(ids) and F.ndim == 2 and F.shape[1] else np.zeros((len(ids), 0))
+    out = []
+    if not len(ids):
+        return out, ids, Z.astype(np.float32)
+    E = embeddings.astype(np.float64) if embeddings is not None else None
+    order = np.argsort(T, kind="stable")
+    Ts = T[order]
+    starts = np.searchsorted(Ts, ids)
+    ends = np.searchsorted(Ts, ids, side="right")
+    for k, (tid, a, b) in enumerate(zip(ids.tolist(), starts, ends)):
+        rows = order[a:b]
+        cls, score = -1, None
+        if E is not None and Z.shape[1] and np.any(Z[k]):
+            cos = E @ Z[k]
+            cls, score = int(np.argmax(cos)), float(np.max(cos))
+        lo = centers[rows].min(0) - voxel_size / 2
+        hi = centers[rows].max(0) + voxel_size / 2
+        out.append(dict(id=int(tid), class_id=cls, class_name=names[cls] if (names and cls >= 0) else None,
+                        score=None if score is None else round(score, 4), voxels=int(b - a),
+                        box=[[round(float(x), 4) for x in lo], [round(float(x), 4) for x in hi]]))
+    return out, ids, Z.astype(np.float32)

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..io.frame import Frame, Intrinsics
 from ..io.priors import Priors
-from ..reference.fusion import backproject, pack_keys
+from .voxels import backproject, pack_keys
 
 
 @dataclass

@@ -81,7 +81,7 @@ def render_highlight(run: Path, cfg, dataset: str, frame: Optional[int], centers
     rgb, depth = f.rgb.astype(np.float32) / 255.0, f.depth
     if (run / "map.ply").exists():
         from ..io.gaussian_ply import read_gaussian_ply
-        from ..mapping.rasterizer import Camera, RasterConfig, Rasterizer
+        from ..raster.rasterizer import Camera, RasterConfig, Rasterizer
         from ..render import run_gaussian_labels
 
         ras = Rasterizer(RasterConfig.from_settings(cfg.raster))  # the run's splat depth

@@ -2,9 +2,9 @@
 
 Brute force: every visible Gaussian is tested at every pixel of every tile its footprint touches (the same
 tile rule as the kernels, so the two agree exactly, not only within 3 sigma), front to back in depth order.
-Constants are the published ones (graphdeco / gsplat): eps2d 0.3, alpha in [1/255, 0.99], stop when the
-transmittance would drop below 1e-4, radius ceil(3 sqrt(lambda_max)), 16x16 tiles, x/z and y/z clamped to
-1.3 tan(fov/2) inside the Jacobian. Pixel (u, v) sits at image coordinates (u, v): the OpenCV convention of
+Constants (``kernels/constants.py``) are the published ones (graphdeco / gsplat): eps2d 0.3, alpha in
+[1/255, 0.99], stop when the transmittance would drop below 1e-4, radius ceil(3 sqrt(lambda_max)), 16x16 tiles,
+x/z and y/z clamped to 1.3 tan(fov/2) inside the Jacobian. Pixel (u, v) sits at image coordinates (u, v): the OpenCV convention of
 our intrinsics (cx = (W - 1) / 2 for a centred camera).
 
 Parameters are stored raw: ``means`` (N, 3) world, ``log_scales`` (N, 3), ``quats`` (N, 4) as (w, x, y, z)
@@ -12,63 +12,13 @@ Parameters are stored raw: ``means`` (N, 3) world, ``log_scales`` (N, 3), ``quat
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
-EPS2D = 0.3
-ALPHA_MIN = 1.0 / 255.0
-ALPHA_MAX = 0.99
-T_MIN = 1e-4
-TILE = 16
-# The kernels keep their per-tile lists at BIN x BIN pixels (a sub-tile of TILE), holding a Gaussian only
-# where its exact alpha >= 1/255 box meets the bin: the same pixels composite the same Gaussians as with
-# 16x16 lists, but each pixel walks a shorter list.
-BIN = 8
-FOV_CLAMP = 1.3
-LAMBDA_FLOOR = 0.1
-# The median depth of a pixel is the depth of the Gaussian whose compositing takes its transmittance from
-# above MEDIAN_T to MEDIAN_T or below (the surface the pixel "stops on", as 2DGS and RaDe-GS read depth).
-MEDIAN_T = 0.5
-# What depth a Gaussian contributes at a pixel (RasterConfig.splat_depth): "centre", its centre's camera z at
-# every pixel it covers (graphdeco, SplaTAM), or "affine", z + g . (pixel - mean2d) with g its depth slope
-# (``depth_slope``), so a splat lying on a tilted surface reads that surface's depth across its footprint.
-SPLAT_DEPTHS = ("centre", "affine")
-# The surface depth of a pixel (``surface_depth_band``): the weighted mean depth of the Gaussians it composites
-# within max(SURFACE_BAND, SURFACE_BAND_REL x the median depth) of its median depth, the surface the median
-# found (the defaults of mapping.depth_surface_band and _rel; the same numbers as the depth cull's margin).
-SURFACE_BAND = 0.10
-SURFACE_BAND_REL = 0.05
-# Which bins list a Gaussian (RasterConfig.bin_cull): "box", every bin its alpha >= 1/255 box meets, or
-# "ellipse", only those the ellipse d^T Q d <= -2 log(1/(255 sigma)) itself can reach (``bins_meeting_ellipse``).
-# The ellipse test keeps a bin while its least d^T Q d is within the limit widened by BIN_CULL_MARGIN (relative
-# and absolute), so float32 rounding in the kernels can only keep a bin more, never drop one a pixel needs.
-BIN_CULLS = ("box", "ellipse")
-BIN_CULL_MARGIN = 1e-2
-
-
-@dataclass
-class Camera:
-    """A pinhole camera: camera-to-world ``pose`` (OpenCV axes), intrinsics, image size, near plane."""
-
-    pose: np.ndarray
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    near: float = 0.01
-
-    @classmethod
-    def from_intrinsics(cls, pose: np.ndarray, K, near: float = 0.01) -> "Camera":
-        """A camera from a reader's ``Intrinsics`` (``onlinepg_ti.io.frame``) and a camera-to-world pose."""
-        return cls(np.asarray(pose, np.float64), K.fx, K.fy, K.cx, K.cy, K.width, K.height, near)
-
-    def world_to_camera(self):
-        R = self.pose[:3, :3].T
-        return R, -R @ self.pose[:3, 3]
+from ..kernels.constants import (ALPHA_MAX, ALPHA_MIN, BIN, EPS2D, FOV_CLAMP, LAMBDA_FLOOR, MEDIAN_T,  # noqa: F401
+                                 SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL, T_MIN, TILE)
+from ..raster.camera import Camera  # the oracle renders through the rasterizer's camera
 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
@@ -150,27 +100,6 @@ def depth_slope(conic: np.ndarray, T: np.ndarray, cov3: np.ndarray, w_z: np.ndar
 
 def sigmoid(x):
     return 1.0 / (1.0 + np.exp(-x))
-
-
-def bin_cull_limit(opacity_logits: np.ndarray) -> np.ndarray:
-    """Per Gaussian, the bound on d^T Q d within which its alpha can reach 1/255, -2 log(1/(255 sigma)), widened
-    by BIN_CULL_MARGIN (float32, for ``bin_meets_ellipse``); -1 where sigma < 1/255 (no pixel at all)."""
-    # the formula below, -2 log(ALPHA_MIN / sigmoid(x)) * (1 + M) + M, done in place on one float64 copy: it runs
-    # on every render, and the temporaries of the plain expression cost a third of its time (the same operations
-    # in the same order, so the same bits)
-    t = np.array(opacity_logits, np.float64)
-    np.negative(t, out=t)
-    np.exp(t, out=t)
-    t += 1.0
-    np.divide(1.0, t, out=t)  # sigma
-    np.divide(ALPHA_MIN, t, out=t)
-    np.log(t, out=t)
-    t *= -2.0  # q
-    reach = t > 0
-    t *= 1.0 + BIN_CULL_MARGIN
-    t += BIN_CULL_MARGIN
-    t[~reach] = -1.0
-    return t.astype(np.float32)
 
 
 def bins_meeting_ellipse(mean2d: np.ndarray, conic: np.ndarray, lim: np.ndarray, bins: np.ndarray) -> np.ndarray:

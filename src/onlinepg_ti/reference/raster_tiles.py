@@ -31,7 +31,7 @@ def _bin(pr: dict, tiles_x: int):
 
 
 class NumpyTileRasterizer:
-    """``render`` / ``backward`` with the interface of ``onlinepg_ti.mapping.rasterizer.Rasterizer``."""
+    """``render`` / ``backward`` with the interface of ``onlinepg_ti.raster.rasterizer.Rasterizer``."""
 
     def __init__(self, background=(0.0, 0.0, 0.0)):
         self.bg = np.asarray(background, F)

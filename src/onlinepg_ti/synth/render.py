@@ -10,6 +10,7 @@ from typing import Tuple
 import numpy as np
 
 from ..io.frame import Intrinsics
+from ..kernels.constants import HASH_ADD, HASH_MUL1, HASH_MUL2, HASH_SEED, HASH_X, HASH_Y, HASH_Z, LIGHT
 
 BOX, CYLINDER, PLANE = 0, 1, 2
 NO_HIT = 1e30
@@ -114,8 +115,6 @@ def shade_points(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, pa
 # -- shading ------------------------------------------------------------------------------------------
 # Constants shared with kernels/shade.py; every multiplier < 2^31 so the uint32 hash is the same in numpy,
 # on the CPU and on Vulkan (no 64-bit integers needed).
-HASH_X, HASH_Y, HASH_Z, HASH_SEED = 73856093, 19349663, 83492791, 1640531527
-HASH_MUL1, HASH_ADD, HASH_MUL2 = 1103515245, 12345, 1274126177
 
 
 def _hash3(ix, iy, iz, seed: int) -> np.ndarray:
@@ -146,7 +145,7 @@ def value_noise(p: np.ndarray, freq: float, seed: int) -> np.ndarray:
     return out
 
 
-LIGHT_DIR = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
+LIGHT_DIR = np.array(LIGHT) / np.linalg.norm(LIGHT)
 
 
 def shade(points: np.ndarray, normals: np.ndarray, albedo: np.ndarray, pattern: np.ndarray) -> np.ndarray:

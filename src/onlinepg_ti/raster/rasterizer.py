@@ -16,7 +16,8 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..errors import ConfigError
-from ..reference.raster import BIN, BIN_CULLS, SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL, Camera, bin_cull_limit
+from ..kernels.constants import BIN, BIN_CULLS, SPLAT_DEPTHS, SURFACE_BAND, SURFACE_BAND_REL
+from .camera import Camera, bin_cull_limit
 
 __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradients", "Rasterizer", "l1_rgbd_loss",
            "loss_and_backward"]
@@ -24,7 +25,7 @@ __all__ = ["Camera", "RasterConfig", "GaussianParams", "RenderOutput", "Gradient
 
 @dataclass
 class RasterConfig:
-    """Rasterizer settings; the published constants (alpha limits, eps2d, tiles) are fixed in reference.raster."""
+    """Rasterizer settings; the published constants (alpha limits, eps2d, tiles) are fixed in kernels/constants.py."""
 
     near: float = 0.01
     background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
