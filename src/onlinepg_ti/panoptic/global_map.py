@@ -250,8 +250,8 @@ class GlobalMap:
 
         ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
         replaces the split and the size floor by the completion of the instances over the class map
-        (``min_new_voxels`` its step 4 uses; ``fragment_ratio``, ``consensus`` and the keyframe ``views`` its
-        steps 5-6).
+        (``min_new_voxels`` its step 4 uses; ``consensus``, ``fragment_ratio``, ``split_consensus`` and the
+        keyframe ``views`` its steps 5-7).
 
         The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
           - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
