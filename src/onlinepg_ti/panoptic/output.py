@@ -318,7 +318,7 @@ def block_consensus(masks: np.ndarray, block: np.ndarray, n_blocks: int):
     return tog, both
 
 
-def pooled_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, threshold: float, min_views: int,
+def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, threshold: float, min_views: int,
                    min_share: float = 0.1):
     """Average-linkage clustering of blocks by view consensus: two clusters' consensus is, over the views that
     see both inside masks, the mean share of their voxel pairs one mask holds; the most consistent pair joins
@@ -371,7 +371,7 @@ def pooled_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thresh
 def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: Sequence, voxel_size: float,
                     threshold: float, min_part: int = 300, max_blocks: int = 200, min_views: int = 3):
     """Split an instance where the keyframe masks consistently part it: its voxels, in cubic blocks (as small
-    as keeps ``max_blocks``), are clustered by how often the views put them in one mask (``pooled_linkage``);
+    as keeps ``max_blocks``), are clustered by how often the views put them in one mask (``consensus_linkage``);
     the parts' blocks keep their part and every other voxel takes the part of its nearest such voxel inside
     the instance. A segmenter's random per-view cuts keep the parts of one object together in most views; two
     touching objects are together only in the views that merge them. Parts of at least ``min_part`` voxels
@@ -400,7 +400,7 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
             b += 1
         nb = int(block.max()) + 1
         tog, both = block_consensus(masks, block, nb)
-        cl = pooled_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
+        cl = consensus_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
         if cl.max() < 1:
             continue
         vpart = cl[block]
