@@ -202,37 +202,6 @@ def test_checkpoint_keeps_the_keyframe_views(tmp_path):
         assert np.array_equal(b.depth_small, v.depth_small) and np.array_equal(b.mask_small, v.mask_small), seed
 
 
-def test_voxel_view_masks_agree_with_the_visibility_kernel(arch):
-    """The per-voxel projection of the split is the visibility kernel's, one voxel at a time: summed per unit,
-    its visible counts and mask histograms are the kernel's, on random poses, depths and masks."""
-    from onlinepg_ti.io.frame import Intrinsics
-    from onlinepg_ti.panoptic.clustering import mask_histograms, voxel_centers
-    from onlinepg_ti.panoptic.output import KeyframeView, voxel_view_masks
-
-    seed = int(np.random.SeedSequence().entropy % 2**31)
-    rng = np.random.default_rng(seed)
-    ijk = np.unique(rng.integers(-30, 30, (3000, 3)) + np.array([0, 0, 90]), axis=0)
-    keys = np.sort(pack_keys(ijk))
-    views = []
-    for _ in range(4):
-        pose = np.eye(4)
-        pose[:3, 3] = rng.normal(0, 0.2, 3)
-        d = rng.uniform(1.5, 4.0, (30, 40)).astype(np.float32)
-        d[rng.random(d.shape) < 0.1] = 0
-        views.append(KeyframeView(pose, Intrinsics(160.0, 160.0, 80.0, 60.0, 160, 120), 4, d,
-                                  rng.integers(0, 6, (30, 40)).astype(np.int32)))
-    units = np.array_split(keys, 5)
-    vis, hist = mask_histograms(units, views, 0.03, 0.06, 0.02)
-    M = voxel_view_masks(voxel_centers(keys, 0.03), views)
-    at = 0
-    for u, unit in enumerate(units):
-        m = M[:, at:at + len(unit)]
-        at += len(unit)
-        assert np.array_equal((m >= 0).sum(axis=1), vis[u]), seed
-        for k in range(len(views)):
-            assert np.array_equal(np.bincount(m[k][m[k] >= 0], minlength=hist.shape[2]), hist[u, k]), seed
-
-
 def _strip_views(cuts, merged):
     """Keyframes looking down +z at a strip of voxels 1 m away (x = voxel 0..39, y = 0..9), in a 64 x 16 image
     where voxel column i lands on pixel column ~ i + 2. Two objects meet between voxel columns 19 and 20; the

@@ -97,7 +97,7 @@ def evaluate(scene: Path, work: Path, variants, sets=()) -> dict:
         fc = FusionConfig(**{k: (int(v) if k.startswith("min_") else v) for k, v in kv.items()})
         gmap = pickle.loads(got["gmap"])
         grid = gmap.grid(got["text"], fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                         fc.consensus, got["views"] if max(fc.consensus, fc.split_consensus) > 0 else [],
+                         fc.consensus, got["views"] if fc.reads_views else [],
                          min_new_voxels=fc.min_new_instance_voxels, split_consensus=fc.split_consensus)
         d = work / name
         d.mkdir(parents=True, exist_ok=True)

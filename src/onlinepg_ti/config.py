@@ -197,6 +197,11 @@ class FusionConfig:
     fragment_ratio: float = 0.0  # experimental (completed): an instance under this share of its touching same-class
     # neighbour joins it; measured below the consensus merge (docs/results/instances_dev.json)
 
+    @property
+    def reads_views(self) -> bool:
+        """The output layer reads the keyframe views (its consensus merge or split is on): a run keeps them."""
+        return self.instances == "completed" and max(self.consensus, self.split_consensus) > 0
+
 
 @dataclass
 class EvalConfig:

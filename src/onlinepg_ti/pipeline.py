@@ -405,7 +405,7 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
                 log.warning("window scores skipped: %s", exc)
         tags = (lambda: (mapper.store.tag("keyframe"), mapper.store.tag("mask_id"))) if mapper is not None else None
         on_local_map = None
-        keep_views = cfg.fusion.instances == "completed" and max(cfg.fusion.consensus, cfg.fusion.split_consensus) > 0
+        keep_views = cfg.fusion.reads_views
         if method == "onlinepg":
             def on_local_map(win, inst, grid):  # stage #4, once per window
                 row = fusion.fuse(grid)

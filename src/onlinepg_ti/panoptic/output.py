@@ -34,7 +34,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from .voxels import same_class_components, same_label_edges, unpack_keys
-from .clustering import mask_histograms, voxel_centers
+from .clustering import mask_histograms
 from .matching import instance_feature_sums, instance_features, unit_rows
 
 INSTANCE_MODES = ("completed", "paper")
@@ -268,58 +268,24 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     return T, len(ids) - n
 
 
-def voxel_view_masks(centers: np.ndarray, views: Sequence, tol_abs: float = 0.06, tol_rel: float = 0.02):
-    """Per kept keyframe view and voxel centre: the compact mask id the centre projects onto where the view sees
-    it (0 = no mask there), -1 where it is outside the image, behind the camera or occluded. The visibility test
-    is ``kernels/visibility.py``'s, one voxel at a time."""
-    K, N = len(views), len(centers)
-    out = np.full((K, N), -1, np.int32)
-    c = centers.astype(np.float32)
-    for k, o in enumerate(views):
-        R = o.pose[:3, :3].T.astype(np.float32)
-        t = (-R @ o.pose[:3, 3]).astype(np.float32)
-        p = c @ R.T + t
-        s = o.vis_stride
-        fx, fy = np.float32(o.intrinsics.fx / s), np.float32(o.intrinsics.fy / s)
-        cx, cy = np.float32(o.intrinsics.cx / s), np.float32(o.intrinsics.cy / s)
-        h, w = o.depth_small.shape
-        z = p[:, 2]
-        front = z > 0.05
-        zs = np.where(front, z, 1)
-        fu = fx * p[:, 0] / zs + cx + np.float32(0.5)
-        fv = fy * p[:, 1] / zs + cy + np.float32(0.5)
-        inside = front & (fu >= 0) & (fv >= 0) & (fu < w) & (fv < h)
-        i = np.nonzero(inside)[0]
-        u, v = fu[i].astype(np.int64), fv[i].astype(np.int64)
-        d = o.depth_small[v, u]
-        ok = (d > 0) & (z[i] <= d + tol_abs + tol_rel * z[i])
-        out[k, i[ok]] = o.mask_small[v[ok], u[ok]]
-    return out
-
-
-def block_consensus(masks: np.ndarray, block: np.ndarray, n_blocks: int):
+def block_consensus(hist: np.ndarray):
     """Per view and pair of voxel blocks: the voxel pairs one mask holds (``tog``) and the voxel pairs seen
-    inside masks (``both``), each (K, B, B). ``masks`` (K, N) mask id per view and voxel (> 0 inside a mask),
-    ``block`` (N,) the voxel's block."""
-    K = masks.shape[0]
-    tog = np.zeros((K, n_blocks, n_blocks))
-    both = np.zeros((K, n_blocks, n_blocks))
-    for k in range(K):
-        m = masks[k]
-        ok = m > 0
-        if not ok.any():
-            continue
-        mu, mi = np.unique(m[ok], return_inverse=True)
-        H = np.zeros((n_blocks, len(mu)))
-        np.add.at(H, (block[ok], mi), 1)
-        v = H.sum(axis=1)
-        tog[k] = H @ H.T
-        both[k] = np.outer(v, v)
-    return tog, both
+    inside masks (``both``), each (K, B, B), from ``mask_histograms``' (B, K, n_mask) counts (mask 0 = none)."""
+    H = hist[:, :, 1:].transpose(1, 0, 2).astype(np.float64)  # (K, B, masks)
+    v = H.sum(axis=2)
+    return H @ H.transpose(0, 2, 1), v[:, :, None] * v[:, None, :]
+
+
+def _view_mean(tog: np.ndarray, both: np.ndarray):
+    """Over the views (axis 0) that see a pair inside masks: the mean of tog / both, and how many views."""
+    seen = both > 0
+    share = np.where(seen, tog / np.where(seen, both, 1), 0).sum(axis=0)
+    n = seen.sum(axis=0)
+    return np.where(n > 0, share / np.maximum(n, 1), 0), n
 
 
 def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, threshold: float, min_views: int,
-                   min_share: float = 0.1):
+                      min_share: float = 0.1):
     """Average-linkage clustering of blocks by view consensus: two clusters' consensus is, over the views that
     see both inside masks, the mean share of their voxel pairs one mask holds; the most consistent pair joins
     while its consensus is at least ``threshold`` and ``min_views`` views see it. The clusters holding
@@ -333,14 +299,7 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
     label = np.arange(B)
     w = weight.astype(np.float64).copy()
 
-    def scores():
-        seen = both > 0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            share = np.where(seen, tog / np.where(seen, both, 1), 0).sum(axis=0)
-        n = seen.sum(axis=0)
-        return np.where(n > 0, share / np.maximum(n, 1), 0), n
-
-    ratio, nv = scores()
+    ratio, nv = _view_mean(tog, both)
     while alive.sum() > 1:
         r = np.where((nv >= min_views) & alive[:, None] & alive[None, :], ratio, -1.0)
         np.fill_diagonal(r, -1.0)
@@ -353,12 +312,8 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
         w[i] += w[j]
         alive[j] = False
         label[label == j] = i
-        seen = both[:, i] > 0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            share = np.where(seen, tog[:, i] / np.where(seen, both[:, i], 1), 0).sum(axis=0)
-        n = seen.sum(axis=0)
-        ratio[i] = ratio[:, i] = np.where(n > 0, share / np.maximum(n, 1), 0)
-        nv[i] = nv[:, i] = n
+        ratio[i], nv[i] = _view_mean(tog[:, i], both[:, i])
+        ratio[:, i], nv[:, i] = ratio[i], nv[i]
     ids = np.nonzero(alive & (w >= min_share * weight.sum()))[0]
     weak = nv[np.ix_(ids, ids)] < min_views
     np.fill_diagonal(weak, False)
@@ -369,11 +324,12 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
 
 
 def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: Sequence, voxel_size: float,
-                    threshold: float, min_part: int = 300, max_blocks: int = 200, min_views: int = 3):
+                    threshold: float, min_part: int = 300, max_blocks: int = 200, min_views: int = 3,
+                    occlusion_abs: float = 0.06, occlusion_rel: float = 0.02):
     """Split an instance where the keyframe masks consistently part it: its voxels, in cubic blocks (as small
-    as keeps ``max_blocks``), are clustered by how often the views put them in one mask (``consensus_linkage``);
-    the parts' blocks keep their part and every other voxel takes the part of its nearest such voxel inside
-    the instance. A segmenter's random per-view cuts keep the parts of one object together in most views; two
+    as keeps ``max_blocks``; what each view's masks hold of a block is ``mask_histograms``'), are clustered by
+    how often the views put them in one mask (``consensus_linkage``); the parts' blocks keep their part and
+    every other voxel takes the part of its nearest such voxel inside the instance. A segmenter's random per-view cuts keep the parts of one object together in most views; two
     touching objects are together only in the views that merge them. Parts of at least ``min_part`` voxels
     become instances (the largest keeps the id). Only ``active`` voxels take part. Returns (T, instances
     added)."""
@@ -389,8 +345,8 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
     added = 0
     for u in np.nonzero(size >= 2 * min_part)[0].tolist():
         vox = lab[order[starts[u]:starts[u + 1]]]  # key order
-        masks = voxel_view_masks(voxel_centers(keys[vox], voxel_size), views)
-        xyz = unpack_keys(keys[vox]).astype(np.int64)
+        ukeys = keys[vox]
+        xyz = unpack_keys(ukeys).astype(np.int64)
         b = 1
         while True:
             _, block = np.unique(xyz // b, axis=0, return_inverse=True)
@@ -399,16 +355,15 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
                 break
             b += 1
         nb = int(block.max()) + 1
-        tog, both = block_consensus(masks, block, nb)
+        _, hist = mask_histograms([ukeys[block == k] for k in range(nb)], views, voxel_size, occlusion_abs,
+                                  occlusion_rel)
+        tog, both = block_consensus(hist)
         cl = consensus_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
         if cl.max() < 1:
             continue
         vpart = cl[block]
-        loc = np.full(len(keys), -1, np.int64)
-        loc[vox] = np.arange(len(vox))
-        r, c = same_label_edges(keys, np.where(Ta == ids[u], 0, -1))
-        src = np.nonzero(vpart >= 0)[0]
-        near = nearest_source(len(vox), (loc[r], loc[c]), src)
+        near = nearest_source(len(vox), same_label_edges(ukeys, np.zeros(len(vox), np.int64)),
+                              np.nonzero(vpart >= 0)[0])
         part = np.where(near >= 0, vpart[np.maximum(near, 0)], -1)
         pu, pc = np.unique(part[part >= 0], return_counts=True)
         keep = pu[pc >= min_part]
