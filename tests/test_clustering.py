@@ -196,13 +196,9 @@ def test_cue_switches():
     assert instance_of(full, 0, CHAIR_A) != instance_of(full, 0, CHAIR_B)
 
 
-def test_local_grid_matches_reference_fusion(arch):
-    from onlinepg_ti.panoptic.baseline import ReferenceFusion
-
-    obs_frames = []
-    ref = ReferenceFusion(voxel_size=VOX)
-    last = ReferenceFusion(voxel_size=VOX)  # the last keyframe alone: what F_fuse holds with new = 1
-    obs = []
+def featured_window():
+    """Three keyframes of the constructed scene with random features: (observations, [(frame, priors)])."""
+    obs, inputs = [], []
     for kf, x in enumerate((-0.4, 0.0, 0.4)):
         pose, depth, inst = render_view(x)
         rng = np.random.default_rng()
@@ -211,9 +207,19 @@ def test_local_grid_matches_reference_fusion(arch):
         pri = Priors(str(kf), inst.astype(np.int32), feats, conf)
         frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
         obs.append(observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3)))
+        inputs.append((frame, pri))
+    return obs, inputs
+
+
+def test_local_grid_matches_reference_fusion(arch):
+    from onlinepg_ti.panoptic.baseline import ReferenceFusion
+
+    ref = ReferenceFusion(voxel_size=VOX)
+    last = ReferenceFusion(voxel_size=VOX)  # the last keyframe alone: what F_fuse holds with new = 1
+    obs, inputs = featured_window()
+    for frame, pri in inputs:
         ref.integrate(frame, pri)
-        if kf == 2:
-            last.integrate(frame, pri)
+    last.integrate(*inputs[-1])
     inst = cluster_window(obs, CFG)
     grid = build_local_grid(obs, inst, 0.05)
     assert grid.F_fuse is None and grid.C_fuse is None
@@ -249,6 +255,58 @@ def test_local_grid_matches_reference_fusion(arch):
             part = fuse_window_features(obs, grid.keys, new, block_rows=block)
             for a, b in zip(whole, part):
                 assert (a is None and b is None) or np.array_equal(a, b), (new, block)
+
+
+def test_local_grid_keeps_only_z_where_f_l_enters_nothing_else(arch):
+    """With the new keyframes' features fused (new > 0), F_l is read only at the voxels z samples: the grid
+    keeps z with the same bits as z read from the whole F_l, the same F_fuse, C, T and K, and a global map
+    fused from it is the same map; F_l at any set of rows has the bits of the whole F_l there."""
+    from onlinepg_ti.panoptic.global_map import GlobalMap
+    from onlinepg_ti.panoptic.grids import fuse_window_features
+    from onlinepg_ti.panoptic.matching import instance_sums, padded_dim, padded_rows, unit_rows
+
+    obs, _ = featured_window()
+    inst = cluster_window(obs, CFG)
+    for new, samples in ((1, 0), (1, 7), (2, 512), (3, 7)):
+        full = build_local_grid(obs, inst, 0.05, new=new)
+        lean = build_local_grid(obs, inst, 0.05, new=new, feature_samples=samples)
+        assert lean.F is None and lean.dim == full.F.shape[1] == 6
+        for k in ("keys", "C", "T", "K", "F_fuse", "C_fuse"):
+            assert np.array_equal(getattr(lean, k), getattr(full, k)), (new, samples, k)
+        ids = np.unique(full.T[full.T >= 0])
+        assert len(ids) >= 3 and np.array_equal(lean.Z_ids, ids)
+        Dp = padded_dim(6)
+        want = unit_rows(instance_sums(padded_rows(full.F), Dp, full.C, np.arange(len(full)), full.T, ids,
+                                       samples)[:, :6])
+        assert np.array_equal(lean.Z, want), (new, samples)
+        maps = []
+        for grid in (full, lean):
+            g = GlobalMap(0.05, feature_samples=samples)
+            g.fuse(grid)
+            g.fuse(grid)  # the second window matches the first: z enters the scores
+            maps.append(g)
+        for k in ("keys", "C", "T", "K", "F"):
+            assert np.array_equal(getattr(maps[0], k), getattr(maps[1], k)), (new, samples, k)
+    M = len(full)
+    rng = np.random.default_rng()
+    for new in (0, 2):
+        whole = fuse_window_features(obs, full.keys, new)
+        rows = np.sort(rng.choice(M, M // 5, replace=False))
+        part = fuse_window_features(obs, full.keys, new, block_rows=97, feature_rows=rows)
+        Dp = whole[2]
+        assert np.array_equal(part[0].reshape(-1, Dp), whole[0].reshape(-1, Dp)[rows])
+        for a, b in zip(whole[1:], part[1:]):
+            assert (a is None and b is None) or np.array_equal(a, b), new
+
+
+def test_sorted_unique_is_np_unique():
+    from onlinepg_ti.panoptic.voxels import sorted_unique
+
+    rng = np.random.default_rng()
+    for x in (np.zeros(0, np.int64), np.array([5]), rng.integers(-2 ** 40, 2 ** 40, 5000),
+              np.concatenate([np.unique(rng.integers(0, 300, 200)) for _ in range(8)]), rng.integers(0, 4, 300)):
+        got = sorted_unique(x)
+        assert np.array_equal(got, np.unique(x)) and got.dtype == x.dtype
 
 
 def test_sliding_window_schedule():

@@ -276,3 +276,61 @@ def test_consensus_split_leaves_inactive_voxels_and_small_parts():
     # parts under min_part stay in the instance
     T3, added = consensus_split(keys, T, np.ones(len(keys), bool), views, 0.03, 0.25, min_part=250)
     assert added == 0 and np.all(T3 == 0)
+
+
+def _linkage_by_definition(tog, both, weight, threshold, min_views, min_share=0.1):
+    """consensus_linkage written as its docstring reads: every step rescans all pairs of live clusters."""
+    from scipy.sparse.csgraph import connected_components
+
+    K, B, _ = tog.shape
+    tog, both = tog.copy(), both.copy()
+    members = {b: [b] for b in range(B)}
+    while len(members) > 1:
+        best, pair = -1.0, None
+        for i in sorted(members):
+            for j in sorted(members):
+                if i == j:
+                    continue
+                seen = both[:, i, j] > 0
+                if seen.sum() >= min_views:
+                    c = float(np.mean(tog[seen, i, j] / both[seen, i, j]))
+                    if c > best:
+                        best, pair = c, (i, j)
+        if pair is None or best < threshold:
+            break
+        i, j = pair
+        for a in (tog, both):
+            a[:, i] += a[:, j]
+            a[:, :, i] += a[:, :, j]
+        members[i] += members.pop(j)
+    label = np.empty(B, np.int64)
+    for root, m in members.items():
+        label[m] = root
+    w = {r: weight[m].sum() for r, m in members.items()}
+    ids = [r for r in sorted(members) if w[r] >= min_share * weight.sum()]
+    weak = np.array([[(both[:, a, b] > 0).sum() < min_views and a != b for b in ids] for a in ids], bool)
+    _, comp = connected_components(weak.reshape(len(ids), len(ids)), directed=False)
+    lut = np.full(B, -1)
+    lut[ids] = comp
+    return lut[label]
+
+
+def test_consensus_linkage_matches_its_definition():
+    """The linkage updates only the merged cluster's consensus per step; a rescan of every pair gives the same
+    parts (random mask histograms of a few blocks and views)."""
+    from onlinepg_ti.panoptic.output import block_consensus, consensus_linkage
+
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    for trial in range(40):
+        B, K, n_mask = int(rng.integers(3, 25)), int(rng.integers(2, 7)), int(rng.integers(2, 5))
+        hist = rng.integers(0, 6, (B, K, n_mask)) * (rng.random((B, K, 1)) > 0.2)
+        tog, both = block_consensus(hist)
+        weight = rng.integers(1, 50, B)
+        for threshold in (0.1, 0.2, 0.5):
+            got = consensus_linkage(tog, both, weight, threshold, 2)
+            want = _linkage_by_definition(tog, both, weight, threshold, 2)
+            # the same partition of the blocks (part numbers may be permuted)
+            pairs = {(a, b) for a, b in zip(got[got >= 0], want[want >= 0])}
+            assert np.array_equal(got < 0, want < 0), (seed, trial, threshold)
+            assert len(pairs) == len({a for a, _ in pairs}) == len({b for _, b in pairs}), (seed, trial, threshold)

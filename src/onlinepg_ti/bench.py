@@ -94,7 +94,7 @@ def format_raster_row(r: dict) -> str:
 
 def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callable[[str], None] = print) -> List[dict]:
     """One window of the paper's size (the first ``window.size`` keyframes of ``scene``): clustering time by
-    step, local grid time, and the overlap kernel against the two numpy references on the same segments."""
+    step, local grid time (built as the run builds a window that moved), and the overlap kernel against the two numpy references on the same segments."""
     from . import backend
     from .config import load_config
     from .io.detect import open_sequence
@@ -132,7 +132,11 @@ def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callab
             for k in steps:
                 steps[k].append(s[k])
         r.update({f"{k}_ms": 1000 * float(np.median(v)) for k, v in steps.items()})
-        r["local_grid_ms"] = _median_ms(lambda: build_local_grid(obs, inst, cfg.grid.voxel_size), max(1, repeat // 2))
+        # as a run builds a window that moved: its last ``window.step`` keyframes new to the global map
+        once = cfg.fusion.feature_keyframes == "new"
+        new, samples = (min(cfg.window.step, len(obs)), cfg.matching.feature_samples) if once else (0, None)
+        r["local_grid_ms"] = _median_ms(lambda: build_local_grid(obs, inst, cfg.grid.voxel_size, new, samples),
+                                        max(1, repeat // 2))
         r["overlap_kernel_ms"] = _median_ms(lambda: count_overlaps(segs), repeat)
         r["overlap_numpy_pairwise_ms"] = _median_ms(lambda: overlap_reference(keysets), 1)
         r["overlap_numpy_sparse_ms"] = _median_ms(lambda: overlap_sparse(keysets), repeat)
@@ -205,14 +209,16 @@ def bench_fuse(scene: str, archs: Sequence[str], repeat: int = 3, log: Callable[
         from .panoptic.matching import padded_rows
 
         F = g.F.reshape(-1, g.Dp) if g.D else None
-        F_l = padded_rows(last.F).reshape(len(last), g.Dp) if g.D else None
+        # what the kernels fuse: the new keyframes' features where the grid has them (grids.py), else F_l
+        F_in, C_in = (last.F, last.C) if last.C_fuse is None else (last.F_fuse, last.C_fuse)
+        F_l = padded_rows(F_in).reshape(len(last), g.Dp) if g.D else None
         T_l = np.where(last.T >= 0, last.T + g.next_id, -1).astype(np.int32)  # as new ids: every branch runs
         times = []
         for _ in range(repeat):
             Fc, Cc, Tc, Kc = (F.copy() if F is not None else None), g.C.copy(), g.T.copy(), g.K.copy()
             t0 = time.perf_counter()
             if Fc is not None:
-                fuse_features_numpy(rws, F_l, last.C, Fc, Cc)
+                fuse_features_numpy(rws, F_l, C_in, Fc, Cc)
             update_labels_numpy(rws, T_l, last.K, Tc, Kc)
             times.append(time.perf_counter() - t0)
         rows[-1]["numpy_update_ms"] = 1000 * float(np.median(times))

@@ -13,7 +13,7 @@ from typing import Dict, Sequence
 
 import numpy as np
 
-from ..panoptic.voxels import pack_keys
+from ..panoptic.voxels import pack_keys, sorted_unique
 
 
 def gt_voxel_instances(points: np.ndarray, instance: np.ndarray, voxel_size: float):
@@ -58,7 +58,7 @@ def local_map_scores(units: Sequence[np.ndarray], gt_keys: np.ndarray, gt_inst: 
 def window_scores(inst, gt_keys: np.ndarray, gt_inst: np.ndarray) -> Dict[str, dict]:
     """A window's row of windows.json: ``local_map_scores`` of its raw segments and of its clustered instances
     (``LocalInstances``: each instance the union of its segments' voxels)."""
-    units = [np.unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
+    units = [sorted_unique(np.concatenate([s.keys for s, l in zip(inst.segments, inst.labels) if l == i]))
              for i in range(inst.n_instances)]
     return {"raw_segments": local_map_scores([s.keys for s in inst.segments], gt_keys, gt_inst),
             "instances_score": local_map_scores(units, gt_keys, gt_inst)}

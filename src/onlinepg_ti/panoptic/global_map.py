@@ -186,7 +186,7 @@ class GlobalMap:
         if self.released:
             raise RuntimeError("GlobalMap.fuse after grid(release=True): the map's features were freed")
         t0 = time.perf_counter()
-        D = local.F.shape[1] if local.F.ndim == 2 else 0
+        D = local.dim
         if D and self.D is None:
             self.D = D
             self.F = np.zeros(len(self.keys) * self.Dp, np.float16)
@@ -195,9 +195,12 @@ class GlobalMap:
             raise ValueError(f"feature dimension changed from {self.D} to {D}")
         found = self.lookup(local.keys)  # one lookup serves the region, the features and the update
         region_rows = found[found >= 0]
-        Fp = padded_rows(local.F) if D else None
-        zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
-                                                  ids, self.feature_samples)[:, :D])) if D else None
+        Fp = padded_rows(local.F) if D and local.F is not None else None
+        if local.Z is not None:  # z read when the grid was built
+            zl = lambda ids: local.Z[np.searchsorted(local.Z_ids, ids)]
+        else:
+            zl = (lambda ids: unit_rows(instance_sums(Fp, self.Dp, local.C, np.arange(len(local.keys)), local.T,
+                                                      ids, self.feature_samples)[:, :D])) if D else None
         match = match_instances(local, self.region(local.keys, features=False, rows=found), self.mode, zl,
                                 self._global_features(region_rows), in_glob=found >= 0)
         t1 = time.perf_counter()
@@ -290,9 +293,9 @@ class GlobalMap:
                                       inplace=True)  # F is this call's copy
             self.last_output = done
             T = done.T
-            if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature
-                F = done.F
-                sem = classify_voxels(F, C, text)
+            if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature: they are read again
+                F, k = done.F, done.absorbed_rows
+                sem[k] = classify_voxels(F[k], C[k], text)
             return Grid(self.voxel_size, unpack_keys(keys).astype(np.int32), F, C, T,
                         np.where(T >= 0, self.K[r], 0).astype(np.float32), sem)
         has = T >= 0

@@ -59,6 +59,7 @@ class LocalMapStage:
         self.gaussian_tags = gaussian_tags  # () -> (keyframe tag, mask id tag) of the live Gaussians
         self.windows: List[dict] = []
         self.once = cfg.fusion.feature_keyframes == "new"
+        self.feature_samples = cfg.matching.feature_samples  # z's voxels: all F_l is read for, with ``once``
         self.fused_upto = -1  # the last keyframe (ordinal) a window's grids carried to the global map
 
     def observe(self, keyframe: int, frame, priors) -> KeyframeObservation:
@@ -80,7 +81,7 @@ class LocalMapStage:
         inst = cluster_window(win, self.cl_cfg)
         t1 = time.perf_counter()
         new = sum(o.keyframe > self.fused_upto for o in win) if self.once else 0
-        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size, new)
+        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size, new, self.feature_samples if self.once else None)
         self.fused_upto = max(self.fused_upto, max(o.keyframe for o in win))
         t2 = time.perf_counter()
         row = {"window": len(self.windows), "keyframes": [o.frame_index for o in win],

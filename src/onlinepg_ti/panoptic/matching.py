@@ -60,20 +60,9 @@ def block_rows(F_flat: np.ndarray, D: int) -> np.ndarray:
     return F_flat.reshape(-1, D // BLOCK, BLOCK)
 
 
-def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, labels: np.ndarray,
-                  ids: np.ndarray, max_voxels: int = 0) -> np.ndarray:
-    """sum of C[r] * F[r] over the ``rows`` whose ``labels`` is each of the sorted ``ids``: (n_ids, D) float64.
-
-    ``F_flat`` is a float16 grid of rows of ``D`` channels (D a multiple of 16), read in place by
-    ``kernels/instance_features.py``; ``rows`` index it and ``C``. ``max_voxels > 0`` sums at most that many
-    evenly spaced voxels of each instance (in row order): z only enters a cosine against other instances'
-    means, and on the benchmark 512 of them and all of them give the same metrics (docs/RESULTS.md, the
-    ``z_all_voxels`` row), at a fraction of the cost.
-    """
-    from onlinepg_ti.kernels.instance_features import instance_sums_kernel
-
-    if not D or not len(ids):
-        return np.zeros((len(ids), D), np.float64)
+def sampled_groups(rows: np.ndarray, labels: np.ndarray, ids: np.ndarray, max_voxels: int = 0):
+    """The ``rows`` whose ``labels`` is each of the sorted ``ids``, grouped by id in row order: (starts
+    (n_ids + 1,), grouped rows int32); ``max_voxels > 0`` keeps at most that many evenly spaced rows per id."""
     # labels are small instance ids: a lookup table replaces a binary search per voxel
     lut = np.full(max(int(ids[-1]), int(labels.max(initial=-1))) + 2, -1, np.int64)
     lut[ids] = np.arange(len(ids))
@@ -91,9 +80,26 @@ def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, l
         j = np.arange(take.sum()) - np.repeat(np.cumsum(take) - take, take)  # 0.. take-1 within each group
         grouped = grouped[starts[group] + (j * size[group]) // np.maximum(take[group], 1)]
         starts = np.concatenate([[0], np.cumsum(take)])
+    return starts.astype(np.int32), grouped
+
+
+def instance_sums(F_flat: np.ndarray, D: int, C: np.ndarray, rows: np.ndarray, labels: np.ndarray,
+                  ids: np.ndarray, max_voxels: int = 0) -> np.ndarray:
+    """sum of C[r] * F[r] over the ``rows`` whose ``labels`` is each of the sorted ``ids``: (n_ids, D) float64.
+
+    ``F_flat`` is a float16 grid of rows of ``D`` channels (D a multiple of 16), read in place by
+    ``kernels/instance_features.py``; ``rows`` index it and ``C``. ``max_voxels > 0`` sums at most that many
+    evenly spaced voxels of each instance (in row order, ``sampled_groups``): z only enters a cosine against
+    other instances' means, and on the benchmark 512 of them and all of them give the same metrics
+    (docs/RESULTS.md, the ``z_all_voxels`` row), at a fraction of the cost.
+    """
+    from onlinepg_ti.kernels.instance_features import instance_sums_kernel
+
+    if not D or not len(ids):
+        return np.zeros((len(ids), D), np.float64)
+    starts, grouped = sampled_groups(rows, labels, ids, max_voxels)
     out = np.zeros((len(ids), D // BLOCK, BLOCK), np.float32)
-    instance_sums_kernel(starts.astype(np.int32), grouped, block_rows(F_flat, D), np.ascontiguousarray(C, np.float32),
-                         out)
+    instance_sums_kernel(starts, grouped, block_rows(F_flat, D), np.ascontiguousarray(C, np.float32), out)
     return out.reshape(len(ids), D).astype(np.float64)
 
 

@@ -33,7 +33,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from .voxels import same_class_components, same_label_edges, unpack_keys
+from .voxels import pack_keys, same_class_components, same_label_edges, unpack_keys
 from .clustering import mask_histograms
 from .matching import instance_feature_sums, instance_features, unit_rows
 
@@ -60,6 +60,7 @@ class CompletedInstances:
     grown: int  # unlabelled object voxels that joined an instance (step 3)
     new_instances: int  # components that became instances (step 4)
     fragments_merged: int = 0  # instances absorbed by a bigger neighbour of their class (step 5)
+    absorbed_rows: Optional[np.ndarray] = None  # the voxels of ``absorbed`` (their F changed)
 
 
 def instance_classes(F: np.ndarray, C: np.ndarray, T: np.ndarray, E: np.ndarray):
@@ -157,6 +158,7 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
     own = np.full(n, -1, np.int64)
     own[has] = cls[np.searchsorted(ids, T[has])]
     absorbed = left = 0
+    k = np.zeros(0, np.int64)
     other = has & (sem != own)
     if other.any():
         # Step 2: a flip stays when its component lies mostly inside the instance.
@@ -213,7 +215,7 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
         T[small] = -1
         new_ids, first = np.unique(T[T >= 0], return_index=True)
         new = int(np.sum(new_ids >= (int(ids.max()) + 1 if len(ids) else 0)))
-    return CompletedInstances(T.astype(np.int32), F_out, absorbed, left, grown, new, merged)
+    return CompletedInstances(T.astype(np.int32), F_out, absorbed, left, grown, new, merged, k)
 
 
 def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -300,9 +302,9 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
     w = weight.astype(np.float64).copy()
 
     ratio, nv = _view_mean(tog, both)
+    r = np.where(nv >= min_views, ratio, -1.0)  # the candidates' consensus; -1: not a candidate
+    np.fill_diagonal(r, -1.0)
     while alive.sum() > 1:
-        r = np.where((nv >= min_views) & alive[:, None] & alive[None, :], ratio, -1.0)
-        np.fill_diagonal(r, -1.0)
         i, j = np.unravel_index(np.argmax(r), r.shape)
         if r[i, j] < threshold:
             break
@@ -314,6 +316,11 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
         label[label == j] = i
         ratio[i], nv[i] = _view_mean(tog[:, i], both[:, i])
         ratio[:, i], nv[:, i] = ratio[i], nv[i]
+        # only the merged cluster's row and column change; the absorbed one leaves
+        r[i] = np.where((nv[i] >= min_views) & alive, ratio[i], -1.0)
+        r[i, i] = -1.0
+        r[:, i] = r[i]
+        r[j, :] = r[:, j] = -1.0
     ids = np.nonzero(alive & (w >= min_share * weight.sum()))[0]
     weak = nv[np.ix_(ids, ids)] < min_views
     np.fill_diagonal(weak, False)
@@ -348,15 +355,16 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
         ukeys = keys[vox]
         xyz = unpack_keys(ukeys).astype(np.int64)
         b = 1
-        while True:
-            _, block = np.unique(xyz // b, axis=0, return_inverse=True)
+        while True:  # packed keys sort as the (x, y, z) rows do: the blocks are numbered as np.unique(axis=0)'s
+            _, block = np.unique(pack_keys(xyz // b), return_inverse=True)
             block = block.ravel()
             if block.max() < max_blocks:
                 break
             b += 1
         nb = int(block.max()) + 1
-        _, hist = mask_histograms([ukeys[block == k] for k in range(nb)], views, voxel_size, occlusion_abs,
-                                  occlusion_rel)
+        by_block = np.argsort(block, kind="stable")  # each block's voxels in key order
+        cuts = np.cumsum(np.bincount(block, minlength=nb))[:-1]
+        _, hist = mask_histograms(np.split(ukeys[by_block], cuts), views, voxel_size, occlusion_abs, occlusion_rel)
         tog, both = block_consensus(hist)
         cl = consensus_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
         if cl.max() < 1:

@@ -23,6 +23,19 @@ def pack_keys(ijk: np.ndarray) -> np.ndarray:
     return (ijk[:, 0] << (2 * KEY_BITS)) | (ijk[:, 1] << KEY_BITS) | ijk[:, 2]
 
 
+def sorted_unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique(x)`` of a 1-D array by a stable sort: numpy 2.4's ``np.unique`` goes through a hash table
+    that is tens of times slower on millions of distinct int64 keys, where a stable sort merges the sorted
+    runs of a concatenation of key lists in about linear time."""
+    if len(x) == 0:
+        return np.sort(x)
+    s = np.sort(x, kind="stable")
+    keep = np.empty(len(s), bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
 def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return np.stack([(keys >> (2 * KEY_BITS)) & KEY_MASK, (keys >> KEY_BITS) & KEY_MASK, keys & KEY_MASK],
                     1).astype(np.int64) - KEY_OFFSET
