@@ -135,7 +135,8 @@ def _timings(fps, gaussians, optimize_s, rss=1000.0):
            dict(renders=0, pairs_per_render=-1)]  # a keyframe skipped: no renders, no pairs
     return dict(frames=300, keyframes=15, fps=fps, wall_s=300 / fps, gaussians=gaussians, peak_rss_mb=rss,
                 render_scale=0.5, memory_mb={"global_map": 300.0},
-                stages_s=dict(preprocess=1.0, optimize=optimize_s, cluster=3.0, fuse=4.0), per_keyframe=per)
+                stages_s=dict(preprocess=1.0, optimize=optimize_s, cluster=3.0, fuse=4.0), per_keyframe=per,
+                cluster_s_per_window=0.9, local_grid_s_per_window=0.7, fuse_s_per_window=optimize_s)
 
 
 def test_bench_run_summary_over_rounds():
@@ -149,6 +150,8 @@ def test_bench_run_summary_over_rounds():
     assert (s["fps_median"], s["fps_min"], s["fps_max"], s["rounds"]) == (2.1, 1.6, 2.6, 3)
     assert s["peak_rss_mb_max"] == 1100.0 and s["gaussians"] == [90874] and s["render_scale"] == 0.5
     assert s["stages_s_median"]["optimize"] == 8e-5 and s["stages_s_median"]["fuse"] == 4.0
+    assert s["per_window_s_median"] == {"cluster_s_per_window": 0.9, "local_grid_s_per_window": 0.7,
+                                        "fuse_s_per_window": 8e-5}
     np.testing.assert_allclose(s["ns_per_pair_median"], 1.0)
     assert s["quality"] == {"q": 0} and s["memory_mb"] == {"global_map": 300.0}  # the first round's
 
@@ -174,9 +177,16 @@ def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatc
     monkeypatch.setattr(br, "bench_run", fake_bench)
     monkeypatch.setattr(mr, "ensure_scene", lambda *a: (tmp_path / "room", None))
     monkeypatch.setattr(mr, "ensure_apartment", lambda *a: tmp_path / "apartment")
+    monkeypatch.setattr(mr, "ensure_camera_scene", lambda work, scene, noise, seed, dim, cam, fresh:
+                        tmp_path / f"{scene}_{noise}_{cam}_s{seed}")
     md, rows = mr.speed_section(tmp_path, 512, False)
-    assert calls == [("room", [["mapping.render_scale=1.0"]], 3, True), ("apartment", [], 1, False)]
-    assert set(rows) == {"room", "apartment"}
+    assert calls == [("room", [["mapping.render_scale=1.0"]], 3, True), ("apartment", [], 1, False),
+                     ("cluttered_hard_replica_s5", [], 3, True)]
+    assert set(rows) == {"room", "apartment", "hard"}
+    # the stage shares: (cluster 3 + fuse 4) / wall (300 / 3.3 and 300 / 2.4 s), and the per-window seconds
+    st = [l.split(" | ") for l in md.splitlines() if l.startswith("| room (realistic)") or l.startswith("| cluttered")]
+    assert st[0][7] == f"{700 / (300 / 3.3):.1f} %" and st[1][7] == f"{700 / (300 / 2.4):.1f} %"
+    assert st[0][8:11] == ["0.90", "0.70", "50.00 |"]
     assert "3.30 FPS median (3.30 - 3.30), x2.06 the previous default's 1.60; >= 4 FPS in 0 of 1 runs (not reached" in md
     assert "costs 1.00 dB keyframe PSNR" in md and "are identical" in md
     mem = [l for l in md.splitlines() if l.startswith("| room (max") or l.startswith("| apartment")]

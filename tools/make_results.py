@@ -759,19 +759,24 @@ SPEED_ROUNDS = 3  # rounds per side; one slow stretch of this VM then cannot dec
 FPS_TARGET = 4.0  # issue 31: the default run of the 300-frame room at >= 4 FPS on 2 CPU cores
 PREVIOUS_DEFAULT = ["mapping.render_scale=1.0"]  # the default before render_scale auto (the same code otherwise)
 MEMORY_TARGETS_MB = {"room": 2048, "apartment": 3072}  # issue 31: peak RSS on the room / the 1000-frame apartment
+CLUSTER_FUSE_SHARE_BAR = 15.0  # issue 29: clustering + fusion under this % of a default run's wall time
 
 
 def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 31: the default run of the room against the previous default (`bench run`, sides in turn), and the
-    default run of the 1000-frame apartment once, for its memory."""
+    default run of the 1000-frame apartment once, for its memory; issue 29's bar on the share of clustering +
+    fusion, on the room and on the hard preset's scene."""
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
     apt = ensure_apartment(work, dim, fresh)
+    hard = ensure_camera_scene(work, *PANOPTIC_PRESETS["hard"][:2], PANOPTIC_HELD_OUT[0], dim,
+                               PANOPTIC_PRESETS["hard"][2], fresh)
     from onlinepg_ti.bench_run import bench_run, format_bench_run
 
     sides = bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT], rounds=SPEED_ROUNDS)
     apt_side = bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1, evaluate=False)["defaults"]
+    hard_side = bench_run(str(hard), str(work / "runs" / "speed_hard"), rounds=SPEED_ROUNDS)["defaults"]
     d, prev = sides["defaults"], sides[" ".join(PREVIOUS_DEFAULT)]
-    rows = {"room": sides, "apartment": apt_side}
+    rows = {"room": sides, "apartment": apt_side, "hard": hard_side}
     lines = ["## Speed and memory of the default run (issue 31)", "",
              f"`onlinepg-ti bench run --scene <room, 300 frames> --against {' '.join(PREVIOUS_DEFAULT)} --repeat "
              f"{SPEED_ROUNDS}`: the default `onlinepg-ti run` (the paper's schedule, 20 iterations x 6 views per "
@@ -810,6 +815,24 @@ def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
               "keyframe views | window observations | window local grids |", "|---|---|---|---|---|---|---|---|---|---|---|",
               mem_row("room (max over the rounds)", d, MEMORY_TARGETS_MB["room"]),
               mem_row("apartment (one run)", apt_side, MEMORY_TARGETS_MB["apartment"]), ""]
+
+    def stage_row(name, s):
+        st, w = s["stages_s_median"], s.get("per_window_s_median", {})
+        share = 100 * (st["cluster"] + st["fuse"]) / s["wall_s_median"]
+        return (f"| {name} | {s['rounds']} | {s['wall_s_median']:.1f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | "
+                f"{st['cluster']:.1f} | {st['fuse']:.1f} | {share:.1f} % | "
+                + " | ".join(f"{w[k]:.2f}" if k in w else "-" for k in
+                             ("cluster_s_per_window", "local_grid_s_per_window", "fuse_s_per_window")) + " |")
+
+    lines += [f"Where a default run's time goes (medians over the rounds; bar: clustering + fusion under "
+              f"{CLUSTER_FUSE_SHARE_BAR:g} % of the wall time, issue 29). *cluster* = stage #3 (the window "
+              "clustering and its local grids, eq. 8-9), *fuse* = stage #4 (matching and the eq. 12-15 update per "
+              "window) and the output layer at the end of the run, with the writing of the grids; the hard "
+              f"preset's scene is docs/benchmark.md's `cluttered` at seed {PANOPTIC_HELD_OUT[0]}:", "",
+              "| scene | rounds | wall (s) | preprocess (s) | optimise (s) | cluster (s) | fuse (s) | cluster + fuse "
+              "share | cluster per window (s) | of it local grids (s) | fuse per window (s) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|",
+              stage_row("room (realistic)", d), stage_row("cluttered (hard)", hard_side), ""]
     return "\n".join(lines), rows
 
 
@@ -1000,7 +1023,7 @@ def _parallel(jobs, fn):
 def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
     """Issue 29: the default instance layer against the paper-exact mode, the reference fusion and the paper's
     ablations, on the realistic and hard presets, dev and held-out seeds; per-instance diagnostics; clean
-    priors; the stage shares of a default run with mapping."""
+    priors (the stage shares of a default run with mapping are the speed section's)."""
     import statistics
 
     seeds = PANOPTIC_DEV_SEEDS + PANOPTIC_HELD_OUT
@@ -1017,8 +1040,6 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
             if preset != "clean" and sd in PANOPTIC_DEV_SEEDS and not dev:
                 continue
             jobs.append((name, preset, sd, scene, opts, False))
-    for preset in PANOPTIC_PRESETS:  # the whole system, Gaussians included: the stage shares
-        jobs.append(("default_mapping", preset, PANOPTIC_HELD_OUT[0], paths[(preset, PANOPTIC_HELD_OUT[0])], [], True))
 
     def one(name, preset, sd, scene, opts, mapping):
         run = work / "runs" / f"panoptic_{name}_{scene.name}"
@@ -1090,19 +1111,6 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
     lines += ["", "Clean priors (the oracle: the `room` scene, seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT[:2])) +
               "; targets mIoU >= 95, PRQ(T) >= 90, PRQ(S) >= 90): "
               + "; ".join(f"{v} {cl(v, 'mIoU')} / {cl(v, 'PRQ_T')} / {cl(v, 'PRQ_S')}" for v in ("default", "paper", "reference")) + ".", ""]
-    lines += ["The whole system with mapping (`onlinepg-ti run SCENE`, defaults, seed " + str(PANOPTIC_HELD_OUT[0]) +
-              "): seconds per stage and the share of clustering + fusion (fusion includes the output layer at the "
-              "end) in the run's wall time.", "",
-              "| preset | wall (s) | preprocess | optimize | cluster | fuse | cluster + fuse share | PRQ(T) | mIoU |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    for p in presets:
-        for r in pick("default_mapping", p, PANOPTIC_HELD_OUT[:1]):
-            st = r["stages"]
-            share = 100 * (st.get("cluster", 0) + st.get("fuse", 0)) / r["wall_s"]
-            lines.append(f"| {p} | {r['wall_s']:.0f} | {st.get('preprocess', 0):.1f} | {st.get('optimize', 0):.1f} | "
-                         f"{st.get('cluster', 0):.1f} | {st.get('fuse', 0):.1f} | {share:.1f} % | {r['PRQ_T']:.1f} | "
-                         f"{r['mIoU']:.1f} |")
-    lines.append("")
     return "\n".join(lines), rows
 
 

@@ -18,6 +18,8 @@ from typing import Callable, Dict, List, Optional, Sequence
 from .errors import OnlinePGError
 
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
+# timings.json's seconds per window of stage #3 (clustering, then its local grids) and #4 (the fusion)
+PER_WINDOW = ("cluster_s_per_window", "local_grid_s_per_window", "fuse_s_per_window")
 
 
 def ns_per_pair(t: dict) -> Optional[float]:
@@ -35,6 +37,7 @@ def summarise(runs: List[dict]) -> dict:
     return {"rounds": len(ts), "fps": fps, "fps_median": statistics.median(fps), "fps_min": min(fps),
             "fps_max": max(fps), "wall_s_median": statistics.median(t["wall_s"] for t in ts),
             "stages_s_median": {s: statistics.median(t["stages_s"].get(s, 0.0) for t in ts) for s in STAGES},
+            "per_window_s_median": {k: statistics.median(t[k] for t in ts) for k in PER_WINDOW if k in ts[0]},
             "peak_rss_mb": rss, "peak_rss_mb_max": max(rss), "memory_mb": ts[0].get("memory_mb", {}),
             "ns_per_pair_median": statistics.median(nspp) if nspp else None,
             "render_scale": ts[0].get("render_scale"), "gaussians": sorted({t.get("gaussians") for t in ts},
