@@ -830,7 +830,7 @@ def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
               "window) and the output layer at the end of the run, with the writing of the grids; the hard "
               f"preset's scene is docs/benchmark.md's `cluttered` at seed {PANOPTIC_HELD_OUT[0]}:", "",
               "| scene | rounds | wall (s) | preprocess (s) | optimise (s) | cluster (s) | fuse (s) | cluster + fuse "
-              "share | cluster per window (s) | of it local grids (s) | fuse per window (s) |",
+              "share | clustering per window (s) | local grids per window (s) | fuse per window (s) |",
               "|---|---|---|---|---|---|---|---|---|---|---|",
               stage_row("room (realistic)", d), stage_row("cluttered (hard)", hard_side), ""]
     return "\n".join(lines), rows
