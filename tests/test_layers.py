@@ -128,3 +128,13 @@ def test_the_checks_see_an_upward_import(tmp_path, monkeypatch):
     assert graph == {"onlinepg_ti.kernels.fake": {"onlinepg_ti.pipeline"},
                      "onlinepg_ti.pipeline": {"onlinepg_ti.kernels.fake"}}
     assert layer_of("onlinepg_ti.pipeline") > layer_of("onlinepg_ti.kernels.fake")
+
+
+def test_every_package_is_installed():
+    """pyproject.toml lists the packages a non-editable install (CI's, a user's) ships: every folder of the
+    source with an ``__init__.py`` must be one of them."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(f.parent.relative_to(ROOT / "src").parts) for f in (ROOT / "src").rglob("__init__.py")}
+    assert found <= listed, sorted(found - listed)

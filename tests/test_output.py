@@ -181,9 +181,9 @@ def test_checkpoint_keeps_the_keyframe_views(tmp_path):
     """The views ``fusion.consensus`` reads are part of a run's state: a resumed run merges as an unbroken one."""
     from onlinepg_ti.config import load_config
     from onlinepg_ti.io.frame import Intrinsics
-    from onlinepg_ti.panoptic.global_map import GlobalMap
     from onlinepg_ti.panoptic.output import KeyframeView
-    from onlinepg_ti.pipeline import _Loop, load_checkpoint, save_checkpoint
+    from onlinepg_ti.pipeline.checkpoint import read_checkpoint, write_checkpoint
+    from onlinepg_ti.pipeline.stages import GlobalMapStage
 
     seed = int(np.random.SeedSequence().entropy % 2**31)
     rng = np.random.default_rng(seed)
@@ -192,9 +192,12 @@ def test_checkpoint_keeps_the_keyframe_views(tmp_path):
                              rng.random((120, 160)).astype(np.float32), rng.integers(0, 9, (120, 160)).astype(np.int32))
              for k in (0, 20, 40)}
     path = tmp_path / "checkpoint.npz"
-    save_checkpoint(path, cfg, _Loop(next_step=3), 1.0, GlobalMap(0.03), None, views=views)
-    back: dict = {}
-    load_checkpoint(path, cfg, None, GlobalMap(0.03), None, views=back)
+    stage = GlobalMapStage(cfg, "onlinepg")
+    stage.views.views.update(views)
+    write_checkpoint(path, cfg, stage.state_dict())
+    again = GlobalMapStage(cfg, "onlinepg")
+    again.load_state(read_checkpoint(path, cfg))
+    back = again.views.views
     assert list(back) == list(views), seed
     for k, v in views.items():
         b = back[k]

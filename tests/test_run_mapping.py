@@ -141,7 +141,7 @@ def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
     from onlinepg_ti.config import load_config
     from onlinepg_ti.io.detect import open_sequence
     from onlinepg_ti.mapping.mapper import GaussianMapper
-    from onlinepg_ti.pipeline import _quality, gap_frames
+    from onlinepg_ti.pipeline import gap_frames, map_quality
 
     cfg = load_config([], [s for s in FAST if s != "--set"] + ["mapping.insert_every=2", "mapping.gap_history=true"])
     seq = open_sequence(clean_small)
@@ -157,11 +157,11 @@ def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
     loaded = []
     real = seq.load
     seq.load = lambda i: loaded.append(i) or real(i)
-    kept = _quality(seq, m, cfg)
+    kept = map_quality(seq, m, cfg)
     assert not set(loaded) & set(m.gap_read)  # only the quality views were loaded
     m.gap_views = []  # as without gap_history: re-read
     loaded.clear()
-    reread = _quality(seq, m, cfg)
+    reread = map_quality(seq, m, cfg)
     assert set(m.gap_read) <= set(loaded)
     assert kept == reread and "read_seen" in kept["non_keyframes"]
 

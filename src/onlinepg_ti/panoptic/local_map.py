@@ -9,8 +9,9 @@ window's local grids: the run fuses them into the global map there (``global_map
 """
 from __future__ import annotations
 
+import json
 import time
-from typing import Callable, List, Optional
+from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
@@ -112,3 +113,13 @@ class LocalMapStage:
         w.added, w.since_move = int(state["added"]), int(state["since_move"])
         self.windows = list(state["windows"])
         self.fused_upto = int(state.get("fused_upto", -1))
+
+    def state_dict(self) -> Dict[str, np.ndarray]:
+        return {"state": np.array(json.dumps(self.state()))}
+
+    def load_state(self, d: Dict[str, np.ndarray], observe_again: Callable[[int, int], KeyframeObservation]) -> None:
+        """Restore a ``state_dict``; ``observe_again(frame index, keyframe)`` observes a window keyframe again."""
+        if "state" not in d:
+            return
+        st = json.loads(str(d["state"]))
+        self.restore(st, [observe_again(int(i), int(kf)) for i, kf in zip(st["frames"], st["keyframes"])])
