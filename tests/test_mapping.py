@@ -9,6 +9,12 @@ from onlinepg_ti.mapping.mapper import GaussianMapper, resize_rgbd, scaled_camer
 from onlinepg_ti.raster.rasterizer import Camera, GaussianParams, Gradients, RenderOutput
 from onlinepg_ti.synth.trajectory import look_at
 
+
+def shape_of(**kw):
+    """gaussians_from_depth's shape settings, which it takes from the config only: here SplaTAM's (isotropic
+    at the pixel's depth) unless a test names others."""
+    return {"edge_aware": False, "shape": "isotropic", "stretch_clearance": 0.0, "depth_at": "pixel", **kw}
+
 K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
 
 
@@ -28,7 +34,7 @@ def test_insertion_backprojects_pixels():
     depth[:5] = 0  # invalid rows get nothing
     where = unexplained_pixels(depth, None, InsertionConfig(max_depth=6.0))
     masks = rng.integers(0, 4, depth.shape).astype(np.int32)
-    g, mask_id = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, masks)
+    g, mask_id = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, masks, **shape_of())
     v, u = np.mgrid[2:K.height:4, 2:K.width:4]
     keep = depth[v, u] > 0
     v, u = v[keep], u[keep]
@@ -57,8 +63,8 @@ def test_edge_aware_insertion_narrows_footprints_at_depth_edges():
     jumps = depth_jumps(depth)
     assert jumps[10:, 31:33].all() and not jumps[10:, :31].any() and not jumps[10:, 33:].any()
     where = depth > 0
-    plain, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4)
-    aware, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, edge_aware=True)
+    plain, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of())
+    aware, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of(edge_aware=True))
     v, u = np.mgrid[2:K.height:4, 2:K.width:4]
     keep = depth[v, u] > 0
     v, u, z = v[keep], u[keep], depth[v, u][keep]
@@ -171,15 +177,15 @@ def test_plane_depth_averages_the_noise_and_keeps_each_pixel_on_its_surface():
     pose = look_at(np.array([0.3, -2.0, 1.2]), np.array([0.0, 0.0, 1.0]))
     rgb = np.zeros((K.height, K.width, 3), np.uint8)
     where = noisy > 0
-    at_pixel, _ = gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
-    on_plane, _ = gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface",
-                                       depth_at="plane")
+    at_pixel, _ = gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of(shape="surface"))
+    on_plane, _ = gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4,
+                                   **shape_of(shape="surface", depth_at="plane"))
     cam = lambda g: (g.means.astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
     sv, su = np.nonzero(where[2::4, 2::4])
     truth = depth[2::4, 2::4][sv, su]
     assert np.abs(cam(on_plane)[:, 2] - truth).mean() < 0.5 * np.abs(cam(at_pixel)[:, 2] - truth).mean()
     with pytest.raises(ValueError, match="insertion depth"):
-        gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4, depth_at="median")
+        gaussians_from_depth(rgb, noisy, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of(depth_at="median"))
 
 
 def keyframe_footprints(g: GaussianParams, pose: np.ndarray, k=K) -> np.ndarray:
@@ -213,8 +219,8 @@ def test_surface_insertion_lays_gaussians_flat_with_the_isotropic_footprint(monk
     pose = look_at(np.array([0.3, -2.0, 1.2]), np.array([0.0, 0.0, 1.0]))
     rgb = (rng.random((K.height, K.width, 3)) * 255).astype(np.uint8)
     where = depth > 0
-    iso, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4)
-    flat, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
+    iso, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of())
+    flat, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of(shape="surface"))
     np.testing.assert_array_equal(flat.means, iso.means)
     np.testing.assert_array_equal(flat.colors, iso.colors)
     from onlinepg_ti.reference.raster import quat_to_rotmat
@@ -231,7 +237,7 @@ def test_surface_insertion_lays_gaussians_flat_with_the_isotropic_footprint(monk
     assert (px >= px_iso * (1 - 1e-4)).all()
     assert (px ** 2 <= px_iso ** 2 + t ** 2 * px_iso[:, 1:] ** 2 + 1e-4).all()
     monkeypatch.setattr(insertion, "SURFACE_THICKNESS", 1e-6)
-    thin, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, shape="surface")
+    thin, _ = gaussians_from_depth(rgb, depth, pose, K.fx, K.fy, K.cx, K.cy, where, 4, **shape_of(shape="surface"))
     np.testing.assert_allclose(keyframe_footprints(thin, pose), px_iso, rtol=1e-4)
 
 
@@ -271,9 +277,9 @@ def test_stretch_clearance_keeps_stretched_gaussians_on_their_surface():
             out.append(~inside | (np.abs(seen - p[:, 2]) <= 0.03 * p[:, 2]))
         return out[0] & out[1]
 
-    free, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4, shape="surface")
-    kept, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4, shape="surface",
-                                   stretch_clearance=c)
+    free, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4, **shape_of(shape="surface"))
+    kept, _ = gaussians_from_depth(rgb, depth, pose, k.fx, k.fy, k.cx, k.cy, where, 4,
+                               **shape_of(shape="surface", stretch_clearance=c))
     np.testing.assert_array_equal(kept.means, free.means)
     assert not stretched_ends(free).all()  # unbounded, some reach past the wall's end
     stretched = np.exp(kept.log_scales[:, 0]) > np.exp(kept.log_scales[:, 1]) * (1 + 1e-4)

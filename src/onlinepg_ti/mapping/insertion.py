@@ -241,14 +241,13 @@ def tilt_stretch(cos: np.ndarray, sigma: np.ndarray, cam: np.ndarray, along: np.
 
 def gaussians_from_depth(rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, fx: float, fy: float, cx: float,
                          cy: float, where: np.ndarray, stride: int,
-                         masks: Optional[np.ndarray] = None,
-                         edge_aware: bool = False, shape: str = "isotropic",
-                         stretch_clearance: float = 0.0,
-                         depth_at: str = "pixel") -> Tuple[GaussianParams, np.ndarray]:
+                         masks: Optional[np.ndarray] = None, *, edge_aware: bool, shape: str,
+                         stretch_clearance: float, depth_at: str) -> Tuple[GaussianParams, np.ndarray]:
     """New Gaussians at the stride-subsampled pixels of ``where``; returns (params, 2D mask id per Gaussian).
 
     rgb uint8 or float in [0, 1] (H, W, 3); depth metres; pose camera-to-world (OpenCV axes); ``masks`` the
-    keyframe's instance mask (0 = none) at depth resolution, so each Gaussian remembers its 2D segment.
+    keyframe's instance mask (0 = none) at depth resolution, so each Gaussian remembers its 2D segment. The
+    shape settings have no defaults here: they are ``mapping.insert_*`` (config.py), passed by the mapper.
     sigma = footprint x depth / f with a footprint of ``stride`` pixels (the pixels the Gaussian stands for);
     ``edge_aware``: no more than the pixel distance to the nearest depth edge (``depth_jumps``) or invalid
     pixel, and 1 at least, so that a Gaussian next to a depth discontinuity does not spill over onto the

@@ -262,9 +262,10 @@ class GaussianMapper:
                 holes &= rendered.alpha < self.insertion.silhouette
             where, depth = where | holes, np.where(holes, filled, depth)
         params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
-                                               self.cfg.insert_stride, masks, self.cfg.insert_edge_aware,
-                                               self.cfg.insert_shape, self.cfg.insert_stretch_clearance,
-                                               self.cfg.insert_depth)
+                                               self.cfg.insert_stride, masks, edge_aware=self.cfg.insert_edge_aware,
+                                               shape=self.cfg.insert_shape,
+                                               stretch_clearance=self.cfg.insert_stretch_clearance,
+                                               depth_at=self.cfg.insert_depth)
         self.store.append(params, keyframe=tag, mask_id=mask_id)
         self.stats.inserted += len(params)
         return len(params)
