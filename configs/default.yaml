@@ -17,30 +17,30 @@ mapping:
   alpha: 0.9            # eq. 2: L = alpha * L1(colour) + (1 - alpha) * L1(depth)
   iterations: 20        # optimisation iterations per new keyframe
   history_keyframes: 5  # past keyframes drawn at random once per new keyframe
-  batch: all            # all: each iteration = new + history keyframes, one Adam step; one: cycle through them
+  batch: all            # all: each iteration = new + history keyframes, one Adam step; one: cycle through them [one is experimental: config.EXPERIMENTAL]
   render_scale: auto    # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels);
                         # auto: 0.5 on cpu and vulkan, 1.0 on cuda (printed at start)
-  drop_mixed_depth: false  # render_scale < 1: reduced depth pixels straddling a depth edge stay out of the loss
+  drop_mixed_depth: false  # render_scale < 1: reduced depth pixels straddling a depth edge stay out of the loss [true is experimental: config.EXPERIMENTAL]
   insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
   insert_every: 0       # > 0: every n-th frame between keyframes inserts too (not the paper's)
   gap_history: false    # true: those frames are kept as views and drawn as history too (not the paper's)
   insert_silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
   insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
-  insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole
+  insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole [true is experimental: config.EXPERIMENTAL]
   insert_fill_holes: true   # Gaussians also where depth is missing, at the farthest valid depth around the hole
   insert_shape: surface     # new Gaussians flat on the plane fitted around their pixel | isotropic (SplaTAM)
   insert_stretch_clearance: 2.0  # surface: stretched along the tilt only while 2 sigmas stay clear of depth edges
-  insert_depth: pixel       # a new Gaussian at its pixel's depth (SplaTAM) | plane: where its ray meets the fitted plane
+  insert_depth: pixel       # a new Gaussian at its pixel's depth (SplaTAM) | plane: where its ray meets the fitted plane [plane is experimental: config.EXPERIMENTAL]
   prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
   prune_scale: 0.5      # ... or larger than this (metres)
-  free_space_prune: own  # ... and those the depth of their own keyframe (own) or of any view (batch) sees through
+  free_space_prune: own  # ... and those the depth of their own keyframe (own) or of any view (batch) sees through [batch is experimental: config.EXPERIMENTAL]
   visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
   occlusion_cull: true  # ... and, after the first iteration's renders, only those some pixel reached
   depth_cull: true      # each view leaves out the Gaussians wholly behind its observed depth by more than
   depth_cull_margin: 0.10      # ... max(0.10 m,
   depth_cull_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
   depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre,
-  depth_cull_max_window: 33    # ... or 17 x 17 or 33 x 33 for wider footprints (the narrowest that holds it)
+  depth_cull_max_window: 33    # ... or 17 x 17 or 33 x 33 for wider footprints (the narrowest that holds it) [other values are experimental: config.EXPERIMENTAL]
   depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
                             # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
   depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
@@ -56,10 +56,10 @@ mapping:
 raster:                 # the rasterizer (docs/rasterizer.md); auto = each arch's own; the schedules change speed only
   near: 0.01            #   metres; Gaussians nearer the camera plane are culled
   forward: auto         # auto | rows | pixels (rows on cpu, pixels elsewhere)
-  backward: auto        # auto | rows | tiles | pixels (rows on cpu, pixels elsewhere)
+  backward: auto        # auto | rows | tiles | pixels (rows on cpu, pixels elsewhere) [tiles is experimental: config.EXPERIMENTAL]
   sort: auto            # auto | ordered | heap (ordered on cpu, heap elsewhere)
   splat_depth: centre   # centre | affine: a Gaussian's depth at a pixel, its centre's z or z + slope . offset
-  bin_cull: ellipse     # ellipse | box: list a Gaussian only in bins its alpha >= 1/255 ellipse reaches, or in all its box meets
+  bin_cull: ellipse     # ellipse | box: list a Gaussian only in bins its alpha >= 1/255 ellipse reaches, or in all its box meets [box is experimental: config.EXPERIMENTAL]
 window:
   size: 12              # keyframes in the sliding window
   step: 7               # keyframes between two window moves
@@ -77,7 +77,7 @@ clustering:
   occlusion_rel: 0.02   # + 2% of its depth
   vis_stride: 4         # visibility tests on every 4th depth pixel
   min_views: 1          # V only for pairs both visible in >= this many keyframes (1 = the paper; see docs/panoptic.md)
-  overlap_visible_only: false   # eq. 4 terms only where the Cont. segment is visible from the keyframe
+  overlap_visible_only: false   # eq. 4 terms only where the Cont. segment is visible from the keyframe [true is experimental: config.EXPERIMENTAL]
 grid:
   voxel_size: 0.03      # 3 cm voxels for the spatial attribute grids
   max_depth: 6.0        # metres; farther depth pixels are not fused

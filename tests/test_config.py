@@ -189,3 +189,29 @@ def test_the_mapper_optimises_at_the_resolved_scale():
     v = m.view(0, "0", np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), np.eye(4),
                Intrinsics(60.0, 60.0, 32.0, 24.0, 64, 48))
     assert (v.camera.width, v.camera.height) == (32, 24) and v.rgb.shape[:2] == (24, 32)
+
+
+def test_experimental_settings_are_named_when_used():
+    """Every experimental entry names a real setting and a valid value; the defaults use none, and a run that
+    sets one is told what was measured of it (cli prints the lines)."""
+    from onlinepg_ti.config import _CHOICES, EXPERIMENTAL, Config, experimental_in_use, load_config
+
+    assert experimental_in_use(load_config()) == []
+    base = Config().to_dict()
+    for (sec, key, value), what in EXPERIMENTAL.items():
+        assert key in base[sec] and what
+        if value is None:
+            v = base[sec][key] + 2 if isinstance(base[sec][key], int) else None
+        else:
+            assert value != base[sec][key] and (value in _CHOICES.get((sec, key), {True, False}))
+            v = value
+        text = str(v).lower() if isinstance(v, bool) else str(v)
+        lines = experimental_in_use(load_config([], [f"{sec}.{key}={text}"]))
+        assert lines == [f"{sec}.{key}={text}: {what}"], lines
+
+
+def test_dataclass_defaults_are_the_packaged_yaml():
+    """One value per setting: the dataclasses' defaults and configs/default.yaml agree."""
+    from onlinepg_ti.config import Config, load_config
+
+    assert Config().to_dict() == load_config().to_dict()

@@ -356,6 +356,10 @@ def cmd_run(args, cfg: Config) -> int:
               file=sys.stderr)
     from .viewer import open_viewer
 
+    from .config import experimental_in_use
+
+    for line in experimental_in_use(cfg):
+        print(f"experimental setting (neither a default nor a paper ablation): {line}", file=sys.stderr)
     viewer = open_viewer(args.viewer)  # before the run: a viewer that cannot start stops nothing half-way
     prog, update = _progress("keyframes")
     with prog:

@@ -250,6 +250,43 @@ _CHOICES = {
 }
 
 
+# Settings (or values of one) that are neither a default nor a paper ablation: kept, switchable, and named
+# as experimental when a run uses them, each with what was measured of it. (section, key, value); value None:
+# any value but the default.
+EXPERIMENTAL = {
+    ("raster", "bin_cull", "box"): "every bin of a splat's box: the same images as ellipse, longer bin lists "
+                                   "(docs/rasterizer.md, bin cull)",
+    ("raster", "backward", "tiles"): "the scalar form of the rows schedule, kept as its cross-check: the same "
+                                     "gradients up to summation order (docs/rasterizer.md)",
+    ("mapping", "depth_cull_max_window", None): "the depth cull's widest box; only the default, 33, is measured "
+                                                "(docs/mapping.md, depth cull)",
+    ("mapping", "free_space_prune", "batch"): "prunes what any of a keyframe's 6 views sees through, keeping every "
+                                              "view's full-resolution depth; own is the measured default "
+                                              "(docs/mapping.md, free-space pruning)",
+    ("mapping", "insert_edge_aware", True): "left the room's keyframes about where they were (docs/mapping.md, "
+                                            "insertion)",
+    ("mapping", "insert_depth", "plane"): "the plane-fitted insertion depth, measured and not made the default "
+                                          "(docs/mapping.md)",
+    ("mapping", "drop_mixed_depth", True): "reduced depth pixels across an edge left out of the loss: it did not "
+                                           "pay (docs/mapping.md)",
+    ("mapping", "batch", "one"): "one view per iteration instead of the mean loss of all 6: another reading of "
+                                 "the paper's schedule, 6x fewer renders (docs/mapping.md)",
+    ("clustering", "overlap_visible_only", True): "eq. 4 terms only where the Cont. segment is visible: helped some "
+                                                  "scenes and hurt others (docs/panoptic.md)",
+}
+
+
+def experimental_in_use(cfg: "Config") -> list:
+    """One line per ``EXPERIMENTAL`` setting ``cfg`` uses: ``section.key=value: what was measured``."""
+    d, base = cfg.to_dict(), Config().to_dict()
+    lines = []
+    for (sec, key, value), what in EXPERIMENTAL.items():
+        v = d[sec][key]
+        if (v != base[sec][key]) if value is None else (v == value):
+            lines.append(f"{sec}.{key}={yaml.safe_dump(v, default_flow_style=True).strip().removesuffix('...').strip()}: {what}")
+    return lines
+
+
 _NUMBER_OR_AUTO = {("mapping", "render_scale")}  # a number, or "auto" (resolved when the arch is known)
 
 # mapping.render_scale = auto, per arch: the CPU and lavapipe (Vulkan here is Mesa's CPU driver) optimise at
