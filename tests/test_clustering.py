@@ -413,3 +413,19 @@ def test_view_consensus_min_views_and_visible_only_overlap():
     vis_ok = np.array([[True, True], [False, True]])
     assert np.isclose(geometry_cue(overlap, vis, seg_kf)[0, 1], 0.5 * (10 / 10 + 10 / 40))
     assert np.isclose(geometry_cue(overlap, vis, seg_kf, vis_ok)[0, 1], 0.5 * (10 / 40))  # the 10/10 term is out
+
+
+def test_local_map_releases_its_observations_after_the_last_window():
+    """The end of a run frees the window's keyframe observations (their features) before the output layer."""
+    from onlinepg_ti.config import load_config
+    from onlinepg_ti.panoptic.local_map import LocalMapStage
+
+    obs, inputs = featured_window()
+    built = []
+    stage = LocalMapStage(load_config(), on_local_map=lambda win, inst, grid: built.append(len(win)))
+    for o in obs:
+        stage.push(o)
+    stage.flush()
+    assert built and len(stage.window.items) == len(obs)
+    stage.release()
+    assert len(stage.window.items) == 0 and stage.flush() == 0.0

@@ -75,6 +75,11 @@ class LocalMapStage:
         win = self.window.flush()
         return self._build(win) if win is not None else 0.0
 
+    def release(self) -> None:
+        """Free the window's observations (their per-keyframe features) once its last window is built: the end
+        of a run, whose output layer then has their memory."""
+        self.window.items.clear()
+
     def _build(self, win: List[KeyframeObservation]) -> float:
         t0 = time.perf_counter()
         if self.gaussian_tags is not None:

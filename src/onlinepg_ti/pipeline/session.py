@@ -159,6 +159,7 @@ class Session:
         lg, rd = self.log, self.readers
         if self.local is not None:
             lg.timer.add("cluster", self.local.flush())
+            self.local.release()
             write_json(self.out_dir / "windows.json", self.local.windows)
         if rd.priors.exists and lg.n_kf and not lg.n_kf_priors:
             have = sorted(rd.priors.available_stems())[:3]
