@@ -377,6 +377,12 @@ def refine_at_discontinuities(fd, got, params64, cam, Wc, Wd, tol=1e-2, splat_de
     return refined, len(rows)
 
 
+def test_gradients_at_a_draw_that_barely_covers_the_median(arch):
+    """A seed whose first draw left the median depth on 9 pixels (vulkan): the scene is drawn again, not the
+    check dropped."""
+    test_gradients_match_finite_differences(arch, 1, "pixels", "affine", seed=250593089581629324420577037480044653578)
+
+
 @pytest.mark.parametrize("splat_depth", ["centre", "affine"])
 @pytest.mark.parametrize("schedule", ["rows", "tiles", "pixels"])
 @pytest.mark.parametrize("trial", range(2))
@@ -384,16 +390,19 @@ def test_gradients_match_finite_differences(arch, trial, schedule, splat_depth, 
     seed = np.random.SeedSequence().entropy if seed is None else seed  # fresh each run, named on failure
     rng = np.random.default_rng(seed)
     n = 10
-    means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
-    g = GaussianParams.cast(means, np.log(rng.uniform(0.05, 0.2, (n, 3))), rng.standard_normal((n, 4)),
-                            rng.uniform(-1.5, 1.5, n), rng.uniform(0, 1, (n, 3)))
     cam = small_camera(W=32, H=24)
     cam.fx = cam.fy = 30.0
-    Wc, Wd = linear_functional(rng, cam.height, cam.width)
     r = Rasterizer(RasterConfig(schedule=schedule, splat_depth=splat_depth))
-    out = r.render(g, cam, median=True)
+    for _ in range(20):  # a draw whose median depth covers too few pixels leaves its term unchecked: draw again
+        means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
+        g = GaussianParams.cast(means, np.log(rng.uniform(0.05, 0.2, (n, 3))), rng.standard_normal((n, 4)),
+                                rng.uniform(-1.5, 1.5, n), rng.uniform(0, 1, (n, 3)))
+        out = r.render(g, cam, median=True)
+        if (out.median > 0).sum() >= 10:
+            break
+    assert (out.median > 0).sum() >= 10, seed  # the median term is exercised
+    Wc, Wd = linear_functional(rng, cam.height, cam.width)
     grads = r.backward(out, Wc.astype(np.float32), *(w.astype(np.float32) for w in Wd))
-    assert (out.median > 0).sum() >= 10  # the median term is exercised (22 pixels at least over 300 seeds)
     p64 = as64(g)
     fd = fd_grads(p64, cam, Wc, Wd, splat_depth=splat_depth)
     names = ["means", "log_scales", "quats", "opacity_logits", "colors"]
