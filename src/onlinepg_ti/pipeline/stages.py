@@ -1,6 +1,7 @@
-"""The stages a run's session drives, each with ``state_dict`` / ``load_state`` (a checkpoint is the dict of
-their states): the readers (the stream and its priors), the mapper (#1 insertion, #2 optimisation), the local
-map (#3, ``panoptic.local_map.LocalMapStage``) and the global map (#4, with the output layer as its flush)."""
+"""The stages a run's session drives: the readers (the stream and its priors, stateless), and with
+``state_dict`` / ``load_state`` (a checkpoint is the dict of their states) the mapper (#1 insertion, #2
+optimisation), the local map (#3, ``panoptic.local_map.LocalMapStage``) and the global map (#4, with the output
+layer as its flush)."""
 from __future__ import annotations
 
 import logging
@@ -25,7 +26,7 @@ log = logging.getLogger("onlinepg_ti")
 
 class Readers:
     """The stream (``input.*``), its priors and text embeddings, and the keyframes: every
-    ``mapping.keyframe_every``-th frame. Frames are re-read on resume, so the state is empty."""
+    ``mapping.keyframe_every``-th frame. It has no state to checkpoint: a resumed run re-reads its frames."""
 
     def __init__(self, dataset: str, cfg: Config, out_dir: Path):
         self.cfg = cfg
@@ -87,12 +88,6 @@ class Readers:
         """A keyframe's priors as a resumed run re-observes them (already checked when first read)."""
         return self.priors.read(frame.stem, H, W) if self.priors.exists else None
 
-    def state_dict(self) -> Dict[str, np.ndarray]:
-        return {}
-
-    def load_state(self, d: Dict[str, np.ndarray]) -> None:
-        pass
-
 
 class MapperStage:
     """Stages #1 (insertion) and #2 (optimisation) of the 3DGS map (``mapping.mapper``)."""
@@ -153,9 +148,6 @@ class KeyframeViews:
         for o in win:
             self.views.setdefault(o.keyframe, KeyframeView(o.pose, o.intrinsics, o.vis_stride, o.depth_small,
                                                            o.mask_small))
-
-    def __len__(self) -> int:
-        return len(self.views)
 
     def values(self) -> List:
         return list(self.views.values())
