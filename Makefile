@@ -25,8 +25,9 @@ demo: install
 	$(BIN)/onlinepg-ti run $(SCENE) --out $(RUN) --overwrite
 	$(BIN)/onlinepg-ti eval $(RUN) --gt $(SCENE) --per-class
 
+# One worker per core, at most 4: each holds a Taichi runtime and up to ~2 GB of memory.
 test: install-extras
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --maxprocesses 4
 
 # Regenerate docs/RESULTS.md (about 4.5 h on 2 cores; tools/make_results.py lists the sections and their times).
 results: install

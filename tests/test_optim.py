@@ -105,7 +105,11 @@ def test_store_grows_and_prunes():
 
 @pytest.mark.parametrize("depth_render", ["expected", "normalized", "median"])
 def test_optimisation_converges(arch, depth_render):
-    """Fit perturbed Gaussians to a target rendered from the true ones: loss falls >= 10x in 300 steps."""
+    """Fit perturbed Gaussians to a target rendered from the true ones: loss falls >= 10x in 300 steps. Off the
+    cpu only "median", whose loss feeds every gradient input the kernels take (colour, depth, silhouette,
+    median depth): the other two run the same kernels with fewer of them, and lavapipe takes ~20 s a case."""
+    if arch != "cpu" and depth_render != "median":
+        pytest.skip("the median case runs every kernel path of this test off the cpu")
     rng = np.random.default_rng(7)
     n = 60
     cam = Camera(np.eye(4), 60.0, 60.0, 31.5, 23.5, 64, 48)

@@ -218,8 +218,9 @@ def test_render_needs_a_mapped_run(clean_small, tmp_path, capsys):
 
 
 def _cmd(scene, out, *extra):
+    # 4 keyframes: a kill after the first checkpoint leaves 1-3 of them to resume
     return [sys.executable, "-m", "onlinepg_ti", "run", str(scene), "--out", str(out), "--no-eval",
-            "--checkpoint-every", "1", *FAST, *extra]
+            "--checkpoint-every", "1", "--max-frames", "20", *FAST, *extra]
 
 
 @pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert_every=2"),
@@ -244,11 +245,11 @@ def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path, extra):
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     with np.load(out / "checkpoint.npz") as z:
         done = int(z["loop/ints"][0])
-    assert 1 <= done < 8 and not (out / "map.ply").exists()
+    assert 1 <= done < 4 and not (out / "map.ply").exists()
 
     r = subprocess.run(_cmd(clean_small, out, *extra, "--resume"), capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
-    assert f"resuming after keyframe {done} of 8" in r.stderr
+    assert f"resuming after keyframe {done} of 4" in r.stderr
     a, b = read_gaussian_ply(ref / "map.ply"), read_gaussian_ply(out / "map.ply")
     for k in ("means", "log_scales", "quats", "opacity_logits", "colors"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
@@ -257,7 +258,7 @@ def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path, extra):
         assert np.array_equal(ga[k], gb[k]), k
     ta = json.loads((ref / "timings.json").read_text())
     tb = json.loads((out / "timings.json").read_text())
-    assert ta["keyframes"] == tb["keyframes"] == 8 and len(tb["per_keyframe"]) == 8
+    assert ta["keyframes"] == tb["keyframes"] == 4 and len(tb["per_keyframe"]) == 4
     assert ta.get("gap_frames") == tb.get("gap_frames") and ta.get("gap_inserted") == tb.get("gap_inserted")
 
 
@@ -279,12 +280,14 @@ def test_resume_refuses_another_config(clean_small, tmp_path):
 @pytest.mark.skipif("vulkan" not in ARCHS, reason="Taichi arch vulkan is not available on this machine")
 def test_run_on_vulkan(clean_small, tmp_path, capsys):
     out = tmp_path / "run"
-    # one quality view each: a 640x480 render with its median and surface passes is slow on lavapipe
+    # two keyframes and one quality view each: lavapipe renders a view in about a second, so a longer stream
+    # adds minutes and no kernel the first two keyframes do not already run
     code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", "--arch", "vulkan", *FAST,
-                            "--set", "mapping.quality_views=1"], capsys)
+                            "--max-frames", 10, "--set", "mapping.quality_views=1"], capsys)
     assert code == 0, err
     q = json.loads((out / "quality.json").read_text())
     assert q["keyframes"]["views"] == 1 and q["keyframes"]["psnr"] > 18, q
+    assert json.loads((out / "timings.json").read_text())["keyframes"] == 2
 
 
 def test_run_on_real_frames(tmp_path, capsys):
