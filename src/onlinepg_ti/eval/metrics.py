@@ -6,7 +6,7 @@ A void prediction counts against its GT class (a false negative of it), as every
 """
 from __future__ import annotations
 
-from typing import Dict, List, Sequence
+from typing import Dict, Sequence
 
 import numpy as np
 

@@ -462,7 +462,7 @@ def furnish_cluttered(sc: Scene, rng, room: Room) -> None:
         dx, dy = _rot(yaw, -0.4, -0.3 + 0.17)
         upper = add_block(sc, rng, "cabinet", x + dx, y + dy, yaw, 0.78, 0.17, 0.6, z0=1.5)
         sc.touch(upper, counter)
-    shelves = _row(sc, rng, slots, "bookshelf", 3, 0.8, 0.35, float(rng.uniform(1.7, 2.0)))
+    _row(sc, rng, slots, "bookshelf", 3, 0.8, 0.35, float(rng.uniform(1.7, 2.0)))
     got = _take_any(slots, rng, 2.44)
     if got:
         w, s = got
