@@ -21,38 +21,43 @@ mapping:
   render_scale: auto    # optimise at this fraction of the input resolution (0.5 = a quarter of the pixels);
                         # auto: 0.5 on cpu and vulkan, 1.0 on cuda (printed at start)
   drop_mixed_depth: false  # render_scale < 1: reduced depth pixels straddling a depth edge stay out of the loss [true is experimental: config.EXPERIMENTAL]
-  insert_stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
-  insert_every: 0       # > 0: every n-th frame between keyframes inserts too (not the paper's)
-  gap_history: false    # true: those frames are kept as views and drawn as history too (not the paper's)
-  insert_silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
-  insert_depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
-  insert_edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole [true is experimental: config.EXPERIMENTAL]
-  insert_fill_holes: true   # Gaussians also where depth is missing, at the farthest valid depth around the hole
-  insert_shape: surface     # new Gaussians flat on the plane fitted around their pixel | isotropic (SplaTAM)
-  insert_stretch_clearance: 2.0  # surface: stretched along the tilt only while 2 sigmas stay clear of depth edges
-  insert_depth: pixel       # a new Gaussian at its pixel's depth (SplaTAM) | plane: where its ray meets the fitted plane [plane is experimental: config.EXPERIMENTAL]
-  prune_opacity: 0.005  # after each keyframe's optimisation, remove Gaussians more transparent than this
-  prune_scale: 0.5      # ... or larger than this (metres)
-  free_space_prune: own  # ... and those the depth of their own keyframe (own) or of any view (batch) sees through [batch is experimental: config.EXPERIMENTAL]
-  visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
-  occlusion_cull: true  # ... and, after the first iteration's renders, only those some pixel reached
-  depth_cull: true      # each view leaves out the Gaussians wholly behind its observed depth by more than
-  depth_cull_margin: 0.10      # ... max(0.10 m,
-  depth_cull_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
-  depth_cull_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre,
-  depth_cull_max_window: 33    # ... or 17 x 17 or 33 x 33 for wider footprints (the narrowest that holds it) [other values are experimental: config.EXPERIMENTAL]
-  depth_render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
-                            # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
-  depth_alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
-  depth_eval: surface    # the depth the map outputs (quality.json's depth_l1_cm, render's PNG): as above, or surface,
-  depth_surface_band: 0.10      # ... the mean depth of the Gaussians within max(0.10 m,
-  depth_surface_band_rel: 0.05  # ... 5 % of it) of the median depth
+  gap_history: false    # true (insert.every > 0): the frames that insert are kept as views and drawn as history (not the paper's)
   quality_views: 10     # keyframes and non-keyframes rendered at full resolution into quality.json
-  lr_position: 0.00015
-  lr_opacity: 0.05
-  lr_scale: 0.001
-  lr_color: 0.001
-  lr_rotation: 0.01
+  insert:               # where a keyframe adds Gaussians (mapping/insertion.py)
+    stride: 4      # new Gaussians at every 4th depth pixel the map does not explain
+    every: 0       # > 0: every n-th frame between keyframes inserts too (not the paper's)
+    silhouette: 0.5    # SplaTAM: a pixel is unexplained where the silhouette is below this ...
+    depth_error: 50.0  # ... or the observed surface is in front by > 50 x the median depth error
+    edge_aware: false  # true: footprints no wider than the distance to the nearest depth edge or hole [true is experimental: config.EXPERIMENTAL]
+    fill_holes: true   # Gaussians also where depth is missing, at the farthest valid depth around the hole
+    shape: surface     # new Gaussians flat on the plane fitted around their pixel | isotropic (SplaTAM)
+    stretch_clearance: 2.0  # surface: stretched along the tilt only while 2 sigmas stay clear of depth edges
+    depth: pixel       # a new Gaussian at its pixel's depth (SplaTAM) | plane: where its ray meets the fitted plane [plane is experimental: config.EXPERIMENTAL]
+  cull:                 # which Gaussians a keyframe's iterations render and step
+    visible_only: true    # optimise only the Gaussians touching one of the keyframe's 6 views (selective Adam)
+    occlusion: true  # ... and, after the first iteration's renders, only those some pixel reached
+    depth: true      # each view leaves out the Gaussians wholly behind its observed depth by more than
+    depth_margin: 0.10      # ... max(0.10 m,
+    depth_margin_rel: 0.05  # ... 5 % of the depth), the depth being the farthest in a
+    depth_window: 9         # ... 9 x 9 pixel box (optimisation resolution) around the Gaussian's centre,
+    depth_max_window: 33    # ... or 17 x 17 or 33 x 33 for wider footprints (the narrowest that holds it) [other values are experimental: config.EXPERIMENTAL]
+  prune:                # after each keyframe's optimisation, remove the Gaussians
+    opacity: 0.005        # ... more transparent than this
+    scale: 0.5            # ... or larger than this (metres)
+    free_space: own       # ... and those the depth of their own keyframe (own) or of any view (batch) sees through [batch is experimental: config.EXPERIMENTAL]
+  depth:                # the depth the loss compares and the depth the map outputs
+    render: normalized  # eq. 2's depth: normalized (sum w_i z_i / max(silhouette, floor), 2DGS) | expected
+                        # (sum w_i z_i, SplaTAM) | median (the depth where T crosses 0.5)
+    alpha_floor: 0.5  # normalized: the silhouette below which the division stops growing
+    eval: surface    # the depth the map outputs (quality.json's depth_l1_cm, render's PNG): as above, or surface,
+    surface_band: 0.10      # ... the mean depth of the Gaussians within max(0.10 m,
+    surface_band_rel: 0.05  # ... 5 % of it) of the median depth
+  lr:                   # Adam (the paper's, from SplaTAM)
+    position: 0.00015
+    opacity: 0.05
+    scale: 0.001
+    color: 0.001
+    rotation: 0.01
 raster:                 # the rasterizer (docs/rasterizer.md); auto = each arch's own; the schedules change speed only
   near: 0.01            #   metres; Gaussians nearer the camera plane are culled
   forward: auto         # auto | rows | pixels (rows on cpu, pixels elsewhere)

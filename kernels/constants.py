@@ -24,7 +24,7 @@ MEDIAN_T = 0.5
 SPLAT_DEPTHS = ("centre", "affine")
 # The surface depth of a pixel (``surface_depth_band``): the weighted mean depth of the Gaussians it composites
 # within max(SURFACE_BAND, SURFACE_BAND_REL x the median depth) of its median depth, the surface the median
-# found (the defaults of mapping.depth_surface_band and _rel; the same numbers as the depth cull's margin).
+# found (the defaults of mapping.depth.surface_band and _rel; the same numbers as the depth cull's margin).
 SURFACE_BAND = 0.10
 SURFACE_BAND_REL = 0.05
 # Which bins list a Gaussian (RasterConfig.bin_cull): "box", every bin its alpha >= 1/255 box meets, or

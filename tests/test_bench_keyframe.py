@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 
 from fixtures import run_cli
-from onlinepg_ti.bench_keyframe import _cut_to_views, bench_keyframe, expected_pairs_per_view, probe_numbers
+from onlinepg_ti.bench.keyframe import _cut_to_views, bench_keyframe, expected_pairs_per_view, probe_numbers
 from onlinepg_ti.config import load_config
 from onlinepg_ti.mapping.gaussians import GaussianStore
 from onlinepg_ti.raster.rasterizer import GaussianParams
 from test_mapping import behind_the_wall, small_mapper
 
-TINY = ["mapping.keyframe_every=8", "mapping.iterations=2", "mapping.render_scale=0.25", "mapping.insert_stride=8",
+TINY = ["mapping.keyframe_every=8", "mapping.iterations=2", "mapping.render_scale=0.25", "mapping.insert.stride=8",
         "mapping.history_keyframes=2", "mapping.quality_views=0"]
 
 
@@ -128,7 +128,7 @@ def test_view_load_counts_what_sits_behind_the_view_s_surface():
     """A half-transparent wall with Gaussians behind it: with the depth cull off they are composited through
     the wall and counted as hidden (pairs included), with it on they are left out; Gaussians added in front
     of the wall count as load, not as hidden."""
-    from onlinepg_ti.bench_keyframe import view_load
+    from onlinepg_ti.bench.keyframe import view_load
 
     rng = np.random.default_rng()
     m, *_ = small_mapper(rng, iterations=3)
@@ -141,11 +141,11 @@ def test_view_load_counts_what_sits_behind_the_view_s_surface():
 
     k = 30
     m.store.append(behind_the_wall(rng, k))
-    m.cfg.depth_cull = False
+    m.cfg.cull.depth = False
     seen = view_load(m, view)
     assert seen["kept"] == n_wall + k and seen["hidden"] == k and seen["hidden_walked"] == k
     assert 0 < seen["hidden_pairs"] == seen["pairs"] - base["pairs"]
-    m.cfg.depth_cull = True
+    m.cfg.cull.depth = True
     culled = view_load(m, view)
     assert culled["kept"] == n_wall and culled["hidden"] == 0 and culled["pairs"] == base["pairs"]
     # one in front of the wall, its centre 3 px left of the image, its footprint reaching in: off the image

@@ -5,7 +5,7 @@ import json
 
 from fixtures import run_cli
 
-TINY = ["--set", "mapping.keyframe_every=10", "--set", "mapping.iterations=2", "--set", "mapping.insert_stride=8",
+TINY = ["--set", "mapping.keyframe_every=10", "--set", "mapping.iterations=2", "--set", "mapping.insert.stride=8",
         "--set", "mapping.quality_views=1"]
 
 

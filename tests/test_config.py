@@ -13,9 +13,9 @@ def test_defaults_are_the_papers_settings():
     assert cfg.mapping.alpha == pytest.approx(0.9)
     assert cfg.clustering.lambda1 == pytest.approx(1.5) and cfg.clustering.lambda2 == pytest.approx(0.8)
     m = cfg.mapping
-    assert (m.lr_position, m.lr_opacity, m.lr_scale, m.lr_color, m.lr_rotation) == (0.00015, 0.05, 0.001, 0.001, 0.01)
+    assert (m.lr.position, m.lr.opacity, m.lr.scale, m.lr.color, m.lr.rotation) == (0.00015, 0.05, 0.001, 0.001, 0.01)
     assert m.iterations == 20 and m.history_keyframes == 5
-    assert m.insert_every == 0 and not m.gap_history  # keyframes alone insert and are optimised on
+    assert m.insert.every == 0 and not m.gap_history  # keyframes alone insert and are optimised on
     assert cfg.runtime.arch == "cpu"
 
 
@@ -39,15 +39,18 @@ def test_packaged_configs_resolve_by_name():
     ("runtime.arch=tpu", "must be one of"),
     ("grid.voxel_size=-1", "voxel_size must be > 0"),
     ("raster.backward=bins", "must be one of"),
-    ("mapping.insert_shape=sphere", "insert_shape must be one of"),
-    ("mapping.insert_stretch_clearance=-1", "insert_stretch_clearance must be >= 0"),
-    ("mapping.insert_every=-1", "insert_every must be >= 0"),
-    ("mapping.gap_history=true", "gap_history needs mapping.insert_every > 0"),
+    ("mapping.insert.shape=sphere", "mapping.insert.shape must be one of surface, isotropic"),
+    ("mapping.insert.stretch_clearance=-1", "mapping.insert.stretch_clearance must be >= 0"),
+    ("mapping.insert.every=-1", "mapping.insert.every must be >= 0"),
+    ("mapping.insert=3", "section 'mapping.insert' must be a mapping"),
+    ("mapping.insert.strid=3", "unknown key mapping.insert.strid"),
+    ("mapping.render_scale=big", "must be auto or a number"),
+    ("mapping.gap_history=true", "gap_history needs mapping.insert.every > 0"),
     ("raster.near=0", "raster.near must be > 0"),
     ("raster.splat_depth=plane", "must be one of"),
     ("raster.bin_cull=circle", "must be one of"),
-    ("mapping.depth_render=surface", "must be one of"),  # an output reading only: it has no backward
-    ("mapping.depth_surface_band=-0.1", "depth_surface_band and depth_surface_band_rel must be >= 0"),
+    ("mapping.depth.render=surface", "must be one of"),  # an output reading only: it has no backward
+    ("mapping.depth.surface_band=-0.1", "mapping.depth.surface_band and surface_band_rel must be >= 0"),
     ("novalue", "expected key=value"),
 ])
 def test_bad_overrides_are_clear(bad, words):
@@ -64,6 +67,60 @@ def test_parse_override_types():
     assert parse_override("a.b=0.5") == {"a": {"b": 0.5}}
     assert parse_override("a.b=true") == {"a": {"b": True}}
     assert parse_override("a.b=[1, 2]") == {"a": {"b": [1, 2]}}
+    assert parse_override("a.b.c=2") == {"a": {"b": {"c": 2}}}
+
+
+def test_nested_sections_read_from_yaml_and_set():
+    """``mapping.insert`` and its siblings are sections: set from a YAML file's nested mapping or ``--set
+    a.b.c=v``, the later source winning, and dumped nested."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "c.yaml"
+        f.write_text("mapping:\n  insert:\n    stride: 3\n    shape: isotropic\n  cull:\n    depth: false\n")
+        cfg = load_config([str(f)], ["mapping.insert.stride=6"])
+    assert (cfg.mapping.insert.stride, cfg.mapping.insert.shape, cfg.mapping.cull.depth) == (6, "isotropic", False)
+    assert cfg.mapping.cull.occlusion and cfg.mapping.insert.every == 0  # the rest keep their defaults
+    assert cfg.to_dict()["mapping"]["insert"]["stride"] == 6
+
+
+def test_the_flat_names_before_nesting_still_read(tmp_path):
+    """A config file or a run's config.yaml written with the flat mapping names (``insert_stride``,
+    ``depth_cull``, ``lr_position``, ...) reads into the nested places; giving both names in one file is an error."""
+    from onlinepg_ti.config import RENAMED, Config, flatten, load_run_config
+
+    new_paths = set(flatten(Config().to_dict()))
+    assert set(RENAMED.values()) <= new_paths and not set(RENAMED) & new_paths
+    old = {"mapping": {"insert_stride": 3, "depth_cull": False, "lr_position": 0.0003, "free_space_prune": "none",
+                       "keyframe_every": 10}}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({**old, "run": {"dataset": "x"}}))
+    cfg, extra = load_run_config(tmp_path / "config.yaml")
+    m = cfg.mapping
+    assert (m.insert.stride, m.cull.depth, m.lr.position, m.prune.free_space, m.keyframe_every) == (3, False, 0.0003,
+                                                                                                   "none", 10)
+    assert extra == {"dataset": "x"}
+    assert load_config([], ["mapping.depth_eval=median"]).mapping.depth.eval == "median"
+    (tmp_path / "both.yaml").write_text("mapping:\n  insert_stride: 3\n  insert:\n    stride: 4\n")
+    with pytest.raises(ConfigError, match="same setting"):
+        load_config([str(tmp_path / "both.yaml")])
+
+
+def test_choices_come_from_the_types():
+    """Validation and the CLI's choices read one list per setting, its Literal type."""
+    from onlinepg_ti.cli import build_parser
+    from onlinepg_ti.config import choices
+
+    assert choices("runtime.arch") == ("cpu", "cuda", "vulkan", "auto")
+    assert choices("mapping.depth.eval") == ("normalized", "expected", "median", "surface")
+    assert choices("mapping.render_scale") is None and choices("grid.voxel_size") is None  # numbers
+    with pytest.raises(KeyError):
+        choices("mapping.insert_stride")
+    run = build_parser()._subparsers._group_actions[0].choices["run"]
+    arch = next(a for a in run._actions if "--arch" in a.option_strings)
+    assert tuple(arch.choices) == choices("runtime.arch")
+    for value in choices("raster.backward"):
+        assert load_config([], [f"raster.backward={value}"]).raster.backward == value
 
 
 def test_dump_roundtrip(tmp_path):
@@ -194,20 +251,20 @@ def test_the_mapper_optimises_at_the_resolved_scale():
 def test_experimental_settings_are_named_when_used():
     """Every experimental entry names a real setting and a valid value; the defaults use none, and a run that
     sets one is told what was measured of it (cli prints the lines)."""
-    from onlinepg_ti.config import _CHOICES, EXPERIMENTAL, Config, experimental_in_use, load_config
+    from onlinepg_ti.config import EXPERIMENTAL, Config, choices, experimental_in_use, flatten, load_config
 
     assert experimental_in_use(load_config()) == []
-    base = Config().to_dict()
-    for (sec, key, value), what in EXPERIMENTAL.items():
-        assert key in base[sec] and what
+    base = flatten(Config().to_dict())
+    for (path, value), what in EXPERIMENTAL.items():
+        assert path in base and what
         if value is None:
-            v = base[sec][key] + 2 if isinstance(base[sec][key], int) else None
+            v = base[path] + 2 if isinstance(base[path], int) else None
         else:
-            assert value != base[sec][key] and (value in _CHOICES.get((sec, key), {True, False}))
+            assert value != base[path] and (value in (choices(path) or (True, False)))
             v = value
         text = str(v).lower() if isinstance(v, bool) else str(v)
-        lines = experimental_in_use(load_config([], [f"{sec}.{key}={text}"]))
-        assert lines == [f"{sec}.{key}={text}: {what}"], lines
+        lines = experimental_in_use(load_config([], [f"{path}={text}"]))
+        assert lines == [f"{path}={text}: {what}"], lines
 
 
 def test_dataclass_defaults_are_the_packaged_yaml():

@@ -26,8 +26,7 @@ LAYERS = [
     ("pipeline", ["onlinepg_ti.pipeline"]),
     # numpy oracles: for the tests and the benchmarks only, so nothing of the library may import them
     ("reference", ["onlinepg_ti.reference"]),
-    ("app", ["onlinepg_ti.cli", "onlinepg_ti.__main__", "onlinepg_ti.batch", "onlinepg_ti.bench",
-             "onlinepg_ti.bench_keyframe", "onlinepg_ti.bench_run", "onlinepg_ti.bench_scene"]),
+    ("app", ["onlinepg_ti.cli", "onlinepg_ti.__main__", "onlinepg_ti.batch", "onlinepg_ti.bench"]),
 ]
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from onlinepg_ti.config import MappingConfig
+from onlinepg_ti.config import MappingConfig, updated
 from onlinepg_ti.io.frame import Intrinsics
 from onlinepg_ti.mapping.insertion import InsertionConfig, gaussians_from_depth, unexplained_pixels
 from onlinepg_ti.mapping.mapper import GaussianMapper, resize_rgbd, scaled_camera
@@ -328,7 +328,7 @@ def test_fill_holes_inserts_a_backdrop_where_depth_is_missing():
     depth[16:32, 20:44] = 0
     counts = {}
     for fill in (False, True):
-        m = GaussianMapper(MappingConfig(iterations=0, insert_fill_holes=fill))
+        m = GaussianMapper(updated(MappingConfig(), {"iterations": 0, "insert.fill_holes": fill}))
         counts[fill] = m.add_keyframe(0, "0", rgb, depth, pose, K)
         assert (m.keyframes[0].depth == 0).any()
         R, t = pose[:3, :3].T, -pose[:3, :3].T @ pose[:3, 3]
@@ -417,14 +417,14 @@ def test_history_draw_is_reproducible_and_valid():
 
 def test_gap_history_draws_from_the_keyframes_and_the_gap_views_read_before():
     paper = GaussianMapper(MappingConfig(), seed=3)
-    m = GaussianMapper(MappingConfig(insert_every=4, gap_history=True), seed=3)
+    m = GaussianMapper(updated(MappingConfig(), {"insert.every": 4, "gap_history": True}), seed=3)
     m.gap_after = [1] * 4 + [2] * 4 + [3] * 4  # four gap views read after each of keyframes 0, 1 and 2
     for k in range(8):
         h = m.history_for(k)
         n_gap = sum(a <= k for a in m.gap_after)
         assert len(h) == min(5, k + n_gap) and len(set(h)) == len(h)
         assert all(0 <= i < k or 0 < -i <= n_gap for i in h), (k, h)
-        same = GaussianMapper(MappingConfig(insert_every=4, gap_history=True), seed=3)
+        same = GaussianMapper(updated(MappingConfig(), {"insert.every": 4, "gap_history": True}), seed=3)
         same.gap_after = list(m.gap_after)
         assert h == same.history_for(k)  # reproducible: a resumed run draws the same
     draws = [m.history_for(k) for k in range(1, 30)]
@@ -441,7 +441,7 @@ def test_gap_history_optimises_what_only_a_gap_frame_saw(arch):
     rng = np.random.default_rng()
     moved = None
     for gap_history in (False, True):
-        m, rgb, depth, pose = small_mapper(rng, iterations=10, insert_every=4, gap_history=gap_history)
+        m, rgb, depth, pose = small_mapper(rng, iterations=10, **{"insert.every": 4, "gap_history": gap_history})
         m.optimize()
         moved = pose.copy()
         moved[:3, 3] += pose[:3, 0] * 0.5
@@ -470,8 +470,9 @@ def test_gap_history_optimises_what_only_a_gap_frame_saw(arch):
             assert m.gap_read == [3]  # read, though no view of it is kept
 
 
-def small_mapper(rng, **kw):
-    cfg = MappingConfig(iterations=kw.pop("iterations", 30), insert_stride=2, **kw)
+def small_mapper(rng, iterations=30, **settings):
+    """A mapper of one wall keyframe; ``settings`` by their dotted names in ``mapping`` ("cull.depth": False)."""
+    cfg = updated(MappingConfig(), {"iterations": iterations, "insert.stride": 2, **settings})
     m = GaussianMapper(cfg)
     rgb, depth, pose = wall_frame(rng)
     m.add_keyframe(0, "0", rgb, depth, pose, K)
@@ -605,15 +606,15 @@ def test_visible_only_leaves_unseen_gaussians_and_their_moments_alone():
     assert not np.array_equal(after["p/means"][:n_seen], before["p/means"][:n_seen])  # seen: optimised
     assert after["step_count"] == before["step_count"] + 5
     # the dense schedule (no culling at all) moves the unseen ones by their moments
-    m.cfg.visible_only = m.cfg.occlusion_cull = False
+    m.cfg.cull.visible_only = m.cfg.cull.occlusion = False
     m.store.restore(before)
     m.optimize()
     assert not np.array_equal(m.store.params().means[n_seen:], before["p/means"][n_seen:])
 
 
-@pytest.mark.parametrize("flag", ["visible_only", "occlusion_cull", "depth_cull"])
+@pytest.mark.parametrize("flag", ["cull.visible_only", "cull.occlusion", "cull.depth"])
 def test_culling_changes_nothing_when_everything_is_seen_and_reached(flag):
-    """visible_only, occlusion_cull and depth_cull drop only Gaussians outside or behind the views: on a wall
+    """mapping.cull's visible_only, occlusion and depth drop only Gaussians outside or behind the views: on a wall
     the one view sees whole, the map is the dense schedule's, bit for bit."""
     seed = int(np.random.default_rng().integers(1 << 30))
     stores = []
@@ -637,7 +638,7 @@ def test_each_view_renders_only_the_gaussians_touching_it(arch):
     stores, rendered = [], []
     for per_view in (True, False):
         rng = np.random.default_rng(seed)
-        m, rgb, depth, pose = small_mapper(rng, iterations=4, depth_cull=False)
+        m, rgb, depth, pose = small_mapper(rng, iterations=4, **{"cull.depth": False})
         m.optimize()
         for k, (eye, at) in enumerate([((0.6, -1.0, 1.2), (0.6, 0.0, 1.2)), ((0.0, -2.0, 1.0), (0.0, -4.0, 1.0))]):
             cam = Camera.from_intrinsics(look_at(np.array(eye), np.array(at)), K)
@@ -756,7 +757,7 @@ def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():
     they are dropped, so their parameters and stale Adam moments stay as they were; without the cull the
     moments move them."""
     rng = np.random.default_rng()
-    m, rgb, depth, pose = small_mapper(rng, iterations=5, depth_cull=False)  # the depth cull would drop them first
+    m, rgb, depth, pose = small_mapper(rng, iterations=5, **{"cull.depth": False})  # the depth cull would drop them first
     m.optimize()
     n_wall = len(m)
     m.store._p["opacity_logits"][:n_wall] = 8.0  # opaque: every pixel saturates on the wall
@@ -777,7 +778,7 @@ def test_occlusion_cull_leaves_hidden_gaussians_and_their_moments_alone():
         if key.startswith(("p/", "m/", "v/")):
             assert np.array_equal(after[key][n_wall:], before[key][n_wall:]), key
     assert not np.array_equal(after["p/means"][:n_wall], before["p/means"][:n_wall])
-    m.cfg.occlusion_cull = False
+    m.cfg.cull.occlusion = False
     m.store.restore(before)
     m.optimize()
     assert m.stats.optimised == n_wall + k
@@ -808,8 +809,7 @@ def optimise_from(m, state, **settings):
     import copy
 
     m.store.restore(state)
-    for key, value in settings.items():
-        setattr(m.cfg, key, value)
+    m.cfg = updated(m.cfg, settings)
     m.optimize()
     return copy.deepcopy(m.stats), m.store.state_dict()
 
@@ -821,7 +821,7 @@ def test_occlusion_cull_renders_each_view_with_what_it_reached():
     from onlinepg_ti.mapping.mapper import KeyframeView
 
     rng = np.random.default_rng()
-    m, rgb, depth, pose = small_mapper(rng, iterations=5, depth_cull=False)  # the occlusion cull alone
+    m, rgb, depth, pose = small_mapper(rng, iterations=5, **{"cull.depth": False})  # the occlusion cull alone
     m.optimize()
     n_wall = len(m)
     m.store._p["opacity_logits"][:n_wall] = 8.0
@@ -835,7 +835,7 @@ def test_occlusion_cull_renders_each_view_with_what_it_reached():
     col_b, d_b = rgb / 255.0, np.full((K.height, K.width), 1.9, np.float32)
     m.keyframes.append(KeyframeView(1, "1", col_b.astype(np.float32), d_b, back))
     before = m.store.state_dict()
-    (off, s_off), (on, s_on) = (optimise_from(m, before, occlusion_cull=c) for c in (False, True))
+    (off, s_off), (on, s_on) = (optimise_from(m, before, **{"cull.occlusion": c}) for c in (False, True))
     t_off, o_off, p_off, means_off = off.touching, off.optimised, off.pairs_per_render, s_off["p/means"]
     t_on, o_on, p_on, means_on = on.touching, on.optimised, on.pairs_per_render, s_on["p/means"]
     assert t_on == t_off == n_wall + k and o_off == n_wall + k
@@ -1022,7 +1022,7 @@ def test_depth_cull_leaves_gaussians_behind_the_observed_surface_alone():
     before = m.store.state_dict()
     runs = {}
     for on in (True, False):
-        st, state = optimise_from(m, before, depth_cull=on)
+        st, state = optimise_from(m, before, **{"cull.depth": on})
         runs[on] = (st.behind, st.optimised, st.pairs_per_render, state)
     behind, optimised, pairs, after = runs[True]
     assert behind == k and optimised <= n_wall
@@ -1080,7 +1080,7 @@ def test_free_space_prune_removes_a_fringe_past_a_depth_edge(mode):
     are not, and neither is the wall. ``own`` tests a Gaussian only in the keyframe that inserted it (the
     fringe: keyframe 0; a copy tagged with keyframe 5, not among the views, stays); ``none`` removes nothing."""
     rng = np.random.default_rng()
-    m, rgb, depth, pose = small_mapper(rng, iterations=0, free_space_prune=mode)
+    m, rgb, depth, pose = small_mapper(rng, iterations=0, **{"prune.free_space": mode})
     depth = depth.copy()
     depth[:, 40:] = 6.0  # the keyframe sees past the wall from column 40 on
     m.keyframes[0] = m.view(0, "0", rgb, depth, pose, K)
@@ -1119,7 +1119,7 @@ def test_free_space_prune_resumes_to_the_same_map():
     far[:, 40:] = 6.0  # keyframe 1 sees past the wall's right part: keyframe 0's Gaussians there go
     shifted = look_at(np.array([0.2, -2.0, 1.0]), np.array([0.2, 0.0, 1.0]))
     frames = [(rgb, depth, pose), (rgb, far, pose), (rgb, far, shifted)]
-    cfg = lambda: MappingConfig(iterations=2, insert_stride=4, free_space_prune="batch")
+    cfg = lambda: updated(MappingConfig(), {"iterations": 2, "insert.stride": 4, "prune.free_space": "batch"})
     a = GaussianMapper(cfg(), seed=3)
     for k, (c, d, p) in enumerate(frames):
         a.add_keyframe(k, str(k), c, d, p, K)

@@ -72,7 +72,7 @@ def test_paper_learning_rates():
     assert (c.lr_means, c.lr_opacity_logits, c.lr_log_scales, c.lr_colors, c.lr_quats) == (0.00015, 0.05, 0.001, 0.001, 0.01)
     from onlinepg_ti.config import load_config
 
-    m = load_config([], ["mapping.lr_position=0.0003"]).mapping
+    m = load_config([], ["mapping.lr.position=0.0003"]).mapping
     assert AdamConfig.from_mapping(m).lr_means == 0.0003 and AdamConfig.from_mapping(m).lr_quats == 0.01
 
 

@@ -53,7 +53,7 @@ def assert_images_close(got, want, atol, scale=1.0):
 def anisotropic_room(n, width, height, seed, rng):
     """The benchmark room's Gaussians, made anisotropic and rotated so every gradient group is exercised
     (isotropic Gaussians have no quaternion gradient)."""
-    from onlinepg_ti.bench_scene import room_gaussians
+    from onlinepg_ti.bench.scene import room_gaussians
 
     g, cam = room_gaussians(n, width, height, seed=seed)
     g.log_scales += rng.uniform(-0.5, 0.5, g.log_scales.shape).astype(np.float32)
@@ -769,7 +769,7 @@ def test_cpu_and_other_archs_give_the_same_images():
     """cpu against every other arch present (vulkan here, cuda where it exists): images within 1e-4."""
     from conftest import ARCHS
     from onlinepg_ti import backend
-    from onlinepg_ti.bench_scene import room_gaussians
+    from onlinepg_ti.bench.scene import room_gaussians
     from onlinepg_ti.raster.rasterizer import loss_and_backward
 
     others = [a for a in ARCHS if a != "cpu"]

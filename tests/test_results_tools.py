@@ -142,7 +142,7 @@ def _timings(fps, gaussians, optimize_s, rss=1000.0):
 def test_bench_run_summary_over_rounds():
     """Three rounds of one side: FPS median and range, stage medians, the largest peak RSS, and ns per pair =
     optimise time over the pairs every keyframe's renders composited (20 x 1000 + 120 x 500 = 80,000)."""
-    from onlinepg_ti.bench_run import summarise
+    from onlinepg_ti.bench.run import summarise
 
     runs = [{"timings": _timings(f, 90874, o, r), "quality": {"q": i}, "metrics": {"mIoU": 1.0}}
             for i, (f, o, r) in enumerate([(1.6, 8e-5, 900.0), (2.6, 8e-5, 1100.0), (2.1, 1.6e-4, 1000.0)])]
@@ -159,7 +159,7 @@ def test_bench_run_summary_over_rounds():
 def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatch, tmp_path):
     """The section's calls and prose, with bench run replaced by recorded sides."""
     import make_results as mr
-    import onlinepg_ti.bench_run as br
+    import onlinepg_ti.bench.run as br
 
     calls = []
 

@@ -42,7 +42,7 @@ def test_run_writes_the_gaussian_map_and_quality(clean_small, tmp_path, capsys):
     assert q["keyframes"]["views"] == 3 and q["non_keyframes"]["views"] == 3
     # even this short schedule at a quarter resolution reproduces the views it mapped
     assert q["keyframes"]["psnr"] > 18 and q["keyframes"]["depth_l1_cm"] < 10, q
-    # the headline depth L1 reads the depth the map outputs (mapping.depth_eval, default surface); every
+    # the headline depth L1 reads the depth the map outputs (mapping.depth.eval, default surface); every
     # reading is there, and neither the median nor the surface depth blends across depth edges as the
     # normalized reading does
     assert q["keyframes"]["depth_l1_cm"] == q["keyframes"]["depth_l1_cm_surface"]
@@ -115,7 +115,7 @@ def test_gap_frames_and_the_held_out_quality_view():
 
 def test_gap_frames_insert_and_the_non_keyframe_views_stay_unread(clean_small, tmp_path, capsys):
     out = tmp_path / "gap"
-    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", *FAST, "--set", "mapping.insert_every=2"],
+    code, _, err = run_cli(["run", clean_small, "--out", out, "--no-eval", *FAST, "--set", "mapping.insert.every=2"],
                            capsys)
     assert code == 0, err
     t = json.loads((out / "timings.json").read_text())
@@ -143,7 +143,7 @@ def test_read_seen_takes_the_gap_views_gap_history_kept(clean_small):
     from onlinepg_ti.mapping.mapper import GaussianMapper
     from onlinepg_ti.pipeline import gap_frames, map_quality
 
-    cfg = load_config([], [s for s in FAST if s != "--set"] + ["mapping.insert_every=2", "mapping.gap_history=true"])
+    cfg = load_config([], [s for s in FAST if s != "--set"] + ["mapping.insert.every=2", "mapping.gap_history=true"])
     seq = open_sequence(clean_small)
     m = GaussianMapper(cfg.mapping)
     for k in range(0, 20, 5):  # the run's schedule: a keyframe, then the frames after it that insert
@@ -223,8 +223,8 @@ def _cmd(scene, out, *extra):
             "--checkpoint-every", "1", "--max-frames", "20", *FAST, *extra]
 
 
-@pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert_every=2"),
-                                   ("--set", "mapping.insert_every=2", "--set", "mapping.gap_history=true")],
+@pytest.mark.parametrize("extra", [(), ("--set", "mapping.insert.every=2"),
+                                   ("--set", "mapping.insert.every=2", "--set", "mapping.gap_history=true")],
                          ids=["keyframes", "gap-frames", "gap-history"])
 def test_resume_after_kill_ends_with_the_same_map(clean_small, tmp_path, extra):
     from onlinepg_ti.io.gaussian_ply import read_gaussian_ply

@@ -5,7 +5,7 @@
 
 On the quality views of RUN (quality.json), away from depth edges of the noise-free depth (ray cast again
 from the scene's generator; ``depth_edges`` of tools/make_results.py), the map's depth as it outputs it
-(``mapping.depth_eval``, median) against the noise-free depth and against the observed one, with the
+(``mapping.depth.eval``, median) against the noise-free depth and against the observed one, with the
 sensor's own noise (observed - noise-free) beside it, binned by the noise-free depth (0.5 m bins) and by
 the cosine between the surface normal and the ray (fitted to the noise-free depth, ``surface_frames``).
 *share of L1* = that bin's part of the view's depth L1 against the observed depth (cm).
@@ -75,8 +75,8 @@ def main() -> int:
         clean = raycast(f.pose, f.intrinsics, prims)[0]
         valid = f.depth > 0
         out = ras.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True,
-                         surface=(mcfg.depth_surface_band, mcfg.depth_surface_band_rel))
-        d = rendered_depth(out, mcfg.depth_eval, mcfg.depth_alpha_floor)
+                         surface=(mcfg.depth.surface_band, mcfg.depth.surface_band_rel))
+        d = rendered_depth(out, mcfg.depth.eval, mcfg.depth.alpha_floor)
         flat = valid & ~depth_edges(clean)
         pixels += valid.sum()
         z_all.append(clean[flat])

@@ -131,7 +131,7 @@ def real_data_section(work: Path) -> tuple:
 def raster_section(work: Path) -> tuple:
     """The rasterizer benchmark of issue 3: the same command a user runs, ``onlinepg-ti bench raster``."""
     from onlinepg_ti import backend
-    from onlinepg_ti.bench import bench_raster
+    from onlinepg_ti.bench.raster import bench_raster
 
     archs = [a for a in backend.available() if a in ("cpu", "vulkan", "cuda")]
     rows = bench_raster(archs, [(640, 480), (320, 240)], [10000, 100000, 300000], repeat=3, numpy_repeat=1)
@@ -261,8 +261,8 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
     if splat_depth is not None:
         run_cfg.raster.splat_depth = splat_depth
     ras = Rasterizer(RasterConfig.from_settings(run_cfg.raster))  # the run's splat depth (or the one asked)
-    floor_of = run_cfg.mapping.depth_alpha_floor
-    band = (run_cfg.mapping.depth_surface_band, run_cfg.mapping.depth_surface_band_rel)
+    floor_of = run_cfg.mapping.depth.alpha_floor
+    band = (run_cfg.mapping.depth.surface_band, run_cfg.mapping.depth.surface_band_rel)
     out = {}
     for view in ("keyframes", "non_keyframes"):
         acc = {mode: {k: [] for k in ("obs", "err", "edge", "flat", "signed", "tz")} for mode in readings}
@@ -348,18 +348,18 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     rows["room_box_cull"] = _mapping_run(room, work / "runs" / "mapping_room_box_cull", "--set", "raster.bin_cull=box")
     # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
     rows["room_expected"] = _mapping_run(room, work / "runs" / "mapping_room_expected", "--set",
-                                         "mapping.depth_render=expected")
+                                         "mapping.depth.render=expected")
     # and the median depth the map outputs, as the loss's depth too
     rows["room_median_loss"] = _mapping_run(room, work / "runs" / "mapping_room_median_loss", "--set",
-                                            "mapping.depth_render=median")
+                                            "mapping.depth.render=median")
     rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
-                                           "mapping.insert_edge_aware=true")
+                                           "mapping.insert.edge_aware=true")
     # the issue's (and SplaTAM's) isotropic new Gaussians, against the default's surface-aligned ones
     rows["room_isotropic"] = _mapping_run(room, work / "runs" / "mapping_room_isotropic", "--set",
-                                          "mapping.insert_shape=isotropic")
+                                          "mapping.insert.shape=isotropic")
     # new Gaussians where their ray meets the plane fitted around their pixel, not at its own noisy depth
     rows["room_plane_depth"] = _mapping_run(room, work / "runs" / "mapping_room_plane_depth", "--set",
-                                            "mapping.insert_depth=plane")
+                                            "mapping.insert.depth=plane")
     # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
     rows["room_full_res"] = _mapping_run(room, work / "runs" / "mapping_room_full_res", "--set",
                                          "mapping.render_scale=1.0")
@@ -369,33 +369,33 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
         rows["redwood_box_cull"] = _mapping_run(red, work / "runs" / "mapping_redwood_box_cull", "--set",
                                                 "raster.bin_cull=box")
         rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
-                                               "mapping.insert_fill_holes=false")
+                                               "mapping.insert.fill_holes=false")
         rows["redwood_isotropic"] = _mapping_run(red, work / "runs" / "mapping_redwood_isotropic", "--set",
-                                                 "mapping.insert_shape=isotropic")
+                                                 "mapping.insert.shape=isotropic")
         rows["redwood_plane_depth"] = _mapping_run(red, work / "runs" / "mapping_redwood_plane_depth", "--set",
-                                                   "mapping.insert_depth=plane")
+                                                   "mapping.insert.depth=plane")
         rows["redwood_full_res"] = _mapping_run(red, work / "runs" / "mapping_redwood_full_res", "--set",
                                                 "mapping.render_scale=1.0")
     apt = ensure_apartment(work, dim, fresh)
     rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment")
     # the depth cull with one fixed 9-px box (the default before the growing boxes): what they change
     rows["apartment_fixed_box"] = _mapping_run(apt, work / "runs" / "mapping_apartment_fixed_box", "--set",
-                                               "mapping.depth_cull_max_window=9")
+                                               "mapping.cull.depth_max_window=9")
     rows["apartment_no_depth_cull"] = _mapping_run(apt, work / "runs" / "mapping_apartment_no_depth_cull", "--set",
-                                                   "mapping.depth_cull=false")
+                                                   "mapping.cull.depth=false")
 
     lines = ["## 3DGS mapping (issue 4)", "",
              "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
              "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
              "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
              "(320x240), insertion at every 4th depth pixel the map does not explain, each new Gaussian laid flat "
-             "on the plane fitted to the depth around its pixel (`mapping.insert_shape=surface`; stretched along the "
-             "view's tilt while 2 of its sigmas stay clear of depth edges, `mapping.insert_stretch_clearance`; "
+             "on the plane fitted to the depth around its pixel (`mapping.insert.shape=surface`; stretched along the "
+             "view's tilt while 2 of its sigmas stay clear of depth edges, `mapping.insert.stretch_clearance`; "
              "and, where the sensor "
-             "returned no depth, at the farthest depth around the hole: `mapping.insert_fill_holes`), each "
+             "returned no depth, at the farthest depth around the hole: `mapping.insert.fill_holes`), each "
              "keyframe's iterations "
-             "on the Gaussians its views touch and, after the first step, reach (`mapping.visible_only`, "
-             "`mapping.occlusion_cull`), each Gaussian listed only in the 8x8-pixel bins its alpha >= 1/255 "
+             "on the Gaussians its views touch and, after the first step, reach (`mapping.cull.visible_only`, "
+             "`mapping.cull.occlusion`), each Gaussian listed only in the 8x8-pixel bins its alpha >= 1/255 "
              "ellipse reaches (`raster.bin_cull=ellipse`; `box`, every bin of the box around it, gives the same "
              "images with longer lists). The runs are the whole "
              "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
@@ -411,12 +411,12 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
              "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
              "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the map "
-             "outputs (`mapping.depth_eval`, default `surface`: the weighted mean depth of the Gaussians a pixel "
+             "outputs (`mapping.depth.eval`, default `surface`: the weighted mean depth of the Gaussians a pixel "
              "composites within max(10 cm, 5 %) of its median depth; where the silhouette stays below 0.5, the "
              "normalized reading); *median read* is the median depth itself, the depth of the Gaussian that takes "
              "a pixel's transmittance across 0.5 (the default output before the surface depth, and the reading "
              "the settings sections below compare); "
-             "*normalized read* is the same map read as its loss reads it by default (`mapping.depth_render`: "
+             "*normalized read* is the same map read as its loss reads it by default (`mapping.depth.render`: "
              "the depth sum w_i z_i over max(silhouette, 0.5)), *expected read* as SplaTAM and MonoGS render "
              "depth, the sum w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
              "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, median read (cm) | depth L1, normalized read "
@@ -425,23 +425,23 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     names = {"room": SCENE_NAMES["room"],
              "room_box_cull": "room, every bin of a Gaussian's box listed (`raster.bin_cull=box`)",
-             "room_expected": "room, trained on the expected depth (`mapping.depth_render=expected`)",
-             "room_median_loss": "room, trained on the median depth (`mapping.depth_render=median`)",
-             "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
-             "room_isotropic": "room, isotropic new Gaussians (`mapping.insert_shape=isotropic`)",
-             "room_plane_depth": "room, new Gaussians on their fitted plane (`mapping.insert_depth=plane`)",
+             "room_expected": "room, trained on the expected depth (`mapping.depth.render=expected`)",
+             "room_median_loss": "room, trained on the median depth (`mapping.depth.render=median`)",
+             "room_edge_aware": "room, `mapping.insert.edge_aware=true`",
+             "room_isotropic": "room, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
+             "room_plane_depth": "room, new Gaussians on their fitted plane (`mapping.insert.depth=plane`)",
              "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "redwood": SCENE_NAMES["redwood"],
              "redwood_box_cull": "redwood-livingroom1-micro, every bin of a Gaussian's box listed "
                                  "(`raster.bin_cull=box`)",
-             "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
-             "redwood_isotropic": "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert_shape=isotropic`)",
+             "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`",
+             "redwood_isotropic": "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
              "redwood_plane_depth": "redwood-livingroom1-micro, new Gaussians on their fitted plane "
-                                    "(`mapping.insert_depth=plane`)",
+                                    "(`mapping.insert.depth=plane`)",
              "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
              "apartment": "apartment (synthetic, 1000 frames)",
-             "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
-             "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
+             "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)",
+             "apartment_no_depth_cull": "apartment, `mapping.cull.depth=false`"}
     for key in names:
         if key not in rows:
             continue
@@ -481,21 +481,21 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
               "room_box_cull": "room, `raster.bin_cull=box`",
-              "room_expected": "room, `mapping.depth_render=expected`",
-              "room_median_loss": "room, `mapping.depth_render=median`",
-              "room_edge_aware": "room, `mapping.insert_edge_aware=true`",
-              "room_isotropic": "room, `mapping.insert_shape=isotropic`",
-              "room_plane_depth": "room, `mapping.insert_depth=plane`",
+              "room_expected": "room, `mapping.depth.render=expected`",
+              "room_median_loss": "room, `mapping.depth.render=median`",
+              "room_edge_aware": "room, `mapping.insert.edge_aware=true`",
+              "room_isotropic": "room, `mapping.insert.shape=isotropic`",
+              "room_plane_depth": "room, `mapping.insert.depth=plane`",
               "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "redwood": "redwood-livingroom1-micro",
               "redwood_box_cull": "redwood-livingroom1-micro, `raster.bin_cull=box`",
-              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert_fill_holes=false`",
-              "redwood_isotropic": "redwood-livingroom1-micro, `mapping.insert_shape=isotropic`",
-              "redwood_plane_depth": "redwood-livingroom1-micro, `mapping.insert_depth=plane`",
+              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`",
+              "redwood_isotropic": "redwood-livingroom1-micro, `mapping.insert.shape=isotropic`",
+              "redwood_plane_depth": "redwood-livingroom1-micro, `mapping.insert.depth=plane`",
               "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
               "apartment": "apartment (1000 frames)",
-              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.depth_cull_max_window=9`)",
-              "apartment_no_depth_cull": "apartment, `mapping.depth_cull=false`"}
+              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)",
+              "apartment_no_depth_cull": "apartment, `mapping.cull.depth=false`"}
     for key, label in labels.items():
         if key not in rows:
             continue
@@ -520,11 +520,11 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
               f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
               "machine."]
     lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes), with the default `mapping.depth_cull`, with its previous single 9-px box "
-              "(`mapping.depth_cull_max_window=9`) and without it. *touching* = Gaussians "
+              "10 keyframes), with the default `mapping.cull.depth`, with its previous single 9-px box "
+              "(`mapping.cull.depth_max_window=9`) and without it. *touching* = Gaussians "
               "touching one of the keyframe's views; *behind / view* = those a view leaves out as lying wholly "
-              "behind its observed depth (`mapping.depth_cull`, mean over the 6 views); *optimised* = those its "
-              "iterations stepped after the first (reached by a pixel of some view, `mapping.occlusion_cull`); "
+              "behind its observed depth (`mapping.cull.depth`, mean over the 6 views); *optimised* = those its "
+              "iterations stepped after the first (reached by a pixel of some view, `mapping.cull.occlusion`); "
               "*pairs per render* = tile-Gaussian pairs of one of its renders, the compositing load; *ns per "
               "pair* = optimise time / (renders x pairs per render):", "",
               "| run | keyframes | Gaussians at the end of the block | touching / keyframe | behind / view | "
@@ -613,7 +613,7 @@ def replay_spread(rows: list) -> str:
 
 def view_load_lines(rows: list) -> list:
     """The keyframe section's table of each probe view's load after it and after each later probe
-    (``bench_keyframe.view_load``), and what grew."""
+    (``bench.keyframe.view_load``), and what grew."""
     loads = [(r["keyframe"], v) for r in rows for v in r.get("view_loads", [])]
     if not loads:
         return []
@@ -645,9 +645,9 @@ def view_load_lines(rows: list) -> list:
                   f"range over x{min(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} - "
                   f"x{max(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} of the "
                   "expectation).", ""]
-    lines += ["What a fixed view composites as the map grows (`bench_keyframe.view_load`): each probe keyframe's "
+    lines += ["What a fixed view composites as the map grows (`bench.keyframe.view_load`): each probe keyframe's "
              "own view, rendered as its first iteration renders it (the Gaussians touching it, after "
-             "`mapping.depth_cull`) right after it "
+             "`mapping.cull.depth`) right after it "
              "and after each later probe keyframe was optimised, in the same mapping pass. The view's images do "
              "not change: its load grows by what later keyframes insert within its view and by how their "
              "iterations reshape what is there. *hidden* = kept "
@@ -680,7 +680,7 @@ def view_load_lines(rows: list) -> list:
     return lines
 
 
-STRIDES = (4, 3, 2)  # mapping.insert_stride: the default, then denser
+STRIDES = (4, 3, 2)  # mapping.insert.stride: the default, then denser
 
 
 def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
@@ -690,15 +690,15 @@ def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
     for key, src in sources:
         for k in STRIDES:
             rows[f"{key}/{k}"] = _mapping_run(src, work / "runs" / f"stride_{key}_{k}", "--set",
-                                              f"mapping.insert_stride={k}")
+                                              f"mapping.insert.stride={k}")
     lines = ["## Insertion density against the depth targets (issue 4)", "",
              "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule; default "
-             f"`mapping.insert_stride` = {STRIDES[0]}), with a Gaussian inserted at every k-th unexplained depth "
-             "pixel in x and y (`--set mapping.insert_stride=k`; sigma = k x depth / f, so denser insertion also "
+             f"`mapping.insert.stride` = {STRIDES[0]}), with a Gaussian inserted at every k-th unexplained depth "
+             "pixel in x and y (`--set mapping.insert.stride=k`; sigma = k x depth / f, so denser insertion also "
              "means smaller Gaussians). All runs of a scene in this one section, so their speeds compare. Quality "
              "at the full 640x480 on 10 keyframes and 10 frames between keyframes, depth L1 = the median reading; the "
              "targets are PSNR >= 25 / 22 dB, depth L1 <= 2 cm, >= 2 FPS on the room.", "",
-             "| scene | insert_stride | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
+             "| scene | insert.stride | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
              "| non-keyframes depth L1 (cm) | FPS | optimise s per keyframe |", "|---|---|---|---|---|---|---|---|---|"]
     for key, _ in sources:
         for k in STRIDES:
@@ -713,7 +713,7 @@ def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
 ARCH_SCENES = tuple(SCENE_NAMES.items())
 
 
-CLEARANCES = (2.0, 0.0, 1.0, 3.0)  # mapping.insert_stretch_clearance: the default first, 0 = unbounded stretch
+CLEARANCES = (2.0, 0.0, 1.0, 3.0)  # mapping.insert.stretch_clearance: the default first, 0 = unbounded stretch
 
 
 def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
@@ -730,14 +730,14 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
     for key, src, values in sources:
         for c in values:
             rows[f"{key}/{c:g}"] = _mapping_run(src, work / "runs" / f"stretch_{key}_{c:g}", "--set",
-                                                f"mapping.insert_stretch_clearance={c:g}")
+                                                f"mapping.insert.stretch_clearance={c:g}")
         if key == "redwood":  # the room's expected-depth run is in the mapping section
             rows["redwood/expected"] = _mapping_run(red, work / "runs" / "stretch_redwood_expected", "--set",
-                                                    "mapping.depth_render=expected")
+                                                    "mapping.depth.render=expected")
     names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
     lines = ["## Stretch clearance and the loss's depth reading (issue 4)", "",
              "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
-             "`--set mapping.insert_stretch_clearance=c`: a surface Gaussian is stretched along its view's tilt "
+             "`--set mapping.insert.stretch_clearance=c`: a surface Gaussian is stretched along its view's tilt "
              "only while the points c sigmas out stay clear of the nearest depth edge or hole (default 2; 0 = the "
              "unbounded stretch, up to 3x; docs/mapping.md). Last row: the default clearance with the loss reading "
              "the `expected` depth (SplaTAM's) instead of the `normalized` one (the mapping section has this run "
@@ -747,7 +747,7 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
              "| non-keyframes depth L1 (cm) | FPS |", "|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         key, value = name.split("/")
-        setting = ("depth_render=expected" if value == "expected" else
+        setting = ("depth.render=expected" if value == "expected" else
                    f"clearance {value}" + (" (default)" if float(value) == CLEARANCES[0] else
                                            " (unbounded)" if float(value) == 0 else ""))
         lines.append(f"| {names[key]} | {setting} | {r['timings']['gaussians']} | {quality_cells(r)} |")
@@ -770,7 +770,7 @@ def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
     apt = ensure_apartment(work, dim, fresh)
     hard = ensure_camera_scene(work, *PANOPTIC_PRESETS["hard"][:2], PANOPTIC_HELD_OUT[0], dim,
                                PANOPTIC_PRESETS["hard"][2], fresh)
-    from onlinepg_ti.bench_run import bench_run, format_bench_run
+    from onlinepg_ti.bench.run import bench_run, format_bench_run
 
     sides = bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT], rounds=SPEED_ROUNDS)
     apt_side = bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1, evaluate=False)["defaults"]
@@ -915,7 +915,7 @@ def _window_means(run: Path) -> dict:
 
 def clustering_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     """Issue 5: local instances against the GT per window (raw segments vs clustered), cue ablations, timing."""
-    from onlinepg_ti.bench import bench_cluster
+    from onlinepg_ti.bench.panoptic import bench_cluster
 
     rows = []
     fast = ["--set", "mapping.enabled=false"]  # the windows do not use the Gaussians
@@ -1302,7 +1302,7 @@ def query_section(work: Path, dim: int, fresh: bool) -> tuple:
 
 def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     """Issue 6: ``onlinepg-ti bench fuse`` on the realistic room: stage #4 per window, warm, vs numpy."""
-    from onlinepg_ti.bench import bench_fuse
+    from onlinepg_ti.bench.panoptic import bench_fuse
 
     scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
     rows = bench_fuse(str(scene), ["cpu"], repeat=3, log=lambda s: None)
@@ -1322,7 +1322,7 @@ def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-FREE_SPACE_MODES = ("own", "none", "batch")  # mapping.free_space_prune: the default first
+FREE_SPACE_MODES = ("own", "none", "batch")  # mapping.prune.free_space: the default first
 SPLAT_DEPTHS = ("centre", "affine")  # raster.splat_depth: the default first
 
 
@@ -1374,18 +1374,18 @@ def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
 
 
 def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
-    """Free-space pruning (``mapping.free_space_prune``, mapping/free_space.py) on the room, Redwood and the
+    """Free-space pruning (``mapping.prune.free_space``, mapping/free_space.py) on the room, Redwood and the
     apartment, whose depth ghosts it is for: every mode of each scene in this one run."""
     sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh))]
     rows = {}
     for key, src in sources:
         for mode in FREE_SPACE_MODES:
             rows[f"{key}/{mode}"] = _mapping_run(src, work / "runs" / f"freespace_{key}_{mode}", "--set",
-                                                 f"mapping.free_space_prune={mode}")
+                                                 f"mapping.prune.free_space={mode}")
     names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
     lines = ["## Free-space pruning (issue 4)", "",
              "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
-             "`--set mapping.free_space_prune=mode`: after each keyframe's iterations, a Gaussian lying wholly in "
+             "`--set mapping.prune.free_space=mode`: after each keyframe's iterations, a Gaussian lying wholly in "
              "front of the nearest full-resolution depth of the 3 x 3 pixels around its centre, by more than "
              "max(10 cm, 5 %), is removed; `own` tests it in the keyframe that inserted it (when that is one of the "
              "6 views; the default), `batch` in each of the 6 views, `none` not at all (docs/mapping.md). "
@@ -1404,7 +1404,7 @@ def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-# (key, mapping.insert_every, mapping.gap_history): the paper's keyframes-only first; 4 keeps the half-way
+# (key, mapping.insert.every, mapping.gap_history): the paper's keyframes-only first; 4 keeps the half-way
 # views unread; then the same frames drawn as history views too
 GAP_SETTINGS = (("0", 0, False), ("4", 4, False), ("4h", 4, True))
 
@@ -1439,7 +1439,7 @@ def pose_motion(poses: list, keyframe_every: int = 20) -> dict:
 
 
 def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
-    """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert_every``
+    """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert.every``
     and ``mapping.gap_history`` (``GAP_SETTINGS``) on the room, Redwood and the 1000-frame apartment, in one run,
     with each stream's camera motion."""
     sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh)),
@@ -1452,13 +1452,13 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
         rows[f"{key}/motion"] = camera_motion(src)
         for k, every, history in settings[key]:
             run = work / "runs" / f"gap_{key}_{k}"
-            rows[f"{key}/{k}"] = r = _mapping_run(src, run, "--set", f"mapping.insert_every={every}", "--set",
+            rows[f"{key}/{k}"] = r = _mapping_run(src, run, "--set", f"mapping.insert.every={every}", "--set",
                                                   f"mapping.gap_history={str(history).lower()}")
             if key.startswith("room"):
                 r["clean"] = clean_depth_check(src, run, r["quality"], ("surface",))
     lines = ["## Frames between keyframes: insertion from the frames the paper skips (issue 4)", "",
              "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's optimisation schedule), with "
-             "`--set mapping.insert_every=k`: between two keyframes every k-th frame also inserts Gaussians where the "
+             "`--set mapping.insert.every=k`: between two keyframes every k-th frame also inserts Gaussians where the "
              "map does not explain its depth (the keyframes' rule), is not optimised on, and keeps no view (not the "
              "paper's schedule; 0 = keyframes only, the paper and the default). k = 4 reads frames 4, 8, 12 and 16 "
              "of each 20, so the quality views half-way between keyframes (frame 10) stay frames the mapper never "
@@ -1466,7 +1466,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
              "frames are kept as views, and each keyframe's 5 history views are drawn from the earlier keyframes "
              "and these frames together (still 6 views per iteration). All runs of a scene in this one section, so their speeds "
              "compare. Quality at the full 640x480 on 10 keyframes and 10 frames half-way between keyframes; depth "
-             "L1 = the depth the map outputs (`mapping.depth_eval=surface`), against the observed depth; *seen by "
+             "L1 = the depth the map outputs (`mapping.depth.eval=surface`), against the observed depth; *seen by "
              "a keyframe* = share of valid-depth pixels whose surface point some keyframe observed (the mapping "
              "section's bound), *seen by a frame read* = the same over every frame the mapper read, keyframes "
              "and the frames between them that inserted (`read_seen`; the keyframes' figure where k = 0). "
@@ -1477,7 +1477,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
              "interval (20 frames), and its camera travel per frame. *room, its path in 1500 frames* = the same "
              "scene and camera path sampled five times as densely (`onlinepg-ti synth --scene room --frames 1500`): "
              "its camera turns about as far per frame as Redwood's; the paper's setting only (75 keyframes).", "",
-             "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert_every | frames read between keyframes "
+             "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert.every | frames read between keyframes "
              "| Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) | non-keyframes "
              "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | non-keyframes seen by a "
              "frame read | FPS | #1 preprocess + insert (s) | #2 optimise (s) | renders | M pairs | ns per pair | "
@@ -1502,7 +1502,7 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
         lines += ["", "The room's depth against the noise-free depth (ray cast again from the scene generator, "
                   "`clean_depth_check`, as in the mapping section), on the same views and pixels; *near a depth "
                   "edge* = within 2 px of a jump in the noise-free depth larger than max(5 cm, 3 %):", "",
-                  "| stream | views | insert_every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
+                  "| stream | views | insert.every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
                   "L1 vs observed (cm) | map depth L1 vs noise-free (cm) | vs noise-free near edges (cm) | vs "
                   "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|---|"]
         for view in ("keyframes", "non_keyframes"):

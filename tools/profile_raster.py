@@ -25,7 +25,7 @@ def main() -> None:
     import onlinepg_ti.kernels.project_backward as kpb
     import onlinepg_ti.kernels.raster_backward as krb
     import onlinepg_ti.kernels.raster_forward as kf
-    from onlinepg_ti.bench_scene import room_gaussians
+    from onlinepg_ti.bench.scene import room_gaussians
     from onlinepg_ti.raster.rasterizer import Rasterizer
 
     g, cam = room_gaussians(args.gaussians, w, h)

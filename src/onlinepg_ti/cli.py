@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from . import __version__
-from .config import Config, dump_config, load_config
+from .config import Config, choices, dump_config, flatten, load_config
 from .errors import BackendError, DataError, OnlinePGError
 
 log = logging.getLogger("onlinepg_ti")
@@ -29,7 +29,7 @@ def _common(p: argparse.ArgumentParser, arch: bool = True) -> None:
                    help="override one setting, e.g. --set grid.voxel_size=0.05 (repeatable)")
     g.add_argument("--dump-config", metavar="PATH", help="also write the resolved config here")
     if arch:
-        g.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "auto"], default=None,
+        g.add_argument("--arch", choices=choices("runtime.arch"), default=None,
                        help="Taichi backend (default: runtime.arch, cpu). An unavailable arch is an error; "
                             "auto picks cuda, then vulkan, then cpu")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -37,7 +37,7 @@ def _common(p: argparse.ArgumentParser, arch: bool = True) -> None:
 
 def _input_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("input")
-    g.add_argument("--format", choices=["auto", "scannet", "replica", "redwood", "tum"], help="force a layout")
+    g.add_argument("--format", choices=choices("input.format"), help="force a layout")
     g.add_argument("--stride", type=int, help="use every N-th frame")
     g.add_argument("--max-frames", type=int, help="stop after N frames (after the stride)")
     g.add_argument("--priors", metavar="DIR", help="priors folder (default: <dataset>/priors)")
@@ -198,11 +198,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 5)")
     p.add_argument("--at", type=int, nargs="+", metavar="K", help="keyframe: probe these keyframe numbers instead")
     p.add_argument("--no-numpy", action="store_true", help="skip the numpy reference (it is slow)")
-    p.add_argument("--forward", nargs="+", default=["auto"], choices=["auto", "rows", "pixels"],
+    p.add_argument("--forward", nargs="+", default=["auto"], choices=choices("raster.forward"),
                    help="raster: forward schedules to time on each arch (default: each arch's own)")
-    p.add_argument("--backward", nargs="+", default=["auto"], choices=["auto", "rows", "tiles", "pixels"],
+    p.add_argument("--backward", nargs="+", default=["auto"], choices=choices("raster.backward"),
                    help="raster: backward schedules to time on each arch (default: each arch's own)")
-    p.add_argument("--bin-cull", nargs="+", default=["ellipse"], choices=["ellipse", "box"],
+    p.add_argument("--bin-cull", nargs="+", default=["ellipse"], choices=choices("raster.bin_cull"),
                    help="raster: which bins list a Gaussian (raster.bin_cull) to time, e.g. ellipse box side by "
                         "side (default: ellipse)")
     p.add_argument("--against", nargs="+", action="append", default=[], metavar="KEY=VALUE",
@@ -240,9 +240,8 @@ def _with_layout_defaults(args, cfg: Config) -> Config:
     if not name or any(Path(c).name == name for c in args.config):
         return cfg
     layered = load_config([name, *args.config], _overrides(args))
-    before, after = cfg.to_dict(), layered.to_dict()
-    changed = [f"{sec}.{k}={after[sec][k]}" for sec in after for k in after[sec]
-               if before.get(sec, {}).get(k) != after[sec][k]]
+    before, after = flatten(cfg.to_dict()), flatten(layered.to_dict())
+    changed = [f"{k}={v}" for k, v in after.items() if before.get(k) != v]
     print(f"layout defaults: {packaged_config(name)} ({', '.join(changed) or 'nothing new'}); "
           f"override with --set, or --set input.layout_defaults=false", file=sys.stderr)
     return layered
@@ -515,13 +514,13 @@ def cmd_eval(args, cfg: Config) -> int:
 
 def cmd_bench(args, cfg: Config) -> int:
     from . import backend
-    from .bench import RASTER_HEADER, bench_raster
+    from .bench.raster import RASTER_HEADER, bench_raster
     from .io.outputs import write_json
 
     if args.dump_config:
         dump_config(cfg, args.dump_config)
     if args.what == "run":
-        from .bench_run import bench_run, format_bench_run
+        from .bench.run import bench_run, format_bench_run
 
         if not args.scene:
             raise OnlinePGError("bench run needs --scene DIR (any dataset `onlinepg-ti run` reads)")
@@ -540,7 +539,7 @@ def cmd_bench(args, cfg: Config) -> int:
     if repeat < 1:
         raise OnlinePGError("--repeat must be >= 1")
     if args.what == "keyframe":
-        from .bench_keyframe import bench_keyframe
+        from .bench.keyframe import bench_keyframe
 
         if not args.scene:
             raise OnlinePGError("bench keyframe needs --scene DIR (any dataset `onlinepg-ti run` reads)")
@@ -550,7 +549,7 @@ def cmd_bench(args, cfg: Config) -> int:
             write_json(args.json, rows)
         return 0
     if args.what == "cluster":
-        from .bench import bench_cluster
+        from .bench.panoptic import bench_cluster
 
         if not args.scene:
             raise OnlinePGError("bench cluster needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
@@ -559,7 +558,7 @@ def cmd_bench(args, cfg: Config) -> int:
             write_json(args.json, rows)
         return 0
     if args.what == "fuse":
-        from .bench import bench_fuse
+        from .bench.panoptic import bench_fuse
 
         if not args.scene:
             raise OnlinePGError("bench fuse needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")

@@ -2,36 +2,139 @@
 
 Resolution order: the packaged ``default.yaml`` (the paper's settings), then each ``--config`` YAML in turn,
 then each ``--set`` override. Unknown keys are an error, so a typo never silently falls back to a default.
+A section is a dataclass and may hold sections (``mapping.insert``: ``--set mapping.insert.stride=2``); a string
+setting's choices are its ``Literal`` type, which validation and the CLI both read (``choices``).
 """
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Optional, Union
+from typing import Any, Dict, Iterable, Literal, Optional, Tuple, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
 from .errors import ConfigError
 
+log = logging.getLogger("onlinepg_ti")
+
+
+# The values a string setting takes: validation, the CLI's choices and the docs read them from the field's type.
+Layout = Literal["auto", "scannet", "replica", "redwood", "tum"]
+Arch = Literal["cpu", "cuda", "vulkan", "auto"]
+DepthRead = Literal["normalized", "expected", "median"]
+ForwardSchedule = Literal["auto", "rows", "pixels"]
+BackwardSchedule = Literal["auto", "rows", "tiles", "pixels"]
+BinCull = Literal["ellipse", "box"]
+MatchingMode = Literal["nn", "forward", "backward", "bidirectional"]
+
 
 @dataclass
 class InputConfig:
-    format: str = "auto"  # auto | scannet | replica | redwood | tum
+    format: Layout = "auto"
     stride: int = 1
     max_frames: int = 0  # 0 = all
     priors: Optional[str] = None  # folder of priors; None = <scene>/priors
     intrinsics: Optional[list] = None  # [fx, fy, cx, cy] for TUM
-    bad_priors: str = "error"  # error | skip
+    bad_priors: Literal["error", "skip"] = "error"
     layout_defaults: bool = True  # apply the packaged config of the detected layout (``layout_config``)
 
 
 @dataclass
 class RuntimeConfig:
-    arch: str = "cpu"  # cpu | cuda | vulkan | auto
+    arch: Arch = "cpu"
     seed: int = 0
+
+
+@dataclass
+class InsertSettings:
+    """``mapping.insert``: where a keyframe adds Gaussians and what shape they take (mapping/insertion.py)."""
+
+    stride: int = 4  # new Gaussians at every n-th depth pixel (full resolution) the map misses
+    # > 0: between two keyframes, every n-th frame (its offset from the keyframe before it a multiple of n) also
+    # inserts Gaussians where the map misses its depth, and is not optimised on (our addition, not the paper's
+    # schedule: for cameras that move far between keyframes; pipeline.gap_frames). 0: keyframes only (paper)
+    every: int = 0
+    silhouette: float = 0.5
+    depth_error: float = 50.0  # x median depth error (SplaTAM)
+    # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
+    edge_aware: bool = False
+    # true: pixels without depth that the map does not cover get Gaussians too, at the farthest valid depth
+    # around their hole (insertion.hole_fill_depth); they never enter the depth loss
+    fill_holes: bool = True
+    # new Gaussians: "surface", flat on the plane fitted to the depth around their pixel (our choice), or
+    # "isotropic" (SplaTAM; the issue's wording); mapping/insertion.py, docs/mapping.md
+    shape: Literal["surface", "isotropic"] = "surface"
+    # > 0: a surface Gaussian's stretch along the view's tilt keeps this many sigmas of it clear of the nearest
+    # depth edge or hole in its keyframe (insertion.tilt_stretch; our choice); 0: unbounded (up to 3x)
+    stretch_clearance: float = 2.0
+    # where along its pixel's ray a new Gaussian sits: "pixel", that pixel's depth (SplaTAM), or "plane", where
+    # the ray meets the plane fitted to the depth around it (insertion.plane_depth; our choice: the sensor's
+    # noise averaged over the box instead of one pixel's baked into the Gaussian)
+    depth: Literal["pixel", "plane"] = "pixel"
+
+
+@dataclass
+class CullSettings:
+    """``mapping.cull``: which Gaussians a keyframe's iterations render and step (mapping/mapper.py, depth_cull.py)."""
+
+    # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
+    # the others, and their Adam moments, wait untouched); false: every Gaussian takes every Adam step
+    visible_only: bool = True
+    # true (with batch = all): after the first iteration, only the Gaussians some pixel of the views reached
+    # (not those behind the surfaces they show) take the remaining steps (mapping/mapper.py)
+    occlusion: bool = True
+    # true: each view renders none of the Gaussians lying wholly behind its observed depth (mapping/depth_cull.py)
+    depth: bool = True
+    depth_margin: float = 0.10  # metres behind the observed surface ...
+    depth_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
+    depth_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
+    depth_max_window: int = 33  # wider footprints get wider boxes (doubling half-widths) up to this one
+
+
+@dataclass
+class PruneSettings:
+    """``mapping.prune``: what leaves the map after a keyframe's iterations."""
+
+    opacity: float = 0.005  # more transparent Gaussians are removed
+    scale: float = 0.5  # metres: larger Gaussians are removed
+    # also remove the Gaussians a full-resolution keyframe depth sees through (wholly in front of the nearest
+    # depth of the 3 x 3 pixels around the centre by more than the depth cull's margin; mapping/free_space.py):
+    # "own", the keyframe that inserted them, if it is one of the 6 views; "batch", any of the 6 views (hurts on
+    # real data: keyframes' poses disagree at edges); "none"
+    free_space: Literal["own", "batch", "none"] = "own"
+
+
+@dataclass
+class DepthSettings:
+    """``mapping.depth``: the depth the loss compares and the depth the map outputs."""
+
+    # the depth eq. 2 compares (raster.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
+    # max(silhouette, alpha_floor) (2DGS), "expected", the sum itself (SplaTAM, MonoGS; short by
+    # T_final x depth where a pixel is not saturated), or "median", the depth where T crosses 0.5. The paper
+    # does not say; docs/mapping.md
+    render: DepthRead = "normalized"
+    alpha_floor: float = 0.5
+    # the depth the map outputs: quality.json's depth_l1_cm and `onlinepg-ti render`'s depth PNG (the same
+    # choices, or "surface": the weighted mean depth of the Gaussians within max(surface_band,
+    # surface_band_rel x depth) of the median depth, reference.raster.surface_depth_band)
+    eval: Union[DepthRead, Literal["surface"]] = "surface"
+    surface_band: float = 0.10
+    surface_band_rel: float = 0.05
+
+
+@dataclass
+class LearningRates:
+    """``mapping.lr``: Adam's learning rates (the paper's, from SplaTAM)."""
+
+    position: float = 0.00015
+    opacity: float = 0.05
+    scale: float = 0.001
+    color: float = 0.001
+    rotation: float = 0.01
 
 
 @dataclass
@@ -45,75 +148,22 @@ class MappingConfig:
     history_keyframes: int = 5
     # "all": an iteration sums the loss of the new keyframe and its history keyframes (one Adam step);
     # "one": an iteration optimises one of them, cycling new, h1, ..., h5, new, ...
-    batch: str = "all"
+    batch: Literal["all", "one"] = "all"
     # optimise at this fraction of the input resolution; "auto": AUTO_RENDER_SCALE of the arch running
-    render_scale: Union[str, float] = "auto"
+    render_scale: Union[Literal["auto"], float] = "auto"
     # render_scale < 1: a reduced depth pixel whose inputs straddle a depth edge is left out of the loss
     # (mapping.mapper.resize_rgbd) instead of reading the average of the two surfaces
     drop_mixed_depth: bool = False
-    insert_stride: int = 4  # new Gaussians at every n-th depth pixel (full resolution) the map misses
-    # > 0: between two keyframes, every n-th frame (its offset from the keyframe before it a multiple of n) also
-    # inserts Gaussians where the map misses its depth, and is not optimised on (our addition, not the paper's
-    # schedule: for cameras that move far between keyframes; pipeline.gap_frames). 0: keyframes only (paper)
-    insert_every: int = 0
-    # true (with insert_every > 0): those frames are kept as views too, and each keyframe's history views are
+    # true (with insert.every > 0): those frames are kept as views too, and each keyframe's history views are
     # drawn from the earlier keyframes and these frames together, so what only they see is optimised (our
     # addition; false: the paper's draw from keyframes, and no iteration renders those frames)
     gap_history: bool = False
-    insert_silhouette: float = 0.5
-    insert_depth_error: float = 50.0  # x median depth error (SplaTAM)
-    # true: a new Gaussian's footprint is no wider than its pixel's distance to the nearest depth edge or hole
-    insert_edge_aware: bool = False
-    # true: pixels without depth that the map does not cover get Gaussians too, at the farthest valid depth
-    # around their hole (insertion.hole_fill_depth); they never enter the depth loss
-    insert_fill_holes: bool = True
-    # new Gaussians: "surface", flat on the plane fitted to the depth around their pixel (our choice), or
-    # "isotropic" (SplaTAM; the issue's wording); mapping/insertion.py, docs/mapping.md
-    insert_shape: str = "surface"
-    # > 0: a surface Gaussian's stretch along the view's tilt keeps this many sigmas of it clear of the nearest
-    # depth edge or hole in its keyframe (insertion.tilt_stretch; our choice); 0: unbounded (up to 3x)
-    insert_stretch_clearance: float = 2.0
-    # where along its pixel's ray a new Gaussian sits: "pixel", that pixel's depth (SplaTAM), or "plane", where
-    # the ray meets the plane fitted to the depth around it (insertion.plane_depth; our choice: the sensor's
-    # noise averaged over the box instead of one pixel's baked into the Gaussian)
-    insert_depth: str = "pixel"
-    prune_opacity: float = 0.005
-    # after a keyframe's iterations, also remove the Gaussians a full-resolution keyframe depth sees through
-    # (wholly in front of the nearest depth of the 3 x 3 pixels around the centre by more than the depth cull's
-    # margin; mapping/free_space.py): "own", the keyframe that inserted them, if it is one of the 6 views;
-    # "batch", any of the 6 views (hurts on real data: keyframes' poses disagree at edges); "none"
-    free_space_prune: str = "own"
-    prune_scale: float = 0.5  # metres: larger Gaussians are removed
-    # true: a keyframe's iterations optimise only the Gaussians that touch one of its views (selective Adam;
-    # the others, and their Adam moments, wait untouched); false: every Gaussian takes every Adam step
-    visible_only: bool = True
-    # true (with batch = all): after the first iteration, only the Gaussians some pixel of the views reached
-    # (not those behind the surfaces they show) take the remaining steps (mapping/mapper.py)
-    occlusion_cull: bool = True
-    # true: each view renders none of the Gaussians lying wholly behind its observed depth (mapping/depth_cull.py)
-    depth_cull: bool = True
-    depth_cull_margin: float = 0.10  # metres behind the observed surface ...
-    depth_cull_margin_rel: float = 0.05  # ... or this share of its depth, whichever is larger
-    depth_cull_window: int = 9  # pixels at the optimisation resolution: the box whose farthest depth is tested
-    depth_cull_max_window: int = 33  # wider footprints get wider boxes (doubling half-widths) up to this one
-    # the depth eq. 2 compares (raster.rasterizer.rendered_depth): "normalized", the sum w_i z_i /
-    # max(silhouette, depth_alpha_floor) (2DGS), "expected", the sum itself (SplaTAM, MonoGS; short by
-    # T_final x depth where a pixel is not saturated), or "median", the depth where T crosses 0.5. The paper
-    # does not say; docs/mapping.md
-    depth_render: str = "normalized"
-    depth_alpha_floor: float = 0.5
-    # the depth the map outputs: quality.json's depth_l1_cm and `onlinepg-ti render`'s depth PNG (the same
-    # choices, or "surface": the weighted mean depth of the Gaussians within max(depth_surface_band,
-    # depth_surface_band_rel x depth) of the median depth, reference.raster.surface_depth_band)
-    depth_eval: str = "surface"
-    depth_surface_band: float = 0.10
-    depth_surface_band_rel: float = 0.05
     quality_views: int = 10  # keyframes and non-keyframes rendered at full resolution for quality.json
-    lr_position: float = 0.00015
-    lr_opacity: float = 0.05
-    lr_scale: float = 0.001
-    lr_color: float = 0.001
-    lr_rotation: float = 0.01
+    insert: InsertSettings = field(default_factory=InsertSettings)
+    cull: CullSettings = field(default_factory=CullSettings)
+    prune: PruneSettings = field(default_factory=PruneSettings)
+    depth: DepthSettings = field(default_factory=DepthSettings)
+    lr: LearningRates = field(default_factory=LearningRates)
 
 
 @dataclass
@@ -125,16 +175,16 @@ class RasterSettings:
     setting here that changes the images."""
 
     near: float = 0.01  # metres: Gaussians nearer the camera plane are culled
-    forward: str = "auto"  # auto | rows | pixels
-    backward: str = "auto"  # auto | rows | tiles | pixels (RasterConfig.schedule)
-    sort: str = "auto"  # auto | ordered | heap: how each bin's list is put in depth order
+    forward: ForwardSchedule = "auto"
+    backward: BackwardSchedule = "auto"  # RasterConfig.schedule
+    sort: Literal["auto", "ordered", "heap"] = "auto"  # how each bin's list is put in depth order
     # centre | affine: the depth a Gaussian gives each pixel it covers, its centre's z (graphdeco, SplaTAM) or
     # z + g . (pixel - mean2d), its E[z | pixel] under the EWA linearisation (RasterConfig.splat_depth). Not a
     # schedule: it changes the rendered depth, the loss's and the outputs'.
-    splat_depth: str = "centre"
+    splat_depth: Literal["centre", "affine"] = "centre"
     # ellipse | box: list a Gaussian only in the bins its alpha >= 1/255 ellipse reaches, or in every bin the
     # box around it meets (RasterConfig.bin_cull). The same images; ellipse walks shorter lists.
-    bin_cull: str = "ellipse"
+    bin_cull: BinCull = "ellipse"
 
 
 @dataclass
@@ -176,7 +226,7 @@ class GridConfig:
 class MatchingConfig:
     """Local-to-global instance matching (paper eq. 10-11, Table 2)."""
 
-    mode: str = "bidirectional"  # nn | forward | backward | bidirectional
+    mode: MatchingMode = "bidirectional"
     feature_samples: int = 512  # voxels per instance read for its feature z (evenly spaced; 0 = all)
 
 
@@ -184,13 +234,13 @@ class MatchingConfig:
 class FusionConfig:
     """How the grids are built: ``onlinepg`` (windows matched and fused, paper §3.3) or ``reference``."""
 
-    method: str = "onlinepg"
+    method: Literal["onlinepg", "reference"] = "onlinepg"
     min_instance_voxels: int = 20
     feature_grid: bool = True  # false: one feature per instance (paper Table 3 #2)
-    feature_voxels: str = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
-    feature_keyframes: str = "new"  # new: each keyframe's features enter the map once; window: eq. 12's F_l
-    split_instances: str = "class"  # paper outputs: none | class (see GlobalMap.grid)
-    instances: str = "completed"  # completed | paper: the output instance layer (panoptic/output.py)
+    feature_voxels: Literal["all", "instances"] = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
+    feature_keyframes: Literal["new", "window"] = "new"  # new: each keyframe's features enter the map once; window: eq. 12's F_l
+    split_instances: Literal["class", "none"] = "class"  # the paper's outputs (see GlobalMap.grid)
+    instances: Literal["completed", "paper"] = "completed"  # the output instance layer (panoptic/output.py)
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
     split_consensus: float = 0.25  # completed: an instance whose keyframe masks hold its parts together below this splits
     min_new_instance_voxels: int = 150  # completed: a same-class component no instance reaches needs this many voxels
@@ -226,68 +276,118 @@ class Config:
         return dataclasses.asdict(self)
 
 
-_CHOICES = {
-    ("input", "format"): {"auto", "scannet", "replica", "redwood", "tum"},
-    ("input", "bad_priors"): {"error", "skip"},
-    ("runtime", "arch"): {"cpu", "cuda", "vulkan", "auto"},
-    ("fusion", "method"): {"reference", "onlinepg"},
-    ("fusion", "feature_voxels"): {"all", "instances"},
-    ("fusion", "feature_keyframes"): {"new", "window"},
-    ("fusion", "split_instances"): {"none", "class"},
-    ("fusion", "instances"): {"completed", "paper"},
-    ("matching", "mode"): {"nn", "forward", "backward", "bidirectional"},
-    ("mapping", "batch"): {"all", "one"},
-    ("mapping", "depth_render"): {"expected", "normalized", "median"},
-    ("mapping", "depth_eval"): {"expected", "normalized", "median", "surface"},
-    ("mapping", "insert_shape"): {"surface", "isotropic"},
-    ("mapping", "insert_depth"): {"pixel", "plane"},
-    ("mapping", "free_space_prune"): {"none", "own", "batch"},
-    ("raster", "forward"): {"auto", "rows", "pixels"},
-    ("raster", "backward"): {"auto", "rows", "tiles", "pixels"},
-    ("raster", "sort"): {"auto", "ordered", "heap"},
-    ("raster", "splat_depth"): {"centre", "affine"},
-    ("raster", "bin_cull"): {"box", "ellipse"},
-}
+def sections(cls: type = Config, prefix: str = "") -> Dict[str, type]:
+    """Every config section by its dotted path ("mapping", "mapping.insert", ...) -> its dataclass."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        sub = _hints(cls)[f.name]
+        if dataclasses.is_dataclass(sub):
+            path = f"{prefix}{f.name}"
+            out[path] = sub
+            out.update(sections(sub, path + "."))
+    return out
+
+
+def _hints(cls: type) -> Dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = get_type_hints(cls)
+    return _HINTS[cls]
+
+
+_HINTS: Dict[type, Dict[str, Any]] = {}
+
+
+def _literals(hint: Any) -> Tuple[Any, ...]:
+    """The values of the ``Literal`` parts of a type (``Union`` members included), in their order."""
+    if get_origin(hint) is Literal:
+        return get_args(hint)
+    if get_origin(hint) is Union:
+        return tuple(v for a in get_args(hint) for v in _literals(a))
+    return ()
+
+
+def choices(path: str) -> Optional[Tuple[Any, ...]]:
+    """The values the setting at ``path`` (e.g. "runtime.arch") may take, from its ``Literal`` type; None where
+    its type alone bounds it. The CLI's ``choices=`` and validation both read this."""
+    section, _, key = path.rpartition(".")
+    cls = sections().get(section)
+    if cls is None or key not in _hints(cls):
+        raise KeyError(path)
+    hint = _hints(cls)[key]
+    values = _literals(hint)
+    return values if values and not _takes_number(hint) else None
+
+
+def _takes_number(hint: Any) -> bool:
+    return get_origin(hint) is Union and any(a in (int, float) for a in get_args(hint))
+
+
+def flatten(d: dict, prefix: str = "") -> Dict[str, Any]:
+    """A nested settings dict as {"section.key": value, "mapping.insert.stride": value, ...}."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 # Settings (or values of one) that are neither a default nor a paper ablation: kept, switchable, and named
-# as experimental when a run uses them, each with what was measured of it. (section, key, value); value None:
+# as experimental when a run uses them, each with what was measured of it. (path, value); value None:
 # any value but the default.
 EXPERIMENTAL = {
-    ("raster", "bin_cull", "box"): "every bin of a splat's box: the same images as ellipse, longer bin lists "
-                                   "(docs/rasterizer.md, bin cull)",
-    ("raster", "backward", "tiles"): "the scalar form of the rows schedule, kept as its cross-check: the same "
-                                     "gradients up to summation order (docs/rasterizer.md)",
-    ("mapping", "depth_cull_max_window", None): "the depth cull's widest box; only the default, 33, is measured "
-                                                "(docs/mapping.md, depth cull)",
-    ("mapping", "free_space_prune", "batch"): "prunes what any of a keyframe's 6 views sees through, keeping every "
-                                              "view's full-resolution depth; own is the measured default "
-                                              "(docs/mapping.md, free-space pruning)",
-    ("mapping", "insert_edge_aware", True): "left the room's keyframes about where they were (docs/mapping.md, "
-                                            "insertion)",
-    ("mapping", "insert_depth", "plane"): "the plane-fitted insertion depth, measured and not made the default "
-                                          "(docs/mapping.md)",
-    ("mapping", "drop_mixed_depth", True): "reduced depth pixels across an edge left out of the loss: it did not "
-                                           "pay (docs/mapping.md)",
-    ("mapping", "batch", "one"): "one view per iteration instead of the mean loss of all 6: another reading of "
-                                 "the paper's schedule, 6x fewer renders (docs/mapping.md)",
-    ("clustering", "overlap_visible_only", True): "eq. 4 terms only where the Cont. segment is visible: helped some "
-                                                  "scenes and hurt others (docs/panoptic.md)",
+    ("raster.bin_cull", "box"): "every bin of a splat's box: the same images as ellipse, longer bin lists "
+                                "(docs/rasterizer.md, bin cull)",
+    ("raster.backward", "tiles"): "the scalar form of the rows schedule, kept as its cross-check: the same "
+                                  "gradients up to summation order (docs/rasterizer.md)",
+    ("mapping.cull.depth_max_window", None): "the depth cull's widest box; only the default, 33, is measured "
+                                             "(docs/mapping.md, depth cull)",
+    ("mapping.prune.free_space", "batch"): "prunes what any of a keyframe's 6 views sees through, keeping every "
+                                           "view's full-resolution depth; own is the measured default "
+                                           "(docs/mapping.md, free-space pruning)",
+    ("mapping.insert.edge_aware", True): "left the room's keyframes about where they were (docs/mapping.md, "
+                                         "insertion)",
+    ("mapping.insert.depth", "plane"): "the plane-fitted insertion depth, measured and not made the default "
+                                       "(docs/mapping.md)",
+    ("mapping.drop_mixed_depth", True): "reduced depth pixels across an edge left out of the loss: it did not "
+                                        "pay (docs/mapping.md)",
+    ("mapping.batch", "one"): "one view per iteration instead of the mean loss of all 6: another reading of "
+                              "the paper's schedule, 6x fewer renders (docs/mapping.md)",
+    ("clustering.overlap_visible_only", True): "eq. 4 terms only where the Cont. segment is visible: helped some "
+                                               "scenes and hurt others (docs/panoptic.md)",
 }
 
 
 def experimental_in_use(cfg: "Config") -> list:
-    """One line per ``EXPERIMENTAL`` setting ``cfg`` uses: ``section.key=value: what was measured``."""
-    d, base = cfg.to_dict(), Config().to_dict()
+    """One line per ``EXPERIMENTAL`` setting ``cfg`` uses: ``path=value: what was measured``."""
+    d, base = flatten(cfg.to_dict()), flatten(Config().to_dict())
     lines = []
-    for (sec, key, value), what in EXPERIMENTAL.items():
-        v = d[sec][key]
-        if (v != base[sec][key]) if value is None else (v == value):
-            lines.append(f"{sec}.{key}={yaml.safe_dump(v, default_flow_style=True).strip().removesuffix('...').strip()}: {what}")
+    for (path, value), what in EXPERIMENTAL.items():
+        v = d[path]
+        if (v != base[path]) if value is None else (v == value):
+            lines.append(f"{path}={yaml.safe_dump(v, default_flow_style=True).strip().removesuffix('...').strip()}: {what}")
     return lines
 
 
-_NUMBER_OR_AUTO = {("mapping", "render_scale")}  # a number, or "auto" (resolved when the arch is known)
+# The flat names the mapping section had before it was nested; a config file (a run's config.yaml included)
+# or a --set that uses one still reads, into its new place.
+RENAMED = {
+    **{f"mapping.insert_{k}": f"mapping.insert.{k}" for k in (
+        "stride", "every", "silhouette", "depth_error", "edge_aware", "fill_holes", "shape", "stretch_clearance",
+        "depth")},
+    "mapping.visible_only": "mapping.cull.visible_only",
+    "mapping.occlusion_cull": "mapping.cull.occlusion",
+    "mapping.depth_cull": "mapping.cull.depth",
+    **{f"mapping.depth_cull_{k}": f"mapping.cull.depth_{k}" for k in ("margin", "margin_rel", "window", "max_window")},
+    "mapping.prune_opacity": "mapping.prune.opacity",
+    "mapping.prune_scale": "mapping.prune.scale",
+    "mapping.free_space_prune": "mapping.prune.free_space",
+    **{f"mapping.depth_{k}": f"mapping.depth.{k}" for k in (
+        "render", "alpha_floor", "eval", "surface_band", "surface_band_rel")},
+    **{f"mapping.lr_{k}": f"mapping.lr.{k}" for k in ("position", "opacity", "scale", "color", "rotation")},
+}
+
 
 # mapping.render_scale = auto, per arch: the CPU and lavapipe (Vulkan here is Mesa's CPU driver) optimise at
 # half the input resolution, which keeps a 2-core run near 3 FPS (docs/RESULTS.md, speed section); a GPU
@@ -308,73 +408,127 @@ def packaged_config(name: str) -> Path:
     return Path(str(resources.files("onlinepg_ti.configs") / name))
 
 
-def _coerce(section: str, key: str, value: Any, template: Any, source: str) -> Any:
+def _coerce(path: str, value: Any, template: Any, hint: Any, source: str) -> Any:
     if template is None or value is None:
         return value
-    if (section, key) in _NUMBER_OR_AUTO:
-        if value == "auto":
+    if _takes_number(hint):  # a number, or one of its Literal words (render_scale: auto, resolved with the arch)
+        if value in _literals(hint):
             return value
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
-        raise ConfigError(f"{source}: {section}.{key} must be auto or a number, got {value!r}")
+        words = " or ".join(map(str, _literals(hint)))
+        raise ConfigError(f"{source}: {path} must be {words} or a number, got {value!r}")
     if isinstance(template, bool):
         if isinstance(value, bool):
             return value
-        raise ConfigError(f"{source}: {section}.{key} must be true or false, got {value!r}")
+        raise ConfigError(f"{source}: {path} must be true or false, got {value!r}")
     if isinstance(template, int) and not isinstance(template, bool):
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        raise ConfigError(f"{source}: {section}.{key} must be an integer, got {value!r}")
+        raise ConfigError(f"{source}: {path} must be an integer, got {value!r}")
     if isinstance(template, float):
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
-        raise ConfigError(f"{source}: {section}.{key} must be a number, got {value!r}")
+        raise ConfigError(f"{source}: {path} must be a number, got {value!r}")
     if isinstance(template, list):
         if isinstance(value, (list, tuple)):
             return list(value)
-        raise ConfigError(f"{source}: {section}.{key} must be a list, got {value!r}")
+        raise ConfigError(f"{source}: {path} must be a list, got {value!r}")
     if isinstance(template, str):
-        return str(value)
+        allowed = _literals(hint)
+        value = value if allowed and isinstance(value, bool) else str(value)  # YAML reads "no"/"off" as false
+        if allowed and value not in allowed:
+            raise ConfigError(f"{source}: {path} must be one of {', '.join(map(str, allowed))}, got {value!r}")
+        return value
     return value
+
+
+def _renamed(data: dict, source: str) -> dict:
+    """``data`` with the ``RENAMED`` flat keys moved to their nested places (a copy; ``data`` is kept)."""
+    mapping = data.get("mapping") if isinstance(data, dict) else None
+    if not isinstance(mapping, dict) or not any(f"mapping.{k}" in RENAMED for k in mapping):
+        return data
+    data, mapping = dict(data), dict(mapping)
+    for key in [k for k in mapping if f"mapping.{k}" in RENAMED and not isinstance(mapping[k], dict)]:
+        new = RENAMED[f"mapping.{key}"].split(".")[1:]
+        sub = mapping.setdefault(new[0], {})
+        if not isinstance(sub, dict):
+            raise ConfigError(f"{source}: section mapping.{new[0]} must be a mapping")
+        sub = mapping[new[0]] = dict(sub)
+        if new[1] in sub:
+            raise ConfigError(f"{source}: mapping.{key} and {'.'.join(['mapping', *new])} are the same setting "
+                              f"(the first its old name); give it once")
+        sub[new[1]] = mapping.pop(key)
+        log.debug("%s: mapping.%s is now %s", source, key, ".".join(["mapping", *new]))
+    data["mapping"] = mapping
+    return data
 
 
 def _apply(cfg: Config, data: dict, source: str) -> None:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping of sections, got {type(data).__name__}")
-    for section, values in data.items():
-        if not hasattr(cfg, section) or section.startswith("_"):
-            valid = ", ".join(f.name for f in dataclasses.fields(cfg))
-            raise ConfigError(f"{source}: unknown section {section!r} (valid: {valid})")
-        sub = getattr(cfg, section)
-        if values is None:
+    _apply_section(cfg, _renamed(data, source), "", source)
+
+
+def _apply_section(obj: Any, values: dict, prefix: str, source: str) -> None:
+    """Set ``values`` (a mapping read from ``source``) on the dataclass ``obj`` at dotted ``prefix``."""
+    hints = _hints(type(obj))
+    names = [f.name for f in dataclasses.fields(obj)]
+    for key, value in values.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            valid = ", ".join(sorted(names))
+            if isinstance(obj, Config):
+                raise ConfigError(f"{source}: unknown section {key!r} (valid: {valid})")
+            raise ConfigError(f"{source}: unknown key {path} (valid: {valid})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if value is None:
+                continue
+            if not isinstance(value, dict):
+                first = dataclasses.fields(current)[0].name
+                raise ConfigError(f"{source}: section {path!r} must be a mapping (its settings are set one by one, "
+                                  f"e.g. {path}.{first}=...), got {value!r}")
+            _apply_section(current, value, path + ".", source)
             continue
-        if not isinstance(values, dict):
-            raise ConfigError(f"{source}: section {section!r} must be a mapping")
-        names = {f.name for f in dataclasses.fields(sub)}
-        for key, value in values.items():
-            if key not in names:
-                raise ConfigError(f"{source}: unknown key {section}.{key} (valid: {', '.join(sorted(names))})")
-            template = getattr(type(sub)(), key)
-            value = _coerce(section, key, value, template, source)
-            allowed = _CHOICES.get((section, key))
-            if allowed is not None and value not in allowed:
-                raise ConfigError(f"{source}: {section}.{key} must be one of {sorted(allowed)}, got {value!r}")
-            setattr(sub, key, value)
+        template = getattr(type(obj)(), key)
+        setattr(obj, key, _coerce(path, value, template, hints[key], source))
+
+
+def updated(section: Any, values: Dict[str, Any], source: str = "settings") -> Any:
+    """A copy of the config dataclass ``section`` with ``values`` set, checked as a config file's are; a
+    nested setting by its dotted name: ``updated(MappingConfig(), {"iterations": 5, "insert.stride": 2})``."""
+    import copy
+
+    nested: Dict[str, Any] = {}
+    for key, value in values.items():
+        *parents, last = key.split(".")
+        d = nested
+        for part in parents:
+            d = d.setdefault(part, {})
+        d[last] = value
+    out = copy.deepcopy(section)
+    _apply_section(out, nested, "", source)
+    return out
 
 
 def parse_override(text: str) -> dict:
-    """``"grid.voxel_size=0.05"`` -> ``{"grid": {"voxel_size": 0.05}}`` (value parsed as YAML)."""
+    """``"grid.voxel_size=0.05"`` -> ``{"grid": {"voxel_size": 0.05}}``, ``"mapping.insert.stride=2"`` ->
+    ``{"mapping": {"insert": {"stride": 2}}}`` (the value parsed as YAML)."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected key=value, e.g. grid.voxel_size=0.05")
     key, raw = text.split("=", 1)
     parts = key.strip().split(".")
-    if len(parts) != 2 or not all(parts):
-        raise ConfigError(f"--set {text!r}: key must be section.name, e.g. mapping.keyframe_every")
+    if len(parts) < 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: key must be section.name (or section.subsection.name), e.g. "
+                          f"mapping.keyframe_every")
     try:
         value = yaml.safe_load(raw)
     except yaml.YAMLError as exc:
         raise ConfigError(f"--set {text!r}: value is not valid YAML ({exc})") from None
-    return {parts[0]: {parts[1]: value}}
+    for part in reversed(parts):
+        value = {part: value}
+    return value
 
 
 def _read_yaml(path: Path) -> dict:
@@ -439,22 +593,22 @@ def validate(cfg: Config) -> None:
          "mapping.iterations and mapping.history_keyframes must be >= 0"),
         (cfg.mapping.render_scale == "auto" or 0.05 <= cfg.mapping.render_scale <= 1.0,
          "mapping.render_scale must be auto or in [0.05, 1]"),
-        (cfg.mapping.insert_stride >= 1, "mapping.insert_stride must be >= 1"),
-        (cfg.mapping.insert_every >= 0, "mapping.insert_every must be >= 0 (0: insert at keyframes only)"),
-        (not cfg.mapping.gap_history or cfg.mapping.insert_every > 0,
-         "mapping.gap_history needs mapping.insert_every > 0 (the frames it keeps are the ones that insert)"),
-        (0.0 < cfg.mapping.insert_silhouette <= 1.0, "mapping.insert_silhouette must be in (0, 1]"),
-        (cfg.mapping.insert_stretch_clearance >= 0, "mapping.insert_stretch_clearance must be >= 0"),
-        (cfg.mapping.prune_scale > 0, "mapping.prune_scale must be > 0"),
-        (0.0 < cfg.mapping.depth_alpha_floor <= 1.0, "mapping.depth_alpha_floor must be in (0, 1]"),
-        (cfg.mapping.depth_surface_band >= 0 and cfg.mapping.depth_surface_band_rel >= 0,
-         "mapping.depth_surface_band and depth_surface_band_rel must be >= 0"),
-        (cfg.mapping.depth_cull_margin >= 0 and cfg.mapping.depth_cull_margin_rel >= 0,
-         "mapping.depth_cull_margin and depth_cull_margin_rel must be >= 0"),
-        (cfg.mapping.depth_cull_window >= 1 and cfg.mapping.depth_cull_window % 2 == 1,
-         "mapping.depth_cull_window must be an odd number >= 1"),
-        (cfg.mapping.depth_cull_max_window >= cfg.mapping.depth_cull_window,
-         "mapping.depth_cull_max_window must be >= mapping.depth_cull_window"),
+        (cfg.mapping.insert.stride >= 1, "mapping.insert.stride must be >= 1"),
+        (cfg.mapping.insert.every >= 0, "mapping.insert.every must be >= 0 (0: insert at keyframes only)"),
+        (not cfg.mapping.gap_history or cfg.mapping.insert.every > 0,
+         "mapping.gap_history needs mapping.insert.every > 0 (the frames it keeps are the ones that insert)"),
+        (0.0 < cfg.mapping.insert.silhouette <= 1.0, "mapping.insert.silhouette must be in (0, 1]"),
+        (cfg.mapping.insert.stretch_clearance >= 0, "mapping.insert.stretch_clearance must be >= 0"),
+        (cfg.mapping.prune.scale > 0, "mapping.prune.scale must be > 0"),
+        (0.0 < cfg.mapping.depth.alpha_floor <= 1.0, "mapping.depth.alpha_floor must be in (0, 1]"),
+        (cfg.mapping.depth.surface_band >= 0 and cfg.mapping.depth.surface_band_rel >= 0,
+         "mapping.depth.surface_band and surface_band_rel must be >= 0"),
+        (cfg.mapping.cull.depth_margin >= 0 and cfg.mapping.cull.depth_margin_rel >= 0,
+         "mapping.cull.depth_margin and depth_margin_rel must be >= 0"),
+        (cfg.mapping.cull.depth_window >= 1 and cfg.mapping.cull.depth_window % 2 == 1,
+         "mapping.cull.depth_window must be an odd number >= 1"),
+        (cfg.mapping.cull.depth_max_window >= cfg.mapping.cull.depth_window,
+         "mapping.cull.depth_max_window must be >= mapping.cull.depth_window"),
         (cfg.mapping.quality_views >= 0, "mapping.quality_views must be >= 0"),
         (cfg.window.size >= 1 and cfg.window.step >= 1, "window.size and window.step must be >= 1"),
         (cfg.raster.near > 0, "raster.near must be > 0"),

@@ -106,8 +106,8 @@ def export_mesh(run_dir: str, out: Optional[str] = None, color: str = "rgb", eve
     for n, i in enumerate(frames):
         f = seq.load(i)
         o = r.render(g, Camera.from_intrinsics(f.pose, f.intrinsics), median=True,
-                     surface=(m.depth_surface_band, m.depth_surface_band_rel))
-        depth = rendered_depth(o, m.depth_eval, m.depth_alpha_floor).astype(np.float32)
+                     surface=(m.depth.surface_band, m.depth.surface_band_rel))
+        depth = rendered_depth(o, m.depth.eval, m.depth.alpha_floor).astype(np.float32)
         depth[(o.alpha < 0.5) | ~np.isfinite(depth) | (depth > cfg.grid.max_depth)] = 0  # what the map holds
         K = f.intrinsics
         intr = o3c.Tensor(np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1]]), o3c.float64)

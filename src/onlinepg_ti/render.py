@@ -78,12 +78,12 @@ def render_frames(run_dir: str, frames: Sequence[int], dataset: Optional[str] = 
         f = seq.load(i if i is not None else 0)
         stem = f.stem if i is not None else f"pose_{Path(src).stem}"
         cam = Camera.from_intrinsics(f.pose if pose is None else pose, f.intrinsics)
-        o = r.render(g, cam, median=True, surface=(m.depth_surface_band, m.depth_surface_band_rel))
-        files = write_render_pngs(out_dir, stem, o.color, rendered_depth(o, m.depth_eval, m.depth_alpha_floor),
+        o = r.render(g, cam, median=True, surface=(m.depth.surface_band, m.depth.surface_band_rel))
+        files = write_render_pngs(out_dir, stem, o.color, rendered_depth(o, m.depth.eval, m.depth.alpha_floor),
                                   o.alpha)
         row = {"frame": i, "stem": stem}
         if pose is None:
-            row.update(view_quality(o, f.rgb, f.depth, depth_read=m.depth_eval, alpha_floor=m.depth_alpha_floor))
+            row.update(view_quality(o, f.rgb, f.depth, depth_read=m.depth.eval, alpha_floor=m.depth.alpha_floor))
         else:
             row["pose"] = str(src)
         if labels is not None:

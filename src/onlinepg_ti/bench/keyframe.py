@@ -11,7 +11,7 @@ Each probe keyframe is replayed in two variants:
 
 - *full*: insertion and the 20 iterations on the map as it stood (what the run does);
 - *cut*: the same insertion, then the 20 iterations on the map cut to the Gaussians that touch one of the
-  keyframe's 6 views (``Rasterizer.touches``). With ``mapping.visible_only`` (default) the optimisation
+  keyframe's 6 views (``Rasterizer.touches``). With ``mapping.cull.visible_only`` (default) the optimisation
   is the same one: the other Gaussians get no gradients and are left alone. The benchmark reports whether
   the last loss is bit-identical (it is on cpu and vulkan here; the cut changes no kernel's inputs). So
   *full - cut* is what the rest of the map costs the keyframe: the part of the per-keyframe time that grows
@@ -25,7 +25,7 @@ is that same cost, timed directly.
 
 What a keyframe composites grows with what its views see, so the benchmark also follows each probe's own
 view as the map grows (``view_load``): right after each probe keyframe is optimised in the mapping pass, it
-renders every probe view so far as the first iteration would (after ``mapping.depth_cull``) and counts the
+renders every probe view so far as the first iteration would (after ``mapping.cull.depth``) and counts the
 tile-Gaussian pairs, and how many of them belong to Gaussians lying behind the observed depth at their
 centre's pixel (``depth_cull.behind_centre_depth``). A view's load rising while it sees the same images is
 the map filling in behind and around what the view sees. It also records, per probe, the first-render load
@@ -56,13 +56,13 @@ class _Probe:
 
 def _first_render(mapper, view):
     """The map's params, the Gaussians ``view``'s first iteration keeps (those touching it, less those
-    ``mapping.depth_cull`` finds behind its depth, as ``GaussianMapper.optimize`` keeps them) and its render
+    ``mapping.cull.depth`` finds behind its depth, as ``GaussianMapper.optimize`` keeps them) and its render
     of them."""
-    from .mapping.depth_cull import behind_observed_depth
+    from ..mapping.depth_cull import behind_observed_depth
 
     p = mapper.store.params()
     keep = mapper.touching_each([view])[0]
-    if mapper.cfg.depth_cull:
+    if mapper.cfg.cull.depth:
         rows = np.nonzero(keep)[0]
         keep[rows[behind_observed_depth(p.take(rows), view.camera, view.depth, mapper.depth_cull)]] = False
     return p, keep, mapper.rasterizer.render(p.take(keep), view.camera)
@@ -75,11 +75,11 @@ def first_render_pairs(mapper, view) -> int:
 
 def view_load(mapper, view) -> dict:
     """What ``view`` composites on the mapper's map as it stands, as its first iteration renders it (after
-    ``mapping.depth_cull``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
+    ``mapping.cull.depth``): Gaussians kept, tile-Gaussian pairs, and the share of both that lies behind the
     observed depth at the Gaussian's centre pixel (``behind_centre_depth``; *hidden_walked*: of those, the
     ones some pixel's compositing still reached, which the occlusion cull keeps for the other 19 iterations),
     and the share whose centre projects off the image (*off_image*: neither test makes a claim for them)."""
-    from .mapping.depth_cull import behind_centre_depth, centre_pixels
+    from ..mapping.depth_cull import behind_centre_depth, centre_pixels
 
     p, keep, out = _first_render(mapper, view)
     hidden = keep & behind_centre_depth(p, view.camera, view.depth, mapper.depth_cull)
@@ -109,7 +109,7 @@ def probe_numbers(n_keyframes: int, history: int, probes: int) -> List[int]:
 
 
 def _restore(mapper, probe: _Probe) -> None:
-    from .mapping.gaussians import GaussianStore
+    from ..mapping.gaussians import GaussianStore
 
     mapper.store = GaussianStore.from_state(probe.state)
     mapper.keyframes = list(probe.keyframes)
@@ -126,11 +126,11 @@ def bench_keyframe(scene: str, cfg, archs: Sequence[str] = ("cpu",), probes: int
                    at: Optional[Sequence[int]] = None, log: Callable[[str], None] = print) -> List[dict]:
     """Per arch and probe keyframe: median insertion and optimisation seconds over ``rounds`` alternated
     replays, on the full map and on the map cut to what the keyframe's views touch (see the module)."""
-    from . import backend
-    from .io.detect import open_sequence
-    from .errors import DataError
-    from .mapping.mapper import GaussianMapper
-    from .raster.rasterizer import RasterConfig
+    from .. import backend
+    from ..io.detect import open_sequence
+    from ..errors import DataError
+    from ..mapping.mapper import GaussianMapper
+    from ..raster.rasterizer import RasterConfig
 
     seq = open_sequence(scene, cfg.input.format, cfg.input.stride, cfg.input.max_frames, cfg.input.intrinsics)
     kf_idx = list(range(0, len(seq), cfg.mapping.keyframe_every))

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence
 
-from .errors import OnlinePGError
+from ..errors import OnlinePGError
 
 STAGES = ("preprocess", "optimize", "cluster", "fuse")
 # timings.json's seconds per window of stage #3 (clustering, then its local grids) and #4 (the fusion)

@@ -5,7 +5,7 @@ from typing import Tuple
 
 import numpy as np
 
-from .raster.rasterizer import Camera, GaussianParams
+from ..raster.rasterizer import Camera, GaussianParams
 
 
 def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -> Tuple[GaussianParams, Camera]:
@@ -16,10 +16,10 @@ def room_gaussians(n: int, width: int = 640, height: int = 480, seed: int = 0) -
     pixel footprint depth / f scaled up so that ``n`` Gaussians still cover the surfaces. The camera is frame 30
     of the trajectory, looking across the room.
     """
-    from .synth.render import raycast, shade_points
-    from .synth.scene import build_scene
-    from .synth.trajectory import make_trajectory
-    from .synth.writer import SCANNET_K
+    from ..synth.render import raycast, shade_points
+    from ..synth.scene import build_scene
+    from ..synth.trajectory import make_trajectory
+    from ..synth.writer import SCANNET_K
 
     rng = np.random.default_rng(seed)
     sc = build_scene("room", seed)

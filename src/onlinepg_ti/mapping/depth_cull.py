@@ -1,4 +1,4 @@
-"""Sensor-depth culling of a view's Gaussians before it is optimised (``mapping.depth_cull``).
+"""Sensor-depth culling of a view's Gaussians before it is optimised (``mapping.cull.depth``).
 
 A keyframe's depth says where its rays stop. A Gaussian lying wholly behind the observed surface, with room
 to spare, is one the sensor could not see from there: it belongs to another room or the far side of an

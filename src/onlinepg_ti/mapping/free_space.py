@@ -1,4 +1,4 @@
-"""Free-space pruning (``mapping.free_space_prune``): Gaussians a keyframe's depth sees through.
+"""Free-space pruning (``mapping.prune.free_space``): Gaussians a keyframe's depth sees through.
 
 The counterpart of ``depth_cull.py``. Where a keyframe's rays pass a Gaussian's centre and stop well behind
 it, the Gaussian floats in space that keyframe saw empty. The apartment's worst depth ghosts are such

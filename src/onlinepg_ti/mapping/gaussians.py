@@ -26,11 +26,11 @@ _PAPER = MappingConfig()  # the learning rates are named once, in the config
 class AdamConfig:
     """Adam per parameter group; defaults are the paper's rates (``mapping.lr_*`` in configs/default.yaml)."""
 
-    lr_means: float = _PAPER.lr_position
-    lr_opacity_logits: float = _PAPER.lr_opacity
-    lr_log_scales: float = _PAPER.lr_scale
-    lr_colors: float = _PAPER.lr_color
-    lr_quats: float = _PAPER.lr_rotation
+    lr_means: float = _PAPER.lr.position
+    lr_opacity_logits: float = _PAPER.lr.opacity
+    lr_log_scales: float = _PAPER.lr.scale
+    lr_colors: float = _PAPER.lr.color
+    lr_quats: float = _PAPER.lr.rotation
     beta1: float = 0.9
     beta2: float = 0.999
     eps: float = 1e-15  # as 3DGS' optimiser
@@ -40,8 +40,8 @@ class AdamConfig:
 
     @staticmethod
     def from_mapping(m: MappingConfig) -> "AdamConfig":
-        """The rates of a resolved config (so ``--set mapping.lr_position=...`` reaches the optimiser)."""
-        return AdamConfig(m.lr_position, m.lr_opacity, m.lr_scale, m.lr_color, m.lr_rotation)
+        """The rates of a resolved config (so ``--set mapping.lr.position=...`` reaches the optimiser)."""
+        return AdamConfig(m.lr.position, m.lr.opacity, m.lr.scale, m.lr.color, m.lr.rotation)
 
 
 class GaussianStore:

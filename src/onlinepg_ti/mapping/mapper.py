@@ -28,7 +28,7 @@ Per new keyframe (stages #1 and #2 of the paper's timing):
    its observed depth (``depth_cull.py``). The occlusion cull cannot drop those while the surface in front is
    not yet opaque, since the compositing walks through it; the sensor's depth says they are hidden anyway.
 
-``add_gap_frame`` (``mapping.insert_every`` > 0; not the paper's schedule): frames between keyframes insert
+``add_gap_frame`` (``mapping.insert.every`` > 0; not the paper's schedule): frames between keyframes insert
 Gaussians the same way, so surfaces that only they see enter the map; no iteration renders them, and the
 keyframes' iterations optimise those Gaussians wherever their views see them. With ``gap_history`` they are
 kept as views too and join the pool the history views are drawn from (``history_for``): still 5 history
@@ -145,7 +145,7 @@ class MapperStats:
     behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
     map_wide_s: float = 0.0  # seconds of the last optimize() in the steps that walk the whole map (see optimize)
     free_space_pruned: int = 0  # Gaussians removed because a keyframe's depth sees through them (all keyframes)
-    gap_frames: int = 0  # frames between keyframes that inserted Gaussians (mapping.insert_every)
+    gap_frames: int = 0  # frames between keyframes that inserted Gaussians (mapping.insert.every)
     gap_inserted: int = 0  # Gaussians they inserted (also counted in ``inserted``)
 
 
@@ -199,10 +199,10 @@ class GaussianMapper:
         self.store = GaussianStore()
         self.rasterizer = Rasterizer(raster or RasterConfig())
         self.adam = AdamConfig.from_mapping(cfg)
-        self.insertion = InsertionConfig(cfg.insert_stride, cfg.insert_silhouette, cfg.insert_depth_error, max_depth)
-        self.depth_cull = DepthCullConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel, cfg.depth_cull_window,
-                                          max_window=cfg.depth_cull_max_window)
-        self.free_space = FreeSpaceConfig(cfg.depth_cull_margin, cfg.depth_cull_margin_rel)
+        self.insertion = InsertionConfig(cfg.insert.stride, cfg.insert.silhouette, cfg.insert.depth_error, max_depth)
+        self.depth_cull = DepthCullConfig(cfg.cull.depth_margin, cfg.cull.depth_margin_rel, cfg.cull.depth_window,
+                                          max_window=cfg.cull.depth_max_window)
+        self.free_space = FreeSpaceConfig(cfg.cull.depth_margin, cfg.cull.depth_margin_rel)
         self.keyframes: List[KeyframeView] = []
         # gap_history: the views of the frames between keyframes, and how many keyframes there were when each
         # was read (it may be drawn as history from the next keyframe on)
@@ -226,7 +226,7 @@ class GaussianMapper:
 
     def add_gap_frame(self, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray, intrinsics, index: int = -1,
                       stem: str = "") -> int:
-        """``mapping.insert_every``: insert Gaussians for what the map misses in a frame between keyframes,
+        """``mapping.insert.every``: insert Gaussians for what the map misses in a frame between keyframes,
         as a keyframe would, tagged keyframe -1, mask -1 (no 2D mask: no 3D segment claims them). Keeps no view
         of it unless ``gap_history`` (then it may be drawn as history, ``history_for``). Returns how many."""
         cam = scaled_camera(Camera.from_intrinsics(pose, intrinsics), self.cfg.render_scale)
@@ -255,17 +255,17 @@ class GaussianMapper:
                 out = RenderOutput(out.color, up(out.depth), up(out.alpha))
             rendered = out
         where = unexplained_pixels(depth, rendered, self.insertion)
-        if self.cfg.insert_fill_holes:  # a backdrop where the image shows what the depth missed (insertion.py)
+        if self.cfg.insert.fill_holes:  # a backdrop where the image shows what the depth missed (insertion.py)
             filled = hole_fill_depth(depth, self.insertion.max_depth)
             holes = ~(depth > 0) & (filled > 0)
             if rendered is not None:
                 holes &= rendered.alpha < self.insertion.silhouette
             where, depth = where | holes, np.where(holes, filled, depth)
         params, mask_id = gaussians_from_depth(rgb, depth, full.pose, full.fx, full.fy, full.cx, full.cy, where,
-                                               self.cfg.insert_stride, masks, edge_aware=self.cfg.insert_edge_aware,
-                                               shape=self.cfg.insert_shape,
-                                               stretch_clearance=self.cfg.insert_stretch_clearance,
-                                               depth_at=self.cfg.insert_depth)
+                                               self.cfg.insert.stride, masks, edge_aware=self.cfg.insert.edge_aware,
+                                               shape=self.cfg.insert.shape,
+                                               stretch_clearance=self.cfg.insert.stretch_clearance,
+                                               depth_at=self.cfg.insert.depth)
         self.store.append(params, keyframe=tag, mask_id=mask_id)
         self.stats.inserted += len(params)
         return len(params)
@@ -327,15 +327,15 @@ class GaussianMapper:
         if rows is not None:
             params = params.take(rows)
             limit = None if limit is None else np.take(limit, rows)
-        out = self.rasterizer.render(params, view.camera, median=self.cfg.depth_render == "median", cull_limit=limit)
+        out = self.rasterizer.render(params, view.camera, median=self.cfg.depth.render == "median", cull_limit=limit)
         self._pairs += out.ctx["pairs"]
         self._renders += 1
         reached = None
         if want_reached:
             w = self.rasterizer.walked(out)
             reached = np.nonzero(w)[0] if rows is None else rows[w]
-        loss, *image_grads = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth_render,
-                                          self.cfg.depth_alpha_floor)
+        loss, *image_grads = l1_rgbd_loss(out, view.rgb, view.depth, self.cfg.alpha, self.cfg.depth.render,
+                                          self.cfg.depth.alpha_floor)
         g = self.rasterizer.backward(out, *image_grads)
         return loss, _accumulate(total, g, weight, rows, len(store)), reached
 
@@ -352,7 +352,7 @@ class GaussianMapper:
         views = self.views_for(newest)
         store, idx = self.store, None
         rows: List[Optional[np.ndarray]] = [None] * len(views)  # per view, the Gaussians it renders (None: all)
-        if self.cfg.visible_only and self.cfg.iterations > 0:
+        if self.cfg.cull.visible_only and self.cfg.iterations > 0:
             each = self.touching_each(views)
             seen = np.logical_or.reduce(each)
             if not seen.all():
@@ -366,10 +366,10 @@ class GaussianMapper:
         self.stats.optimised = self.stats.touching = len(store)
         self._pairs, self._renders = 0, 0
         loss = float("nan")
-        cull = self.cfg.occlusion_cull and self.cfg.batch == "all" and self.cfg.iterations > 1
+        cull = self.cfg.cull.occlusion and self.cfg.batch == "all" and self.cfg.iterations > 1
         outer, inner_idx = store, None
         self.stats.behind = 0
-        if self.cfg.depth_cull and len(store):
+        if self.cfg.cull.depth and len(store):
             sp = store.params()
             behind = []
             for j, v in enumerate(views):  # tested among the Gaussians the view renders
@@ -441,15 +441,15 @@ class GaussianMapper:
         owns none); ``batch``, in any of them. Returns how many."""
         p = self.store.params()
         opacity = 1.0 / (1.0 + np.exp(-p.opacity_logits.astype(np.float64)))
-        big = np.exp(p.log_scales.max(axis=1)) > self.cfg.prune_scale
-        keep = (opacity >= self.cfg.prune_opacity) & ~big
-        if self.cfg.free_space_prune != "none" and views:
+        big = np.exp(p.log_scales.max(axis=1)) > self.cfg.prune.scale
+        keep = (opacity >= self.cfg.prune.opacity) & ~big
+        if self.cfg.prune.free_space != "none" and views:
             free = np.zeros(len(keep), bool)
             source = self.store.tag("keyframe")
             for number, v in views:
-                if v.full_depth is None or (number is None and self.cfg.free_space_prune != "batch"):
+                if v.full_depth is None or (number is None and self.cfg.prune.free_space != "batch"):
                     continue
-                test = np.ones(len(keep), bool) if self.cfg.free_space_prune == "batch" else source == number
+                test = np.ones(len(keep), bool) if self.cfg.prune.free_space == "batch" else source == number
                 if test.any():
                     sub = np.nonzero(test)[0]
                     free[sub[in_observed_free_space(p.take(sub), v.full_camera, v.full_depth, self.free_space)]] = True
@@ -462,8 +462,8 @@ class GaussianMapper:
     # -- use -----------------------------------------------------------------------------------------------
     def render(self, cam: Camera, median: bool = True) -> RenderOutput:
         """The map at ``cam``, with its median and surface depths unless ``median`` is False (the readings of
-        ``mapping.depth_eval``)."""
-        band = (self.cfg.depth_surface_band, self.cfg.depth_surface_band_rel) if median else None
+        ``mapping.depth.eval``)."""
+        band = (self.cfg.depth.surface_band, self.cfg.depth.surface_band_rel) if median else None
         return self.rasterizer.render(self.store.params(), cam, median=median, surface=band)
 
     def state_dict(self) -> Dict[str, np.ndarray]:
@@ -500,7 +500,7 @@ class GaussianMapper:
         """A frame between keyframes as ``gap_history`` keeps it: as a keyframe's view, but without the
         full-resolution depth unless ``free_space_prune = batch`` (under ``own`` it prunes nothing, owning no
         Gaussians, and a 640x480 depth per kept frame adds up over a long stream)."""
-        return self.view(index, stem, rgb, depth, pose, intrinsics, keep_full=self.cfg.free_space_prune == "batch")
+        return self.view(index, stem, rgb, depth, pose, intrinsics, keep_full=self.cfg.prune.free_space == "batch")
 
     def view(self, index: int, stem: str, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
              intrinsics, keep_full: bool = True) -> KeyframeView:
@@ -509,6 +509,6 @@ class GaussianMapper:
         full = Camera.from_intrinsics(pose, intrinsics)
         cam = scaled_camera(full, self.cfg.render_scale)
         col, d = resize_rgbd(rgb, depth, cam.width, cam.height, self.cfg.drop_mixed_depth)
-        if self.cfg.free_space_prune == "none" or not keep_full:
+        if self.cfg.prune.free_space == "none" or not keep_full:
             return KeyframeView(index, stem, col, d, cam)
         return KeyframeView(index, stem, col, d, cam, np.asarray(depth, np.float32), full)

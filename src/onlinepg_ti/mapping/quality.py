@@ -79,7 +79,7 @@ def view_quality(out: RenderOutput, rgb: np.ndarray, depth: np.ndarray, seen: Op
     perfect wherever a keyframe looked would score, its other pixels as they are (a map can cover a few
     unseen pixels, from neighbouring surfaces, so it estimates the ceiling rather than bounds it).
     ``depth_l1_cm`` reads the depth the map outputs (``rendered_depth(out, depth_read, alpha_floor)``, the
-    run's ``mapping.depth_eval``); ``depth_l1_cm_expected``, ``_normalized``, ``_median`` and ``_surface``
+    run's ``mapping.depth.eval``); ``depth_l1_cm_expected``, ``_normalized``, ``_median`` and ``_surface``
     give each reading (the last two where the render has them)."""
     col = rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     cov = out.alpha >= 0.5

@@ -6,7 +6,7 @@ map; each time the sliding window moves, stage #3 clusters it into a local map (
 stage #4 matches and fuses that into the global map (``panoptic.global_map``). ``fusion.method = reference``
 replaces #3-#4 by the numpy baseline (every keyframe fused per voxel, no masks); it is also what a run
 without priors uses, for the geometry.
-Only keyframes are read (and, with ``mapping.insert_every`` > 0, the frames of ``gap_frames``, which insert
+Only keyframes are read (and, with ``mapping.insert.every`` > 0, the frames of ``gap_frames``, which insert
 Gaussians in stage #1 too), so FPS counts all frames of the stream over the wall time (VLM time excluded).
 
 ``checkpoint_every = N`` writes the whole state to ``checkpoint.npz`` (atomically) every N keyframes;

@@ -116,10 +116,10 @@ def run_timings(s, wall: float, frames_done: int, partial: bool, map_mb: float) 
         timings["gaussians"] = len(m)
         timings["render_scale"] = m.cfg.render_scale  # mapping.render_scale as it ran (auto resolved)
         timings["rejected_steps"] = m.stats.rejected_steps
-        if s.cfg.mapping.insert_every > 0:
+        if s.cfg.mapping.insert.every > 0:
             timings["gap_frames"] = m.stats.gap_frames
             timings["gap_inserted"] = m.stats.gap_inserted
-        if m.cfg.free_space_prune != "none":
+        if m.cfg.prune.free_space != "none":
             timings["free_space_pruned"] = m.stats.free_space_pruned
         timings["per_keyframe"] = [k.summary() for k in lg.keyframes]  # records.KeyframeRecord
     return timings

@@ -15,7 +15,7 @@ log = logging.getLogger("onlinepg_ti")
 
 def gap_frames(keyframe: int, keyframe_every: int, insert_every: int, n_frames: int) -> List[int]:
     """The frames after keyframe ``keyframe`` and before the next one that insert Gaussians with
-    ``mapping.insert_every`` = ``insert_every`` (> 0): those whose offset from it is a multiple of
+    ``mapping.insert.every`` = ``insert_every`` (> 0): those whose offset from it is a multiple of
     ``insert_every``. Empty when it is 0 (the paper: keyframes only)."""
     if insert_every <= 0:
         return []
@@ -42,7 +42,7 @@ def held_out_frame(keyframe: int, keyframe_every: int, insert_every: int, n_fram
 def map_quality(seq, mapper, cfg: Config) -> dict:
     """PSNR and depth L1 at full resolution on evenly spaced keyframes and frames between keyframes.
 
-    With ``mapping.insert_every`` the frames between keyframes that the mapper read insert Gaussians too, so
+    With ``mapping.insert.every`` the frames between keyframes that the mapper read insert Gaussians too, so
     the keyframes-only bound (``kf_seen``, ``psnr_seen_exact``) is joined by the same bound over every frame
     it read (``read_seen``, ``psnr_read_seen_exact``: keyframes and those frames at the optimisation
     resolution, as the keyframes are kept; the frames are re-read here unless ``gap_history`` kept them)."""
@@ -57,7 +57,7 @@ def map_quality(seq, mapper, cfg: Config) -> dict:
 
     mapped = [k.index for k in mapper.keyframes]
     m = cfg.mapping
-    between = [j for j in (held_out_frame(i, m.keyframe_every, m.insert_every, len(seq)) for i in mapped)
+    between = [j for j in (held_out_frame(i, m.keyframe_every, m.insert.every, len(seq)) for i in mapped)
                if j is not None]
     result = {}
     views = (("keyframes", pick(mapped)), ("non_keyframes", pick(between)))
@@ -85,8 +85,8 @@ def map_quality(seq, mapper, cfg: Config) -> dict:
                 continue
             cam = Camera.from_intrinsics(f.pose, f.intrinsics)
             out = mapper.render(cam)
-            q = view_quality(out, f.rgb, f.depth, keyframe_seen(f.depth, cam, kfs), cfg.mapping.depth_eval,
-                             cfg.mapping.depth_alpha_floor)
+            q = view_quality(out, f.rgb, f.depth, keyframe_seen(f.depth, cam, kfs), cfg.mapping.depth.eval,
+                             cfg.mapping.depth.alpha_floor)
             if mapper.gap_read:
                 q["read_seen"], q["psnr_read_seen_exact"] = seen_bound(out, f.rgb, f.depth,
                                                                        keyframe_seen(f.depth, cam, read))

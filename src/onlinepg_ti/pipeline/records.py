@@ -60,7 +60,7 @@ class KeyframeRecord:
     optimize_s: float
     gaussians: int
     touching: int  # Gaussians touching one of the keyframe's views
-    optimised: int  # those its iterations after the first worked on (mapping.occlusion_cull)
+    optimised: int  # those its iterations after the first worked on (mapping.cull.occlusion)
     pairs_per_render: float  # the mean tile-Gaussian pairs of its renders (the compositing load)
     renders: int
     behind: int  # Gaussians a view left out as hidden behind its observed depth (mean over its views)

@@ -142,7 +142,7 @@ class Session:
                     prm = m.store.params()
                     self.viewer.gaussians(frame.index, prm.means, prm.colors,
                                           m.store.tag("keyframe") == len(m.keyframes) - 1)
-        if mp is not None and self.cfg.mapping.insert_every > 0:
+        if mp is not None and self.cfg.mapping.insert.every > 0:
             with timer("preprocess"):
                 mp.insert_gap_frames(rd, i, lg)
         lg.next_step = step + 1

@@ -113,10 +113,10 @@ class MapperStage:
                               s.pairs_per_render, s.renders, s.behind, s.map_wide_s)
 
     def insert_gap_frames(self, readers: Readers, keyframe: int, runlog: RunLog) -> None:
-        """Stage #1 for the ``gap_frames`` after ``keyframe`` (``mapping.insert_every``): each inserts what the
+        """Stage #1 for the ``gap_frames`` after ``keyframe`` (``mapping.insert.every``): each inserts what the
         map misses; a frame that fails to load or has no valid depth is skipped."""
         m = self.cfg.mapping
-        for j in gap_frames(keyframe, m.keyframe_every, m.insert_every, len(readers.seq)):
+        for j in gap_frames(keyframe, m.keyframe_every, m.insert.every, len(readers.seq)):
             f = readers.frame(j, "frame", runlog)
             if f is not None:
                 self.mapper.add_gap_frame(f.rgb, f.depth, f.pose, f.intrinsics, f.index, f.stem)
