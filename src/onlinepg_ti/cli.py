@@ -519,50 +519,39 @@ def cmd_bench(args, cfg: Config) -> int:
 
     if args.dump_config:
         dump_config(cfg, args.dump_config)
+    needs = {"run": "any dataset `onlinepg-ti run` reads", "keyframe": "any dataset `onlinepg-ti run` reads",
+             "cluster": "a scene with priors; `onlinepg-ti synth DIR` makes one",
+             "fuse": "a scene with priors; `onlinepg-ti synth DIR` makes one"}
+    if args.what in needs and not args.scene:
+        raise OnlinePGError(f"bench {args.what} needs --scene DIR ({needs[args.what]})")
+    log = lambda s: print(s, flush=True)  # noqa: E731
     if args.what == "run":
         from .bench.run import bench_run, format_bench_run
 
-        if not args.scene:
-            raise OnlinePGError("bench run needs --scene DIR (any dataset `onlinepg-ti run` reads)")
         sets = list(args.overrides) + ([f"runtime.arch={args.archs[0]}"] if args.archs else [])
         rounds = args.repeat if args.repeat is not None else 3
-        rows = bench_run(args.scene, args.work, sets, args.against, rounds=rounds, configs=args.config,
-                         log=lambda s: print(s, flush=True))
+        rows = bench_run(args.scene, args.work, sets, args.against, rounds=rounds, configs=args.config, log=log)
         print(format_bench_run(rows))
-        if args.json:
-            write_json(args.json, rows)
-        return 0
-    archs = args.archs or (["cpu"] if args.what == "keyframe" else backend.available())
-    for a in archs:
-        backend.init(a)  # an unavailable arch is an error here too
-    repeat = args.repeat if args.repeat is not None else (3 if args.what == "keyframe" else 5)
-    if repeat < 1:
-        raise OnlinePGError("--repeat must be >= 1")
+    else:
+        archs = args.archs or (["cpu"] if args.what == "keyframe" else backend.available())
+        for a in archs:
+            backend.init(a)  # an unavailable arch is an error here too
+        repeat = args.repeat if args.repeat is not None else (3 if args.what == "keyframe" else 5)
+        if repeat < 1:
+            raise OnlinePGError("--repeat must be >= 1")
     if args.what == "keyframe":
         from .bench.keyframe import bench_keyframe
 
-        if not args.scene:
-            raise OnlinePGError("bench keyframe needs --scene DIR (any dataset `onlinepg-ti run` reads)")
-        rows = bench_keyframe(args.scene, cfg, archs, probes=args.probes, rounds=repeat, at=args.at,
-                              log=lambda s: print(s, flush=True))
-        if args.json:
-            write_json(args.json, rows)
-        return 0
-    if args.what == "cluster":
+        rows = bench_keyframe(args.scene, cfg, archs, probes=args.probes, rounds=repeat, at=args.at, log=log)
+    elif args.what == "cluster":
         from .bench.panoptic import bench_cluster
 
-        if not args.scene:
-            raise OnlinePGError("bench cluster needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
         rows = bench_cluster(args.scene, archs, repeat=repeat)
-        if args.json:
-            write_json(args.json, rows)
-        return 0
-    if args.what == "fuse":
+    elif args.what == "fuse":
         from .bench.panoptic import bench_fuse
 
-        if not args.scene:
-            raise OnlinePGError("bench fuse needs --scene DIR (a scene with priors; `onlinepg-ti synth DIR` makes one)")
         rows = bench_fuse(args.scene, archs, repeat=max(1, min(repeat, 3)))
+    if args.what in needs:
         if args.json:
             write_json(args.json, rows)
         return 0
