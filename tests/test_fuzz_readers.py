@@ -383,7 +383,9 @@ def check_fault(layouts, type_name: str, fault: str, frame: int, seed: int, caps
             same_form = same_form or _same_view(path, original)  # priors at another resolution are resized
         if ft.kind == "text" and fault == "truncate" and path.is_file():
             cut = path.read_bytes()
-            same_form = same_form or (cut.endswith(b"\n") and before is not None)  # whole lines: a shorter list
+            # whole lines, the last one's newline cut or not: a shorter list, which no reader can tell from one
+            whole = cut.endswith(b"\n") or original[len(cut):len(cut) + 1] in (b"\n", b"\r")
+            same_form = same_form or (whole and before is not None)
         out = work / "run"
         args = ["run", scene, "--out", out, *BASE_ARGS, *extra]
         code, _, err = run_cli(args, capsys)
