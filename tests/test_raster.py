@@ -86,8 +86,8 @@ def test_forward_matches_reference(arch, trial, forward, splat_depth, seed=None)
     # the median depth: the same Gaussian takes T across 0.5 (bar a pixel whose T sits within rounding of 0.5)
     has = ref["median_id"] >= 0
     assert has.mean() > 0.2
-    slot = out.ctx["median_slot"]
-    got_id = np.where(slot >= 0, out.ctx["gauss_ids"][np.maximum(slot, 0)], -1)
+    slot = out.ctx.median_slot
+    got_id = np.where(slot >= 0, out.ctx.bins.gauss_ids[np.maximum(slot, 0)], -1)
     assert np.mean(got_id == ref["median_id"]) >= 0.999
     same = got_id == ref["median_id"]
     np.testing.assert_allclose(out.median[same], ref["median"][same], rtol=1e-5, atol=1e-6)
@@ -104,7 +104,7 @@ def test_median_is_optional_and_changes_nothing_else(arch, forward):
     assert plain.median is None and with_median.median is not None and (with_median.median > 0).any()
     for k in ("color", "depth", "alpha"):
         np.testing.assert_array_equal(getattr(plain, k), getattr(with_median, k))
-    np.testing.assert_array_equal(plain.ctx["last"], with_median.ctx["last"])
+    np.testing.assert_array_equal(plain.ctx.last, with_median.ctx.last)
     with pytest.raises(ValueError, match="median"):
         r.backward(plain, np.zeros((45, 61, 3), np.float32), np.zeros((45, 61), np.float32), None,
                    np.zeros((45, 61), np.float32))
@@ -172,8 +172,8 @@ def test_surface_depth_matches_reference(arch, forward, splat_depth, monkeypatch
         out = r.render(g, cam, median=True, surface=band)
         has = ref["median_id"] >= 0
         assert has.mean() > 0.2
-        slot = out.ctx["median_slot"]
-        same = np.where(slot >= 0, out.ctx["gauss_ids"][np.maximum(slot, 0)], -1) == ref["median_id"]
+        slot = out.ctx.median_slot
+        same = np.where(slot >= 0, out.ctx.bins.gauss_ids[np.maximum(slot, 0)], -1) == ref["median_id"]
         assert same.mean() >= 0.999
         np.testing.assert_array_equal(out.surface[~has & same], 0.0)  # no median, no surface
         close = np.isclose(out.surface, ref["surface"], rtol=2e-5, atol=2e-6)
@@ -630,11 +630,11 @@ def test_per_bin_backward_writes_every_slot(arch, schedule, splat_depth):
     gc = rng.standard_normal((52, 70, 3)).astype(np.float32)
     gd = rng.standard_normal((52, 70)).astype(np.float32)
     gs = rng.standard_normal((52, 70)).astype(np.float32)
-    args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], 0.2, 0.3, 0.4, c["T"], c["last"], gc, gd, gs)
-    want = np.zeros((c["pairs"], rb.NGRAD), np.float32)
+    args = (c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, 0.2, 0.3, 0.4, c.T, c.last, gc, gd, gs)
+    want = np.zeros((c.pairs, rb.NGRAD), np.float32)
     rb.backward_pixels_kernel(*args, want, affine)
-    n_bins = c["tiles_x"] * c["tiles_y"]
-    got = np.full((c["pairs"], rb.NGRAD), np.nan, np.float32)
+    n_bins = c.tiles_x * c.tiles_y
+    got = np.full((c.pairs, rb.NGRAD), np.nan, np.float32)
     if schedule == "rows":
         rb.backward_rows_kernel(*args, np.empty((n_bins * BIN, rb.NROW, BIN), np.float32),
                                 np.empty(n_bins * BIN, np.int32), np.empty((n_bins, rb.NGRAD, BIN), np.float32), got,
@@ -646,19 +646,19 @@ def test_per_bin_backward_writes_every_slot(arch, schedule, splat_depth):
     np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())
 
 
-def threshold_margin(ctx, v, u):
+def threshold_margin(packed, tile_start, tile_count, tiles_x, v, u):
     """The closest any of pixel (v, u)'s compositing decisions comes to its threshold, relative: walks the
-    pixel's bin list of ``ctx`` (a render's packed rows) in float64 up to where it stops, and returns the least
+    pixel's bin list (``packed`` rows, binned as a render's ``TileBins``) in float64 up to where it stops, and returns the least
     of |alpha / (1/255) - 1| (slots whose power is in range), |power| / 1e-3 near power = 0, and
     |T (1 - alpha) / 1e-4 - 1| (slots that pass). Two float32 kernels that round the same expression
     differently can only disagree at a pixel where this is within float rounding (~1e-6 after a hundred
     slots); anything larger is a real difference in what they composite."""
     from onlinepg_ti.reference.raster import ALPHA_MAX, T_MIN
 
-    t = (v // BIN) * ctx["tiles_x"] + u // BIN
-    start = int(ctx["tile_start"][t])
+    t = (v // BIN) * tiles_x + u // BIN
+    start = int(tile_start[t])
     T, best = 1.0, np.inf
-    for p in np.asarray(ctx["packed"][start:start + int(ctx["tile_count"][t])], np.float64):
+    for p in np.asarray(packed[start:start + int(tile_count[t])], np.float64):
         dx, dy = u - p[0], v - p[1]
         power = -0.5 * (p[2] * dx * dx + p[4] * dy * dy) - p[3] * dx * dy
         best = min(best, abs(power) / 1e-3)
@@ -694,9 +694,10 @@ def test_forward_schedules_agree(arch):
         outs.append(o)
     a, b = outs
     assert b.alpha.mean() > 0.5
-    np.testing.assert_array_equal(a.ctx["packed"], b.ctx["packed"])  # only the compositing kernel differs
-    differ = a.ctx["last"] != b.ctx["last"]
-    margins = {(int(v), int(u)): threshold_margin(b.ctx, v, u) for v, u in np.argwhere(differ)}
+    np.testing.assert_array_equal(a.ctx.packed, b.ctx.packed)  # only the compositing kernel differs
+    differ = a.ctx.last != b.ctx.last
+    margins = {(int(v), int(u)): threshold_margin(b.ctx.packed, b.ctx.bins.tile_start, b.ctx.bins.tile_count,
+                                                   b.ctx.tiles_x, v, u) for v, u in np.argwhere(differ)}
     off = {k: m for k, m in margins.items() if m >= 5e-5}
     assert not off, f"{len(off)} pixels composite different slots away from any threshold, e.g. {list(off.items())[:5]}"
     zmax = float(b.depth.max())
@@ -734,7 +735,7 @@ assert b.alpha.mean() > 0.5
 for k in ("color", "depth", "alpha", "features", "median"):
     np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
 for k in ("last", "median_slot"):
-    np.testing.assert_array_equal(a.ctx[k], b.ctx[k], err_msg=k)
+    np.testing.assert_array_equal(getattr(a.ctx, k), getattr(b.ctx, k), err_msg=k)
 """
     env = dict(os.environ, ONLINEPG_TI_FAST_MATH="0")
     done = subprocess.run([sys.executable, "-c", script, os.path.dirname(__file__)], env=env, capture_output=True,
@@ -747,11 +748,10 @@ def test_threshold_margin_finds_constructed_ties(arch):
     (``threshold_tie_bins``), and well clear of that at a pixel far from any threshold."""
     rng = np.random.default_rng()
     packed = threshold_tie_bins(rng, 3, 2)
-    ctx = dict(packed=packed, tile_start=np.arange(6), tile_count=np.ones(6, np.int32), tiles_x=3)
     tie = []
     for t in range(6):
         x0, y0 = (t % 3) * BIN, (t // 3) * BIN
-        m = np.array([[threshold_margin(ctx, v, u) for u in range(x0, x0 + BIN)] for v in range(y0, y0 + BIN)])
+        m = np.array([[threshold_margin(packed, np.arange(6), np.ones(6, np.int32), 3, v, u) for u in range(x0, x0 + BIN)] for v in range(y0, y0 + BIN)])
         tie.append(m.min())
         assert np.median(m) > 1e-3
     assert max(tie) < 5e-6, tie
@@ -868,8 +868,8 @@ def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
     ell = bin_gaussians(rect, depth, n, tx, ty, sort, (mean2d, conic, lim))
     kept = set()
     for t in range(tx * ty):
-        b_ids = box[2][box[0][t]:box[0][t] + box[1][t]]
-        e_ids = ell[2][ell[0][t]:ell[0][t] + ell[1][t]]
+        b_ids = box.gauss_ids[box.tile_start[t]:box.tile_start[t] + box.tile_count[t]]
+        e_ids = ell.gauss_ids[ell.tile_start[t]:ell.tile_start[t] + ell.tile_count[t]]
         assert np.array_equal(b_ids[np.isin(b_ids, e_ids)], e_ids), t  # a subsequence, same order
         kept.update((int(i), t) for i in e_ids)
     # every box pair, checked by brute force against the threshold itself (no margin)
@@ -882,9 +882,9 @@ def test_bin_cull_lists_what_the_ellipse_reaches(arch, sort):
     need = bins_meeting_ellipse(mean2d, conic, exact_lim, np.stack([owner, bx, by], 1))
     got = np.array([(int(i), int(y * tx + x)) in kept for i, x, y in zip(owner, bx, by)])
     assert not (need & ~got).any(), f"{(need & ~got).sum()} bins a pixel needs were dropped"
-    assert ell[3] == got.sum() and got.sum() <= 0.85 * box[3], (ell[3], got.sum(), box[3])
-    counts = np.diff(np.concatenate([[0], ell[5]]))
-    assert np.array_equal(ell[2][ell[4]], np.repeat(np.arange(n), counts))  # pair -> slot holds its Gaussian
+    assert ell.pairs == got.sum() and got.sum() <= 0.85 * box.pairs, (ell.pairs, got.sum(), box.pairs)
+    counts = np.diff(np.concatenate([[0], ell.offset_end]))
+    assert np.array_equal(ell.gauss_ids[ell.pair_slot], np.repeat(np.arange(n), counts))  # pair -> slot holds its Gaussian
 
 
 @pytest.mark.parametrize("forward", ["rows", "pixels"])
@@ -905,7 +905,7 @@ def test_bin_cull_renders_the_same(arch, forward):
                 outs[cull] = ras.render(g, cam, features=feats, median=True, surface=(0.1, 0.05))
             grads[cull, sch] = ras.backward(outs[cull], gc, gd, gs)
     a, b = outs["box"], outs["ellipse"]
-    assert b.ctx["pairs"] < a.ctx["pairs"]
+    assert b.ctx.pairs < a.ctx.pairs
     for name in ("color", "depth", "alpha", "features", "median", "surface"):
         np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
     for sch in ("rows", "tiles", "pixels"):

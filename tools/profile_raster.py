@@ -55,7 +55,7 @@ def main() -> None:
         t_render += t1 - t0
         t_back += time.perf_counter() - t1
     n = args.repeat
-    print(f"{args.gaussians} Gaussians at {w}x{h}, {out.ctx['pairs']} pairs, mean of {n} runs")
+    print(f"{args.gaussians} Gaussians at {w}x{h}, {out.ctx.pairs} pairs, mean of {n} runs")
     print(f"render   {1000 * t_render / n:7.1f} ms")
     print(f"backward {1000 * t_back / n:7.1f} ms")
     for name, s in sorted(spent.items(), key=lambda kv: -kv[1]):

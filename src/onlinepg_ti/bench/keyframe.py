@@ -70,7 +70,7 @@ def _first_render(mapper, view):
 
 def first_render_pairs(mapper, view) -> int:
     """The tile-Gaussian pairs of ``view``'s first render on the map as it stands (``view_load``'s pairs)."""
-    return int(_first_render(mapper, view)[2].ctx["pairs"])
+    return int(_first_render(mapper, view)[2].ctx.pairs)
 
 
 def view_load(mapper, view) -> dict:
@@ -88,9 +88,9 @@ def view_load(mapper, view) -> dict:
     rest = mapper.rasterizer.render(p.take(keep & ~hidden), view.camera)
     off = keep & ~centre_pixels(p, view.camera)[4]  # touching with its centre off the image: no cull tests it
     inside = mapper.rasterizer.render(p.take(keep & ~off), view.camera)
-    return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx["pairs"]), hidden=int(hidden.sum()),
-                hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx["pairs"] - rest.ctx["pairs"]),
-                off_image=int(off.sum()), off_image_pairs=int(out.ctx["pairs"] - inside.ctx["pairs"]))
+    return dict(map=len(p), kept=int(keep.sum()), pairs=int(out.ctx.pairs), hidden=int(hidden.sum()),
+                hidden_walked=int((hidden & walked).sum()), hidden_pairs=int(out.ctx.pairs - rest.ctx.pairs),
+                off_image=int(off.sum()), off_image_pairs=int(out.ctx.pairs - inside.ctx.pairs))
 
 
 def expected_pairs_per_view(own: int, pool: Sequence[int], k: int) -> float:

@@ -52,8 +52,8 @@ def bench_raster(archs: Sequence[str], sizes: Sequence[tuple], counts: Sequence[
                     out = r.render(g, cam)
                     r2 = dict(row, arch=arch, forward=r.config.resolved_forward(),
                               backward=r.config.resolved_schedule(), bin_cull=r.config.bin_cull,
-                              pairs=int(out.ctx["pairs"]), coverage=float(out.alpha.mean()),
-                              mean_last=float(out.ctx["last"].mean()), fwd_ms=timed[k], fwdbwd_ms=timed[len(ras) + k])
+                              pairs=int(out.ctx.pairs), coverage=float(out.alpha.mean()),
+                              mean_last=float(out.ctx.last.mean()), fwd_ms=timed[k], fwdbwd_ms=timed[len(ras) + k])
                     if with_numpy:
                         r2["speedup_fwd"] = r2["numpy_fwd_ms"] / r2["fwd_ms"]
                         r2["speedup_fwdbwd"] = r2["numpy_fwdbwd_ms"] / r2["fwdbwd_ms"]

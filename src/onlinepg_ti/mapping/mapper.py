@@ -328,7 +328,7 @@ class GaussianMapper:
             params = params.take(rows)
             limit = None if limit is None else np.take(limit, rows)
         out = self.rasterizer.render(params, view.camera, median=self.cfg.depth.render == "median", cull_limit=limit)
-        self._pairs += out.ctx["pairs"]
+        self._pairs += out.ctx.pairs
         self._renders += 1
         reached = None
         if want_reached:

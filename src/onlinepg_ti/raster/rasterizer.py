@@ -11,7 +11,7 @@ oracle of every stage is ``onlinepg_ti.reference.raster``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -129,6 +129,45 @@ class GaussianParams:
         return GaussianParams(f(means), f(log_scales), f(quats), f(opacity_logits), f(colors))
 
 
+class TileBins(NamedTuple):
+    """A render's Gaussian lists per BIN x BIN-pixel bin (``bin_gaussians``; kernels/binning.py): bin b lists
+    ``gauss_ids[tile_start[b]:tile_start[b] + tile_count[b]]``, nearest first, one slot per (bin, Gaussian)
+    pair; for the backward, ``pair_slot`` (each pair's slot, pairs grouped by Gaussian) and ``offset_end``
+    (inclusive prefix sum of the pairs per Gaussian)."""
+
+    tile_start: np.ndarray
+    tile_count: np.ndarray
+    gauss_ids: np.ndarray
+    pairs: int
+    pair_slot: np.ndarray
+    offset_end: np.ndarray
+
+
+@dataclass
+class RenderContext:
+    """What a render keeps for its backward, its surface depth and its callers' counts: the Gaussians and
+    camera, their projection (``w2c``, ``conic``, ``radius``), the bins and the packed per-slot rows the
+    compositing read, its final transmittance ``T``, each pixel's last slot, and the median's slot."""
+
+    g: "GaussianParams"
+    cam: Camera
+    w2c: np.ndarray
+    conic: np.ndarray
+    radius: np.ndarray
+    packed: np.ndarray
+    bins: TileBins
+    tiles_x: int
+    tiles_y: int
+    T: np.ndarray
+    last: np.ndarray
+    median_slot: np.ndarray
+
+    @property
+    def pairs(self) -> int:
+        """(bin, Gaussian) pairs the render listed and composited."""
+        return self.bins.pairs
+
+
 @dataclass
 class RenderOutput:
     color: np.ndarray  # (H, W, 3)
@@ -137,8 +176,7 @@ class RenderOutput:
     features: Optional[np.ndarray] = None  # (H, W, F)
     median: Optional[np.ndarray] = None  # (H, W) depth of the Gaussian taking T across MEDIAN_T; 0 = none
     surface: Optional[np.ndarray] = None  # (H, W) Rasterizer.surface_depth, where asked for; 0 = no median
-    # saved for backward
-    ctx: dict = field(default_factory=dict, repr=False)
+    ctx: Optional[RenderContext] = field(default=None, repr=False)  # saved for backward (Rasterizer.render)
 
 
 @dataclass
@@ -185,9 +223,9 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
                   ellipse: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
 
-    Returns ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one slot per pair),
-    the pair count, and for the backward ``pair_slot`` (slot of each pair; pairs are grouped by Gaussian)
-    and ``offset_end`` (inclusive prefix sum of pairs per Gaussian). With ``ellipse`` = (mean2d, conic, lim)
+    Returns the ``TileBins``: ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one
+    slot per pair), the pair count, and for the backward ``pair_slot`` (slot of each pair; pairs are grouped by
+    Gaussian) and ``offset_end`` (inclusive prefix sum of pairs per Gaussian). With ``ellipse`` = (mean2d, conic, lim)
     (``RasterConfig.bin_cull = "ellipse"``), a Gaussian gets only the bins of its rectangle where
     ``bin_meets_ellipse``: the bins the others would list hold no pixel it reaches with alpha >= 1/255.
     """
@@ -197,7 +235,8 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     n_tiles = tiles_x * tiles_y
     tile_count = np.zeros(n_tiles, np.int32)
     tile_start = np.zeros(n_tiles, np.int32)
-    empty = (tile_start, tile_count, np.zeros(1, np.int32), 0, np.zeros(1, np.int32), np.zeros(max(n, 1), np.int32))
+    empty = TileBins(tile_start, tile_count, np.zeros(1, np.int32), 0, np.zeros(1, np.int32),
+                     np.zeros(max(n, 1), np.int32))
     if n == 0:
         return empty
     per_gauss = np.empty(n, np.int32)
@@ -229,7 +268,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
         pair_slot = np.empty(pairs, np.int32)
         fill_ordered_kernel(order, len(order), rect, tiles_x, offset_end, tile_start.copy(), gauss_ids, pair_slot,
                             cull, *ell)
-        return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end
+        return TileBins(tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end)
     pair_gauss = np.empty(pairs, np.int32)
     pair_tile = np.empty(pairs, np.int32)
     pair_tiles_kernel(rect, n, tiles_x, offset_end, pair_gauss, pair_tile, cull, *ell)
@@ -241,7 +280,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
     sort_tiles_kernel(tile_start, tile_count, gauss_ids, keys)
     pair_slot = np.empty(pairs, np.int32)
     finish_kernel(pairs, pair_gauss, gauss_ids, pair_slot)
-    return tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end
+    return TileBins(tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end)
 
 
 class Rasterizer:
@@ -288,19 +327,19 @@ class Rasterizer:
         without adding the Gaussian that would take T below 1e-4): that pixel then goes on, and can add at
         most the T < 1 / (1 - ALPHA_MAX) x 1e-4 = 0.01 it had left."""
         c = out.ctx
-        n = len(c["g"])
+        n = len(c.g)
         walked = np.zeros(n, bool)
-        if not c["pairs"]:
+        if not c.pairs:
             return walked
-        ty, tx = c["tiles_y"], c["tiles_x"]
-        H, W = c["last"].shape
+        ty, tx = c.tiles_y, c.tiles_x
+        H, W = c.last.shape
         last = np.zeros((ty * BIN, tx * BIN), np.int32)
-        last[:H, :W] = c["last"]
+        last[:H, :W] = c.last
         bin_last = last.reshape(ty, BIN, tx, BIN).max(axis=(1, 3)).ravel()  # slots any pixel of the bin walked
-        count = c["tile_count"]
+        count = c.bins.tile_count
         slot_bin = np.repeat(np.arange(len(count)), count)
-        rank = np.arange(c["pairs"]) - c["tile_start"][slot_bin]
-        walked[c["gauss_ids"][:c["pairs"]][rank < bin_last[slot_bin]]] = True
+        rank = np.arange(c.pairs) - c.bins.tile_start[slot_bin]
+        walked[c.bins.gauss_ids[:c.pairs][rank < bin_last[slot_bin]]] = True
         return walked
 
     def render(self, g: GaussianParams, cam: Camera, features: Optional[np.ndarray] = None,
@@ -327,8 +366,8 @@ class Rasterizer:
         ellipse = None
         if self.config.bin_cull == "ellipse" and n:
             ellipse = (mean2d, conic, bin_cull_limit(g.opacity_logits) if cull_limit is None else cull_limit)
-        tile_start, tile_count, gauss_ids, pairs, pair_slot, offset_end = bin_gaussians(
-            rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort(), ellipse)
+        bins = bin_gaussians(rect, depth, n, tiles_x, tiles_y, self.config.resolved_sort(), ellipse)
+        tile_start, tile_count, gauss_ids, pairs = bins.tile_start, bins.tile_count, bins.gauss_ids, bins.pairs
         from onlinepg_ti.kernels.raster_forward import PACK, pack_gauss_kernel, pack_kernel
 
         packed = np.zeros((1, PACK), np.float32)
@@ -352,9 +391,7 @@ class Rasterizer:
         forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
                 bg[0], bg[1], bg[2], color, dimg, T, last, fimg, median_img, median_slot, bool(median),
                 self.config.affine)
-        ctx = dict(g=g, cam=cam, w2c=w2c, conic=conic, radius=radius, packed=packed, tile_start=tile_start,
-                   tile_count=tile_count, gauss_ids=gauss_ids, tiles_x=tiles_x, tiles_y=tiles_y, T=T, last=last,
-                   pairs=pairs, pair_slot=pair_slot, offset_end=offset_end, median_slot=median_slot)
+        ctx = RenderContext(g, cam, w2c, conic, radius, packed, bins, tiles_x, tiles_y, T, last, median_slot)
         out = RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, median_img if median else None,
                            ctx=ctx)
         if surface is not None:
@@ -373,8 +410,8 @@ class Rasterizer:
             raise ValueError("the surface depth needs a render with its median depth (render(..., median=True))")
         c = out.ctx
         surface = np.zeros(out.median.shape, np.float32)
-        if c["pairs"]:
-            surface_depth_kernel(c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], c["last"],
+        if c.pairs:
+            surface_depth_kernel(c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, c.last,
                                  np.ascontiguousarray(out.median, np.float32), float(band), float(band_rel), surface,
                                  self.config.affine)
         out.surface = surface
@@ -390,27 +427,27 @@ class Rasterizer:
                                                          reduce_kernel)
 
         c = out.ctx
-        g: GaussianParams = c["g"]
-        cam: Camera = c["cam"]
+        g: GaussianParams = c.g
+        cam: Camera = c.cam
         n = len(g)
         nb = max(n, 1)
         bg = self.config.background
         schedule = self.config.resolved_schedule()
         affine = self.config.affine
         # mean2d 0:2, conic 2:5, logit 5, colour 6:9, z 9, slope 10:12; reduce_kernel writes every row
-        g_screen = (np.empty if c["pairs"] else np.zeros)((nb, NGRAD), np.float32)
-        if c["pairs"]:
+        g_screen = (np.empty if c.pairs else np.zeros)((nb, NGRAD), np.float32)
+        if c.pairs:
             H, W = cam.height, cam.width
             # the per-bin kernels write every slot; the atomics of "pixels" need zeros
-            grad_slot = (np.zeros if schedule == "pixels" else np.empty)((c["pairs"], NGRAD), np.float32)
+            grad_slot = (np.zeros if schedule == "pixels" else np.empty)((c.pairs, NGRAD), np.float32)
             gc = np.ascontiguousarray(grad_color, np.float32)
             gd = np.ascontiguousarray(grad_depth, np.float32)
             ga = (np.zeros((H, W), np.float32) if grad_alpha is None
                   else np.ascontiguousarray(grad_alpha, np.float32))
-            args = (c["packed"], c["tile_start"], c["tiles_x"], c["tiles_y"], bg[0], bg[1], bg[2], c["T"], c["last"],
+            args = (c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, bg[0], bg[1], bg[2], c.T, c.last,
                     gc, gd, ga)
             if schedule == "rows":
-                n_rows = c["tiles_x"] * c["tiles_y"] * BIN
+                n_rows = c.tiles_x * c.tiles_y * BIN
                 backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32), np.empty(n_rows, np.int32),
                                      np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot, affine)
             elif schedule == "tiles":
@@ -420,13 +457,13 @@ class Rasterizer:
             if grad_median is not None:
                 if out.median is None:
                     raise ValueError("grad_median given for a render without its median (render(..., median=True))")
-                median_backward_kernel(c["median_slot"], np.ascontiguousarray(grad_median, np.float32), c["packed"],
+                median_backward_kernel(c.median_slot, np.ascontiguousarray(grad_median, np.float32), c.packed,
                                        grad_slot, affine)
-            reduce_kernel(n, c["offset_end"], c["pair_slot"], grad_slot, g_screen)
+            reduce_kernel(n, c.bins.offset_end, c.bins.pair_slot, grad_slot, g_screen)
         g_geo = (np.empty if n else np.zeros)((nb, NGEO), np.float32)  # mean 0:3, log-scale 3:6, quaternion 6:10
         if n:
-            project_backward_kernel(g.means, g.log_scales, g.quats, c["w2c"], cam.fx, cam.fy, cam.width,
-                                    cam.height, n, c["radius"], c["conic"], g_screen, g_geo, affine)
+            project_backward_kernel(g.means, g.log_scales, g.quats, c.w2c, cam.fx, cam.fy, cam.width,
+                                    cam.height, n, c.radius, c.conic, g_screen, g_geo, affine)
         return Gradients.from_packed(g_geo[:n], g_screen[:n])
 
 
