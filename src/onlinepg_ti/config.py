@@ -8,6 +8,7 @@ setting's choices are its ``Literal`` type, which validation and the CLI both re
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 from dataclasses import dataclass, field
@@ -288,13 +289,10 @@ def sections(cls: type = Config, prefix: str = "") -> Dict[str, type]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def _hints(cls: type) -> Dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = get_type_hints(cls)
-    return _HINTS[cls]
-
-
-_HINTS: Dict[type, Dict[str, Any]] = {}
+    """The resolved field types of a section's dataclass (its annotations are strings under ``annotations``)."""
+    return get_type_hints(cls)
 
 
 def _literals(hint: Any) -> Tuple[Any, ...]:
