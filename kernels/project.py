@@ -25,6 +25,23 @@ def quat_to_rotmat(w, x, y, z):
     ])
 
 
+@ti.func
+def ewa_jacobian(p, fx, fy, lim_x, lim_y):
+    """The projection's Jacobian at camera-space point ``p`` (EWA's local affine approximation), with x/z and
+    y/z clamped to +-lim (FOV_CLAMP x the half view: a Gaussian far off-screen keeps a bounded footprint)."""
+    z = p[2]
+    tx = ti.min(ti.max(p[0] / z, -lim_x), lim_x) * z
+    ty = ti.min(ti.max(p[1] / z, -lim_y), lim_y) * z
+    return ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
+
+
+@ti.func
+def unit_rotation(q):
+    """The rotation of quaternion ``q`` (w, x, y, z), normalised first (the optimiser leaves it unnormalised)."""
+    qn = q.norm()
+    return quat_to_rotmat(q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
+
+
 Vec2 = ti.types.vector(2, ti.f32)
 Vec3 = ti.types.vector(3, ti.f32)
 Vec4 = ti.types.vector(4, ti.f32)
@@ -65,11 +82,8 @@ def project_kernel(
             q = quats[i]
             ls = log_scales[i]
             logit = opacity_logits[i]
-            tx = ti.min(ti.max(p[0] / z, -lim_x), lim_x) * z
-            ty = ti.min(ti.max(p[1] / z, -lim_y), lim_y) * z
-            J = ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
-            qn = q.norm()
-            R = quat_to_rotmat(q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
+            J = ewa_jacobian(p, fx, fy, lim_x, lim_y)
+            R = unit_rotation(q)
             S = ti.Vector([ti.exp(ls[0]), ti.exp(ls[1]), ti.exp(ls[2])])
             M = R @ ti.Matrix([[S[0], 0.0, 0.0], [0.0, S[1], 0.0], [0.0, 0.0, S[2]]])
             T = J @ W
@@ -139,15 +153,11 @@ def depth_slope_kernel(
         sl = ti.Vector([0.0, 0.0])
         if radius[i] > 0:
             p = W @ means[i] + t
-            z = p[2]
             q = quats[i]
             ls = log_scales[i]
             cn = conic[i]
-            tx = ti.min(ti.max(p[0] / z, -lim_x), lim_x) * z
-            ty = ti.min(ti.max(p[1] / z, -lim_y), lim_y) * z
-            J = ti.Matrix([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
-            qn = q.norm()
-            R = quat_to_rotmat(q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
+            J = ewa_jacobian(p, fx, fy, lim_x, lim_y)
+            R = unit_rotation(q)
             M = R @ ti.Matrix([[ti.exp(ls[0]), 0.0, 0.0], [0.0, ti.exp(ls[1]), 0.0], [0.0, 0.0, ti.exp(ls[2])]])
             cuz = (J @ W) @ (M @ (M.transpose() @ w_z))
             sl = ti.Vector([cn[0] * cuz[0] + cn[1] * cuz[1], cn[1] * cuz[0] + cn[2] * cuz[1]])
