@@ -272,3 +272,25 @@ def test_dataclass_defaults_are_the_packaged_yaml():
     from onlinepg_ti.config import Config, load_config
 
     assert Config().to_dict() == load_config().to_dict()
+
+
+def test_a_finished_run_saved_with_the_flat_names_is_the_same_run(tmp_path):
+    """A run folder whose config.yaml has the mapping names from before the nesting holds the same settings:
+    `run` into it goes ahead without --overwrite, and a batch reuses it (``config.upgraded``)."""
+    from onlinepg_ti.config import RENAMED, Config, upgraded
+    from onlinepg_ti.io.run_folder import finished_run
+
+    settings = yaml.safe_load(yaml.safe_dump(Config().to_dict()))
+    flat = yaml.safe_load(yaml.safe_dump(settings))
+    for old, new in RENAMED.items():
+        _, group, key = new.split(".")
+        flat["mapping"][old.split(".", 1)[1]] = flat["mapping"][group].pop(key)
+    for group in {new.split(".")[1] for new in RENAMED.values()}:
+        assert flat["mapping"].pop(group) == {}
+    dataset = str(tmp_path.resolve())
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({**flat, "run": {"dataset": dataset}}))
+    (tmp_path / "timings.json").write_text("{}")
+    assert finished_run(tmp_path, dataset, settings, upgraded) == ""
+    assert "other settings" in finished_run(tmp_path, dataset, settings)  # compared as written, they differ
+    settings["grid"]["voxel_size"] = 0.05
+    assert "grid.voxel_size" in finished_run(tmp_path, dataset, settings, upgraded)

@@ -141,7 +141,7 @@ def batch(scenes: Sequence[str], out: str, config_files: Sequence[str] = (), ove
     by the CLI so that this module does not import it); returns the summary rows (also written to OUT)."""
     import yaml
 
-    from .config import load_config
+    from .config import load_config, upgraded
     from .io.run_folder import finished_run
 
     ray = _import_ray()
@@ -162,7 +162,7 @@ def batch(scenes: Sequence[str], out: str, config_files: Sequence[str] = (), ove
         row = {"scene": name, "path": str(scene)}
         if not Path(scene).is_dir():
             row.update(status="failed", error=f"{scene}: not a folder")
-        elif finished_run(run_dir, scene, settings) == "":
+        elif finished_run(run_dir, scene, settings, upgraded) == "":
             row.update(status="skipped", **run_figures(run_dir))
         else:
             todo.append(len(rows))

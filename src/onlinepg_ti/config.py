@@ -629,6 +629,18 @@ def validate(cfg: Config) -> None:
             raise ConfigError(msg)
 
 
+def upgraded(data: dict) -> dict:
+    """A saved config's sections (a run's ``config.yaml`` without its ``run`` section) as this version writes
+    them: the ``RENAMED`` keys in their new places, every setting present. ``data`` as it is where it does
+    not read (then it simply compares as other settings)."""
+    cfg = Config()
+    try:
+        _apply(cfg, data, "saved config")
+    except ConfigError:
+        return data
+    return yaml.safe_load(yaml.safe_dump(cfg.to_dict()))
+
+
 def load_run_config(path: os.PathLike | str):
     """The config a run wrote (``RUN/config.yaml``) and its extra ``run`` section (dataset, command)."""
     path = Path(path)

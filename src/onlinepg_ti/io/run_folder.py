@@ -9,7 +9,7 @@ import os
 import socket
 import time
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import yaml
 
@@ -72,9 +72,11 @@ def run_lock(out_dir: Path) -> Iterator[None]:
                 path.unlink()
 
 
-def finished_run(out_dir: Path, dataset: str, settings: dict) -> Optional[str]:
+def finished_run(out_dir: Path, dataset: str, settings: dict,
+                 upgrade: Optional[Callable[[dict], dict]] = None) -> Optional[str]:
     """None where ``out_dir`` holds no finished run (config.yaml and timings.json, no PARTIAL.json); else ""
-    for a finished run of ``dataset`` with ``settings``, or what differs."""
+    for a finished run of ``dataset`` with ``settings``, or what differs. ``upgrade`` rewrites the saved
+    settings as the running version writes them (``config.upgraded``: renamed keys), before they are compared."""
     out_dir = Path(out_dir)
     cfg_path = out_dir / "config.yaml"
     if not cfg_path.exists() or not (out_dir / "timings.json").exists() or (out_dir / "PARTIAL.json").exists():
@@ -84,6 +86,8 @@ def finished_run(out_dir: Path, dataset: str, settings: dict) -> Optional[str]:
     except (OSError, yaml.YAMLError):
         old = {}
     was = (old.pop("run", None) or {}).get("dataset")
+    if upgrade is not None:
+        old = upgrade(old)
     now = str(Path(dataset).resolve())
     changed = sorted(f"{sec}.{k}" for sec in set(settings) | set(old)
                      for k in set((settings.get(sec) or {})) | set((old.get(sec) or {}))
@@ -96,9 +100,10 @@ def finished_run(out_dir: Path, dataset: str, settings: dict) -> Optional[str]:
     return ""
 
 
-def check_replace(out_dir: Path, dataset: str, settings: dict, overwrite: bool) -> None:
+def check_replace(out_dir: Path, dataset: str, settings: dict, overwrite: bool,
+                  upgrade: Optional[Callable[[dict], dict]] = None) -> None:
     """A folder holding a finished run of another dataset or other settings is replaced only with
     ``overwrite``; the same run again, or a partial one, goes ahead."""
-    why = None if overwrite else finished_run(out_dir, dataset, settings)
+    why = None if overwrite else finished_run(out_dir, dataset, settings, upgrade)
     if why:
         raise DataError(Path(out_dir), f"holds {why}; pass --overwrite to replace it, or choose another --out")

@@ -9,7 +9,7 @@ from typing import Callable, Dict, Optional
 
 import numpy as np
 
-from ..config import Config, dump_config
+from ..config import Config, dump_config, upgraded
 from ..errors import DataError
 from ..io.groundtruth import find_ground_truth
 from .checkpoint import CHECKPOINT, nest, part, read_checkpoint, write_checkpoint
@@ -215,7 +215,7 @@ def run(dataset: str, out: str, cfg: Config, gt: Optional[str] = None, evaluate:
     out_dir.mkdir(parents=True, exist_ok=True)
     with run_lock(out_dir):
         if not resume:
-            check_replace(out_dir, dataset, yaml.safe_load(yaml.safe_dump(cfg.to_dict())), overwrite)
+            check_replace(out_dir, dataset, yaml.safe_load(yaml.safe_dump(cfg.to_dict())), overwrite, upgraded)
         try:
             return _run(dataset, out_dir, cfg, gt, evaluate, progress, command, checkpoint_every, resume, viewer)
         finally:
