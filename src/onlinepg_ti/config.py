@@ -238,8 +238,10 @@ class FusionConfig:
     method: Literal["onlinepg", "reference"] = "onlinepg"
     min_instance_voxels: int = 20
     feature_grid: bool = True  # false: one feature per instance (paper Table 3 #2)
-    feature_voxels: Literal["all", "instances"] = "all"  # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
-    feature_keyframes: Literal["new", "window"] = "new"  # new: each keyframe's features enter the map once; window: eq. 12's F_l
+    # eq. 12 over all observed voxels, or only the instances' (see global_map.py)
+    feature_voxels: Literal["all", "instances"] = "all"
+    # new: each keyframe's features enter the map once; window: eq. 12's F_l
+    feature_keyframes: Literal["new", "window"] = "new"
     split_instances: Literal["class", "none"] = "class"  # the paper's outputs (see GlobalMap.grid)
     instances: Literal["completed", "paper"] = "completed"  # the output instance layer (panoptic/output.py)
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
@@ -306,7 +308,7 @@ def _literals(hint: Any) -> Tuple[Any, ...]:
 
 def choices(path: str) -> Optional[Tuple[Any, ...]]:
     """The values the setting at ``path`` (e.g. "runtime.arch") may take, from its ``Literal`` type; None where
-    its type alone bounds it. The CLI's ``choices=`` and validation both read this."""
+    its type alone bounds it (a number, a path). The CLI's ``choices=`` read it; validation reads the same type."""
     section, _, key = path.rpartition(".")
     cls = sections().get(section)
     if cls is None or key not in _hints(cls):
@@ -442,23 +444,25 @@ def _coerce(path: str, value: Any, template: Any, hint: Any, source: str) -> Any
 
 
 def _renamed(data: dict, source: str) -> dict:
-    """``data`` with the ``RENAMED`` flat keys moved to their nested places (a copy; ``data`` is kept)."""
-    mapping = data.get("mapping") if isinstance(data, dict) else None
-    if not isinstance(mapping, dict) or not any(f"mapping.{k}" in RENAMED for k in mapping):
-        return data
-    data, mapping = dict(data), dict(mapping)
-    for key in [k for k in mapping if f"mapping.{k}" in RENAMED and not isinstance(mapping[k], dict)]:
-        new = RENAMED[f"mapping.{key}"].split(".")[1:]
-        sub = mapping.setdefault(new[0], {})
-        if not isinstance(sub, dict):
-            raise ConfigError(f"{source}: section mapping.{new[0]} must be a mapping")
-        sub = mapping[new[0]] = dict(sub)
-        if new[1] in sub:
-            raise ConfigError(f"{source}: mapping.{key} and {'.'.join(['mapping', *new])} are the same setting "
-                              f"(the first its old name); give it once")
-        sub[new[1]] = mapping.pop(key)
-        log.debug("%s: mapping.%s is now %s", source, key, ".".join(["mapping", *new]))
-    data["mapping"] = mapping
+    """``data`` with the ``RENAMED`` keys moved to their new places (a copy where any moved; ``data`` is kept)."""
+    for old, new in RENAMED.items():
+        sec, key = old.split(".", 1)
+        if not isinstance(data.get(sec), dict) or key not in data[sec]:
+            continue
+        data = {**data, sec: dict(data[sec])}
+        value = data[sec].pop(key)
+        *parents, last = new.split(".")
+        d = data
+        for part in parents:
+            sub = d.get(part, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"{source}: section {'.'.join(parents)} must be a mapping")
+            d[part] = dict(sub)
+            d = d[part]
+        if last in d:
+            raise ConfigError(f"{source}: {old} and {new} are the same setting (the first its old name); give it once")
+        d[last] = value
+        log.debug("%s: %s is now %s", source, old, new)
     return data
 
 
@@ -498,16 +502,17 @@ def updated(section: Any, values: Dict[str, Any], source: str = "settings") -> A
     nested setting by its dotted name: ``updated(MappingConfig(), {"iterations": 5, "insert.stride": 2})``."""
     import copy
 
-    nested: Dict[str, Any] = {}
-    for key, value in values.items():
-        *parents, last = key.split(".")
-        d = nested
-        for part in parents:
-            d = d.setdefault(part, {})
-        d[last] = value
     out = copy.deepcopy(section)
-    _apply_section(out, nested, "", source)
+    for key, value in values.items():
+        _apply_section(out, _nested(key.split("."), value), "", source)
     return out
+
+
+def _nested(parts: list, value: Any) -> dict:
+    """``["a", "b", "c"], v`` -> ``{"a": {"b": {"c": v}}}``."""
+    for part in reversed(parts):
+        value = {part: value}
+    return value
 
 
 def parse_override(text: str) -> dict:
@@ -524,9 +529,7 @@ def parse_override(text: str) -> dict:
         value = yaml.safe_load(raw)
     except yaml.YAMLError as exc:
         raise ConfigError(f"--set {text!r}: value is not valid YAML ({exc})") from None
-    for part in reversed(parts):
-        value = {part: value}
-    return value
+    return _nested(parts, value)
 
 
 def _read_yaml(path: Path) -> dict:

@@ -223,9 +223,7 @@ def bin_gaussians(rect: np.ndarray, depth: np.ndarray, n: int, tiles_x: int, til
                   ellipse: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None):
     """Per-tile lists of Gaussian indices sorted by depth (see kernels/binning.py for the scheme).
 
-    Returns the ``TileBins``: ``tile_start``, ``tile_count`` (per tile), ``gauss_ids`` (concatenated lists, one
-    slot per pair), the pair count, and for the backward ``pair_slot`` (slot of each pair; pairs are grouped by
-    Gaussian) and ``offset_end`` (inclusive prefix sum of pairs per Gaussian). With ``ellipse`` = (mean2d, conic, lim)
+    Returns the ``TileBins`` (its docstring says what each array holds). With ``ellipse`` = (mean2d, conic, lim)
     (``RasterConfig.bin_cull = "ellipse"``), a Gaussian gets only the bins of its rectangle where
     ``bin_meets_ellipse``: the bins the others would list hold no pixel it reaches with alpha >= 1/255.
     """
