@@ -14,7 +14,9 @@ the Gaussian's depth at the pixel, z + g . d, and its slope g gets dL/dg = sum o
 z + g . d term's pull on the 2D mean, -g dL/dz, is added by ``project_backward``). Gradients go to one row
 per list *slot* (``grad_slot``, 12 numbers: mean2d x y, conic a b c, logit, colour r g b, z, slope x y; the
 last two stay 0 for the centre depth); ``reduce_kernel`` then sums each Gaussian's slots, so no
-gradient is added with a global per-Gaussian atomic. Three schedules fill ``grad_slot`` (RasterConfig.schedule):
+gradient is added with a global per-Gaussian atomic. ``backward_kernel(BackwardSpec)`` compiles (and caches)
+one kernel per schedule, splat depth and background; three schedules fill ``grad_slot`` (RasterConfig.schedule),
+named in kernel profiles as:
   - ``backward_rows_kernel`` (CPUs): one thread per bin walks the list once, back to front, and replays the
     bin rows of each Gaussian's alpha >= 1/255 box with the row's pixels as vector lanes, branch-free; no
     atomics, so the result is deterministic.
@@ -26,6 +28,11 @@ The median depth (``raster_forward``) is the depth of one slot per pixel, so its
 nothing: the median is piecewise constant in everything but that depth; with ``affine`` its slope gets
 dL/dmedian d).
 """
+import dataclasses
+import functools
+from typing import Tuple
+
+import numpy as np
 import taichi as ti
 
 from .constants import ALPHA_MAX, ALPHA_MIN, BIN
@@ -36,7 +43,6 @@ NGRAD = 12
 NGRAD_CENTRE = 10  # the columns a centre-depth render fills (the slope's two stay 0)
 # vector elements, addressed once each (see raster_forward.Row)
 Grad = ti.types.vector(NGRAD, ti.f32)
-State = ti.types.vector(5, ti.f32)  # a pixel's replay state: T, S r g b, S_D
 Vec3 = ti.types.vector(3, ti.f32)
 
 
@@ -84,6 +90,22 @@ def _slot_terms(p, u, v, T, S, SD, gC, gD, gAT, affine: ti.template()):
 
 
 @ti.func
+def _state(rows: ti.template(), row, q):
+    """The tiles schedule's replay state of the pixel at lane q of bin row ``row``: T, S (r g b), S_D, kept
+    in the first 5 of the row's NROW scratch lanes (the rows schedule's layout)."""
+    return rows[row, 0][q], ti.Vector([rows[row, 1][q], rows[row, 2][q], rows[row, 3][q]]), rows[row, 4][q]
+
+
+@ti.func
+def _set_state(rows: ti.template(), row, q, T, S, SD):
+    """Store ``_state``'s numbers."""
+    rows[row, 0][q] = T
+    for k in ti.static(range(3)):
+        rows[row, 1 + k][q] = S[k]
+    rows[row, 4][q] = SD
+
+
+@ti.func
 def _alpha_box_in_bin(p, x0, x1, y0, y1):
     """The pixel box [u0, u1) x [v0, v1) of slot row p's alpha >= 1/255 box (see raster_forward.pack) clipped
     to the bin [x0, x1) x [y0, y1); clamped in float before the cast, since a Gaussian near the camera plane
@@ -110,81 +132,46 @@ def _zero_unreached(t, n_tiles, begin, tile_start: ti.template(), grad_slot: ti.
         grad_slot[j] = ti.Vector.zero(ti.f32, NGRAD)
 
 
-@ti.kernel
-def backward_tiles_kernel(
-    packed: ti.types.ndarray(dtype=Row, ndim=1),
-    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
-    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
-    final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
-    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    state: ti.types.ndarray(dtype=State, ndim=2),  # scratch (H, W): T, S r g b, S_D
-    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
-    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
-):
-    H, W = final_T.shape[0], final_T.shape[1]
-    for t in range(tiles_x * tiles_y):
-        start = tile_start[t]
-        x0 = (t % tiles_x) * BIN
-        y0 = (t // tiles_x) * BIN
-        max_last = 0
-        for l in range(TILE_PIXELS):
-            u = x0 + l % BIN
-            v = y0 + l // BIN
-            if u < W and v < H:
-                T = final_T[v, u]
-                state[v, u] = State(T, T * bg_r, T * bg_g, T * bg_b, 0.0)
-                max_last = ti.max(max_last, last[v, u])
-        x1 = ti.min(x0 + BIN, W)
-        y1 = ti.min(y0 + BIN, H)
-        jj = max_last - 1
-        while jj >= 0:
-            j = start + jj
-            acc = ti.Vector.zero(ti.f32, NGRAD)
-            p = packed[j]
-            if p[11] > 0:  # only the pixels of the box where alpha can reach 1/255
-                bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
-                for v in range(bv0, bv1):
-                    for u in range(bu0, bu1):
-                        if jj < last[v, u]:
-                            st = state[v, u]
-                            hit, T, S, SD, g = _slot_terms(p, u, v, st[0], ti.Vector([st[1], st[2], st[3]]), st[4],
-                                                           grad_color_img[v, u], grad_depth_img[v, u],
-                                                           grad_alpha_img[v, u] * final_T[v, u], affine)
-                            if hit:
-                                acc += g
-                                state[v, u] = State(T, S[0], S[1], S[2], SD)
-            grad_slot[j] = acc
-            jj -= 1
-        _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
-
-
 Lane = ti.types.vector(BIN, ti.f32)  # one number for each pixel of a bin row
 # per bin row: T and X = dL/dC . S + dL/dD S_D (the replay state), dL/dC r g b, dL/dD, last (read-only)
 NROW = 7
 
 
-@ti.kernel
-def backward_rows_kernel(
-    packed: ti.types.ndarray(dtype=Row, ndim=1),
-    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
-    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
-    final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
-    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    rows: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles * BIN, NROW)
-    row_last: ti.types.ndarray(dtype=ti.i32, ndim=1),  # scratch (tiles * BIN,): a bin row's largest `last`
-    accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (tiles, NGRAD)
-    grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,); every slot is written
-    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
-):
-    """``backward_tiles_kernel``'s replay with each bin row's BIN pixels as vector lanes, branch-free (CPUs).
+@dataclasses.dataclass(frozen=True)
+class BackwardSpec:
+    """What one compiled backward kernel is specialised on (``backward_kernel`` builds and caches one per spec):
+    the schedule, the splat depth (``affine``, raster_forward's) and the background colour the forward used."""
+
+    schedule: str = "rows"  # "rows" (CPUs), "tiles" (rows' scalar cross-check) or "pixels" (GPUs)
+    affine: bool = False
+    background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if self.schedule not in BACKWARD_SCHEDULES:
+            raise ValueError(f"BackwardSpec.schedule must be one of {BACKWARD_SCHEDULES}, got {self.schedule!r}")
+
+
+BACKWARD_SCHEDULES = ("rows", "tiles", "pixels")
+
+
+def backward_scratch(schedule: str, n_bins: int):
+    """The scratch arrays a backward kernel of ``schedule`` takes over ``n_bins`` list bins: (rows, row_last,
+    accs), each bin row's replay state, largest `last` and gradient sums (rows); the per-bin state of each
+    pixel in the first 5 lanes of ``rows`` (tiles); one-element stand-ins (pixels, which needs none)."""
+    n = n_bins if schedule != "pixels" else 1
+    return (np.empty((n * BIN, NROW, BIN), np.float32), np.empty(n * BIN, np.int32),
+            np.empty((n, NGRAD, BIN), np.float32))
+
+
+@functools.lru_cache(maxsize=None)
+def backward_kernel(spec: BackwardSpec):
+    """The compositing backward for ``spec``, named ``backward_{schedule}_kernel`` in kernel profiles. Its
+    arguments are the arrays alone (scratch from ``backward_scratch``); the image size and the bin grid come
+    from ``final_T``'s shape, everything else from ``spec``. grad_slot: every slot is written by the per-bin
+    schedules, added to with atomics by ``pixels`` (the caller zeroes it).
+
+    The rows schedule is the tiles schedule's replay with each bin row's BIN pixels as vector lanes,
+    branch-free (CPUs).
 
     One thread per bin walks its list back to front once; for each slot it visits the bin rows of the
     slot's alpha >= 1/255 box that still have a pixel at or before its last contributor, and replays all
@@ -200,154 +187,198 @@ def backward_rows_kernel(
     register-carried vector sums were left half scalar). Same slots and terms as the per-pixel kernels; only
     the summation order differs.
     """
-    H, W = final_T.shape[0], final_T.shape[1]
-    for t in range(tiles_x * tiles_y):
-        start = tile_start[t]
-        x0 = (t % tiles_x) * BIN
-        y0 = (t // tiles_x) * BIN
-        ux = ti.Vector([0.0] * BIN)
-        for q in ti.static(range(BIN)):
-            ux[q] = ti.cast(x0 + q, ti.f32)
-        max_last = 0
-        for r in range(BIN):
-            v = y0 + r
-            T = ti.Vector([0.0] * BIN)
-            gr = ti.Vector([0.0] * BIN)
-            gg = ti.Vector([0.0] * BIN)
-            gb = ti.Vector([0.0] * BIN)
-            gd = ti.Vector([0.0] * BIN)
-            ga = ti.Vector([0.0] * BIN)
-            lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
-            r_last = 0
-            if v < H:
+    affine = spec.affine
+    bg_r, bg_g, bg_b = (float(c) for c in spec.background)
+    schedule = spec.schedule
+
+    def backward(
+        packed: ti.types.ndarray(dtype=Row, ndim=1),
+        tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
+        last: ti.types.ndarray(dtype=ti.i32, ndim=2),
+        grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
+        grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+        grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
+        rows: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (bins * BIN, NROW)
+        row_last: ti.types.ndarray(dtype=ti.i32, ndim=1),  # scratch (bins * BIN,): a bin row's largest `last`
+        accs: ti.types.ndarray(dtype=Lane, ndim=2),  # scratch (bins, NGRAD)
+        grad_slot: ti.types.ndarray(dtype=Grad, ndim=1),  # out (slots,)
+    ):
+        H, W = final_T.shape[0], final_T.shape[1]
+        tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN
+        if ti.static(schedule == "rows"):
+            for t in range(tiles_x * tiles_y):
+                start = tile_start[t]
+                x0 = (t % tiles_x) * BIN
+                y0 = (t // tiles_x) * BIN
+                ux = ti.Vector([0.0] * BIN)
                 for q in ti.static(range(BIN)):
-                    if x0 + q < W:
-                        T[q] = final_T[v, x0 + q]
-                        gc = grad_color_img[v, x0 + q]
-                        gr[q], gg[q], gb[q] = gc[0], gc[1], gc[2]
-                        gd[q] = grad_depth_img[v, x0 + q]
-                        ga[q] = grad_alpha_img[v, x0 + q]
-                        lst[q] = ti.cast(last[v, x0 + q], ti.f32)
-                        r_last = ti.max(r_last, last[v, x0 + q])
-            max_last = ti.max(max_last, r_last)
-            row = t * BIN + r
-            row_last[row] = r_last
-            rows[row, 0] = T
-            # S starts as T_final * background, S_D as 0; the silhouette's dL/dA T_final / (1 - alpha_i) is the
-            # same shape as X's term, so it enters X's start with a minus sign and is carried along unchanged
-            rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b - ga)
-            rows[row, 2] = gr
-            rows[row, 3] = gg
-            rows[row, 4] = gb
-            rows[row, 5] = gd
-            rows[row, 6] = lst
-        x1 = ti.min(x0 + BIN, W)
-        y1 = ti.min(y0 + BIN, H)
-        jj = max_last - 1
-        while jj >= 0:
-            j = start + jj
-            p = packed[j]
-            mx, my = p[0], p[1]
-            acc = ti.Vector.zero(ti.f32, NGRAD)
-            bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
-            if p[11] > 0 and bu0 < bu1:  # the box meets the bin (so |dx| stays bounded in the lanes)
-                a, b, c, op, thr = p[2], p[3], p[4], p[5], p[10]
-                cr, cg, cb, z = p[6], p[7], p[8], p[9]
-                dop = op * (1.0 - op)  # d sigma / d logit
-                fj = ti.cast(jj, ti.f32)
-                dx = ux - mx
-                adx = a * dx  # the row-invariant parts of power and of its derivatives
-                adx2 = adx * dx
-                bdx = b * dx
-                dx2 = dx * dx
-                for k in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
-                    accs[t, k] = ti.Vector([0.0] * BIN)
-                for v in range(bv0, bv1):
-                    row = t * BIN + v - y0
-                    if jj >= row_last[row]:  # every pixel of the row stopped before this slot
-                        continue
-                    T, X, gr, gg, gb, gd, lst = (rows[row, 0], rows[row, 1], rows[row, 2], rows[row, 3], rows[row, 4],
-                                                 rows[row, 5], rows[row, 6])
-                    dy = ti.cast(v, ti.f32) - my
-                    power = gaussian_power(adx2, bdx, c, dy)  # the forward's rounding, bit for bit
-                    zl = ti.Vector([z] * BIN)  # the slot's depth at each lane's pixel
-                    if ti.static(affine):
-                        zl = z + p[13] * dx + p[14] * dy
-                    cdot = gr * cr + gg * cg + gb * cb + gd * zl
-                    d_power = ti.Vector([0.0] * BIN)
-                    g_op = ti.Vector([0.0] * BIN)
-                    w = ti.Vector([0.0] * BIN)
-                    for q in ti.static(range(BIN)):
-                        G = exp_neg(power[q])
-                        opG = op * G
-                        al = ti.min(ALPHA_MAX, opG)
-                        act = (fj < lst[q]) & (power[q] <= 0.0) & (power[q] >= thr) & (al >= ALPHA_MIN)
-                        al = ti.select(act, al, 0.0)
-                        inv = 1.0 / (1.0 - al)
-                        Tq = T[q] * inv  # transmittance in front of this Gaussian
-                        d_alpha = ti.select(act & (opG < ALPHA_MAX), Tq * cdot[q] - X[q] * inv, 0.0)
-                        d_power[q] = d_alpha * al
-                        g_op[q] = d_alpha * G
-                        w[q] = al * Tq
-                        T[q] = Tq
-                    accs[t, 0] += d_power * (adx + b * dy)
-                    accs[t, 1] += d_power * (c * dy + bdx)
-                    accs[t, 2] += d_power * dx2
-                    accs[t, 3] += d_power * (dx * dy)
-                    accs[t, 4] += d_power * (dy * dy)
-                    accs[t, 5] += g_op
-                    accs[t, 6] += w * gr
-                    accs[t, 7] += w * gg
-                    accs[t, 8] += w * gb
-                    accs[t, 9] += w * gd
-                    if ti.static(affine):
-                        accs[t, 10] += w * gd * dx
-                        accs[t, 11] += w * gd * dy
+                    ux[q] = ti.cast(x0 + q, ti.f32)
+                max_last = 0
+                for r in range(BIN):
+                    v = y0 + r
+                    T = ti.Vector([0.0] * BIN)
+                    gr = ti.Vector([0.0] * BIN)
+                    gg = ti.Vector([0.0] * BIN)
+                    gb = ti.Vector([0.0] * BIN)
+                    gd = ti.Vector([0.0] * BIN)
+                    ga = ti.Vector([0.0] * BIN)
+                    lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
+                    r_last = 0
+                    if v < H:
+                        for q in ti.static(range(BIN)):
+                            if x0 + q < W:
+                                T[q] = final_T[v, x0 + q]
+                                gc = grad_color_img[v, x0 + q]
+                                gr[q], gg[q], gb[q] = gc[0], gc[1], gc[2]
+                                gd[q] = grad_depth_img[v, x0 + q]
+                                ga[q] = grad_alpha_img[v, x0 + q]
+                                lst[q] = ti.cast(last[v, x0 + q], ti.f32)
+                                r_last = ti.max(r_last, last[v, x0 + q])
+                    max_last = ti.max(max_last, r_last)
+                    row = t * BIN + r
+                    row_last[row] = r_last
                     rows[row, 0] = T
-                    rows[row, 1] = X + w * cdot
-                acc = ti.Vector([accs[t, 0].sum(), accs[t, 1].sum(), -0.5 * accs[t, 2].sum(), -accs[t, 3].sum(),
-                                 -0.5 * accs[t, 4].sum(), dop * accs[t, 5].sum(), accs[t, 6].sum(), accs[t, 7].sum(),
-                                 accs[t, 8].sum(), accs[t, 9].sum(), 0.0, 0.0])
-                if ti.static(affine):
-                    acc[10] = accs[t, 10].sum()
-                    acc[11] = accs[t, 11].sum()
-            grad_slot[j] = acc
-            jj -= 1
-        _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
+                    # S starts as T_final * background, S_D as 0; the silhouette's dL/dA T_final / (1 - alpha_i) is the
+                    # same shape as X's term, so it enters X's start with a minus sign and is carried along unchanged
+                    rows[row, 1] = T * (gr * bg_r + gg * bg_g + gb * bg_b - ga)
+                    rows[row, 2] = gr
+                    rows[row, 3] = gg
+                    rows[row, 4] = gb
+                    rows[row, 5] = gd
+                    rows[row, 6] = lst
+                x1 = ti.min(x0 + BIN, W)
+                y1 = ti.min(y0 + BIN, H)
+                jj = max_last - 1
+                while jj >= 0:
+                    j = start + jj
+                    p = packed[j]
+                    mx, my = p[0], p[1]
+                    acc = ti.Vector.zero(ti.f32, NGRAD)
+                    bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
+                    if p[11] > 0 and bu0 < bu1:  # the box meets the bin (so |dx| stays bounded in the lanes)
+                        a, b, c, op, thr = p[2], p[3], p[4], p[5], p[10]
+                        cr, cg, cb, z = p[6], p[7], p[8], p[9]
+                        dop = op * (1.0 - op)  # d sigma / d logit
+                        fj = ti.cast(jj, ti.f32)
+                        dx = ux - mx
+                        adx = a * dx  # the row-invariant parts of power and of its derivatives
+                        adx2 = adx * dx
+                        bdx = b * dx
+                        dx2 = dx * dx
+                        for k in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
+                            accs[t, k] = ti.Vector([0.0] * BIN)
+                        for v in range(bv0, bv1):
+                            row = t * BIN + v - y0
+                            if jj >= row_last[row]:  # every pixel of the row stopped before this slot
+                                continue
+                            T, X, gr, gg, gb, gd, lst = (rows[row, 0], rows[row, 1], rows[row, 2], rows[row, 3],
+                                                         rows[row, 4], rows[row, 5], rows[row, 6])
+                            dy = ti.cast(v, ti.f32) - my
+                            power = gaussian_power(adx2, bdx, c, dy)  # the forward's rounding, bit for bit
+                            zl = ti.Vector([z] * BIN)  # the slot's depth at each lane's pixel
+                            if ti.static(affine):
+                                zl = z + p[13] * dx + p[14] * dy
+                            cdot = gr * cr + gg * cg + gb * cb + gd * zl
+                            d_power = ti.Vector([0.0] * BIN)
+                            g_op = ti.Vector([0.0] * BIN)
+                            w = ti.Vector([0.0] * BIN)
+                            for q in ti.static(range(BIN)):
+                                G = exp_neg(power[q])
+                                opG = op * G
+                                al = ti.min(ALPHA_MAX, opG)
+                                act = (fj < lst[q]) & (power[q] <= 0.0) & (power[q] >= thr) & (al >= ALPHA_MIN)
+                                al = ti.select(act, al, 0.0)
+                                inv = 1.0 / (1.0 - al)
+                                Tq = T[q] * inv  # transmittance in front of this Gaussian
+                                d_alpha = ti.select(act & (opG < ALPHA_MAX), Tq * cdot[q] - X[q] * inv, 0.0)
+                                d_power[q] = d_alpha * al
+                                g_op[q] = d_alpha * G
+                                w[q] = al * Tq
+                                T[q] = Tq
+                            accs[t, 0] += d_power * (adx + b * dy)
+                            accs[t, 1] += d_power * (c * dy + bdx)
+                            accs[t, 2] += d_power * dx2
+                            accs[t, 3] += d_power * (dx * dy)
+                            accs[t, 4] += d_power * (dy * dy)
+                            accs[t, 5] += g_op
+                            accs[t, 6] += w * gr
+                            accs[t, 7] += w * gg
+                            accs[t, 8] += w * gb
+                            accs[t, 9] += w * gd
+                            if ti.static(affine):
+                                accs[t, 10] += w * gd * dx
+                                accs[t, 11] += w * gd * dy
+                            rows[row, 0] = T
+                            rows[row, 1] = X + w * cdot
+                        acc = ti.Vector([accs[t, 0].sum(), accs[t, 1].sum(), -0.5 * accs[t, 2].sum(),
+                                         -accs[t, 3].sum(), -0.5 * accs[t, 4].sum(), dop * accs[t, 5].sum(),
+                                         accs[t, 6].sum(), accs[t, 7].sum(), accs[t, 8].sum(), accs[t, 9].sum(),
+                                         0.0, 0.0])
+                        if ti.static(affine):
+                            acc[10] = accs[t, 10].sum()
+                            acc[11] = accs[t, 11].sum()
+                    grad_slot[j] = acc
+                    jj -= 1
+                _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
+        elif ti.static(schedule == "tiles"):
+            for t in range(tiles_x * tiles_y):
+                start = tile_start[t]
+                x0 = (t % tiles_x) * BIN
+                y0 = (t // tiles_x) * BIN
+                max_last = 0
+                for l in range(TILE_PIXELS):
+                    u = x0 + l % BIN
+                    v = y0 + l // BIN
+                    if u < W and v < H:
+                        T = final_T[v, u]
+                        _set_state(rows, t * BIN + l // BIN, l % BIN, T, T * ti.Vector([bg_r, bg_g, bg_b]), 0.0)
+                        max_last = ti.max(max_last, last[v, u])
+                x1 = ti.min(x0 + BIN, W)
+                y1 = ti.min(y0 + BIN, H)
+                jj = max_last - 1
+                while jj >= 0:
+                    j = start + jj
+                    acc = ti.Vector.zero(ti.f32, NGRAD)
+                    p = packed[j]
+                    if p[11] > 0:  # only the pixels of the box where alpha can reach 1/255
+                        bu0, bu1, bv0, bv1 = _alpha_box_in_bin(p, x0, x1, y0, y1)
+                        for v in range(bv0, bv1):
+                            for u in range(bu0, bu1):
+                                if jj < last[v, u]:
+                                    row, q = t * BIN + v - y0, u - x0
+                                    T, S, SD = _state(rows, row, q)
+                                    hit, T, S, SD, g = _slot_terms(p, u, v, T, S, SD, grad_color_img[v, u],
+                                                                   grad_depth_img[v, u],
+                                                                   grad_alpha_img[v, u] * final_T[v, u], affine)
+                                    if hit:
+                                        acc += g
+                                        _set_state(rows, row, q, T, S, SD)
+                    grad_slot[j] = acc
+                    jj -= 1
+                _zero_unreached(t, tiles_x * tiles_y, start + max_last, tile_start, grad_slot)
 
+        else:
+            for k in range(tiles_x * tiles_y * TILE_PIXELS):
+                t, u, v = tile_pixel(k, tiles_x)
+                if u < W and v < H:
+                    start = tile_start[t]
+                    T = final_T[v, u]
+                    S = T * ti.Vector([bg_r, bg_g, bg_b])
+                    SD = 0.0
+                    gC = grad_color_img[v, u]
+                    gD = grad_depth_img[v, u]
+                    gAT = grad_alpha_img[v, u] * T
+                    j = start + last[v, u] - 1
+                    while j >= start:
+                        hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD, gAT, affine)
+                        if hit:
+                            for q in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
+                                ti.atomic_add(grad_slot[j][q], g[q])
+                        j -= 1
 
-@ti.kernel
-def backward_pixels_kernel(
-    packed: ti.types.ndarray(dtype=Row, ndim=1),
-    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
-    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
-    final_T: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    last: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    grad_color_img: ti.types.ndarray(dtype=Vec3, ndim=2),
-    grad_depth_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    grad_alpha_img: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    grad_slot: ti.types.ndarray(dtype=ti.f32, ndim=2),  # out (slots, NGRAD), zeroed by the caller
-    affine: ti.template(),  # splat_depth = "affine" (raster_forward)
-):
-    H, W = final_T.shape[0], final_T.shape[1]
-    for k in range(tiles_x * tiles_y * TILE_PIXELS):
-        t, u, v = tile_pixel(k, tiles_x)
-        if u < W and v < H:
-            start = tile_start[t]
-            T = final_T[v, u]
-            S = T * ti.Vector([bg_r, bg_g, bg_b])
-            SD = 0.0
-            gC = grad_color_img[v, u]
-            gD = grad_depth_img[v, u]
-            gAT = grad_alpha_img[v, u] * T
-            j = start + last[v, u] - 1
-            while j >= start:
-                hit, T, S, SD, g = _slot_terms(packed[j], u, v, T, S, SD, gC, gD, gAT, affine)
-                if hit:
-                    for q in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
-                        ti.atomic_add(grad_slot[j, q], g[q])
-                j -= 1
+    backward.__name__ = backward.__qualname__ = f"backward_{schedule}_kernel"
+    return ti.kernel(backward)
 
 
 @ti.kernel

@@ -5,17 +5,23 @@ alpha = min(0.99, sigma exp(power)); a Gaussian with power > 0 or alpha < 1/255 
 expected depth D = sum w_i z_i, the final transmittance T (alpha image = 1 - T), the number of list entries
 up to and including the last contributor (where the backward replay starts), the median depth (the depth of
 the Gaussian that takes T across MEDIAN_T; 0 where T stays above) with that Gaussian's list slot (-1; the
-backward of the median depth adds to that slot) when ``with_median``, and optionally an F-channel feature
+backward of the median depth adds to that slot) when ``ForwardSpec.median``, and optionally an F-channel feature
 image. With ``affine`` (RasterConfig.splat_depth = "affine") a Gaussian's depth at a pixel is z + g . d (d the
 pixel's offset from its 2D mean, g its depth slope from the projection) instead of its centre's z: compiled
-in only then, so the centre depth's kernels are unchanged. No shared memory or block sync, so every backend runs both schedules:
-``raster_forward_kernel`` (one thread per pixel: GPUs) and ``raster_forward_rows_kernel`` (one thread per
-pixel row of a bin, its pixels as vector lanes, branch-free: CPUs).
+in only then, so the centre depth's kernels are unchanged. ``forward_kernel(ForwardSpec)`` compiles (and
+caches) one kernel per schedule, median, splat depth and background. No shared memory or block sync, so
+every backend runs both schedules: ``pixels`` (one thread per pixel: GPUs; ``raster_forward_kernel`` in
+kernel profiles) and ``rows`` (one thread per pixel row of a bin, its pixels as vector lanes, branch-free:
+CPUs; ``raster_forward_rows_kernel``).
 
 Speed on a CPU comes from layout, not from intrinsics: ``pack_kernel`` copies what compositing reads into
 one row per list slot (in bin order, so the pixels of a bin stream the same rows), pixels are visited bin by
 bin, and the rows kernel keeps a bin row in SIMD registers.
 """
+import dataclasses
+import functools
+from typing import Tuple
+
 import taichi as ti
 
 from .constants import ALPHA_MAX, ALPHA_MIN, BIN, MEDIAN_T, T_MIN
@@ -91,102 +97,33 @@ def tile_pixel(k, tiles_x):
     return t, (t % tiles_x) * BIN + l % BIN, (t // tiles_x) * BIN + l // BIN
 
 
-@ti.kernel
-def raster_forward_kernel(
-    packed: ti.types.ndarray(dtype=Row, ndim=1),
-    gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    features: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, F); F = 0 renders none
-    n_feat: ti.i32,
-    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
-    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
-    out_color: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, 3)
-    out_depth: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
-    out_T: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
-    out_last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W)
-    out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
-    out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
-    out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
-    with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
-    affine: ti.template(),  # splat_depth = "affine": z + g . d at each pixel (slope in packed[13:15])
-):
-    H, W = out_depth.shape[0], out_depth.shape[1]
-    for k in range(tiles_x * tiles_y * TILE_PIXELS):
-        t, u, v = tile_pixel(k, tiles_x)
-        if u < W and v < H:
-            start = tile_start[t]
-            end = start + tile_count[t]
-            T = 1.0
-            C = ti.Vector([0.0, 0.0, 0.0])
-            D = 0.0
-            last = 0
-            med = 0.0
-            med_slot = -1
-            for f in range(n_feat):
-                out_feat[v, u, f] = 0.0
-            j = start
-            while j < end:
-                p = packed[j]
-                dx = u - p[0]
-                dy = v - p[1]
-                power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
-                if power <= 0.0 and power >= p[10]:
-                    alpha = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
-                    if alpha >= ALPHA_MIN:
-                        test_T = T * (1.0 - alpha)
-                        if test_T < T_MIN:
-                            break
-                        w = alpha * T
-                        z = p[9]
-                        if ti.static(affine):
-                            z += p[13] * dx + p[14] * dy
-                        if ti.static(with_median):
-                            if T > MEDIAN_T and test_T <= MEDIAN_T:
-                                med = z
-                                med_slot = j
-                        C += w * ti.Vector([p[6], p[7], p[8]])
-                        D += w * z
-                        if n_feat > 0:
-                            g = gauss_ids[j]
-                            for f in range(n_feat):
-                                out_feat[v, u, f] += w * features[g, f]
-                        T = test_T
-                        last = j - start + 1
-                j += 1
-            out_color[v, u, 0] = C[0] + T * bg_r
-            out_color[v, u, 1] = C[1] + T * bg_g
-            out_color[v, u, 2] = C[2] + T * bg_b
-            out_depth[v, u] = D
-            out_T[v, u] = T
-            out_last[v, u] = last
-            if ti.static(with_median):
-                out_median[v, u] = med
-                out_median_slot[v, u] = med_slot
+@dataclasses.dataclass(frozen=True)
+class ForwardSpec:
+    """What one compiled forward kernel is specialised on (``forward_kernel`` builds and caches one per spec):
+    the schedule, whether the median depth is compiled in (it costs the CPU forward about a fifth), the splat
+    depth (``affine``: z + g . d at each pixel, the slope in packed[13:15]) and the background colour."""
+
+    schedule: str = "rows"  # "rows" (CPUs) or "pixels" (GPUs)
+    median: bool = False
+    affine: bool = False
+    background: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if self.schedule not in FORWARD_SCHEDULES:
+            raise ValueError(f"ForwardSpec.schedule must be one of {FORWARD_SCHEDULES}, got {self.schedule!r}")
 
 
-@ti.kernel
-def raster_forward_rows_kernel(
-    packed: ti.types.ndarray(dtype=Row, ndim=1),
-    gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    features: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, F); F = 0 renders none
-    n_feat: ti.i32,
-    tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
-    bg_r: ti.f32, bg_g: ti.f32, bg_b: ti.f32,
-    out_color: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, 3)
-    out_depth: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
-    out_T: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
-    out_last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W)
-    out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
-    out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if with_median
-    out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if with_median
-    with_median: ti.template(),  # compiled in only when asked: it costs the CPU forward about a fifth
-    affine: ti.template(),  # splat_depth = "affine": z + g . d at each pixel (slope in packed[13:15])
-):
-    """``raster_forward_kernel``'s compositing, one thread per pixel row of a bin: its BIN pixels are the lanes
-    of vectors, and each slot is tested against all of them at once, without branches (the CPU schedule).
+FORWARD_SCHEDULES = ("rows", "pixels")
+
+
+@functools.lru_cache(maxsize=None)
+def forward_kernel(spec: ForwardSpec):
+    """The compositing kernel for ``spec``, named ``raster_forward_rows_kernel`` (rows) or
+    ``raster_forward_kernel`` (pixels) in kernel profiles. Its arguments are the arrays alone; the image
+    size and the bin grid come from ``out_depth``'s shape, everything else from ``spec``.
+
+    The rows schedule is the pixels schedule's compositing with one thread per pixel row of a bin: its BIN
+    pixels are the lanes of vectors, and each slot is tested against all of them at once, without branches.
 
     A lane whose slot misses, or whose pixel has stopped, composites alpha = 0, which leaves T, C and D as
     they were, so every pixel takes the per-pixel kernel's steps: the same slots, `last` identical, colours
@@ -201,81 +138,159 @@ def raster_forward_rows_kernel(
     on the benchmark room; its pixels would all have failed the alpha test).
     `onlinepg-ti bench raster --forward rows pixels` times the two side by side.
     """
-    H, W = out_depth.shape[0], out_depth.shape[1]
-    for k in range(tiles_x * tiles_y * BIN):
-        t = k // BIN
-        v = (t // tiles_x) * BIN + k % BIN
-        x0 = (t % tiles_x) * BIN
-        if v < H:
-            start = tile_start[t]
-            end = start + tile_count[t]
-            T = ti.Vector([1.0] * BIN)
-            R = ti.Vector([0.0] * BIN)
-            G = ti.Vector([0.0] * BIN)
-            B = ti.Vector([0.0] * BIN)
-            D = ti.Vector([0.0] * BIN)
-            last = ti.Vector([0] * BIN)
-            med = ti.Vector([0.0] * BIN)
-            med_slot = ti.Vector([-1] * BIN)
-            live = ti.Vector([0] * BIN)  # 1 while the lane's pixel is in the image and has not stopped
-            ux = ti.Vector([0.0] * BIN)
-            for q in ti.static(range(BIN)):
-                live[q] = ti.select(x0 + q < W, 1, 0)
-                ux[q] = ti.cast(x0 + q, ti.f32)
-                if x0 + q < W:
-                    for f in range(n_feat):
-                        out_feat[v, x0 + q, f] = 0.0
-            n_live = live.sum()
-            fv = ti.cast(v, ti.f32)
-            j = start
-            while j < end and n_live > 0:
-                p = packed[j]
-                dy = fv - p[1]
-                if ti.abs(dy) > p[12]:  # the row is outside the slot's alpha >= 1/255 box (or it has none)
-                    j += 1
-                    continue
-                dx = ux - p[0]
-                power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
-                zl = ti.Vector([p[9]] * BIN)  # the slot's depth at each lane's pixel
-                if ti.static(affine):
-                    zl = p[9] + p[13] * dx + p[14] * dy
-                wv = ti.Vector([0.0] * BIN)
-                for q in ti.static(range(BIN)):
-                    a = ti.min(ALPHA_MAX, p[5] * exp_neg(power[q]))
-                    hit = (live[q] != 0) & (power[q] <= 0.0) & (power[q] >= p[10]) & (a >= ALPHA_MIN)
-                    test_T = T[q] * (1.0 - a)
-                    stop = hit & (test_T < T_MIN)
-                    comp = hit & (test_T >= T_MIN)
-                    w = ti.select(comp, a * T[q], 0.0)
-                    wv[q] = w
-                    R[q] += w * p[6]
-                    G[q] += w * p[7]
-                    B[q] += w * p[8]
-                    D[q] += w * zl[q]
-                    if ti.static(with_median):
-                        cross = comp & (T[q] > MEDIAN_T) & (test_T <= MEDIAN_T)
-                        med[q] = ti.select(cross, zl[q], med[q])
-                        med_slot[q] = ti.select(cross, j, med_slot[q])
-                    T[q] = ti.select(comp, test_T, T[q])
-                    last[q] = ti.select(comp, j - start + 1, last[q])
-                    live[q] = ti.select(stop, 0, live[q])
-                if n_feat > 0:
-                    g = gauss_ids[j]
+    with_median, affine = spec.median, spec.affine
+    bg_r, bg_g, bg_b = (float(c) for c in spec.background)
+    rows_schedule = spec.schedule == "rows"
+
+    def composite(
+        packed: ti.types.ndarray(dtype=Row, ndim=1),
+        gauss_ids: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        features: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (N, F); F = 0 renders none
+        n_feat: ti.i32,
+        tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        tile_count: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        out_color: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, 3)
+        out_depth: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
+        out_T: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W)
+        out_last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W)
+        out_feat: ti.types.ndarray(dtype=ti.f32, ndim=3),  # (H, W, F)
+        out_median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) if spec.median
+        out_median_slot: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) if spec.median
+    ):
+        H, W = out_depth.shape[0], out_depth.shape[1]
+        tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN
+        if ti.static(rows_schedule):
+            for k in range(tiles_x * tiles_y * BIN):
+                t = k // BIN
+                v = (t // tiles_x) * BIN + k % BIN
+                x0 = (t % tiles_x) * BIN
+                if v < H:
+                    start = tile_start[t]
+                    end = start + tile_count[t]
+                    T = ti.Vector([1.0] * BIN)
+                    R = ti.Vector([0.0] * BIN)
+                    G = ti.Vector([0.0] * BIN)
+                    B = ti.Vector([0.0] * BIN)
+                    D = ti.Vector([0.0] * BIN)
+                    last = ti.Vector([0] * BIN)
+                    med = ti.Vector([0.0] * BIN)
+                    med_slot = ti.Vector([-1] * BIN)
+                    live = ti.Vector([0] * BIN)  # 1 while the lane's pixel is in the image and has not stopped
+                    ux = ti.Vector([0.0] * BIN)
                     for q in ti.static(range(BIN)):
-                        if wv[q] > 0.0:  # composited at lane q (w = alpha T > 0 exactly then)
+                        live[q] = ti.select(x0 + q < W, 1, 0)
+                        ux[q] = ti.cast(x0 + q, ti.f32)
+                        if x0 + q < W:
                             for f in range(n_feat):
-                                out_feat[v, x0 + q, f] += wv[q] * features[g, f]
-                n_live = live.sum()
-                j += 1
-            for q in ti.static(range(BIN)):
-                if x0 + q < W:
-                    u = x0 + q
-                    out_color[v, u, 0] = R[q] + T[q] * bg_r
-                    out_color[v, u, 1] = G[q] + T[q] * bg_g
-                    out_color[v, u, 2] = B[q] + T[q] * bg_b
-                    out_depth[v, u] = D[q]
-                    out_T[v, u] = T[q]
-                    out_last[v, u] = last[q]
+                                out_feat[v, x0 + q, f] = 0.0
+                    n_live = live.sum()
+                    fv = ti.cast(v, ti.f32)
+                    j = start
+                    while j < end and n_live > 0:
+                        p = packed[j]
+                        dy = fv - p[1]
+                        if ti.abs(dy) > p[12]:  # the row is outside the slot's alpha >= 1/255 box (or it has none)
+                            j += 1
+                            continue
+                        dx = ux - p[0]
+                        power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
+                        zl = ti.Vector([p[9]] * BIN)  # the slot's depth at each lane's pixel
+                        if ti.static(affine):
+                            zl = p[9] + p[13] * dx + p[14] * dy
+                        wv = ti.Vector([0.0] * BIN)
+                        for q in ti.static(range(BIN)):
+                            a = ti.min(ALPHA_MAX, p[5] * exp_neg(power[q]))
+                            hit = (live[q] != 0) & (power[q] <= 0.0) & (power[q] >= p[10]) & (a >= ALPHA_MIN)
+                            test_T = T[q] * (1.0 - a)
+                            stop = hit & (test_T < T_MIN)
+                            comp = hit & (test_T >= T_MIN)
+                            w = ti.select(comp, a * T[q], 0.0)
+                            wv[q] = w
+                            R[q] += w * p[6]
+                            G[q] += w * p[7]
+                            B[q] += w * p[8]
+                            D[q] += w * zl[q]
+                            if ti.static(with_median):
+                                cross = comp & (T[q] > MEDIAN_T) & (test_T <= MEDIAN_T)
+                                med[q] = ti.select(cross, zl[q], med[q])
+                                med_slot[q] = ti.select(cross, j, med_slot[q])
+                            T[q] = ti.select(comp, test_T, T[q])
+                            last[q] = ti.select(comp, j - start + 1, last[q])
+                            live[q] = ti.select(stop, 0, live[q])
+                        if n_feat > 0:
+                            g = gauss_ids[j]
+                            for q in ti.static(range(BIN)):
+                                if wv[q] > 0.0:  # composited at lane q (w = alpha T > 0 exactly then)
+                                    for f in range(n_feat):
+                                        out_feat[v, x0 + q, f] += wv[q] * features[g, f]
+                        n_live = live.sum()
+                        j += 1
+                    for q in ti.static(range(BIN)):
+                        if x0 + q < W:
+                            u = x0 + q
+                            out_color[v, u, 0] = R[q] + T[q] * bg_r
+                            out_color[v, u, 1] = G[q] + T[q] * bg_g
+                            out_color[v, u, 2] = B[q] + T[q] * bg_b
+                            out_depth[v, u] = D[q]
+                            out_T[v, u] = T[q]
+                            out_last[v, u] = last[q]
+                            if ti.static(with_median):
+                                out_median[v, u] = med[q]
+                                out_median_slot[v, u] = med_slot[q]
+        else:
+            for k in range(tiles_x * tiles_y * TILE_PIXELS):
+                t, u, v = tile_pixel(k, tiles_x)
+                if u < W and v < H:
+                    start = tile_start[t]
+                    end = start + tile_count[t]
+                    T = 1.0
+                    C = ti.Vector([0.0, 0.0, 0.0])
+                    D = 0.0
+                    last = 0
+                    med = 0.0
+                    med_slot = -1
+                    for f in range(n_feat):
+                        out_feat[v, u, f] = 0.0
+                    j = start
+                    while j < end:
+                        p = packed[j]
+                        dx = u - p[0]
+                        dy = v - p[1]
+                        power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
+                        if power <= 0.0 and power >= p[10]:
+                            alpha = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
+                            if alpha >= ALPHA_MIN:
+                                test_T = T * (1.0 - alpha)
+                                if test_T < T_MIN:
+                                    break
+                                w = alpha * T
+                                z = p[9]
+                                if ti.static(affine):
+                                    z += p[13] * dx + p[14] * dy
+                                if ti.static(with_median):
+                                    if T > MEDIAN_T and test_T <= MEDIAN_T:
+                                        med = z
+                                        med_slot = j
+                                C += w * ti.Vector([p[6], p[7], p[8]])
+                                D += w * z
+                                if n_feat > 0:
+                                    g = gauss_ids[j]
+                                    for f in range(n_feat):
+                                        out_feat[v, u, f] += w * features[g, f]
+                                T = test_T
+                                last = j - start + 1
+                        j += 1
+                    out_color[v, u, 0] = C[0] + T * bg_r
+                    out_color[v, u, 1] = C[1] + T * bg_g
+                    out_color[v, u, 2] = C[2] + T * bg_b
+                    out_depth[v, u] = D
+                    out_T[v, u] = T
+                    out_last[v, u] = last
                     if ti.static(with_median):
-                        out_median[v, u] = med[q]
-                        out_median_slot[v, u] = med_slot[q]
+                        out_median[v, u] = med
+                        out_median_slot[v, u] = med_slot
+
+    composite.__name__ = composite.__qualname__ = ("raster_forward_rows_kernel" if rows_schedule
+                                                   else "raster_forward_kernel")
+    return ti.kernel(composite)
+

@@ -571,7 +571,7 @@ def test_backward_takes_the_forwards_threshold_decisions(arch):
     backward kernels (with fast_math=False they agree, at about twice the forward+backward's time: docs/rasterizer.md), so there a slot may
     differ from the forward, but only by the one tie pixel: the difference is then exactly its weight, 1/255."""
     from onlinepg_ti.kernels import raster_backward as rb
-    from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
+    from onlinepg_ti.kernels.raster_forward import ForwardSpec, forward_kernel
 
     rng = np.random.default_rng()
     bx, by = 24, 20
@@ -583,26 +583,18 @@ def test_backward_takes_the_forwards_threshold_decisions(arch):
     gc = np.zeros((H, W, 3), np.float32)
     gc[..., 0] = 1
     zeros = np.zeros((H, W), np.float32)
-    for forward in (raster_forward_rows_kernel, raster_forward_kernel):
+    for forward in (forward_kernel(ForwardSpec("rows")), forward_kernel(ForwardSpec("pixels"))):
         color, depth, T = np.empty((H, W, 3), np.float32), np.empty((H, W), np.float32), np.empty((H, W), np.float32)
         last = np.empty((H, W), np.int32)
-        forward(packed, tile_start, np.zeros((1, 1), np.float32), 0, tile_start, tile_count, bx, by, 0.0, 0.0, 0.0,
-                color, depth, T, last, np.empty((H, W, 1), np.float32), np.empty((1, 1), np.float32),
-                np.full((1, 1), -1, np.int32), False, False)
+        forward(packed, tile_start, np.zeros((1, 1), np.float32), 0, tile_start, tile_count, color, depth, T, last,
+                np.empty((H, W, 1), np.float32), np.empty((1, 1), np.float32), np.full((1, 1), -1, np.int32))
         weight_sum = (1.0 - T.astype(np.float64)).reshape(by, BIN, bx, BIN).sum(axis=(1, 3)).ravel()
         assert weight_sum.min() > 0.01  # every slot composites a few pixels (a flip moves this by 0.0039)
-        args = (packed, tile_start, bx, by, 0.0, 0.0, 0.0, T, last, gc, zeros, zeros)
+        args = (packed, tile_start, T, last, gc, zeros, zeros)
         red = {}
         for schedule in ("rows", "tiles", "pixels"):
             grad = np.zeros((n, rb.NGRAD), np.float32)
-            if schedule == "rows":
-                rb.backward_rows_kernel(*args, np.empty((n * BIN, rb.NROW, BIN), np.float32),
-                                        np.empty(n * BIN, np.int32), np.empty((n, rb.NGRAD, BIN), np.float32), grad,
-                                        False)
-            elif schedule == "tiles":
-                rb.backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad, False)
-            else:
-                rb.backward_pixels_kernel(*args, grad, False)
+            rb.backward_kernel(rb.BackwardSpec(schedule))(*args, *rb.backward_scratch(schedule, n), grad)
             red[schedule] = grad[:, 6].astype(np.float64)
         for schedule in ("rows", "tiles"):
             bad = np.abs(red[schedule] - red["pixels"]) > 1e-4 * weight_sum
@@ -630,17 +622,13 @@ def test_per_bin_backward_writes_every_slot(arch, schedule, splat_depth):
     gc = rng.standard_normal((52, 70, 3)).astype(np.float32)
     gd = rng.standard_normal((52, 70)).astype(np.float32)
     gs = rng.standard_normal((52, 70)).astype(np.float32)
-    args = (c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, 0.2, 0.3, 0.4, c.T, c.last, gc, gd, gs)
-    want = np.zeros((c.pairs, rb.NGRAD), np.float32)
-    rb.backward_pixels_kernel(*args, want, affine)
+    args = (c.packed, c.bins.tile_start, c.T, c.last, gc, gd, gs)
     n_bins = c.tiles_x * c.tiles_y
+    want = np.zeros((c.pairs, rb.NGRAD), np.float32)
     got = np.full((c.pairs, rb.NGRAD), np.nan, np.float32)
-    if schedule == "rows":
-        rb.backward_rows_kernel(*args, np.empty((n_bins * BIN, rb.NROW, BIN), np.float32),
-                                np.empty(n_bins * BIN, np.int32), np.empty((n_bins, rb.NGRAD, BIN), np.float32), got,
-                                affine)
-    else:
-        rb.backward_tiles_kernel(*args, np.empty((52, 70, 5), np.float32), got, affine)
+    for sched, grad in (("pixels", want), (schedule, got)):
+        kernel = rb.backward_kernel(rb.BackwardSpec(sched, affine, (0.2, 0.3, 0.4)))
+        kernel(*args, *rb.backward_scratch(sched, n_bins), grad)
     assert (want == 0).all(axis=1).sum() > 100  # there are slots no pixel reaches
     assert (np.abs(want[:, 10:]).max() > 0) == affine  # the slope's columns: filled for affine only
     np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max())

@@ -3,7 +3,7 @@
     python tools/profile_kernels.py [--json OUT.json] -- run DATASET --out RUN [options...]
 
 Each ``*_kernel`` of ``onlinepg_ti.kernels`` is wrapped before the CLI is imported, so every caller gets the
-timed version; a call is timed from launch to ``ti.sync()``. The sync after each launch removes any overlap
+timed version (a kernel compiled per spec, as ``forward_kernel(ForwardSpec(...))``, under its own name); a call is timed from launch to ``ti.sync()``. The sync after each launch removes any overlap
 between kernels and Python, so the command runs a little slower than it does normally: use it for the split,
 and the command's own timings.json for the speed. A kernel's first call compiles it (or loads it from
 Taichi's offline cache), so the table shows that call apart (*first ms*) and *ms/call* over the later ones;
@@ -28,25 +28,39 @@ def instrument() -> Dict[str, list]:
     import onlinepg_ti.kernels as kernels
 
     stats: Dict[str, list] = collections.defaultdict(lambda: [0.0, 0, 0.0])
+
+    def timed(kernel, name):
+        def call(*args, **kw):
+            t0 = time.perf_counter()
+            result = kernel(*args, **kw)
+            ti.sync()
+            s = stats[name]
+            dt = time.perf_counter() - t0
+            s[0] += dt
+            s[1] += 1
+            if s[1] == 1:
+                s[2] = dt  # the first call compiles (or loads from the offline cache)
+            return result
+        return call
+
+    def timed_factory(factory):
+        # a kernel built per spec (forward_kernel(ForwardSpec) ...) is timed under its own name
+        cache = {}
+
+        def build(spec):
+            if spec not in cache:
+                kernel = factory(spec)
+                cache[spec] = timed(kernel, kernel.__name__)
+            return cache[spec]
+        return build
+
     for info in pkgutil.iter_modules(kernels.__path__):
         mod = importlib.import_module(f"onlinepg_ti.kernels.{info.name}")
         for name in dir(mod):
-            if not name.endswith("_kernel") or not callable(getattr(mod, name)):
+            obj = getattr(mod, name)
+            if not name.endswith("_kernel") or not callable(obj):
                 continue
-
-            def timed(*args, _k=getattr(mod, name), _name=name, **kw):
-                t0 = time.perf_counter()
-                result = _k(*args, **kw)
-                ti.sync()
-                s = stats[_name]
-                dt = time.perf_counter() - t0
-                s[0] += dt
-                s[1] += 1
-                if s[1] == 1:
-                    s[2] = dt  # the first call compiles (or loads from the offline cache)
-                return result
-
-            setattr(mod, name, timed)
+            setattr(mod, name, timed_factory(obj) if hasattr(obj, "cache_info") else timed(obj, name))
     return stats
 
 

@@ -49,7 +49,7 @@ class RasterConfig:
     splat_depth: str = "centre"
     # which bins of its rectangle a Gaussian is listed in: "ellipse" (only the bins its alpha >= 1/255 ellipse
     # can reach, reference.raster.bins_meeting_ellipse) or "box" (every bin the box around that ellipse
-    # overlaps; the default until 2026-12-18). The same pixels composite the same slots, so the images are
+    # overlaps; the earlier default). The same pixels composite the same slots, so the images are
     # the same; "ellipse" drops list entries that add nothing (about 30 % of them on a mapped room), so
     # compositing walks shorter lists. Gradients differ by summation order only.
     bin_cull: str = "ellipse"
@@ -353,7 +353,7 @@ class Rasterizer:
         if cull_limit is not None and (cull_limit.shape != (len(g),) or cull_limit.dtype != np.float32):
             raise ValueError(f"cull_limit must be float32 of shape ({len(g)},), got {cull_limit.dtype} "
                              f"{cull_limit.shape}")
-        from onlinepg_ti.kernels.raster_forward import raster_forward_kernel, raster_forward_rows_kernel
+        from onlinepg_ti.kernels.raster_forward import ForwardSpec, forward_kernel
 
         n = len(g)
         H, W = cam.height, cam.width
@@ -384,11 +384,10 @@ class Rasterizer:
         mshape = (H, W) if median else (1, 1)
         median_img = np.empty(mshape, np.float32)
         median_slot = np.full(mshape, -1, np.int32)
-        bg = self.config.background
-        forward = raster_forward_rows_kernel if self.config.resolved_forward() == "rows" else raster_forward_kernel
-        forward(packed, gauss_ids, feats, nf, tile_start, tile_count, tiles_x, tiles_y,
-                bg[0], bg[1], bg[2], color, dimg, T, last, fimg, median_img, median_slot, bool(median),
-                self.config.affine)
+        spec = ForwardSpec(self.config.resolved_forward(), bool(median), self.config.affine,
+                           tuple(self.config.background))
+        forward_kernel(spec)(packed, gauss_ids, feats, nf, tile_start, tile_count, color, dimg, T, last, fimg,
+                             median_img, median_slot)
         ctx = RenderContext(g, cam, w2c, conic, radius, packed, bins, tiles_x, tiles_y, T, last, median_slot)
         out = RenderOutput(color, dimg, 1.0 - T, fimg[..., :nf] if nf else None, median_img if median else None,
                            ctx=ctx)
@@ -420,16 +419,14 @@ class Rasterizer:
         """Gradients of a scalar loss given dL/dcolor (H, W, 3), dL/ddepth (H, W) and, optionally, dL/dalpha
         (H, W; the silhouette 1 - T_final) and dL/dmedian (H, W; the median depth) of ``out``."""
         from onlinepg_ti.kernels.project_backward import NGEO, project_backward_kernel
-        from onlinepg_ti.kernels.raster_backward import (NGRAD, NROW, backward_pixels_kernel, backward_rows_kernel,
-                                                         backward_tiles_kernel, median_backward_kernel,
-                                                         reduce_kernel)
+        from onlinepg_ti.kernels.raster_backward import (NGRAD, BackwardSpec, backward_kernel, backward_scratch,
+                                                         median_backward_kernel, reduce_kernel)
 
         c = out.ctx
         g: GaussianParams = c.g
         cam: Camera = c.cam
         n = len(g)
         nb = max(n, 1)
-        bg = self.config.background
         schedule = self.config.resolved_schedule()
         affine = self.config.affine
         # mean2d 0:2, conic 2:5, logit 5, colour 6:9, z 9, slope 10:12; reduce_kernel writes every row
@@ -442,16 +439,9 @@ class Rasterizer:
             gd = np.ascontiguousarray(grad_depth, np.float32)
             ga = (np.zeros((H, W), np.float32) if grad_alpha is None
                   else np.ascontiguousarray(grad_alpha, np.float32))
-            args = (c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, bg[0], bg[1], bg[2], c.T, c.last,
-                    gc, gd, ga)
-            if schedule == "rows":
-                n_rows = c.tiles_x * c.tiles_y * BIN
-                backward_rows_kernel(*args, np.empty((n_rows, NROW, BIN), np.float32), np.empty(n_rows, np.int32),
-                                     np.empty((n_rows // BIN, NGRAD, BIN), np.float32), grad_slot, affine)
-            elif schedule == "tiles":
-                backward_tiles_kernel(*args, np.empty((H, W, 5), np.float32), grad_slot, affine)
-            else:
-                backward_pixels_kernel(*args, grad_slot, affine)
+            kernel = backward_kernel(BackwardSpec(schedule, affine, tuple(self.config.background)))
+            kernel(c.packed, c.bins.tile_start, c.T, c.last, gc, gd, ga,
+                   *backward_scratch(schedule, c.tiles_x * c.tiles_y), grad_slot)
             if grad_median is not None:
                 if out.median is None:
                     raise ValueError("grad_median given for a render without its median (render(..., median=True))")
