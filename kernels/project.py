@@ -1,9 +1,8 @@
 """Stage 1 of the rasterizer: EWA projection of 3D Gaussians to screen space, one thread per Gaussian.
 
 Sigma' = J W Sigma W^T J^T + eps2d I, conic = Sigma'^-1, radius = ceil(3 sqrt(lambda_max)), and the rectangle
-of 16x16 tiles the footprint touches; ``depth_slope_kernel`` adds the depth slope g = Sigma'^-1 J W Sigma w_z
-of splat_depth="affine" (``reference.raster.depth_slope``), a pass of its own so the centre depth's
-projection compiles as it did (sharing its expressions reorders them under fast math: conics one ulp off).
+of 16x16 tiles the footprint touches; with ``affine`` a second pass adds the depth slope
+g = Sigma'^-1 J W Sigma w_z of splat_depth="affine" (``reference.raster.depth_slope``).
 Culled Gaussians (z < near, degenerate, off-screen) get radius 0 and
 an empty rectangle. Constants and conventions: ``onlinepg_ti.reference.raster`` (the float64 oracle).
 """
@@ -62,15 +61,24 @@ def project_kernel(
     depth: ti.types.ndarray(dtype=ti.f32, ndim=1),  # out (N,)
     radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # out (N,)
     rect: ti.types.ndarray(dtype=Rect, ndim=1),  # out (N, 4) bin x0 y0 x1 y1 (exclusive): the list bins
+    slope: ti.types.ndarray(dtype=Vec2, ndim=1),  # out (N, 2) with affine: g, E[z | pixel] = z + g . (pixel - mean2d)
+    affine: ti.template(),  # splat_depth = "affine": the depth slope's pass is compiled in
 ):
     """Every output row is written once, as a whole vector (culled Gaussians get zeros), after the inputs
-    are read as whole rows: a scalar ndarray access reloads the array's address after any store."""
+    are read as whole rows: a scalar ndarray access reloads the array's address after any store.
+
+    With ``affine``, a second pass over the Gaussians writes the depth slope g = Q Cov(u, z), Cov(u, z) =
+    J W Sigma w_z (w_z the rotation's last row), Q the conic: the slope of the conditional mean depth under
+    the EWA linearisation; 0 for culled Gaussians (every row written). A pass of its own, after the first,
+    so the centre depth's projection compiles as it did (sharing its expressions reorders them under fast
+    math: conics one ulp off)."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     lim_x = FOV_CLAMP * 0.5 * width / fx
     lim_y = FOV_CLAMP * 0.5 * height / fy
     W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
     t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
+    w_z = ti.Vector([w2c[2, 0], w2c[2, 1], w2c[2, 2]])
     for i in range(n):
         p = W @ means[i] + t
         z = p[2]
@@ -128,37 +136,17 @@ def project_kernel(
         mean2d[i] = m2
         depth[i] = z
         conic[i] = cn
-
-
-@ti.kernel
-def depth_slope_kernel(
-    means: ti.types.ndarray(dtype=Vec3, ndim=1),
-    log_scales: ti.types.ndarray(dtype=Vec3, ndim=1),
-    quats: ti.types.ndarray(dtype=Vec4, ndim=1),
-    w2c: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    fx: ti.f32, fy: ti.f32, width: ti.i32, height: ti.i32,
-    n: ti.i32,
-    radius: ti.types.ndarray(dtype=ti.i32, ndim=1),  # project_kernel's: 0 = culled
-    conic: ti.types.ndarray(dtype=Vec3, ndim=1),  # project_kernel's
-    slope: ti.types.ndarray(dtype=Vec2, ndim=1),  # out (N, 2): g, with E[z | pixel] = z + g . (pixel - mean2d)
-):
-    """g = Q Cov(u, z), Cov(u, z) = J W Sigma w_z (w_z the rotation's last row), Q the conic: the slope of the
-    conditional mean depth under the EWA linearisation; 0 for culled Gaussians (every row written)."""
-    lim_x = FOV_CLAMP * 0.5 * width / fx
-    lim_y = FOV_CLAMP * 0.5 * height / fy
-    W = ti.Matrix([[w2c[r, c] for c in ti.static(range(3))] for r in ti.static(range(3))])
-    t = ti.Vector([w2c[0, 3], w2c[1, 3], w2c[2, 3]])
-    w_z = ti.Vector([w2c[2, 0], w2c[2, 1], w2c[2, 2]])
-    for i in range(n):
-        sl = ti.Vector([0.0, 0.0])
-        if radius[i] > 0:
-            p = W @ means[i] + t
-            q = quats[i]
-            ls = log_scales[i]
-            cn = conic[i]
-            J = ewa_jacobian(p, fx, fy, lim_x, lim_y)
-            R = unit_rotation(q)
-            M = R @ ti.Matrix([[ti.exp(ls[0]), 0.0, 0.0], [0.0, ti.exp(ls[1]), 0.0], [0.0, 0.0, ti.exp(ls[2])]])
-            cuz = (J @ W) @ (M @ (M.transpose() @ w_z))
-            sl = ti.Vector([cn[0] * cuz[0] + cn[1] * cuz[1], cn[1] * cuz[0] + cn[2] * cuz[1]])
-        slope[i] = sl
+    if ti.static(affine):
+        for i in range(n):
+            sl = ti.Vector([0.0, 0.0])
+            if radius[i] > 0:
+                p = W @ means[i] + t
+                q = quats[i]
+                ls = log_scales[i]
+                cn = conic[i]
+                J = ewa_jacobian(p, fx, fy, lim_x, lim_y)
+                R = unit_rotation(q)
+                M = R @ ti.Matrix([[ti.exp(ls[0]), 0.0, 0.0], [0.0, ti.exp(ls[1]), 0.0], [0.0, 0.0, ti.exp(ls[2])]])
+                cuz = (J @ W) @ (M @ (M.transpose() @ w_z))
+                sl = ti.Vector([cn[0] * cuz[0] + cn[1] * cuz[1], cn[1] * cuz[0] + cn[2] * cuz[1]])
+            slope[i] = sl

@@ -37,7 +37,7 @@ import taichi as ti
 
 from .constants import ALPHA_MAX, ALPHA_MIN, BIN
 
-from .raster_forward import TILE_PIXELS, Row, exp_neg, gaussian_power, tile_pixel
+from .raster_forward import TILE_PIXELS, Row, exp_neg, gaussian_power, lanes, tile_pixel
 
 NGRAD = 12
 NGRAD_CENTRE = 10  # the columns a centre-depth render fills (the slope's two stay 0)
@@ -211,19 +211,15 @@ def backward_kernel(spec: BackwardSpec):
                 start = tile_start[t]
                 x0 = (t % tiles_x) * BIN
                 y0 = (t // tiles_x) * BIN
-                ux = ti.Vector([0.0] * BIN)
+                ux = lanes(0.0)
                 for q in ti.static(range(BIN)):
                     ux[q] = ti.cast(x0 + q, ti.f32)
                 max_last = 0
                 for r in range(BIN):
                     v = y0 + r
-                    T = ti.Vector([0.0] * BIN)
-                    gr = ti.Vector([0.0] * BIN)
-                    gg = ti.Vector([0.0] * BIN)
-                    gb = ti.Vector([0.0] * BIN)
-                    gd = ti.Vector([0.0] * BIN)
-                    ga = ti.Vector([0.0] * BIN)
-                    lst = ti.Vector([0.0] * BIN)  # exact in float below 2^24 list entries
+                    T = lanes(0.0)
+                    gr, gg, gb, gd, ga = lanes(0.0), lanes(0.0), lanes(0.0), lanes(0.0), lanes(0.0)  # dL/dC, D, A
+                    lst = lanes(0.0)  # exact in float below 2^24 list entries
                     r_last = 0
                     if v < H:
                         for q in ti.static(range(BIN)):
@@ -267,7 +263,7 @@ def backward_kernel(spec: BackwardSpec):
                         bdx = b * dx
                         dx2 = dx * dx
                         for k in ti.static(range(NGRAD if affine else NGRAD_CENTRE)):
-                            accs[t, k] = ti.Vector([0.0] * BIN)
+                            accs[t, k] = lanes(0.0)
                         for v in range(bv0, bv1):
                             row = t * BIN + v - y0
                             if jj >= row_last[row]:  # every pixel of the row stopped before this slot
@@ -276,13 +272,13 @@ def backward_kernel(spec: BackwardSpec):
                                                          rows[row, 4], rows[row, 5], rows[row, 6])
                             dy = ti.cast(v, ti.f32) - my
                             power = gaussian_power(adx2, bdx, c, dy)  # the forward's rounding, bit for bit
-                            zl = ti.Vector([z] * BIN)  # the slot's depth at each lane's pixel
+                            zl = lanes(z)  # the slot's depth at each lane's pixel
                             if ti.static(affine):
                                 zl = z + p[13] * dx + p[14] * dy
                             cdot = gr * cr + gg * cg + gb * cb + gd * zl
-                            d_power = ti.Vector([0.0] * BIN)
-                            g_op = ti.Vector([0.0] * BIN)
-                            w = ti.Vector([0.0] * BIN)
+                            d_power = lanes(0.0)
+                            g_op = lanes(0.0)
+                            w = lanes(0.0)
                             for q in ti.static(range(BIN)):
                                 G = exp_neg(power[q])
                                 opG = op * G

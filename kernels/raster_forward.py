@@ -90,6 +90,38 @@ def gaussian_power(a_dx_dx, b_dx, c, dy):
 
 
 @ti.func
+def lanes(x):
+    """A BIN-wide vector of x, one lane per pixel of a bin row (the rows schedules' registers)."""
+    return ti.Vector([x] * BIN)
+
+
+@ti.func
+def slot_at(p, u, v):
+    """(alpha, dx, dy) of the slot whose packed row is p at pixel (u, v), d = (dx, dy) the pixel's offset
+    from the slot's 2D mean: alpha = min(0.99, sigma exp(power)), and 0 where the slot does not count there
+    (power > 0, power below the row's alpha >= 1/255 limit, or alpha < 1/255). The test of every per-pixel
+    walk of a list (the pixels forward, the surface depth), so they count the same slots."""
+    dx = u - p[0]
+    dy = v - p[1]
+    alpha = 0.0
+    power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
+    if power <= 0.0 and power >= p[10]:
+        a = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
+        if a >= ALPHA_MIN:
+            alpha = a
+    return alpha, dx, dy
+
+
+@ti.func
+def slot_depth(p, dx, dy, affine: ti.template()):
+    """The slot's depth at offset (dx, dy): its centre's z, or with ``affine`` z + g . d."""
+    z = p[9]
+    if ti.static(affine):
+        z += p[13] * dx + p[14] * dy
+    return z
+
+
+@ti.func
 def tile_pixel(k, tiles_x):
     """k-th pixel in tile-major order -> (tile, u, v)."""
     t = k // TILE_PIXELS
@@ -167,16 +199,11 @@ def forward_kernel(spec: ForwardSpec):
                 if v < H:
                     start = tile_start[t]
                     end = start + tile_count[t]
-                    T = ti.Vector([1.0] * BIN)
-                    R = ti.Vector([0.0] * BIN)
-                    G = ti.Vector([0.0] * BIN)
-                    B = ti.Vector([0.0] * BIN)
-                    D = ti.Vector([0.0] * BIN)
-                    last = ti.Vector([0] * BIN)
-                    med = ti.Vector([0.0] * BIN)
-                    med_slot = ti.Vector([-1] * BIN)
-                    live = ti.Vector([0] * BIN)  # 1 while the lane's pixel is in the image and has not stopped
-                    ux = ti.Vector([0.0] * BIN)
+                    T = lanes(1.0)
+                    R, G, B, D = lanes(0.0), lanes(0.0), lanes(0.0), lanes(0.0)  # colour and depth sums
+                    last, med, med_slot = lanes(0), lanes(0.0), lanes(-1)
+                    live = lanes(0)  # 1 while the lane's pixel is in the image and has not stopped
+                    ux = lanes(0.0)
                     for q in ti.static(range(BIN)):
                         live[q] = ti.select(x0 + q < W, 1, 0)
                         ux[q] = ti.cast(x0 + q, ti.f32)
@@ -194,10 +221,10 @@ def forward_kernel(spec: ForwardSpec):
                             continue
                         dx = ux - p[0]
                         power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
-                        zl = ti.Vector([p[9]] * BIN)  # the slot's depth at each lane's pixel
+                        zl = lanes(p[9])  # the slot's depth at each lane's pixel
                         if ti.static(affine):
                             zl = p[9] + p[13] * dx + p[14] * dy
-                        wv = ti.Vector([0.0] * BIN)
+                        wv = lanes(0.0)
                         for q in ti.static(range(BIN)):
                             a = ti.min(ALPHA_MAX, p[5] * exp_neg(power[q]))
                             hit = (live[q] != 0) & (power[q] <= 0.0) & (power[q] >= p[10]) & (a >= ALPHA_MIN)
@@ -254,31 +281,25 @@ def forward_kernel(spec: ForwardSpec):
                     j = start
                     while j < end:
                         p = packed[j]
-                        dx = u - p[0]
-                        dy = v - p[1]
-                        power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
-                        if power <= 0.0 and power >= p[10]:
-                            alpha = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
-                            if alpha >= ALPHA_MIN:
-                                test_T = T * (1.0 - alpha)
-                                if test_T < T_MIN:
-                                    break
-                                w = alpha * T
-                                z = p[9]
-                                if ti.static(affine):
-                                    z += p[13] * dx + p[14] * dy
-                                if ti.static(with_median):
-                                    if T > MEDIAN_T and test_T <= MEDIAN_T:
-                                        med = z
-                                        med_slot = j
-                                C += w * ti.Vector([p[6], p[7], p[8]])
-                                D += w * z
-                                if n_feat > 0:
-                                    g = gauss_ids[j]
-                                    for f in range(n_feat):
-                                        out_feat[v, u, f] += w * features[g, f]
-                                T = test_T
-                                last = j - start + 1
+                        alpha, dx, dy = slot_at(p, u, v)
+                        if alpha > 0.0:
+                            test_T = T * (1.0 - alpha)
+                            if test_T < T_MIN:
+                                break
+                            w = alpha * T
+                            z = slot_depth(p, dx, dy, affine)
+                            if ti.static(with_median):
+                                if T > MEDIAN_T and test_T <= MEDIAN_T:
+                                    med = z
+                                    med_slot = j
+                            C += w * ti.Vector([p[6], p[7], p[8]])
+                            D += w * z
+                            if n_feat > 0:
+                                g = gauss_ids[j]
+                                for f in range(n_feat):
+                                    out_feat[v, u, f] += w * features[g, f]
+                            T = test_T
+                            last = j - start + 1
                         j += 1
                     out_color[v, u, 0] = C[0] + T * bg_r
                     out_color[v, u, 1] = C[1] + T * bg_g

@@ -3,16 +3,16 @@ it composites within a band around its median depth (``reference.raster.surface_
 
 One thread per pixel (every backend: no atomics, no shared memory) replays the pixel's bin list, as the
 forward composited it, up to its last contributor (``out_last``): the same power, alpha and transmittance
-expressions (``raster_forward``'s ``gaussian_power`` and ``exp_neg``), so the same slots count. With the
+expressions (``raster_forward``'s ``slot_at``), so the same slots count. With the
 centre depth a list is sorted by depth, so the walk stops at the first slot past the band; with ``affine``
 (a Gaussian's depth at the pixel is z + g . d, not sorted) it walks to the last contributor. Never in the
 optimiser's loop: the quality views and ``onlinepg-ti render`` call it, so it has no backward.
 """
 import taichi as ti
 
-from .constants import ALPHA_MAX, ALPHA_MIN, T_MIN
+from .constants import T_MIN
 
-from .raster_forward import Row, exp_neg, gaussian_power, tile_pixel, TILE_PIXELS
+from .raster_forward import TILE_PIXELS, Row, slot_at, slot_depth, tile_pixel
 
 
 @ti.kernel
@@ -44,23 +44,17 @@ def surface_depth_kernel(
                 if ti.static(not affine):
                     if p[9] > zm + lim:  # sorted by depth: every later slot lies past the band too
                         break
-                dx = u - p[0]
-                dy = v - p[1]
-                power = gaussian_power(p[2] * dx * dx, p[3] * dx, p[4], dy)
-                if power <= 0.0 and power >= p[10]:
-                    alpha = ti.min(ALPHA_MAX, p[5] * exp_neg(power))
-                    if alpha >= ALPHA_MIN:
-                        test_T = T * (1.0 - alpha)
-                        if test_T < T_MIN:
-                            break
-                        z = p[9]
-                        if ti.static(affine):
-                            z += p[13] * dx + p[14] * dy
-                        if ti.abs(z - zm) <= lim:
-                            w = alpha * T
-                            sw += w
-                            sz += w * z
-                        T = test_T
+                alpha, dx, dy = slot_at(p, u, v)
+                if alpha > 0.0:
+                    test_T = T * (1.0 - alpha)
+                    if test_T < T_MIN:
+                        break
+                    z = slot_depth(p, dx, dy, affine)
+                    if ti.abs(z - zm) <= lim:
+                        w = alpha * T
+                        sw += w
+                        sz += w * z
+                    T = test_T
                 j += 1
             res = 0.0
             if sw > 0.0:

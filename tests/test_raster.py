@@ -247,7 +247,7 @@ def test_surface_depth_needs_the_median(arch):
 
 
 def test_projection_matches_reference(arch):
-    from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
+    from onlinepg_ti.kernels.project import project_kernel
     from onlinepg_ti.raster.rasterizer import _w2c
 
     rng = np.random.default_rng()
@@ -257,12 +257,10 @@ def test_projection_matches_reference(arch):
     n = len(g)
     outs = [np.full((n, 2), np.nan, np.float32), np.full((n, 3), np.nan, np.float32), np.full(n, np.nan, np.float32),
             np.full(n, -9, np.int32), np.full((n, 4), -9, np.int32)]
-    project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                   cam.near, n, *outs)
-    mean2d, conic, depth, radius, rect = outs
     slope = np.full((n, 2), np.nan, np.float32)
-    depth_slope_kernel(g.means, g.log_scales, g.quats, _w2c(cam), cam.fx, cam.fy, cam.width, cam.height, n, radius,
-                       conic, slope)
+    project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, _w2c(cam), cam.fx, cam.fy, cam.cx, cam.cy,
+                   cam.width, cam.height, cam.near, n, *outs, slope, True)
+    mean2d, conic, depth, radius, rect = outs
     vis = ref["visible"]
     assert 20 < vis.sum() < n
     assert np.array_equal(radius > 0, vis)

@@ -290,7 +290,7 @@ class Rasterizer:
     def _project(self, g: GaussianParams, cam: Camera, w2c: np.ndarray):
         """Stage 1 (``kernels/project.py``): mean2d, conic, depth, radius, rect, depth slope, with one row at
         least."""
-        from onlinepg_ti.kernels.project import depth_slope_kernel, project_kernel
+        from onlinepg_ti.kernels.project import project_kernel
 
         n = len(g)
         nb = max(n, 1)
@@ -303,10 +303,8 @@ class Rasterizer:
         slope = (alloc if self.config.affine else np.zeros)((nb, 2), np.float32)  # read only where affine
         if n:
             project_kernel(g.means, g.log_scales, g.quats, g.opacity_logits, w2c, cam.fx, cam.fy, cam.cx, cam.cy,
-                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect)
-            if self.config.affine:
-                depth_slope_kernel(g.means, g.log_scales, g.quats, w2c, cam.fx, cam.fy, cam.width, cam.height, n,
-                                   radius, conic, slope)
+                           cam.width, cam.height, self.config.near, n, mean2d, conic, depth, radius, rect, slope,
+                           self.config.affine)
         return mean2d, conic, depth, radius, rect, slope
 
     def touches(self, g: GaussianParams, cam: Camera) -> np.ndarray:
