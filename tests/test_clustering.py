@@ -4,9 +4,10 @@ import pytest
 
 from onlinepg_ti.io.frame import Frame, Intrinsics
 from onlinepg_ti.io.priors import Priors
-from onlinepg_ti.panoptic.clustering import ClusterConfig, cluster_window, count_overlaps, segment_visibility
+from onlinepg_ti.config import ClusteringConfig, GridConfig
+from onlinepg_ti.panoptic.clustering import cluster_window, count_overlaps, segment_visibility
 from onlinepg_ti.panoptic.grids import build_local_grid
-from onlinepg_ti.panoptic.segments import Segment, SegmentConfig, observe_keyframe
+from onlinepg_ti.panoptic.segments import Segment, observe_keyframe
 from onlinepg_ti.panoptic.window import SlidingWindow
 from onlinepg_ti.reference.clustering import overlap_reference, overlap_sparse, visibility_reference
 from onlinepg_ti.synth.trajectory import look_at
@@ -39,7 +40,7 @@ def test_visibility_kernel_vs_numpy(arch):
     rng = np.random.default_rng()
     S, K, h, w, n_mask = 12, 4, 30, 40, 5
     sets = [np.unique(rng.integers(0, 4000, int(rng.integers(1, 200)))).astype(np.int64) for _ in range(S)]
-    cfg = ClusterConfig(voxel_size=VOX)
+    cfg = ClusteringConfig()
     from onlinepg_ti.panoptic.clustering import voxel_centers
     from onlinepg_ti.panoptic.voxels import pack_keys
 
@@ -60,8 +61,8 @@ def test_visibility_kernel_vs_numpy(arch):
             self.segments = []
 
     obs = [Obs(p) for p in poses]
-    vis, contain = segment_visibility(segs, obs, cfg)
-    centers = np.concatenate([voxel_centers(s.keys, cfg.voxel_size) for s in segs])
+    vis, contain = segment_visibility(segs, obs, cfg, VOX)
+    centers = np.concatenate([voxel_centers(s.keys, VOX) for s in segs])
     ent = np.repeat(np.arange(S), [len(s.keys) for s in segs])
     w2c = np.stack([np.concatenate([p[:3, :3].T, (-p[:3, :3].T @ p[:3, 3])[:, None]], 1) for p in poses]).astype(np.float32)
     intr = np.tile(np.array([20.0, 20.0, 79.5 / 4, 59.5 / 4], np.float32), (K, 1))
@@ -122,7 +123,8 @@ def make_obs(kf, eye_x, relabel, target_x=0.0, dim=8):
     feats[..., dim - 1] = 0.2
     pri = Priors(str(kf), masks, feats, None)
     frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
-    return observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3, vis_stride=2))
+    return observe_keyframe(kf, frame, pri, ClusteringConfig(min_pixels=20, min_voxels=3, vis_stride=2),
+                            GridConfig(voxel_size=VOX))
 
 
 def whole(inst, u):
@@ -136,7 +138,7 @@ def instance_of(result, kf, mask_id):
     raise KeyError((kf, mask_id))
 
 
-CFG = ClusterConfig(voxel_size=VOX)
+CFG = ClusteringConfig()
 
 
 def test_wall_split_in_one_view_merges(arch):
@@ -147,7 +149,7 @@ def test_wall_split_in_one_view_merges(arch):
         return m
 
     obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, split_wall)]
-    r = cluster_window(obs, CFG)
+    r = cluster_window(obs, CFG, VOX)
     wall = instance_of(r, 0, WALL)
     assert wall >= 0 and all(instance_of(r, 1, m) == wall for m in (10, 11, 12)), r.labels
     assert r.observations[wall] == 4
@@ -162,7 +164,7 @@ def test_touching_chairs_merged_in_one_view_stay_two(arch):
         return m
 
     obs = [make_obs(0, 0.0, merge_chairs), make_obs(1, -0.5, whole), make_obs(2, 0.5, whole)]
-    r = cluster_window(obs, CFG)
+    r = cluster_window(obs, CFG, VOX)
     a = {instance_of(r, k, CHAIR_A) for k in (1, 2)}
     b = {instance_of(r, k, CHAIR_B) for k in (1, 2)}
     assert len(a) == 1 and len(b) == 1 and a != b, r.labels
@@ -176,21 +178,21 @@ def test_touching_chairs_merged_in_one_view_stay_two(arch):
 def test_segment_seen_once_is_kept(arch):
     # only the first view turns left far enough to see the lamp
     obs = [make_obs(0, -1.0, whole, target_x=-1.8), make_obs(1, 0.5, whole), make_obs(2, 0.8, whole)]
-    r = cluster_window(obs, CFG)
+    r = cluster_window(obs, CFG, VOX)
     lamp = instance_of(r, 0, LAMP)
     assert lamp >= 0 and r.observations[lamp] == 1
 
 
 def test_clustering_off_gives_one_instance_per_segment():
     obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, whole)]
-    r = cluster_window(obs, ClusterConfig(enabled=False, voxel_size=VOX))
+    r = cluster_window(obs, ClusteringConfig(enabled=False), VOX)
     assert r.n_instances == len(r.segments) and (r.observations == 1).all() and not r.dropped.any()
 
 
 def test_cue_switches():
     obs = [make_obs(0, -0.4, whole), make_obs(1, 0.4, whole)]
-    full = cluster_window(obs, CFG)
-    only_x = cluster_window(obs, ClusterConfig(voxel_size=VOX, cues=["X"]))
+    full = cluster_window(obs, CFG, VOX)
+    only_x = cluster_window(obs, ClusteringConfig(cues=["X"]), VOX)
     # X alone merges by class: the two chairs (one class feature) become one instance
     assert instance_of(only_x, 0, CHAIR_A) == instance_of(only_x, 0, CHAIR_B)
     assert instance_of(full, 0, CHAIR_A) != instance_of(full, 0, CHAIR_B)
@@ -206,7 +208,8 @@ def featured_window():
         conf = rng.uniform(0.2, 1.0, (30, 40)).astype(np.float32)
         pri = Priors(str(kf), inst.astype(np.int32), feats, conf)
         frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
-        obs.append(observe_keyframe(kf, frame, pri, SegmentConfig(voxel_size=VOX, min_pixels=20, min_voxels=3)))
+        obs.append(observe_keyframe(kf, frame, pri, ClusteringConfig(min_pixels=20, min_voxels=3),
+                                    GridConfig(voxel_size=VOX)))
         inputs.append((frame, pri))
     return obs, inputs
 
@@ -220,7 +223,7 @@ def test_local_grid_matches_reference_fusion(arch):
     for frame, pri in inputs:
         ref.integrate(frame, pri)
     last.integrate(*inputs[-1])
-    inst = cluster_window(obs, CFG)
+    inst = cluster_window(obs, CFG, VOX)
     grid = build_local_grid(obs, inst, 0.05)
     assert grid.F_fuse is None and grid.C_fuse is None
     rg = ref.grid(None)
@@ -266,7 +269,7 @@ def test_local_grid_keeps_only_z_where_f_l_enters_nothing_else(arch):
     from onlinepg_ti.panoptic.matching import instance_sums, padded_dim, padded_rows, unit_rows
 
     obs, _ = featured_window()
-    inst = cluster_window(obs, CFG)
+    inst = cluster_window(obs, CFG, VOX)
     for new, samples in ((1, 0), (1, 7), (2, 512), (3, 7)):
         full = build_local_grid(obs, inst, 0.05, new=new)
         lean = build_local_grid(obs, inst, 0.05, new=new, feature_samples=samples)
@@ -388,10 +391,11 @@ def test_window_without_masks_or_features():
     pose, depth, inst = render_view(0.0)
     frame = Frame(0, "0", np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
     feats = np.random.default_rng().random((30, 40, 8)).astype(np.float32)
-    cfg = SegmentConfig(voxel_size=VOX)
-    obs = [observe_keyframe(0, frame, Priors("0", None, feats, None), cfg), observe_keyframe(1, frame, None, cfg)]
+    cfg, grid = ClusteringConfig(), GridConfig(voxel_size=VOX)
+    obs = [observe_keyframe(0, frame, Priors("0", None, feats, None), cfg, grid),
+           observe_keyframe(1, frame, None, cfg, grid)]
     assert not obs[0].segments and not obs[1].segments and len(obs[0].vox_keys) > 0
-    r = cluster_window(obs, CFG)
+    r = cluster_window(obs, CFG, VOX)
     assert r.n_instances == 0 and len(r.labels) == 0
     grid = build_local_grid(obs, r, VOX)
     assert len(grid) == len(obs[0].vox_keys) and (grid.T == -1).all() and grid.F.shape == (len(grid), 8)

@@ -19,7 +19,6 @@ def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callab
     from ..io.priors import PriorsReader
     from ..panoptic.clustering import cluster_window, count_overlaps
     from ..panoptic.grids import build_local_grid
-    from ..panoptic.local_map import cluster_config, segment_config
     from ..panoptic.segments import observe_keyframe
     from ..reference.clustering import overlap_reference, overlap_sparse
 
@@ -37,16 +36,15 @@ def bench_cluster(scene: str, archs: Sequence[str], repeat: int = 5, log: Callab
         obs = []
         for n, i in enumerate(idx):
             f = seq.load(i)
-            obs.append(observe_keyframe(n, f, pri.read(f.stem, *f.depth.shape), segment_config(cfg)))
+            obs.append(observe_keyframe(n, f, pri.read(f.stem, *f.depth.shape), cfg.clustering, cfg.grid))
         segs = [s for o in obs for s in o.segments]
         keysets = [s.keys for s in segs]
-        cc = cluster_config(cfg)
-        inst = cluster_window(obs, cc)
+        inst = cluster_window(obs, cfg.clustering, cfg.grid.voxel_size)
         r = dict(arch=arch, keyframes=len(obs), segments=len(segs), entries=int(sum(len(k) for k in keysets)),
                  instances=inst.n_instances)
         steps = {k: [] for k in ("overlap", "visibility", "graph", "cluster")}
         for _ in range(repeat):
-            s = cluster_window(obs, cc).seconds
+            s = cluster_window(obs, cfg.clustering, cfg.grid.voxel_size).seconds
             for k in steps:
                 steps[k].append(s[k])
         r.update({f"{k}_ms": 1000 * float(np.median(v)) for k, v in steps.items()})

@@ -31,24 +31,9 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from ..config import ClusteringConfig
 from .voxels import unpack_keys
 from .segments import KeyframeObservation, Segment
-
-
-@dataclass
-class ClusterConfig:
-    enabled: bool = True
-    cues: Sequence[str] = ("O", "X", "V")
-    lambda1: float = 1.5
-    lambda2: float = 0.8
-    voxel_size: float = 0.03
-    visible_ratio: float = 0.3
-    contained_ratio: float = 0.8
-    undersegment_ratio: float = 0.5
-    occlusion_abs: float = 0.06  # metres: voxel centre half-diagonal + depth noise
-    occlusion_rel: float = 0.02  # x depth
-    min_views: int = 1  # V counts only for pairs both visible in at least this many keyframes
-    overlap_visible_only: bool = False  # an O term counts only where its Cont. segment is visible
 
 
 @dataclass
@@ -138,13 +123,14 @@ def mask_histograms(units: Sequence[np.ndarray], views: Sequence, voxel_size: fl
     return vis, hist.reshape(U, K, n_mask)
 
 
-def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObservation], cfg: ClusterConfig):
+def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObservation], cfg: ClusteringConfig,
+                       voxel_size: float):
     """Per segment and window keyframe: visible voxel count ``vis`` (S, K) and the containing mask (S, K)."""
     S, K = len(segments), len(obs)
     if S == 0 or K == 0:
         return np.zeros((S, K), np.int32), np.full((S, K), -1, np.int32)
     contain = np.full((S, K), -1, np.int32)
-    vis, hist = mask_histograms([s.keys for s in segments], obs, cfg.voxel_size, cfg.occlusion_abs,
+    vis, hist = mask_histograms([s.keys for s in segments], obs, voxel_size, cfg.occlusion_abs,
                                 cfg.occlusion_rel)
     n_mask = hist.shape[2]
     best = hist[:, :, 1:].argmax(axis=2) + 1 if n_mask > 1 else np.zeros((S, K), np.int64)
@@ -259,7 +245,7 @@ def connected_instances(edge: np.ndarray, keep: np.ndarray):
     return labels, np.bincount(labels[idx], minlength=len(first)).astype(np.int32)
 
 
-def cluster_window(obs: Sequence[KeyframeObservation], cfg: ClusterConfig) -> LocalInstances:
+def cluster_window(obs: Sequence[KeyframeObservation], cfg: ClusteringConfig, voxel_size: float) -> LocalInstances:
     """Build the window's graph and cluster it (or, with clustering off, one instance per segment)."""
     t0 = time.perf_counter()
     segments = [s for o in obs for s in o.segments]
@@ -271,7 +257,7 @@ def cluster_window(obs: Sequence[KeyframeObservation], cfg: ClusterConfig) -> Lo
                               seconds={"cluster": time.perf_counter() - t0})
     overlap = count_overlaps(segments)
     t1 = time.perf_counter()
-    vis, contain = segment_visibility(segments, obs, cfg)
+    vis, contain = segment_visibility(segments, obs, cfg, voxel_size)
     t2 = time.perf_counter()
     voxels = np.array([s.voxels for s in segments], np.float64)
     visible = (vis > 0) & (vis >= cfg.visible_ratio * voxels[:, None])

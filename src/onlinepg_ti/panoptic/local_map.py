@@ -17,23 +17,10 @@ import numpy as np
 
 from ..config import Config
 from ..memory import array_mb
-from .clustering import ClusterConfig, LocalInstances, cluster_window
+from .clustering import LocalInstances, cluster_window
 from .grids import LocalGrid, build_local_grid
-from .segments import KeyframeObservation, SegmentConfig, observe_keyframe
+from .segments import KeyframeObservation, observe_keyframe
 from .window import SlidingWindow
-
-
-def segment_config(cfg: Config) -> SegmentConfig:
-    c = cfg.clustering
-    return SegmentConfig(cfg.grid.voxel_size, cfg.grid.max_depth, cfg.grid.pixel_stride, c.min_pixels, c.min_voxels,
-                         c.vis_stride)
-
-
-def cluster_config(cfg: Config) -> ClusterConfig:
-    c = cfg.clustering
-    return ClusterConfig(c.enabled, tuple(c.cues), c.lambda1, c.lambda2, cfg.grid.voxel_size, c.visible_ratio,
-                         c.contained_ratio, c.undersegment_ratio, c.occlusion_abs, c.occlusion_rel, c.min_views,
-                         c.overlap_visible_only)
 
 
 def attach_gaussians(segments: List, keyframe_tag: np.ndarray, mask_tag: np.ndarray) -> None:
@@ -52,8 +39,7 @@ class LocalMapStage:
                  on_local_map: Optional[Callable[[List[KeyframeObservation], LocalInstances, LocalGrid],
                                                  Optional[dict]]] = None,
                  gaussian_tags: Optional[Callable[[], tuple]] = None):
-        self.seg_cfg = segment_config(cfg)
-        self.cl_cfg = cluster_config(cfg)
+        self.clustering, self.grid = cfg.clustering, cfg.grid
         self.window = SlidingWindow(cfg.window.size, cfg.window.step)
         self.score_window = score_window
         self.on_local_map = on_local_map
@@ -64,7 +50,7 @@ class LocalMapStage:
         self.fused_upto = -1  # the last keyframe (ordinal) a window's grids carried to the global map
 
     def observe(self, keyframe: int, frame, priors) -> KeyframeObservation:
-        return observe_keyframe(keyframe, frame, priors, self.seg_cfg)
+        return observe_keyframe(keyframe, frame, priors, self.clustering, self.grid)
 
     def push(self, obs: KeyframeObservation) -> float:
         """Add a keyframe's observation; clusters when the window moves. Returns the seconds spent clustering."""
@@ -84,10 +70,10 @@ class LocalMapStage:
         t0 = time.perf_counter()
         if self.gaussian_tags is not None:
             attach_gaussians([s for o in win for s in o.segments], *self.gaussian_tags())
-        inst = cluster_window(win, self.cl_cfg)
+        inst = cluster_window(win, self.clustering, self.grid.voxel_size)
         t1 = time.perf_counter()
         new = sum(o.keyframe > self.fused_upto for o in win) if self.once else 0
-        grid = build_local_grid(win, inst, self.seg_cfg.voxel_size, new, self.feature_samples if self.once else None)
+        grid = build_local_grid(win, inst, self.grid.voxel_size, new, self.feature_samples if self.once else None)
         self.fused_upto = max(self.fused_upto, max(o.keyframe for o in win))
         t2 = time.perf_counter()
         row = {"window": len(self.windows), "keyframes": [o.frame_index for o in win],

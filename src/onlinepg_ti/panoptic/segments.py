@@ -19,6 +19,7 @@ from typing import List, Optional
 
 import numpy as np
 
+from ..config import ClusteringConfig, GridConfig
 from ..io.frame import Frame, Intrinsics
 from ..io.priors import Priors
 from .voxels import backproject, pack_keys
@@ -60,16 +61,6 @@ class KeyframeObservation:
     dim: int = 0  # D, the feature dimension (0 = no features)
 
 
-@dataclass
-class SegmentConfig:
-    voxel_size: float = 0.03
-    max_depth: float = 6.0
-    pixel_stride: int = 1
-    min_pixels: int = 100
-    min_voxels: int = 5
-    vis_stride: int = 4
-
-
 def pool_keyframe_features(keys: np.ndarray, cells: np.ndarray, conf: np.ndarray, table: np.ndarray):
     """Eq. 9 for one keyframe: per voxel, C = sum c and F = sum c f / C over its pixels (Taichi kernel).
 
@@ -104,8 +95,10 @@ def pool_keyframe_features(keys: np.ndarray, cells: np.ndarray, conf: np.ndarray
     return vkeys, vconf, mean.reshape(-1, Dp)  # D padded to a multiple of BLOCK with zeros (dropped later)
 
 
-def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg: SegmentConfig) -> KeyframeObservation:
-    """Lift a keyframe's masks to 3D segments and pool its pixels for the local grids (see module)."""
+def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg: ClusteringConfig,
+                     grid: GridConfig) -> KeyframeObservation:
+    """Lift a keyframe's masks to 3D segments and pool its pixels for the local grids (see module): the masks'
+    sizes and the visibility stride from ``cfg``, the voxels and the depth range from ``grid``."""
     H, W = frame.depth.shape
     s = cfg.vis_stride
     masks = priors.masks if priors is not None and priors.masks is not None else np.zeros((H, W), np.int32)
@@ -117,10 +110,10 @@ def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg:
     obs = KeyframeObservation(keyframe, frame.index, frame.stem, frame.pose.copy(), frame.intrinsics, s,
                               np.ascontiguousarray(frame.depth[::s, ::s], np.float32),
                               np.ascontiguousarray(compact[::s, ::s]))
-    world, v, u = backproject(frame, cfg.max_depth, cfg.pixel_stride)
+    world, v, u = backproject(frame, grid.max_depth, grid.pixel_stride)
     if len(world) == 0:
         return obs
-    keys = pack_keys(np.floor(world / cfg.voxel_size).astype(np.int64))
+    keys = pack_keys(np.floor(world / grid.voxel_size).astype(np.int64))
     has_feat = priors is not None and priors.dim is not None
     table = conf = cell = None
     if has_feat:
