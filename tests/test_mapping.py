@@ -356,7 +356,7 @@ def test_unexplained_pixels_rule():
 
 
 def test_scaled_camera_moves_pixel_centres():
-    cam = Camera(np.eye(4), 500.0, 510.0, 319.5, 239.5, 640, 480)
+    cam = Camera(500.0, 510.0, 319.5, 239.5, 640, 480, np.eye(4))
     s = scaled_camera(cam, 0.5)
     assert (s.width, s.height) == (320, 240)
     X = np.array([0.3, -0.2, 2.0])
@@ -670,7 +670,7 @@ def test_keyframe_seen_checks_frustum_validity_and_occlusion():
     from onlinepg_ti.raster.rasterizer import Camera
 
     W, H = 40, 30
-    view = Camera(np.eye(4), 30.0, 30.0, (W - 1) / 2, (H - 1) / 2, W, H)
+    view = Camera(30.0, 30.0, (W - 1) / 2, (H - 1) / 2, W, H, np.eye(4))
     depth = np.full((H, W), 2.0, np.float32)
     depth[0, 0] = 0  # invalid: never seen
     assert keyframe_seen(depth, view, []).sum() == 0
@@ -679,7 +679,7 @@ def test_keyframe_seen_checks_frustum_validity_and_occlusion():
     # a keyframe shifted 0.5 m right sees the wall from x >= -0.5 + ... : exactly the points inside its image
     pose = np.eye(4)
     pose[0, 3] = 0.5
-    kf = Camera(pose, 15.0, 15.0, (W / 2 - 1) / 2, (H / 2 - 1) / 2, W // 2, H // 2)  # half resolution
+    kf = Camera(15.0, 15.0, (W / 2 - 1) / 2, (H / 2 - 1) / 2, W // 2, H // 2, pose)  # half resolution
     kd = np.full((H // 2, W // 2), 2.0, np.float32)
     kd[:, :3] = 0  # a hole in its depth
     kd[:4, :] = 1.0  # an occluder 1 m in front of the wall

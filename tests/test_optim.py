@@ -112,7 +112,7 @@ def test_optimisation_converges(arch, depth_render):
         pytest.skip("the median case runs every kernel path of this test off the cpu")
     rng = np.random.default_rng(7)
     n = 60
-    cam = Camera(np.eye(4), 60.0, 60.0, 31.5, 23.5, 64, 48)
+    cam = Camera(60.0, 60.0, 31.5, 23.5, 64, 48, np.eye(4))
     means = np.array([0, 0, 3.0]) + rng.uniform(-1, 1, (n, 3)) * [1.2, 0.9, 0.3]
     true = GaussianParams.cast(means, np.log(rng.uniform(0.08, 0.2, (n, 3))), rng.standard_normal((n, 4)),
                                rng.uniform(0.5, 2.5, n), rng.uniform(0, 1, (n, 3)))

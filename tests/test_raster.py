@@ -1,5 +1,7 @@
 """The Taichi rasterizer against the float64 numpy reference: forward on every arch present, gradients
 against central finite differences of the reference, and an optimisation that must converge."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -36,8 +38,8 @@ def separate_depth_ties(g, cam, rel=1e-5):
 
 
 def small_camera(W=64, H=48, pose=None):
-    return Camera(np.eye(4) if pose is None else pose, fx=50.0, fy=52.0, cx=(W - 1) / 2 + 0.7, cy=(H - 1) / 2 - 0.4,
-                  width=W, height=H)
+    return Camera(fx=50.0, fy=52.0, cx=(W - 1) / 2 + 0.7, cy=(H - 1) / 2 - 0.4, width=W, height=H,
+                  pose=np.eye(4) if pose is None else pose)
 
 
 def assert_images_close(got, want, atol, scale=1.0):
@@ -389,7 +391,7 @@ def test_gradients_match_finite_differences(arch, trial, schedule, splat_depth, 
     rng = np.random.default_rng(seed)
     n = 10
     cam = small_camera(W=32, H=24)
-    cam.fx = cam.fy = 30.0
+    cam = dataclasses.replace(cam, fx=30.0, fy=30.0)
     r = Rasterizer(RasterConfig(schedule=schedule, splat_depth=splat_depth))
     for _ in range(20):  # a draw whose median depth covers too few pixels leaves its term unchecked: draw again
         means = np.array([0, 0, 2.5]) + rng.uniform(-1, 1, (n, 3)) * [0.5, 0.35, 0.4]
@@ -427,7 +429,7 @@ def test_depth_slope_gradients_match_finite_differences(arch, schedule, seed=Non
     g = GaussianParams.cast(means, log_scales, rng.standard_normal((n, 4)), rng.uniform(-1.5, 1.5, n),
                             rng.uniform(0, 1, (n, 3)))
     cam = small_camera(W=32, H=24)
-    cam.fx = cam.fy = 30.0
+    cam = dataclasses.replace(cam, fx=30.0, fy=30.0)
     Wc, Wd = linear_functional(rng, cam.height, cam.width)
     grads = {}
     for mode in ("affine", "centre"):
@@ -475,7 +477,7 @@ def test_affine_depth_reads_a_tilted_surface(arch, k):
     rng = np.random.default_rng()
     g, depth_at = tilted_plane(k, rng)
     cam = small_camera(64, 48)
-    cam.fx = cam.fy = 60.0
+    cam = dataclasses.replace(cam, fx=60.0, fy=60.0)
     exact = depth_at(cam)
     err = {}
     for mode in ("centre", "affine"):

@@ -35,6 +35,12 @@ def _common(p: argparse.ArgumentParser, arch: bool = True) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
 
 
+def _saved_run(p: argparse.ArgumentParser, holds: str) -> None:
+    """The run folder that render, export and query read, and the dataset it mapped."""
+    p.add_argument("run", help=f"run folder ({holds})")
+    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
+
+
 def _input_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("input")
     g.add_argument("--format", choices=choices("input.format"), help="force a layout")
@@ -115,13 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render map.ply of a run folder from the pose of frame i of the sequence "
                                    "the run mapped (same stride/max-frames), writing RGB, depth and silhouette "
                                    "PNGs, and print PSNR and depth L1 against that frame.")
-    p.add_argument("run", help="run folder (with config.yaml and map.ply)")
+    _saved_run(p, "with config.yaml and map.ply")
     p.add_argument("--frame", type=int, nargs="+", default=[], help="frame index (or indices) in the sequence")
     p.add_argument("--pose", nargs="+", default=[], metavar="FILE",
                    help="also render from these poses (4x4 camera-to-world text, ScanNet's pose layout): novel views")
     p.add_argument("--panoptic", action="store_true",
                    help="also write the semantic (class colours, legend) and instance images")
-    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     p.add_argument("--out", help="folder for the PNGs (default: RUN/renders)")
     _common(p)
 
@@ -130,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run's keyframes (or every n-th frame) into a triangle mesh, coloured by RGB, "
                                    "class or instance and cropped to the voxel grid. --boxes: the panoptic voxels "
                                    "(voxels.ply), the instances' boxes (boxes.ply line set, boxes.json).")
-    p.add_argument("run", help="run folder (config.yaml, map.ply, grid.npz, instances.json)")
+    _saved_run(p, "config.yaml, map.ply, grid.npz, instances.json")
     p.add_argument("--mesh", action="store_true", help="write the mesh")
     p.add_argument("--boxes", action="store_true", help="write the panoptic voxels and the instance boxes")
     p.add_argument("--color", choices=["rgb", "class", "instance"], default="rgb",
@@ -140,7 +145,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, help="TSDF voxel in metres (default: half the grid's voxel)")
     p.add_argument("--out", help="mesh file, by suffix .ply, .obj or .glb (default RUN/export/mesh.ply); "
                                  "the --boxes files go beside it")
-    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     _common(p)
 
     p = sub.add_parser("query", help="open-vocabulary query on a saved run: relevant voxels and instances",
@@ -149,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "RUN/query/<text>.json, a PLY with the top instances in yellow, and a render "
                                    "of them from a frame of the sequence. Words outside the vocabulary "
                                    "need --text-encoder.")
-    p.add_argument("run", help="run folder (grid.npz, text_embeddings.npz, instances.json)")
+    _saved_run(p, "grid.npz, text_embeddings.npz, instances.json")
     p.add_argument("text", help='what to look for, e.g. "chair"')
     p.add_argument("--top", type=int, default=3, help="instances to report and highlight (default 3)")
     p.add_argument("--frame", type=int, help="frame of the sequence to render from (default: the keyframe "
@@ -157,7 +161,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text-encoder", metavar="SPEC",
                    help="open_clip:MODEL:WEIGHTS_PATH or MODULE:FACTORY, for text outside the vocabulary")
     p.add_argument("--tau", type=float, default=0.01, help="softmax temperature (default 0.01 = CLIP's 100)")
-    p.add_argument("--dataset", help="the dataset folder (default: the one recorded in RUN/config.yaml)")
     p.add_argument("--out", help="folder for the outputs (default: RUN/query)")
     p.add_argument("--no-render", action="store_true", help="skip the picture")
     _common(p)

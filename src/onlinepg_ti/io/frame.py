@@ -17,27 +17,9 @@ from typing import Iterator, List, Optional, Sequence
 import numpy as np
 
 from ..errors import DataError
+from ..raster.camera import Intrinsics
 
 log = logging.getLogger("onlinepg_ti")
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics of the depth camera, in pixels, for an image of ``width`` x ``height``."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
-
-    def scaled(self, width: int, height: int) -> "Intrinsics":
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
 
 
 def checked_intrinsics(source: os.PathLike | str, fx, fy, cx, cy, width, height) -> Intrinsics:

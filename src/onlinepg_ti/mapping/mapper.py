@@ -64,7 +64,7 @@ def scaled_camera(cam: Camera, scale: float) -> Camera:
         return cam
     w, h = max(1, round(cam.width * scale)), max(1, round(cam.height * scale))
     sx, sy = w / cam.width, h / cam.height
-    return Camera(cam.pose, cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5, w, h,
+    return Camera(cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5, w, h, cam.pose,
                   cam.near)
 
 
@@ -132,19 +132,24 @@ class KeyframeView:
 
 @dataclass
 class MapperStats:
+    """What the mapper did: the last keyframe's figures (timings.json, the benchmarks), then totals over the
+    stream (a checkpoint keeps them: ``Mapper.state_dict``)."""
+
+    # the last keyframe's
+    history: List[int] = field(default_factory=list)  # its history views (history_for: h < 0 is gap view -h - 1)
+    last_loss: float = float("nan")
+    touching: int = 0  # Gaussians touching one of its views
+    optimised: int = 0  # of those, the ones its iterations after the first optimised (occlusion_cull)
+    pairs_per_render: float = 0.0  # mean tile-Gaussian pairs of its renders (their compositing load)
+    renders: int = 0  # renders (each with its backward) of its iterations
+    behind: int = 0  # Gaussians a view of it left out behind its observed depth (mean over views)
+    map_wide_s: float = 0.0  # seconds of its optimize() in the steps that walk the whole map (see optimize)
+    # totals over the stream
     inserted: int = 0
     pruned: int = 0
     steps: int = 0
     rejected_steps: int = 0
-    last_loss: float = float("nan")
-    history: List[int] = field(default_factory=list)
-    touching: int = 0  # Gaussians touching one of the last keyframe's views
-    optimised: int = 0  # of those, the ones its iterations after the first optimised (occlusion_cull)
-    pairs_per_render: float = 0.0  # mean tile-Gaussian pairs of the last keyframe's renders (their compositing load)
-    renders: int = 0  # renders (each with its backward) of the last keyframe's iterations
-    behind: int = 0  # Gaussians a view of the last keyframe left out behind its observed depth (mean over views)
-    map_wide_s: float = 0.0  # seconds of the last optimize() in the steps that walk the whole map (see optimize)
-    free_space_pruned: int = 0  # Gaussians removed because a keyframe's depth sees through them (all keyframes)
+    free_space_pruned: int = 0  # Gaussians removed because a keyframe's depth sees through them
     gap_frames: int = 0  # frames between keyframes that inserted Gaussians (mapping.insert.every)
     gap_inserted: int = 0  # Gaussians they inserted (also counted in ``inserted``)
 

@@ -1,4 +1,4 @@
-"""A pinhole camera, and the per-Gaussian bound the ellipse bin cull tests against."""
+"""Pinhole intrinsics, a posed camera, and the per-Gaussian bound the ellipse bin cull tests against."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,23 +8,37 @@ import numpy as np
 from ..kernels.constants import ALPHA_MIN, BIN_CULL_MARGIN
 
 
-@dataclass
-class Camera:
-    """A pinhole camera: camera-to-world ``pose`` (OpenCV axes), intrinsics, image size, near plane."""
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the depth camera, in pixels, for an image of ``width`` x ``height``."""
 
-    pose: np.ndarray
     fx: float
     fy: float
     cx: float
     cy: float
     width: int
     height: int
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
+
+
+@dataclass(frozen=True, eq=False)
+class Camera(Intrinsics):
+    """A pinhole camera: intrinsics and image size (``Intrinsics``'), a camera-to-world ``pose`` (OpenCV axes)
+    and the near plane. Frozen, as its intrinsics are: ``dataclasses.replace`` makes a changed copy."""
+
+    pose: np.ndarray
     near: float = 0.01
 
     @classmethod
     def from_intrinsics(cls, pose: np.ndarray, K, near: float = 0.01) -> "Camera":
-        """A camera from a reader's ``Intrinsics`` (``onlinepg_ti.io.frame``) and a camera-to-world pose."""
-        return cls(np.asarray(pose, np.float64), K.fx, K.fy, K.cx, K.cy, K.width, K.height, near)
+        """A camera from a reader's ``Intrinsics`` and a camera-to-world pose."""
+        return cls(K.fx, K.fy, K.cx, K.cy, K.width, K.height, np.asarray(pose, np.float64), near)
 
     def world_to_camera(self):
         R = self.pose[:3, :3].T

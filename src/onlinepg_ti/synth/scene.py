@@ -283,6 +283,24 @@ def _take_any(slots: WallSlots, rng, width: float) -> Optional[Tuple[int, float]
     return None
 
 
+def _take_place(slots: WallSlots, rng, width: float, depth: float) -> Optional[Tuple[float, float, float]]:
+    """``_take_any``'s slot, placed ``depth`` in front of its wall: the (x, y, yaw) of a piece standing there,
+    or None where no wall has room."""
+    got = _take_any(slots, rng, width)
+    return None if got is None else slots.place(got[0], got[1], depth)
+
+
+def _with_sink(sc: Scene, slots: WallSlots, rng, piece: Tuple[str, float, float, float], inset: float,
+               sink: Tuple[float, float, float]) -> None:
+    """A floor piece (class, width, depth, height) against a wall with a sink block on top, touching it: the
+    sink's half width, half length and height ``sink``, its centre ``inset`` in front of the wall."""
+    got = _floor_item(sc, slots, rng, *piece)
+    if got:
+        base, w, s = got
+        x, y, yaw = slots.place(w, s, inset)
+        sc.touch(add_block(sc, rng, "sink", x, y, yaw, *sink, z0=piece[3]), base)
+
+
 def build_shell(sc: Scene, rng, rooms: List[Room], wall_insts: Optional[dict] = None) -> None:
     """Floor and ceiling planes, and for each room its four walls (doorways cut where rooms meet)."""
     floor = sc.add_instance("floor", rng)
@@ -342,19 +360,15 @@ def furnish(sc: Scene, rng, room: Room, blocked_walls=()) -> None:
         _wall_item(sc, slots, rng, "picture", rng.uniform(0.4, 0.7), 1.3, rng.uniform(0.35, 0.55), 0.03)
     if kind == "living":
         # Two bookshelves side by side (touching: under-segmentation bait), a cabinet, a sofa.
-        got = _take_any(slots, rng, 1.62)
-        if got:
-            w, s = got
-            x, y, yaw = slots.place(w, s, 0.18)
-            shelves = []
-            for off in (-0.405, 0.405):
-                dx, dy = _rot(yaw, off, 0.0)
-                shelves.append(add_block(sc, rng, "bookshelf", x + dx, y + dy, yaw, 0.4, 0.175, 1.8))
-            sc.touch(*shelves)
+        spot = _take_place(slots, rng, 1.62, 0.18)
+        if spot:
+            x, y, yaw = spot
+            sc.touch(*[add_block(sc, rng, "bookshelf", x + dx, y + dy, yaw, 0.4, 0.175, 1.8)
+                       for dx, dy in (_rot(yaw, off, 0.0) for off in (-0.405, 0.405))])
         _floor_item(sc, slots, rng, "cabinet", 0.9, 0.45, 0.9)
-        got = _take_any(slots, rng, 2.3)
-        if got:
-            x, y, yaw = slots.place(got[0], got[1], 0.43)
+        spot = _take_place(slots, rng, 2.3, 0.43)
+        if spot:
+            x, y, yaw = spot
             add_sofa(sc, rng, x, y, yaw)
         # Dining group in the middle: a table with chairs touching its edges.
         yaw = float(rng.uniform(-0.3, 0.3))
@@ -369,10 +383,10 @@ def furnish(sc: Scene, rng, room: Room, blocked_walls=()) -> None:
         add_stool(sc, rng, c[0] + rng.choice([-1, 1]) * (hw + 0.9), c[1] + rng.choice([-1, 1]) * 0.6)
     elif kind == "office":
         for _ in range(2):
-            got = _take_any(slots, rng, 1.4)
-            if got is None:
+            spot = _take_place(slots, rng, 1.4, 0.36)
+            if spot is None:
                 continue
-            x, y, yaw = slots.place(got[0], got[1], 0.36)
+            x, y, yaw = spot
             desk, hw, hl = add_table(sc, rng, x, y, yaw, cls="desk", hw=0.65, hl=0.35)
             dx, dy = _rot(yaw, 0.0, hl + 0.2)
             ch = add_chair(sc, rng, x + dx, y + dy, yaw - np.pi / 2)
@@ -381,20 +395,15 @@ def furnish(sc: Scene, rng, room: Room, blocked_walls=()) -> None:
         _floor_item(sc, slots, rng, "cabinet", 0.6, 0.45, 1.0)
         add_stool(sc, rng, c[0] + 0.3, c[1] - 0.2)
     elif kind == "bedroom":
-        got = _take_any(slots, rng, 1.7)
-        if got:
-            x, y, yaw = slots.place(got[0], got[1], 1.0)
+        spot = _take_place(slots, rng, 1.7, 1.0)
+        if spot:
+            x, y, yaw = spot
             add_bed(sc, rng, x, y, yaw)
         _floor_item(sc, slots, rng, "cabinet", 0.5, 0.4, 0.55)
         _floor_item(sc, slots, rng, "cabinet", 1.0, 0.55, 1.9)
         _floor_item(sc, slots, rng, "desk", 1.0, 0.55, 0.75)
     elif kind == "kitchen":
-        got = _floor_item(sc, slots, rng, "counter", 2.0, 0.6, 0.9)
-        if got:
-            counter, w, s = got
-            x, y, yaw = slots.place(w, s, 0.3)
-            sink = add_block(sc, rng, "sink", x, y, yaw, 0.3, 0.22, 0.08, z0=0.9)
-            sc.touch(sink, counter)
+        _with_sink(sc, slots, rng, ("counter", 2.0, 0.6, 0.9), 0.3, (0.3, 0.22, 0.08))
         _floor_item(sc, slots, rng, "refrigerator", 0.75, 0.7, 1.8)
         _floor_item(sc, slots, rng, "cabinet", 0.8, 0.45, 0.9)
         table, hw, hl = add_table(sc, rng, c[0], c[1], 0.0, hw=0.5, hl=0.4)
@@ -406,25 +415,20 @@ def furnish(sc: Scene, rng, room: Room, blocked_walls=()) -> None:
         if got:
             tub, w, s = got
             _wall_item(sc, slots, rng, "shower curtain", 1.0, 0.55, 1.5, 0.06, wall=(w + 1) % 4)
-        got = _take_any(slots, rng, 0.6)
-        if got:
-            x, y, yaw = slots.place(got[0], got[1], 0.3)
+        spot = _take_place(slots, rng, 0.6, 0.3)
+        if spot:
+            x, y, yaw = spot
             add_toilet(sc, rng, x, y, yaw)
-        got = _floor_item(sc, slots, rng, "cabinet", 0.7, 0.45, 0.8)
-        if got:
-            cab, w, s = got
-            x, y, yaw = slots.place(w, s, 0.22)
-            sink = add_block(sc, rng, "sink", x, y, yaw, 0.22, 0.18, 0.1, z0=0.8)
-            sc.touch(sink, cab)
+        _with_sink(sc, slots, rng, ("cabinet", 0.7, 0.45, 0.8), 0.22, (0.22, 0.18, 0.1))
 
 
 def _row(sc: Scene, rng, slots: WallSlots, cls: str, n: int, width: float, depth: float, height: float,
          z0: float = 0.0) -> List[Instance]:
     """``n`` pieces of ``cls`` side by side against one wall, each touching the next (one block each)."""
-    got = _take_any(slots, rng, n * width + 0.02)
-    if got is None:
+    spot = _take_place(slots, rng, n * width + 0.02, depth / 2 + 0.005)
+    if spot is None:
         return []
-    x, y, yaw = slots.place(got[0], got[1], depth / 2 + 0.005)
+    x, y, yaw = spot
     out = []
     for k in range(n):
         dx, dy = _rot(yaw, (k - (n - 1) / 2) * width, 0.0)
@@ -444,10 +448,9 @@ def furnish_cluttered(sc: Scene, rng, room: Room) -> None:
     c = room.center
     _wall_item(sc, slots, rng, "door", 0.9, 0.0, 2.05, 0.05)
     # the kitchenette: the longest row first, while every wall is free
-    got = _take_any(slots, rng, 3.6)
-    if got:
-        w, s = got
-        x, y, yaw = slots.place(w, s, 0.3)
+    spot = _take_place(slots, rng, 3.6, 0.3)
+    if spot:
+        x, y, yaw = spot
         pieces = []
         for cls, width, depth, height, off in (("cabinet", 0.6, 0.45, 0.9, -1.5), ("counter", 1.6, 0.6, 0.9, -0.4),
                                                ("cabinet", 0.6, 0.45, 0.9, 0.7), ("refrigerator", 0.75, 0.7, 1.8, 1.375)):
@@ -463,10 +466,9 @@ def furnish_cluttered(sc: Scene, rng, room: Room) -> None:
         upper = add_block(sc, rng, "cabinet", x + dx, y + dy, yaw, 0.78, 0.17, 0.6, z0=1.5)
         sc.touch(upper, counter)
     _row(sc, rng, slots, "bookshelf", 3, 0.8, 0.35, float(rng.uniform(1.7, 2.0)))
-    got = _take_any(slots, rng, 2.44)
-    if got:
-        w, s = got
-        x, y, yaw = slots.place(w, s, 0.3)
+    spot = _take_place(slots, rng, 2.44, 0.3)
+    if spot:
+        x, y, yaw = spot
         desks = []
         for off in (-0.61, 0.61):
             dx, dy = _rot(yaw, off, 0.0)
@@ -479,9 +481,9 @@ def furnish_cluttered(sc: Scene, rng, room: Room) -> None:
             sc.touch(chair, desk)
             desks.append(desk)
         sc.touch(*desks)
-    got = _take_any(slots, rng, 2.3)
-    if got:
-        x, y, yaw = slots.place(got[0], got[1], 0.43)
+    spot = _take_place(slots, rng, 2.3, 0.43)
+    if spot:
+        x, y, yaw = spot
         add_sofa(sc, rng, x, y, yaw)
         tx, ty = _rot(yaw, 0.0, 0.85)
         add_table(sc, rng, x + tx, y + ty, yaw, hw=0.5, hl=0.28, height=0.42)
