@@ -73,16 +73,18 @@ clustering:
   cues: [O, X, V]
   lambda1: 1.5          # eq. 6: (O + X) > lambda1
   lambda2: 0.8          # eq. 6: V > lambda2
-  min_pixels: 100       # a 2D mask smaller than this makes no 3D segment
-  min_voxels: 5
-  visible_ratio: 0.3    # a segment is visible in a keyframe when 30% of its voxels are
-  contained_ratio: 0.8  # ... and contained by a mask holding 80% of those (MaskClustering)
   undersegment_ratio: 0.5   # drop a segment that more than half of the views seeing it split
-  occlusion_abs: 0.06   # a voxel is occluded when behind the observed depth by more than 6 cm
-  occlusion_rel: 0.02   # + 2% of its depth
-  vis_stride: 4         # visibility tests on every 4th depth pixel
   min_views: 1          # V only for pairs both visible in >= this many keyframes (1 = the paper; see docs/panoptic.md)
   overlap_visible_only: false   # eq. 4 terms only where the Cont. segment is visible from the keyframe [true is experimental: config.EXPERIMENTAL]
+  segments:             # which 2D masks become 3D segments
+    min_pixels: 100     # a 2D mask smaller than this makes no 3D segment
+    min_voxels: 5
+  visibility:           # when a keyframe sees a segment, and which mask contains it
+    ratio: 0.3          # a segment is visible in a keyframe when 30% of its voxels are
+    contained_ratio: 0.8    # ... and contained by a mask holding 80% of those (MaskClustering)
+    occlusion_abs: 0.06 # a voxel is occluded when behind the observed depth by more than 6 cm
+    occlusion_rel: 0.02 # + 2% of its depth
+    stride: 4           # visibility tests on every 4th depth pixel
 grid:
   voxel_size: 0.03      # 3 cm voxels for the spatial attribute grids
   max_depth: 6.0        # metres; farther depth pixels are not fused

@@ -4,7 +4,7 @@ import pytest
 
 from onlinepg_ti.io.frame import Frame, Intrinsics
 from onlinepg_ti.io.priors import Priors
-from onlinepg_ti.config import ClusteringConfig, GridConfig
+from onlinepg_ti.config import ClusteringConfig, GridConfig, SegmentSettings, VisibilitySettings
 from onlinepg_ti.panoptic.clustering import cluster_window, count_overlaps, segment_visibility
 from onlinepg_ti.panoptic.grids import build_local_grid
 from onlinepg_ti.panoptic.segments import Segment, observe_keyframe
@@ -67,7 +67,7 @@ def test_visibility_kernel_vs_numpy(arch):
     w2c = np.stack([np.concatenate([p[:3, :3].T, (-p[:3, :3].T @ p[:3, 3])[:, None]], 1) for p in poses]).astype(np.float32)
     intr = np.tile(np.array([20.0, 20.0, 79.5 / 4, 59.5 / 4], np.float32), (K, 1))
     vref, href = visibility_reference(centers, ent, S, w2c, intr, np.stack([o.depth_small for o in obs]),
-                                      np.stack([o.mask_small for o in obs]), cfg.occlusion_abs, cfg.occlusion_rel,
+                                      np.stack([o.mask_small for o in obs]), cfg.visibility.occlusion_abs, cfg.visibility.occlusion_rel,
                                       int(max(o.mask_small.max() for o in obs)) + 1)
     assert vref.sum() > 100
     # float32 in both; a projection landing exactly on a pixel border may round differently: allow 0.5 %
@@ -123,7 +123,7 @@ def make_obs(kf, eye_x, relabel, target_x=0.0, dim=8):
     feats[..., dim - 1] = 0.2
     pri = Priors(str(kf), masks, feats, None)
     frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
-    return observe_keyframe(kf, frame, pri, ClusteringConfig(min_pixels=20, min_voxels=3, vis_stride=2),
+    return observe_keyframe(kf, frame, pri, ClusteringConfig(segments=SegmentSettings(20, 3), visibility=VisibilitySettings(stride=2)),
                             GridConfig(voxel_size=VOX))
 
 
@@ -208,7 +208,7 @@ def featured_window():
         conf = rng.uniform(0.2, 1.0, (30, 40)).astype(np.float32)
         pri = Priors(str(kf), inst.astype(np.int32), feats, conf)
         frame = Frame(kf, str(kf), np.zeros(depth.shape + (3,), np.uint8), depth, pose, K_SMALL)
-        obs.append(observe_keyframe(kf, frame, pri, ClusteringConfig(min_pixels=20, min_voxels=3),
+        obs.append(observe_keyframe(kf, frame, pri, ClusteringConfig(segments=SegmentSettings(20, 3)),
                                     GridConfig(voxel_size=VOX)))
         inputs.append((frame, pri))
     return obs, inputs

@@ -86,8 +86,8 @@ def test_nested_sections_read_from_yaml_and_set():
 
 
 def test_the_flat_names_before_nesting_still_read(tmp_path):
-    """A config file or a run's config.yaml written with the flat mapping names (``insert_stride``,
-    ``depth_cull``, ``lr_position``, ...) reads into the nested places; giving both names in one file is an error."""
+    """A config file or a run's config.yaml written with the flat mapping and clustering names
+    (``insert_stride``, ``depth_cull``, ``lr_position``, ``vis_stride``, ...) reads into the nested places; giving both names in one file is an error."""
     from onlinepg_ti.config import RENAMED, Config, flatten, load_run_config
 
     new_paths = set(flatten(Config().to_dict()))
@@ -101,6 +101,8 @@ def test_the_flat_names_before_nesting_still_read(tmp_path):
                                                                                                    "none", 10)
     assert extra == {"dataset": "x"}
     assert load_config([], ["mapping.depth_eval=median"]).mapping.depth.eval == "median"
+    c = load_config([], ["clustering.vis_stride=2", "clustering.min_pixels=50"]).clustering
+    assert (c.visibility.stride, c.segments.min_pixels) == (2, 50)
     (tmp_path / "both.yaml").write_text("mapping:\n  insert_stride: 3\n  insert:\n    stride: 4\n")
     with pytest.raises(ConfigError, match="same setting"):
         load_config([str(tmp_path / "both.yaml")])
@@ -275,7 +277,8 @@ def test_dataclass_defaults_are_the_packaged_yaml():
 
 
 def test_a_finished_run_saved_with_the_flat_names_is_the_same_run(tmp_path):
-    """A run folder whose config.yaml has the mapping names from before the nesting holds the same settings:
+    """A run folder whose config.yaml has the mapping and clustering names from before the nesting holds the
+    same settings:
     `run` into it goes ahead without --overwrite, and a batch reuses it (``config.upgraded``)."""
     from onlinepg_ti.config import RENAMED, Config, upgraded
     from onlinepg_ti.io.run_folder import finished_run
@@ -283,10 +286,10 @@ def test_a_finished_run_saved_with_the_flat_names_is_the_same_run(tmp_path):
     settings = yaml.safe_load(yaml.safe_dump(Config().to_dict()))
     flat = yaml.safe_load(yaml.safe_dump(settings))
     for old, new in RENAMED.items():
-        _, group, key = new.split(".")
-        flat["mapping"][old.split(".", 1)[1]] = flat["mapping"][group].pop(key)
-    for group in {new.split(".")[1] for new in RENAMED.values()}:
-        assert flat["mapping"].pop(group) == {}
+        section, group, key = new.split(".")
+        flat[section][old.split(".", 1)[1]] = flat[section][group].pop(key)
+    for section, group in {tuple(new.split(".")[:2]) for new in RENAMED.values()}:
+        assert flat[section].pop(group) == {}
     dataset = str(tmp_path.resolve())
     (tmp_path / "config.yaml").write_text(yaml.safe_dump({**flat, "run": {"dataset": dataset}}))
     (tmp_path / "timings.json").write_text("{}")

@@ -197,6 +197,25 @@ class WindowConfig:
 
 
 @dataclass
+class SegmentSettings:
+    """``clustering.segments``: which 2D masks are lifted to 3D segments."""
+
+    min_pixels: int = 100  # smaller masks make no segment
+    min_voxels: int = 5
+
+
+@dataclass
+class VisibilitySettings:
+    """``clustering.visibility``: when a keyframe sees a segment, and which of its masks contains it."""
+
+    ratio: float = 0.3  # a segment is visible in a keyframe when this share of its voxels is
+    contained_ratio: float = 0.8  # ... and contained by a mask holding this share of its visible voxels
+    occlusion_abs: float = 0.06  # metres; a voxel is occluded when behind the observed depth by more than
+    occlusion_rel: float = 0.02  # occlusion_abs + occlusion_rel * depth
+    stride: int = 4  # visibility tests on every 4th depth pixel
+
+
+@dataclass
 class ClusteringConfig:
     """Segment clustering graph (paper eq. 4-7)."""
 
@@ -204,16 +223,11 @@ class ClusteringConfig:
     cues: list = field(default_factory=lambda: ["O", "X", "V"])
     lambda1: float = 1.5
     lambda2: float = 0.8
-    min_pixels: int = 100  # smaller masks make no segment
-    min_voxels: int = 5
-    visible_ratio: float = 0.3  # a segment is visible in a keyframe when this share of its voxels is
-    contained_ratio: float = 0.8  # ... and contained by a mask holding this share of its visible voxels
     undersegment_ratio: float = 0.5  # drop a segment split by more than this share of the views that see it
-    occlusion_abs: float = 0.06  # metres; a voxel is occluded when behind the observed depth by more than
-    occlusion_rel: float = 0.02  # occlusion_abs + occlusion_rel * depth
-    vis_stride: int = 4  # visibility tests on every 4th depth pixel
     min_views: int = 1  # V only for segment pairs both visible in >= this many keyframes (MaskClustering)
     overlap_visible_only: bool = False  # eq. 4 terms only where the Cont. segment is visible from its keyframe
+    segments: SegmentSettings = field(default_factory=SegmentSettings)
+    visibility: VisibilitySettings = field(default_factory=VisibilitySettings)
 
 
 @dataclass
@@ -386,6 +400,11 @@ RENAMED = {
     **{f"mapping.depth_{k}": f"mapping.depth.{k}" for k in (
         "render", "alpha_floor", "eval", "surface_band", "surface_band_rel")},
     **{f"mapping.lr_{k}": f"mapping.lr.{k}" for k in ("position", "opacity", "scale", "color", "rotation")},
+    "clustering.min_pixels": "clustering.segments.min_pixels",
+    "clustering.min_voxels": "clustering.segments.min_voxels",
+    "clustering.visible_ratio": "clustering.visibility.ratio",
+    "clustering.vis_stride": "clustering.visibility.stride",
+    **{f"clustering.{k}": f"clustering.visibility.{k}" for k in ("contained_ratio", "occlusion_abs", "occlusion_rel")},
 }
 
 
@@ -617,9 +636,9 @@ def validate(cfg: Config) -> None:
         (cfg.grid.pixel_stride >= 1, "grid.pixel_stride must be >= 1"),
         (cfg.eval.radius > 0, "eval.radius must be > 0"),
         (set(cfg.clustering.cues) <= {"O", "X", "V"}, "clustering.cues must be a subset of [O, X, V]"),
-        (cfg.clustering.vis_stride >= 1, "clustering.vis_stride must be >= 1"),
-        (0 < cfg.clustering.visible_ratio <= 1 and 0 < cfg.clustering.contained_ratio <= 1,
-         "clustering.visible_ratio and contained_ratio must be in (0, 1]"),
+        (cfg.clustering.visibility.stride >= 1, "clustering.visibility.stride must be >= 1"),
+        (0 < cfg.clustering.visibility.ratio <= 1 and 0 < cfg.clustering.visibility.contained_ratio <= 1,
+         "clustering.visibility.ratio and contained_ratio must be in (0, 1]"),
         (0 <= cfg.fusion.fragment_ratio <= 1, "fusion.fragment_ratio must be in [0, 1]"),
         (0 <= cfg.fusion.consensus <= 1, "fusion.consensus must be in [0, 1] (0 = off)"),
         (0 <= cfg.fusion.split_consensus <= 1, "fusion.split_consensus must be in [0, 1] (0 = off)"),

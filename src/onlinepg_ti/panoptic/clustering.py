@@ -130,12 +130,12 @@ def segment_visibility(segments: Sequence[Segment], obs: Sequence[KeyframeObserv
     if S == 0 or K == 0:
         return np.zeros((S, K), np.int32), np.full((S, K), -1, np.int32)
     contain = np.full((S, K), -1, np.int32)
-    vis, hist = mask_histograms([s.keys for s in segments], obs, voxel_size, cfg.occlusion_abs,
-                                cfg.occlusion_rel)
+    vis, hist = mask_histograms([s.keys for s in segments], obs, voxel_size, cfg.visibility.occlusion_abs,
+                                cfg.visibility.occlusion_rel)
     n_mask = hist.shape[2]
     best = hist[:, :, 1:].argmax(axis=2) + 1 if n_mask > 1 else np.zeros((S, K), np.int64)
     best_n = np.take_along_axis(hist, best[..., None], axis=2)[..., 0] if n_mask > 1 else np.zeros((S, K))
-    ok = (vis > 0) & (best_n >= cfg.contained_ratio * np.maximum(vis, 1))
+    ok = (vis > 0) & (best_n >= cfg.visibility.contained_ratio * np.maximum(vis, 1))
     contain[ok] = best[ok]
     return vis, contain
 
@@ -260,7 +260,7 @@ def cluster_window(obs: Sequence[KeyframeObservation], cfg: ClusteringConfig, vo
     vis, contain = segment_visibility(segments, obs, cfg, voxel_size)
     t2 = time.perf_counter()
     voxels = np.array([s.voxels for s in segments], np.float64)
-    visible = (vis > 0) & (vis >= cfg.visible_ratio * voxels[:, None])
+    visible = (vis > 0) & (vis >= cfg.visibility.ratio * voxels[:, None])
     contain = np.where(visible, contain, -1)
     O = geometry_cue(overlap, vis, seg_kf, visible if cfg.overlap_visible_only else None)
     X = semantic_cue([s.feature for s in segments])

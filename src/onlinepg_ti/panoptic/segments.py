@@ -100,7 +100,7 @@ def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg:
     """Lift a keyframe's masks to 3D segments and pool its pixels for the local grids (see module): the masks'
     sizes and the visibility stride from ``cfg``, the voxels and the depth range from ``grid``."""
     H, W = frame.depth.shape
-    s = cfg.vis_stride
+    s = cfg.visibility.stride
     masks = priors.masks if priors is not None and priors.masks is not None else np.zeros((H, W), np.int32)
     ids, compact = np.unique(masks, return_inverse=True)
     compact = compact.reshape(H, W).astype(np.int32)
@@ -146,7 +146,7 @@ def observe_keyframe(keyframe: int, frame: Frame, priors: Optional[Priors], cfg:
     for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [len(c_sorted)]])):
         c = int(c_sorted[a])
         uk, cnt = np.unique(k_sorted[a:b], return_counts=True)
-        if pixels_per_id[c] < cfg.min_pixels or len(uk) < cfg.min_voxels:
+        if pixels_per_id[c] < cfg.segments.min_pixels or len(uk) < cfg.segments.min_voxels:
             continue
         z = None
         if feat_sum is not None and feat_n[c] > 0:
