@@ -191,3 +191,20 @@ def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatc
     assert "costs 1.00 dB keyframe PSNR" in md and "are identical" in md
     mem = [l for l in md.splitlines() if l.startswith("| room (max") or l.startswith("| apartment")]
     assert mem[0].split(" | ")[4:6] == ["1900", "2048"] and mem[1].split(" | ")[4:6] == ["2900", "3072"]
+
+
+def test_stored_sections_render_back_to_themselves():
+    """Each RESULTS.md section that keeps its record (docs/results/NAME.json) is written from that record and
+    its prose template alone: rendering it again gives the stored markdown, so the text cannot drift from the
+    figures, and a change of wording re-renders (``--render``) without rerunning the experiments."""
+    import make_results as mr
+
+    parts = Path(mr.ROOT) / "docs" / "results"
+    opts = mr.parser().parse_args([])
+    checked = []
+    for name, section in mr.SECTIONS.items():
+        if not isinstance(section, mr.Section) or not (parts / f"{name}.json").exists():
+            continue
+        assert mr.rendered(name, parts, opts) == (parts / f"{name}.md").read_text(), name
+        checked.append(name)
+    assert "reference" in checked

@@ -22,13 +22,39 @@ import datetime as dt
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Iterable, Optional, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
+PROSE = ROOT / "tools" / "results_prose"  # each section's text, its figures as {fields}
+
+
+def prose(name: str, **fields) -> str:
+    """Section ``name``'s markdown: its template, tools/results_prose/NAME.md, with ``fields`` filled in
+    (``str.format``: a table goes in whole, a number with its format spec in the template)."""
+    return (PROSE / f"{name}.md").read_text().format(**fields)
+
+
+def table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """A markdown table: the header cells, then a line per row of already formatted cells."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+@dataclass(frozen=True)
+class Section:
+    """One section of RESULTS.md. ``run(opts)`` does its experiments and returns the record kept in
+    docs/results/NAME.json; ``render(record, opts)`` writes the section's markdown from that record alone (its
+    prose from ``prose``), so a change of wording re-renders from the record without rerunning anything
+    (``--render``), and tests/test_results_tools.py checks every stored section renders back to itself."""
+
+    run: Callable[[argparse.Namespace], Any]
+    render: Callable[[Any, argparse.Namespace], str]
 
 
 def machine() -> str:
@@ -69,11 +95,13 @@ def ensure_scene(work: Path, scene: str, noise: str, seed: int, dim: int, fresh:
     return out, round(time.time() - t0, 1)
 
 
-def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
+def reference_run(opts) -> list:
+    """The numpy reference fusion on the room, per prior-noise preset and seed."""
+    work = Path(opts.work)
     rows = []
     for noise in ("clean", "realistic", "harsh"):
-        for seed in seeds:
-            scene, synth_s = ensure_scene(work, "room", noise, seed, dim, fresh)
+        for seed in opts.seeds:
+            scene, synth_s = ensure_scene(work, "room", noise, seed, opts.dim, opts.fresh)
             run = work / "runs" / f"reference_{scene.name}"
             cli("run", scene, "--out", run, "--set", "mapping.enabled=false",  # the grids do not use the Gaussians
                 "--set", "fusion.method=reference")
@@ -83,49 +111,54 @@ def reference_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
             rows.append(dict(noise=noise, seed=seed, **{k: s[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S", "coverage")},
                              fps=t["fps"], wall_s=t["wall_s"], keyframes=t["keyframes"], synth_s=synth_s,
                              rss=t["peak_rss_mb"]))
-    lines = ["## Reference fusion on the synthetic benchmark (issue 2)", "",
-             "Runs with `mapping.enabled=false` (the reference grids are fused from the depth; the Gaussians of the "
-             "mapping section do not change them). The numpy reference fusion (`fusion.method=reference`: confidence-weighted voxel features, class by "
-             "argmax cosine, instances = connected components of same-class voxels) on the `room` scene "
-             f"(300 frames, 15 keyframes, D = {dim}), per prior-noise preset and seed. Metrics in percent on the "
-             "GT points (docs/data.md, 5 cm radius); coverage = GT points with a voxel within the radius.", "",
-             "| noise | seed | mIoU | mAcc | PRQ(T) | PRQ(S) | coverage | run wall (s) | FPS | peak RSS (MB) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['noise']} | {r['seed']} | {r['mIoU']:.2f} | {r['mAcc']:.2f} | {r['PRQ_T']:.2f} | "
-                     f"{r['PRQ_S']:.2f} | {r['coverage']:.1f} | {r['wall_s']:.1f} | {r['fps']:.1f} | {r['rss']:.0f} |")
-    lines += ["", "Mean over seeds:", "", "| noise | mIoU | mAcc | PRQ(T) | PRQ(S) |", "|---|---|---|---|---|"]
+    return rows
+
+
+def reference_render(rows: list, opts) -> str:
+    runs = table(["noise", "seed", "mIoU", "mAcc", "PRQ(T)", "PRQ(S)", "coverage", "run wall (s)", "FPS",
+                  "peak RSS (MB)"],
+                 [[r["noise"], r["seed"], f"{r['mIoU']:.2f}", f"{r['mAcc']:.2f}", f"{r['PRQ_T']:.2f}",
+                   f"{r['PRQ_S']:.2f}", f"{r['coverage']:.1f}", f"{r['wall_s']:.1f}", f"{r['fps']:.1f}",
+                   f"{r['rss']:.0f}"] for r in rows])
+    means = []
     for noise in ("clean", "realistic", "harsh"):
         rs = [r for r in rows if r["noise"] == noise]
-        mean = {k: sum(r[k] for r in rs) / len(rs) for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
-        lines.append(f"| {noise} | {mean['mIoU']:.2f} | {mean['mAcc']:.2f} | {mean['PRQ_T']:.2f} | {mean['PRQ_S']:.2f} |")
+        means.append([noise] + [f"{sum(r[k] for r in rs) / len(rs):.2f}" for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")])
     synth = [r["synth_s"] for r in rows]
-    lines += ["", f"Rendering one `room` scene (`onlinepg-ti synth`, 300 frames at 640x480 + priors) took "
-                  f"{min(synth):.0f}-{max(synth):.0f} s on the CPU arch.", ""]
-    return "\n".join(lines), rows
+    return prose("reference", dim=opts.dim, table=runs, means=table(["noise", "mIoU", "mAcc", "PRQ(T)", "PRQ(S)"],
+                                                                     means),
+                 synth_min=min(synth), synth_max=max(synth))
 
 
-def real_data_section(work: Path) -> tuple:
-    data = ROOT.parent / "shared" / "data"
-    lines = ["## Real frames, geometry only (issue 2)", ""]
+REAL_SCENES = ("redwood-livingroom1-micro", "redwood-rgbd-5")  # the real frames in ../shared/data
+
+
+def real_run(opts) -> list:
+    """The reference fusion's geometry on the real frames (no priors there)."""
+    import numpy as np
+
     rows = []
-    for name in ("redwood-livingroom1-micro", "redwood-rgbd-5"):
-        src = data / name
+    for name in REAL_SCENES:
+        src = ROOT.parent / "shared" / "data" / name
         if not src.is_dir():
-            lines.append(f"- {name}: not present at {src}, skipped.")
             continue
-        run = work / "runs" / f"reference_{name}"
+        run = Path(opts.work) / "runs" / f"reference_{name}"
         cli("run", src, "--out", run, "--set", "mapping.enabled=false", "--set", "fusion.method=reference")
         t = json.loads((run / "timings.json").read_text())
-        import numpy as np
-
         with np.load(run / "grid.npz") as g:
             vox = len(g["coords"])
-        rows.append(dict(name=name, frames=t["frames"], keyframes=t["keyframes"], voxels=vox, wall_s=t["wall_s"], fps=t["fps"]))
-        lines.append(f"- `{name}`: {t['frames']} frames, {t['keyframes']} keyframes, {vox} occupied 3 cm voxels, "
-                     f"{t['wall_s']:.1f} s ({t['fps']:.1f} FPS). No priors there, so no classes or instances.")
-    lines.append("")
-    return "\n".join(lines), rows
+        rows.append(dict(name=name, frames=t["frames"], keyframes=t["keyframes"], voxels=vox, wall_s=t["wall_s"],
+                         fps=t["fps"]))
+    return rows
+
+
+def real_render(rows: list, opts) -> str:
+    got = {r["name"]: r for r in rows}
+    items = [f"- `{n}`: {got[n]['frames']} frames, {got[n]['keyframes']} keyframes, {got[n]['voxels']} occupied "
+             f"3 cm voxels, {got[n]['wall_s']:.1f} s ({got[n]['fps']:.1f} FPS). No priors there, so no classes or "
+             "instances." if n in got else f"- {n}: not present at {ROOT.parent / 'shared' / 'data' / n}, skipped."
+             for n in REAL_SCENES]
+    return prose("real", items="\n".join(items))
 
 
 def raster_section(work: Path) -> tuple:
@@ -683,31 +716,27 @@ def view_load_lines(rows: list) -> list:
 STRIDES = (4, 3, 2)  # mapping.insert.stride: the default, then denser
 
 
-def stride_section(work: Path, dim: int, fresh: bool) -> tuple:
+def stride_run(opts) -> dict:
     """Issue 4's depth targets against the insertion density: room and Redwood at each ``STRIDES``, in one run."""
-    sources = room_and_redwood(work, dim, fresh)
+    work = Path(opts.work)
     rows = {}
-    for key, src in sources:
+    for key, src in room_and_redwood(work, opts.dim, opts.fresh):
         for k in STRIDES:
             rows[f"{key}/{k}"] = _mapping_run(src, work / "runs" / f"stride_{key}_{k}", "--set",
                                               f"mapping.insert.stride={k}")
-    lines = ["## Insertion density against the depth targets (issue 4)", "",
-             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule; default "
-             f"`mapping.insert.stride` = {STRIDES[0]}), with a Gaussian inserted at every k-th unexplained depth "
-             "pixel in x and y (`--set mapping.insert.stride=k`; sigma = k x depth / f, so denser insertion also "
-             "means smaller Gaussians). All runs of a scene in this one section, so their speeds compare. Quality "
-             "at the full 640x480 on 10 keyframes and 10 frames between keyframes, depth L1 = the median reading; the "
-             "targets are PSNR >= 25 / 22 dB, depth L1 <= 2 cm, >= 2 FPS on the room.", "",
-             "| scene | insert.stride | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
-             "| non-keyframes depth L1 (cm) | FPS | optimise s per keyframe |", "|---|---|---|---|---|---|---|---|---|"]
-    for key, _ in sources:
-        for k in STRIDES:
-            r = rows[f"{key}/{k}"]
-            t = r["timings"]
-            lines.append(f"| {SCENE_NAMES[key]} | {k}{' (default)' if k == STRIDES[0] else ''} | {t['gaussians']} | "
-                         f"{quality_cells(r)} | {t['stages_s']['optimize'] / max(t['keyframes'], 1):.2f} |")
-    lines.append("")
-    return "\n".join(lines), rows
+    return rows
+
+
+def stride_render(rows: dict, opts) -> str:
+    cells = []
+    for name, r in rows.items():
+        key, k = name.split("/")
+        t = r["timings"]
+        cells.append([SCENE_NAMES[key], k + (" (default)" if int(k) == STRIDES[0] else ""), t["gaussians"],
+                      quality_cells(r), f"{t['stages_s']['optimize'] / max(t['keyframes'], 1):.2f}"])
+    return prose("stride", default=STRIDES[0], table=table(
+        ["scene", "insert.stride", "Gaussians", "keyframes PSNR (dB)", "keyframes depth L1 (cm)",
+         "non-keyframes PSNR (dB)", "non-keyframes depth L1 (cm)", "FPS", "optimise s per keyframe"], cells))
 
 
 ARCH_SCENES = tuple(SCENE_NAMES.items())
@@ -716,12 +745,13 @@ ARCH_SCENES = tuple(SCENE_NAMES.items())
 CLEARANCES = (2.0, 0.0, 1.0, 3.0)  # mapping.insert.stretch_clearance: the default first, 0 = unbounded stretch
 
 
-def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
+def stretch_run(opts) -> dict:
     """Issue 4's open choices in one run: the stretch bound's clearance (``CLEARANCES``) on the room, Redwood
     and the apartment (where the bound was found), and the loss's depth reading ``expected`` on Redwood."""
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
+    work = Path(opts.work)
+    room, _ = ensure_scene(work, "room", "realistic", 0, opts.dim, opts.fresh)
     red = REDWOOD
-    apt = ensure_apartment(work, dim, fresh)
+    apt = ensure_apartment(work, opts.dim, opts.fresh)
     sources = [("room", room, CLEARANCES)] + ([("redwood", red, CLEARANCES)] if red.is_dir() else [])
     # the apartment's 1000 frames take ~10 min a run: the default and its two neighbours only (0 = the unbounded
     # stretch is in docs/mapping.md's history)
@@ -734,25 +764,21 @@ def stretch_section(work: Path, dim: int, fresh: bool) -> tuple:
         if key == "redwood":  # the room's expected-depth run is in the mapping section
             rows["redwood/expected"] = _mapping_run(red, work / "runs" / "stretch_redwood_expected", "--set",
                                                     "mapping.depth.render=expected")
+    return rows
+
+
+def stretch_render(rows: dict, opts) -> str:
     names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
-    lines = ["## Stretch clearance and the loss's depth reading (issue 4)", "",
-             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
-             "`--set mapping.insert.stretch_clearance=c`: a surface Gaussian is stretched along its view's tilt "
-             "only while the points c sigmas out stay clear of the nearest depth edge or hole (default 2; 0 = the "
-             "unbounded stretch, up to 3x; docs/mapping.md). Last row: the default clearance with the loss reading "
-             "the `expected` depth (SplaTAM's) instead of the `normalized` one (the mapping section has this run "
-             "for the room). All runs in this one section, so their speeds compare within a scene. Quality at the "
-             "full 640x480 on 10 keyframes and 10 frames between keyframes, depth L1 = the median reading.", "",
-             "| scene | setting | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) "
-             "| non-keyframes depth L1 (cm) | FPS |", "|---|---|---|---|---|---|---|---|"]
+    cells = []
     for name, r in rows.items():
         key, value = name.split("/")
         setting = ("depth.render=expected" if value == "expected" else
                    f"clearance {value}" + (" (default)" if float(value) == CLEARANCES[0] else
                                            " (unbounded)" if float(value) == 0 else ""))
-        lines.append(f"| {names[key]} | {setting} | {r['timings']['gaussians']} | {quality_cells(r)} |")
-    lines.append("")
-    return "\n".join(lines), rows
+        cells.append([names[key], setting, r["timings"]["gaussians"], quality_cells(r)])
+    return prose("stretch", table=table(["scene", "setting", "Gaussians", "keyframes PSNR (dB)",
+                                         "keyframes depth L1 (cm)", "non-keyframes PSNR (dB)",
+                                         "non-keyframes depth L1 (cm)", "FPS"], cells))
 
 
 SPEED_ROUNDS = 3  # rounds per side; one slow stretch of this VM then cannot decide the speed figure alone
@@ -913,47 +939,39 @@ def _window_means(run: Path) -> dict:
             "cluster_ms": 1000 * sum(r["cluster_s"] for r in w[1:]) / max(len(w) - 1, 1)}
 
 
-def clustering_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
+def clustering_run(opts) -> dict:
     """Issue 5: local instances against the GT per window (raw segments vs clustered), cue ablations, timing."""
     from onlinepg_ti.bench.panoptic import bench_cluster
 
+    work, seeds = Path(opts.work), opts.seeds
     rows = []
     fast = ["--set", "mapping.enabled=false"]  # the windows do not use the Gaussians
     for noise, seed in [("realistic", s) for s in seeds] + [("clean", seeds[0]), ("harsh", seeds[0])]:
-        scene, _ = ensure_scene(work, "room", noise, seed, dim, fresh)
+        scene, _ = ensure_scene(work, "room", noise, seed, opts.dim, opts.fresh)
         run = work / "runs" / f"cluster_{scene.name}"
         cli("run", scene, "--out", run, *fast, "--gt", scene)
         rows.append(dict(kind="noise", noise=noise, seed=seed, cues="O X V", **_window_means(run)))
-    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
+    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], opts.dim, opts.fresh)
     for cues in (["O"], ["X"], ["V"], ["O", "X"], ["O", "X", "V"]):
         run = work / "runs" / f"cluster_cues_{''.join(cues)}"
         cli("run", scene, "--out", run, *fast, "--gt", scene, "--set",
             f"clustering.cues=[{', '.join(cues)}]")
         rows.append(dict(kind="cues", noise="realistic", seed=seeds[0], cues=" ".join(cues), **_window_means(run)))
     bench = bench_cluster(str(scene), ["cpu"], repeat=5, log=lambda s: None)[0]
-    lines = ["## Local consistent map: segment clustering per window (issue 5)", "",
-             "`onlinepg-ti run` on the `room` scenes (300 frames, 15 keyframes; windows of 12 keyframes moved every "
-             "7: 3 windows), paper settings (lambda1 = 1.5, lambda2 = 0.8). Per window the raw 3D segments (one per "
-             "2D mask and keyframe) and the clustered local instances are compared with the GT instances in 3 cm "
-             "voxels (`eval/local.py`): *purity* = share of a unit's GT-labelled voxels in its majority GT instance "
-             "(voxel-weighted mean), *coverage* = largest share of a GT instance's window voxels held by one unit "
-             "(mean over GT instances with >= 20 voxels). Means over the windows of a run.", "",
-             "| priors | seed | cues | segments / window | instances / window | dropped (under-segmented) | "
-             "raw purity | raw coverage | clustered purity | clustered coverage |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['noise']} | {r['seed']} | {r['cues']} | {r['segments']:.0f} | {r['instances']:.0f} | "
-                     f"{r['dropped']:.1f} | {r['raw_purity']:.3f} | {r['raw_coverage']:.3f} | {r['purity']:.3f} | "
-                     f"{r['coverage']:.3f} |")
-    b = bench
-    lines += ["", f"Timing (`onlinepg-ti bench cluster --scene <realistic room, seed {seeds[0]}>`, CPU arch, median of "
-              f"5): one window of {b['keyframes']} keyframes, {b['segments']} segments, {b['entries']} voxel entries: "
-              f"clustering {b['cluster_ms']:.0f} ms (overlap {b['overlap_ms']:.0f}, visibility {b['visibility_ms']:.0f}, "
-              f"graph {b['graph_ms']:.0f}; the paper: 350 ms on a Ryzen 9 7950X + RTX 4090); the local grids "
-              f"(eq. 8-9, D = {dim}) {b['local_grid_ms']:.0f} ms. Overlap counting alone: Taichi kernel "
-              f"{b['overlap_kernel_ms']:.1f} ms, numpy pairwise intersections {b['overlap_numpy_pairwise_ms']:.0f} ms "
-              f"(x{b['overlap_numpy_pairwise_ms'] / b['overlap_kernel_ms']:.1f}), scipy sparse incidence product "
-              f"{b['overlap_numpy_sparse_ms']:.1f} ms (x{b['overlap_numpy_sparse_ms'] / b['overlap_kernel_ms']:.1f}).", ""]
-    return "\n".join(lines), {"runs": rows, "bench": bench}
+    return {"runs": rows, "bench": bench}
+
+
+def clustering_render(record: dict, opts) -> str:
+    b = record["bench"]
+    cells = [[r["noise"], r["seed"], r["cues"], f"{r['segments']:.0f}", f"{r['instances']:.0f}", f"{r['dropped']:.1f}",
+              f"{r['raw_purity']:.3f}", f"{r['raw_coverage']:.3f}", f"{r['purity']:.3f}", f"{r['coverage']:.3f}"]
+             for r in record["runs"]]
+    return prose("clustering", seed=opts.seeds[0], dim=opts.dim, b=b,
+                 pairwise_x=b["overlap_numpy_pairwise_ms"] / b["overlap_kernel_ms"],
+                 sparse_x=b["overlap_numpy_sparse_ms"] / b["overlap_kernel_ms"],
+                 table=table(["priors", "seed", "cues", "segments / window", "instances / window",
+                              "dropped (under-segmented)", "raw purity", "raw coverage", "clustered purity",
+                              "clustered coverage"], cells))
 
 
 PANOPTIC_PRESETS = {  # preset -> (scene, noise, camera): docs/benchmark.md
@@ -1521,9 +1539,13 @@ FUZZ_FAULTS = ("truncation", "random bytes", "wrong dtype", "wrong shape", "NaN/
                "a directory in place of the file")
 
 
-def fuzz_section(work: Path) -> tuple:
+FUZZ_OUTCOMES = ("stopped", "warned", "harmless", "valid file")
+
+
+def fuzz_run(opts) -> dict:
     """The fuzzed reader suite's long run (tests/test_fuzz_readers.py, ONLINEPG_FUZZ=long): cases and outcomes
     per file type."""
+    work = Path(opts.work)
     work.mkdir(parents=True, exist_ok=True)
     report = work / "fuzz_readers.json"
     env = dict(os.environ, ONLINEPG_FUZZ="long", ONLINEPG_FUZZ_REPORT=str(report))
@@ -1533,50 +1555,43 @@ def fuzz_section(work: Path) -> tuple:
     if r.returncode != 0:
         raise SystemExit(f"the fuzz suite failed ({tail}); fix it before recording its figures:\n{r.stdout[-4000:]}")
     data = json.loads(report.read_text())
-    outcomes = ("stopped", "warned", "harmless", "valid file")
-    lines = ["## Bad input: the fuzzed reader suite (issue 33)", "",
-             f"Every file a layout reads, corrupted by `tests/test_fuzz_readers.py` (hypothesis) with each fault that "
-             f"applies to it ({', '.join(FUZZ_FAULTS)}; no NaN in 8/16-bit images), then `onlinepg-ti run` (and its "
-             f"evaluation) on the corrupted copy of a tiny scene. Long run: {data['examples_per_pair']} random cases "
-             f"per (file, fault) pair; CI runs 2 derandomised cases per pair. Every case passed ({tail}): no "
-             "traceback; a stop (exit 2) names the file and keeps the keyframes before it, and `--resume` after "
-             "restoring the file gives the clean map; a run that went on named the file in a warning, or its map "
-             "and metrics equal the clean run's, or the fault left a valid file of the same form (digits into "
-             "digits, JPEG data bytes, a list cut between lines).", "",
-             "| file | cases | stopped (exit 2) | warned, went on | no effect | valid file, other values |",
-             "|---|---|---|---|---|---|"]
     rows = []
     for name, counts in data["types"].items():
-        per = {o: sum(n for k, n in counts.items() if k.endswith(": " + o)) for o in outcomes}
-        total = sum(per.values())
-        rows.append(dict(file=name, cases=total, **per))
-        lines.append(f"| {name} | {total} | " + " | ".join(str(per[o]) for o in outcomes) + " |")
-    n = sum(r["cases"] for r in rows)
-    lines += [f"| all | {n} | " + " | ".join(str(sum(r[o] for r in rows)) for o in outcomes) + " |", ""]
-    return "\n".join(lines), {"report": data, "rows": rows}
+        per = {o: sum(n for k, n in counts.items() if k.endswith(": " + o)) for o in FUZZ_OUTCOMES}
+        rows.append(dict(file=name, cases=sum(per.values()), **per))
+    return {"report": data, "rows": rows, "pytest": tail}
+
+
+def fuzz_render(record: dict, opts) -> str:
+    rows = record["rows"]
+    cells = [[r["file"], r["cases"]] + [r[o] for o in FUZZ_OUTCOMES] for r in rows]
+    cells.append(["all", sum(r["cases"] for r in rows)] + [sum(r[o] for r in rows) for o in FUZZ_OUTCOMES])
+    return prose("fuzz", faults=", ".join(FUZZ_FAULTS), examples=record["report"]["examples_per_pair"],
+                 pytest=record["pytest"], table=table(["file", "cases", "stopped (exit 2)", "warned, went on",
+                                                       "no effect", "valid file, other values"], cells))
 
 
 # Every section in the order RESULTS.md shows them: name -> the function that runs its experiments and returns
 # (markdown, rows), called with the command line's options. A new section is one entry here.
 SECTIONS = {
     "speed": lambda a: speed_section(Path(a.work), a.dim, a.fresh),
-    "reference": lambda a: reference_section(Path(a.work), a.dim, a.seeds, a.fresh),
-    "real": lambda a: real_data_section(Path(a.work)),
+    "reference": Section(reference_run, reference_render),
+    "real": Section(real_run, real_render),
     "raster": lambda a: raster_section(Path(a.work)),
     "mapping": lambda a: mapping_section(Path(a.work), a.dim, a.fresh),
     "gap": lambda a: gap_section(Path(a.work), a.dim, a.fresh),
     "keyframe": lambda a: keyframe_section(Path(a.work), a.dim, a.fresh),
-    "stride": lambda a: stride_section(Path(a.work), a.dim, a.fresh),
-    "stretch": lambda a: stretch_section(Path(a.work), a.dim, a.fresh),
+    "stride": Section(stride_run, stride_render),
+    "stretch": Section(stretch_run, stretch_render),
     "freespace": lambda a: free_space_section(Path(a.work), a.dim, a.fresh),
     "splatdepth": lambda a: splat_depth_section(Path(a.work), a.dim, a.fresh),
     "archs": lambda a: archs_section(Path(a.work), a.dim, a.fresh),
-    "clustering": lambda a: clustering_section(Path(a.work), a.dim, a.seeds, a.fresh),
+    "clustering": Section(clustering_run, clustering_render),
     "panoptic": lambda a: panoptic_section(Path(a.work), a.dim, a.fresh),
     "fusion": lambda a: fusion_section(Path(a.work), a.dim, a.seeds, a.fresh),
     "query": lambda a: query_section(Path(a.work), a.dim, a.fresh),
     "ecosystem": lambda a: ecosystem_section(Path(a.work), a.dim, a.fresh),
-    "fuzz": lambda a: fuzz_section(Path(a.work)),
+    "fuzz": Section(fuzz_run, fuzz_render),
 }
 
 
@@ -1603,7 +1618,10 @@ def headline(parts: Path) -> list:
     return out + [""]
 
 
-def main() -> int:
+STAMP = re.compile(r"_Generated by `[^`]*`[^\n]*_\n\n")  # the line a section's run puts under its title
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default=str(ROOT / "runs" / "results"))
     ap.add_argument("--dim", type=int, default=512)
@@ -1612,17 +1630,40 @@ def main() -> int:
     ap.add_argument("--sections", nargs="*", choices=SECTIONS, default=list(SECTIONS),
                     help="sections to regenerate; the others keep their last output in docs/results/ (none: only "
                          "reassemble RESULTS.md from them)")
+    ap.add_argument("--render", action="store_true",
+                    help="rewrite the --sections' text from their stored records (docs/results/NAME.json) without "
+                         "running anything: for a change of wording; each keeps the stamp of the run it reports")
     ap.add_argument("--out", default=str(ROOT / "docs" / "RESULTS.md"))
-    args = ap.parse_args()
+    return ap
+
+
+def rendered(name: str, parts: Path, opts) -> str:
+    """Section ``name`` rendered again from its stored record, under the stamp its stored markdown carries."""
+    stamp = STAMP.search((parts / f"{name}.md").read_text())
+    record = json.loads((parts / f"{name}.json").read_text())
+    md = SECTIONS[name].render(record, opts)
+    return md.replace("\n\n", "\n\n" + (stamp.group(0) if stamp else ""), 1)
+
+
+def main() -> int:
+    args = parser().parse_args()
     parts = Path(args.out).parent / "results"
     parts.mkdir(parents=True, exist_ok=True)
     for name in args.sections:
+        if args.render:
+            (parts / f"{name}.md").write_text(rendered(name, parts, args))
+            continue
         t0 = time.time()
-        md, rows = SECTIONS[name](args)
+        section = SECTIONS[name]
+        if isinstance(section, Section):
+            rows = section.run(args)
+            md = section.render(rows, args)
+        else:
+            md, rows = section(args)
         stamp = (f"_Generated by `python tools/make_results.py --sections {name}` on {dt.date.today().isoformat()} "
                  f"({(time.time() - t0) / 60:.1f} min). Machine: {machine()}._\n\n")
-        (parts / f"{name}.md").write_text(md.replace("\n\n", "\n\n" + stamp, 1))
         (parts / f"{name}.json").write_text(json.dumps(rows, indent=1))
+        (parts / f"{name}.md").write_text(md.replace("\n\n", "\n\n" + stamp, 1))
     head = ["# Results", "", "Every figure below is produced by `python tools/make_results.py` (see each section's "
             "stamp for the command, date and machine). Timings are wall-clock on that machine; the metrics are "
             "deterministic for a seed on one machine and package set; across machines they can move in the last "
@@ -1631,7 +1672,7 @@ def main() -> int:
     head += headline(parts)
     body = [(parts / f"{name}.md").read_text() for name in SECTIONS if (parts / f"{name}.md").exists()]
     Path(args.out).write_text("\n".join(head) + "\n" + "\n".join(body))
-    print(f"wrote {args.out} ({', '.join(args.sections) or 'none'} regenerated)")
+    print(f"wrote {args.out} ({', '.join(args.sections) or 'none'} {'re-rendered' if args.render else 'regenerated'})")
     return 0
 
 
