@@ -862,32 +862,29 @@ def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
+ARCHS = ("cpu", "vulkan", "cuda")
+
+
+def archs_run(opts) -> dict:
     """Issue 4's first criterion: the same ``onlinepg-ti run`` on every Taichi arch this machine has, room and
     Redwood, each arch's map measured as the mapping section measures it."""
     from onlinepg_ti import backend
 
-    archs = [a for a in ("cpu", "vulkan", "cuda") if a in backend.available()]
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    red = REDWOOD
-    sources = {"room": room, "redwood": red}
+    work = Path(opts.work)
+    room, _ = ensure_scene(work, "room", "realistic", 0, opts.dim, opts.fresh)
+    sources = {"room": room, "redwood": REDWOOD}
     rows = {}
-    for arch in archs:  # the cpu runs first: their times are not shared with a slow software-Vulkan run
-        for key, _ in ARCH_SCENES:
-            if not sources[key].is_dir():
-                continue
-            rows[f"{key}/{arch}"] = _mapping_run(sources[key], work / "runs" / f"archs_{key}_{arch}", "--arch", arch)
-    lines = ["## 3DGS mapping on each backend (issue 4)", "",
-             f"The mapping section's default run (`onlinepg-ti run DATASET --set mapping.render_scale=0.5`), once per "
-             f"Taichi arch this machine has ({', '.join(archs)}) with `--arch`, quality measured the same way (full "
-             "640x480, 10 keyframes and 10 frames half-way between keyframes; depth L1 = the median reading). The "
-             "archs run different kernel schedules (`raster.*=auto`; cpu: row-vectorised forward and backward, "
-             "ordered binning; vulkan and cuda: a thread per pixel, heap binning, float atomics) and so sum floats "
-             "in a different order: the maps are not bit-identical, only equally good. Vulkan here is Mesa's lavapipe, "
-             "a CPU software driver: its times say nothing about a GPU.", "",
-             "| scene | arch | keyframes | Gaussians | keyframe PSNR (dB) | keyframe depth L1 (cm) | non-keyframe "
-             "PSNR (dB) | non-keyframe depth L1 (cm) | wall (s) | FPS | #2 optimise (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for arch in [a for a in ARCHS if a in backend.available()]:  # the cpu runs first: their times are not
+        for key, _ in ARCH_SCENES:  # shared with a slow software-Vulkan run
+            if sources[key].is_dir():
+                rows[f"{key}/{arch}"] = _mapping_run(sources[key], work / "runs" / f"archs_{key}_{arch}", "--arch",
+                                                     arch)
+    return rows
+
+
+def archs_render(rows: dict, opts) -> str:
+    archs = [a for a in ARCHS if any(name.endswith("/" + a) for name in rows)]
+    cells = []
     for key, label in ARCH_SCENES:
         for arch in archs:
             r = rows.get(f"{key}/{arch}")
@@ -895,18 +892,16 @@ def archs_section(work: Path, dim: int, fresh: bool) -> tuple:
                 continue
             t, q = r["timings"], r["quality"]
             k, n = q["keyframes"], q["non_keyframes"]
-            lines.append(f"| {label} | {arch} | {t['keyframes']} | {t['gaussians']} | {k['psnr']:.2f} | "
-                         f"{k[SETTINGS_DEPTH]:.2f} | {n['psnr']:.2f} | {n[SETTINGS_DEPTH]:.2f} | {t['wall_s']:.1f} | "
-                         f"{t['fps']:.2f} | {t['stages_s']['optimize']:.1f} |")
-    gaps = arch_gaps(rows)
-    if gaps:
-        lines += ["", "Largest difference from the cpu map (|arch - cpu| over the four quality figures): " + "; ".join(
-            f"{ARCH_LABELS.get(key, key)} on {arch}: {g['psnr_db']:.3f} dB, {g['depth_cm']:.3f} cm, "
-            f"{g['gaussians']} Gaussians" for (key, arch), g in gaps.items()) + "."]
-    if "cuda" not in archs:
-        lines += ["", "No CUDA device on this machine: the cuda row is missing, not skipped silently."]
-    lines.append("")
-    return "\n".join(lines), rows
+            cells.append([label, arch, t["keyframes"], t["gaussians"], f"{k['psnr']:.2f}", f"{k[SETTINGS_DEPTH]:.2f}",
+                          f"{n['psnr']:.2f}", f"{n[SETTINGS_DEPTH]:.2f}", f"{t['wall_s']:.1f}", f"{t['fps']:.2f}",
+                          f"{t['stages_s']['optimize']:.1f}"])
+    gaps = "; ".join(f"{ARCH_LABELS.get(key, key)} on {arch}: {g['psnr_db']:.3f} dB, {g['depth_cm']:.3f} cm, "
+                     f"{g['gaussians']} Gaussians" for (key, arch), g in arch_gaps(rows).items())
+    return prose("archs", archs=", ".join(archs), table=table(
+        ["scene", "arch", "keyframes", "Gaussians", "keyframe PSNR (dB)", "keyframe depth L1 (cm)",
+         "non-keyframe PSNR (dB)", "non-keyframe depth L1 (cm)", "wall (s)", "FPS", "#2 optimise (s)"], cells),
+        gaps=prose("archs_gaps", gaps=gaps) if gaps else "",
+        no_cuda=prose("archs_no_cuda") if "cuda" not in archs else "")
 
 
 ARCH_LABELS = {"room": "room", "redwood": "Redwood"}
@@ -1288,67 +1283,70 @@ def _batch_throughput(work: Path, dim: int, fresh: bool) -> dict:
             "cores": os.cpu_count()}
 
 
-def query_section(work: Path, dim: int, fresh: bool) -> tuple:
+QUERY_TEXTS = ("chair", "bookshelf")
+
+
+def query_run(opts) -> list:
     """Issue 6: `onlinepg-ti query` on the mapping section's saved room run (it has map.ply), as a user runs
-    it; the picture goes to docs/images/ for the README."""
+    it; the picture goes to docs/images/ for the README. A row per text: query.json, and what the CLI printed."""
     import shutil
 
-    run = work / "runs" / "mapping_room"
+    run = Path(opts.work) / "runs" / "mapping_room"
     if not (run / "map.ply").exists():
         raise SystemExit(f"{run} has no map.ply: run `--sections mapping` first")
-    lines = ["## Open-vocabulary query on a saved run (issue 6)", ""]
     rows = []
-    for text in ("chair", "bookshelf"):
+    for text in QUERY_TEXTS:
         cmd = [sys.executable, "-m", "onlinepg_ti.cli", "query", str(run), text, "--top", "3"]
         print("$", "onlinepg-ti query", run, text, "--top 3", flush=True)
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         res = json.loads((run / "query" / f"{text}.json").read_text())
+        res["printed"] = "\n".join(l for l in out.splitlines() if not l.startswith(("wrote", "[Taichi]")))
         rows.append(res)
-        shown = "\n".join(l for l in out.splitlines() if not l.startswith(("wrote", "[Taichi]")))
-        lines += [f"`onlinepg-ti query runs/results/runs/mapping_room {text} --top 3` (the realistic room, seed 0, "
-                  "mapped by the whole system in the mapping section):", "", "```", shown, "```", ""]
         if res.get("render"):
             img = ROOT / "docs" / "images" / f"query_{text}.png"
             img.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(res["render"]["file"], img)
-            lines += [f"![{text}](images/query_{text}.png)", "",
-                      f"Rendered from frame {res['render']['frame']} of the sequence (the keyframe that sees most "
-                      f"of them): the Gaussian map, with the visible voxels of the highlighted instances (those of "
-                      "the top 3 with mean relevance >= 0.5) in yellow.", ""]
-    return "\n".join(lines), rows
+    return rows
 
 
-def fusion_section(work: Path, dim: int, seeds, fresh: bool) -> tuple:
+def query_render(rows: list, opts) -> str:
+    parts = []
+    for res in rows:
+        text = res["query"]
+        picture = prose("query_picture", text=text, frame=res["render"]["frame"]) if res.get("render") else ""
+        parts.append(prose("query_text", text=text, printed=res["printed"], picture=picture))
+    return prose("query", texts="".join(parts)[:-1])  # one newline after the last
+
+
+def fusion_run(opts) -> list:
     """Issue 6: ``onlinepg-ti bench fuse`` on the realistic room: stage #4 per window, warm, vs numpy."""
     from onlinepg_ti.bench.panoptic import bench_fuse
 
-    scene, _ = ensure_scene(work, "room", "realistic", seeds[0], dim, fresh)
-    rows = bench_fuse(str(scene), ["cpu"], repeat=3, log=lambda s: None)
-    lines = ["## Local-to-global fusion per window (issue 6)", "",
-             f"`onlinepg-ti bench fuse --scene <realistic room, seed {seeds[0]}>` (CPU arch, D = {dim}): the "
-             "scene's 3 windows fused in order into a fresh global map, median of 3 passes after one that compiles "
-             "the kernels (its time in the last column). *numpy update* = the same eq. 12-15 update written as "
-             "vectorised numpy (`reference/global_fusion.py`), on the last window. The paper: 1400 ms per window "
-             "on a Ryzen 9 7950X + RTX 4090; the issue's target: <= 300 ms on 2 CPU cores.", "",
-             "| window | local voxels | global voxels after | matched | new | match (ms) | update (ms) | fuse (ms) | "
-             "numpy update (ms) | first pass (ms) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    scene, _ = ensure_scene(Path(opts.work), "room", "realistic", opts.seeds[0], opts.dim, opts.fresh)
+    return bench_fuse(str(scene), ["cpu"], repeat=3, log=lambda s: None)
+
+
+def fusion_render(rows: list, opts) -> str:
+    cells = []
     for r in rows:
         npy = f"{r['numpy_update_ms']:.0f} (x{r['numpy_update_ms'] / r['update_ms']:.1f})" if "numpy_update_ms" in r else "-"
-        lines.append(f"| {r['window']} | {r['local_voxels']} | {r['global_voxels']} | {r['matched']} | {r['new']} | "
-                     f"{r['match_ms']:.0f} | {r['update_ms']:.0f} | {r['fuse_ms']:.0f} | {npy} | {r['first_pass_ms']:.0f} |")
-    lines.append("")
-    return "\n".join(lines), rows
+        cells.append([r["window"], r["local_voxels"], r["global_voxels"], r["matched"], r["new"], f"{r['match_ms']:.0f}",
+                      f"{r['update_ms']:.0f}", f"{r['fuse_ms']:.0f}", npy, f"{r['first_pass_ms']:.0f}"])
+    return prose("fusion", seed=opts.seeds[0], dim=opts.dim, table=table(
+        ["window", "local voxels", "global voxels after", "matched", "new", "match (ms)", "update (ms)", "fuse (ms)",
+         "numpy update (ms)", "first pass (ms)"], cells))
 
 
 FREE_SPACE_MODES = ("own", "none", "batch")  # mapping.prune.free_space: the default first
 SPLAT_DEPTHS = ("centre", "affine")  # raster.splat_depth: the default first
 
 
-def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
+def splatdepth_run(opts) -> dict:
     """The per-pixel depth of a splat (``raster.splat_depth``, docs/rasterizer.md) on the room and Redwood, both
     settings of each scene in this one run, and on the room where the depth error sits against the noise-free
     depth, for each map and for the centre-trained map read with the affine depth."""
-    sources = room_and_redwood(work, dim, fresh)
+    work = Path(opts.work)
+    sources = room_and_redwood(work, opts.dim, opts.fresh)
     room = sources[0][1]
     rows = {}
     for key, src in sources:
@@ -1360,66 +1358,55 @@ def splat_depth_section(work: Path, dim: int, fresh: bool) -> tuple:
                                                                    ("median",))
     rows["room/centre"]["clean_read_affine"] = clean_depth_check(
         room, work / "runs" / "splatdepth_room_centre", rows["room/centre"]["quality"], ("median",), "affine")
-    lines = ["## The depth a splat gives a pixel: centre or affine (issue 4)", "",
-             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
-             "`--set raster.splat_depth=mode`: `centre`, each Gaussian's centre depth at every pixel it covers (the "
-             "default), or `affine`, its depth z + g . (pixel - mean2d) with g its depth slope under the EWA "
-             "linearisation, in the loss and in the outputs alike (docs/rasterizer.md). All runs in this one "
-             "section, so their speeds compare within a scene. Quality at the full 640x480 on 10 keyframes and "
-             "10 frames between keyframes, depth L1 = the median reading.", "",
-             "| scene | splat depth | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes "
-             "PSNR (dB) | non-keyframes depth L1 (cm) | FPS |", "|---|---|---|---|---|---|---|---|"]
+    return rows
+
+
+def splatdepth_render(rows: dict, opts) -> str:
+    runs = []
     for name, r in rows.items():
         key, mode = name.split("/")
-        setting = mode + (" (default)" if mode == SPLAT_DEPTHS[0] else "")
-        lines.append(f"| {SCENE_NAMES[key]} | {setting} | {r['timings']['gaussians']} | {quality_cells(r)} |")
-    lines += ["", "The room's keyframes against the noise-free depth (as in the mapping section; median reading; "
-              "*off edges* = the pixels more than 2 px from a depth jump, *signed* = mean rendered - noise-free "
-              "there). The last row renders the centre-trained map with the affine depth: what its splats' "
-              "orientations say about the surface.", "",
-              "| map | read as | vs observed (cm) | vs noise-free (cm) | near edges (cm) | off edges (cm) | "
-              "signed off edges (cm) |", "|---|---|---|---|---|---|---|"]
+        runs.append([SCENE_NAMES[key], mode + (" (default)" if mode == SPLAT_DEPTHS[0] else ""),
+                     r["timings"]["gaussians"], quality_cells(r)])
+    clean = []
     for label, read, c in (("centre-trained", "centre", rows["room/centre"]["clean"]),
                            ("affine-trained", "affine", rows["room/affine"]["clean"]),
                            ("centre-trained", "affine", rows["room/centre"]["clean_read_affine"])):
         m = c["keyframes"]["readings"]["median"]
-        lines.append(f"| {label} | {read} | {m['depth_l1_cm']:.2f} | {m['depth_l1_clean_cm']:.2f} | "
-                     f"{m['depth_l1_clean_edge_cm']:.2f} | {m['depth_l1_clean_off_edge_cm']:.2f} | "
-                     f"{m['signed_clean_off_edge_cm']:+.2f} |")
-    lines += ["", f"Sensor noise floor on these keyframes: {rows['room/centre']['clean']['keyframes']['noise_floor_cm']:.2f} "
-              "cm.", ""]
-    return "\n".join(lines), rows
+        clean.append([label, read, f"{m['depth_l1_cm']:.2f}", f"{m['depth_l1_clean_cm']:.2f}",
+                      f"{m['depth_l1_clean_edge_cm']:.2f}", f"{m['depth_l1_clean_off_edge_cm']:.2f}",
+                      f"{m['signed_clean_off_edge_cm']:+.2f}"])
+    return prose("splatdepth", noise_floor=rows["room/centre"]["clean"]["keyframes"]["noise_floor_cm"],
+                 runs=table(["scene", "splat depth", "Gaussians", "keyframes PSNR (dB)", "keyframes depth L1 (cm)",
+                             "non-keyframes PSNR (dB)", "non-keyframes depth L1 (cm)", "FPS"], runs),
+                 clean=table(["map", "read as", "vs observed (cm)", "vs noise-free (cm)", "near edges (cm)",
+                              "off edges (cm)", "signed off edges (cm)"], clean))
 
 
-def free_space_section(work: Path, dim: int, fresh: bool) -> tuple:
+def freespace_run(opts) -> dict:
     """Free-space pruning (``mapping.prune.free_space``, mapping/free_space.py) on the room, Redwood and the
     apartment, whose depth ghosts it is for: every mode of each scene in this one run."""
-    sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh))]
+    work = Path(opts.work)
+    sources = room_and_redwood(work, opts.dim, opts.fresh) + [("apartment", ensure_apartment(work, opts.dim,
+                                                                                             opts.fresh))]
     rows = {}
     for key, src in sources:
         for mode in FREE_SPACE_MODES:
             rows[f"{key}/{mode}"] = _mapping_run(src, work / "runs" / f"freespace_{key}_{mode}", "--set",
                                                  f"mapping.prune.free_space={mode}")
+    return rows
+
+
+def freespace_render(rows: dict, opts) -> str:
     names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
-    lines = ["## Free-space pruning (issue 4)", "",
-             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's schedule), with "
-             "`--set mapping.prune.free_space=mode`: after each keyframe's iterations, a Gaussian lying wholly in "
-             "front of the nearest full-resolution depth of the 3 x 3 pixels around its centre, by more than "
-             "max(10 cm, 5 %), is removed; `own` tests it in the keyframe that inserted it (when that is one of the "
-             "6 views; the default), `batch` in each of the 6 views, `none` not at all (docs/mapping.md). "
-             "*pruned* = Gaussians it removed over the run. All runs in this one section, so their speeds compare "
-             "within a scene. Quality at the full 640x480 on 10 keyframes and 10 frames between keyframes, depth "
-             "L1 = the median reading.", "",
-             "| scene | mode | pruned | Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes "
-             "PSNR (dB) | non-keyframes depth L1 (cm) | FPS |", "|---|---|---|---|---|---|---|---|---|"]
+    cells = []
     for name, r in rows.items():
         key, mode = name.split("/")
         t = r["timings"]
-        setting = mode + (" (default)" if mode == FREE_SPACE_MODES[0] else "")
-        lines.append(f"| {names[key]} | {setting} | {t.get('free_space_pruned', 0)} | {t['gaussians']} | "
-                     f"{quality_cells(r)} |")
-    lines.append("")
-    return "\n".join(lines), rows
+        cells.append([names[key], mode + (" (default)" if mode == FREE_SPACE_MODES[0] else ""),
+                      t.get("free_space_pruned", 0), t["gaussians"], quality_cells(r)])
+    return prose("freespace", table=table(["scene", "mode", "pruned", "Gaussians", "keyframes PSNR (dB)",
+                                           "keyframes depth L1 (cm)", "non-keyframes PSNR (dB)",
+                                           "non-keyframes depth L1 (cm)", "FPS"], cells))
 
 
 # (key, mapping.insert.every, mapping.gap_history): the paper's keyframes-only first; 4 keeps the half-way
@@ -1583,13 +1570,13 @@ SECTIONS = {
     "keyframe": lambda a: keyframe_section(Path(a.work), a.dim, a.fresh),
     "stride": Section(stride_run, stride_render),
     "stretch": Section(stretch_run, stretch_render),
-    "freespace": lambda a: free_space_section(Path(a.work), a.dim, a.fresh),
-    "splatdepth": lambda a: splat_depth_section(Path(a.work), a.dim, a.fresh),
-    "archs": lambda a: archs_section(Path(a.work), a.dim, a.fresh),
+    "freespace": Section(freespace_run, freespace_render),
+    "splatdepth": Section(splatdepth_run, splatdepth_render),
+    "archs": Section(archs_run, archs_render),
     "clustering": Section(clustering_run, clustering_render),
     "panoptic": lambda a: panoptic_section(Path(a.work), a.dim, a.fresh),
-    "fusion": lambda a: fusion_section(Path(a.work), a.dim, a.seeds, a.fresh),
-    "query": lambda a: query_section(Path(a.work), a.dim, a.fresh),
+    "fusion": Section(fusion_run, fusion_render),
+    "query": Section(query_run, query_render),
     "ecosystem": lambda a: ecosystem_section(Path(a.work), a.dim, a.fresh),
     "fuzz": Section(fuzz_run, fuzz_render),
 }
