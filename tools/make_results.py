@@ -161,55 +161,40 @@ def real_render(rows: list, opts) -> str:
     return prose("real", items="\n".join(items))
 
 
-def raster_section(work: Path) -> tuple:
-    """The rasterizer benchmark of issue 3: the same command a user runs, ``onlinepg-ti bench raster``."""
+def raster_run(opts) -> dict:
+    """The rasterizer benchmark of issue 3: the same command a user runs, ``onlinepg-ti bench raster``: every
+    arch against numpy, every CPU schedule pair on one case, and the two bin culls, each in one run."""
     from onlinepg_ti import backend
     from onlinepg_ti.bench.raster import bench_raster
 
     archs = [a for a in backend.available() if a in ("cpu", "vulkan", "cuda")]
-    rows = bench_raster(archs, [(640, 480), (320, 240)], [10000, 100000, 300000], repeat=3, numpy_repeat=1)
-    lines = ["## Gaussian splat rasterizer (issue 3)", "",
-             "`onlinepg-ti bench raster` (median of 3 runs after a warm-up; numpy: 1 run). Gaussians: the "
-             "benchmark room's keyframe depth lifted to isotropic Gaussians, as a mapper inserts them, seen from a "
-             "camera of its trajectory. *numpy* is the vectorised numpy tile rasterizer "
-             "(`reference/raster_tiles.py`: the same algorithm, float32, per-tile matrices); *x* = numpy time / "
-             "Taichi time. *contrib/px* = list entries a pixel walks up to its last contributor (depth "
-             "complexity). Vulkan here is Mesa's lavapipe, a CPU software driver: correctness, not speed.", "",
-             "| arch | schedules (fwd/bwd) | image | Gaussians | pairs | contrib/px | fwd (ms) | fwd+bwd (ms) | numpy fwd (ms) | numpy fwd+bwd (ms) | x fwd | x fwd+bwd |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['arch']} | {r['forward']}/{r['backward']} | {r['width']}x{r['height']} | {r['gaussians']} | {r['pairs']} | "
-                     f"{r['mean_last']:.0f} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} | {r['numpy_fwd_ms']:.0f} | "
-                     f"{r['numpy_fwdbwd_ms']:.0f} | {r['speedup_fwd']:.1f} | {r['speedup_fwdbwd']:.1f} |")
-    # every CPU schedule pair on one case, in the same run (what `bench raster --forward rows pixels
-    # --backward rows tiles pixels --archs cpu` prints)
-    sched = bench_raster(["cpu"], [(320, 240)], [100000], repeat=5, with_numpy=False,
-                         forwards=("rows", "pixels"), backwards=("rows", "tiles", "pixels"))
-    lines += ["", "Every schedule pair on the CPU arch, 320x240 / 100k Gaussians, in one run (median of 5; "
-                  "`onlinepg-ti bench raster --archs cpu --sizes 320x240 --gaussians 100000 --no-numpy --forward "
-                  "rows pixels --backward rows tiles pixels`; the six timed in turn in each round). fwd+bwd - fwd is "
-                  "the backward with its "
-                  "projection backward; the render is not shared between the two timings.", "",
-              "| forward | backward | fwd (ms) | fwd+bwd (ms) |", "|---|---|---|---|"]
-    for r in sched:
-        lines.append(f"| {r['forward']} | {r['backward']} | {r['fwd_ms']:.1f} | {r['fwdbwd_ms']:.1f} |")
-    # the two bin culls side by side, in the same run (`bench raster --bin-cull ellipse box`)
-    culls = bench_raster(["cpu"], [(640, 480), (320, 240)], [100000, 300000], repeat=5, with_numpy=False,
-                         bin_culls=("ellipse", "box"))
-    lines += ["", "Which bins list a Gaussian (`raster.bin_cull`), CPU arch, in one run (median of 5 rounds, the two "
-                  "timed in turn in each, so a drift of the VM hits both; `onlinepg-ti "
-                  "bench raster --archs cpu --no-numpy --gaussians 100000 300000 --bin-cull ellipse box`): *ellipse* "
-                  "(the default) lists it only in the bins its alpha >= 1/255 ellipse reaches, *box* in every bin of "
-                  "the box around that ellipse. Same images; these Gaussians are isotropic, so only the box's "
-                  "corners go (a mapped room's flat, tilted splats lose more: docs/rasterizer.md).", "",
-              "| image | Gaussians | pairs, ellipse | pairs, box | fwd ellipse / box (ms) | fwd+bwd ellipse / box (ms) "
-              "| box / ellipse, fwd+bwd |", "|---|---|---|---|---|---|---|"]
-    for e, b in zip(culls[0::2], culls[1::2]):
-        lines.append(f"| {e['width']}x{e['height']} | {e['gaussians']} | {e['pairs']} | {b['pairs']} | "
-                     f"{e['fwd_ms']:.1f} / {b['fwd_ms']:.1f} | {e['fwdbwd_ms']:.1f} / {b['fwdbwd_ms']:.1f} | "
-                     f"{b['fwdbwd_ms'] / e['fwdbwd_ms']:.2f} |")
-    lines.append("")
-    return "\n".join(lines), rows + sched + culls
+    return {"archs": bench_raster(archs, [(640, 480), (320, 240)], [10000, 100000, 300000], repeat=3,
+                                  numpy_repeat=1),
+            # what `bench raster --forward rows pixels --backward rows tiles pixels --archs cpu` prints
+            "schedules": bench_raster(["cpu"], [(320, 240)], [100000], repeat=5, with_numpy=False,
+                                      forwards=("rows", "pixels"), backwards=("rows", "tiles", "pixels")),
+            # `bench raster --bin-cull ellipse box`
+            "culls": bench_raster(["cpu"], [(640, 480), (320, 240)], [100000, 300000], repeat=5, with_numpy=False,
+                                  bin_culls=("ellipse", "box"))}
+
+
+def raster_render(record: dict, opts) -> str:
+    archs = table(["arch", "schedules (fwd/bwd)", "image", "Gaussians", "pairs", "contrib/px", "fwd (ms)",
+                   "fwd+bwd (ms)", "numpy fwd (ms)", "numpy fwd+bwd (ms)", "x fwd", "x fwd+bwd"],
+                  [[r["arch"], f"{r['forward']}/{r['backward']}", f"{r['width']}x{r['height']}", r["gaussians"],
+                    r["pairs"], f"{r['mean_last']:.0f}", f"{r['fwd_ms']:.1f}", f"{r['fwdbwd_ms']:.1f}",
+                    f"{r['numpy_fwd_ms']:.0f}", f"{r['numpy_fwdbwd_ms']:.0f}", f"{r['speedup_fwd']:.1f}",
+                    f"{r['speedup_fwdbwd']:.1f}"] for r in record["archs"]])
+    schedules = table(["forward", "backward", "fwd (ms)", "fwd+bwd (ms)"],
+                      [[r["forward"], r["backward"], f"{r['fwd_ms']:.1f}", f"{r['fwdbwd_ms']:.1f}"]
+                       for r in record["schedules"]])
+    c = record["culls"]
+    culls = table(["image", "Gaussians", "pairs, ellipse", "pairs, box", "fwd ellipse / box (ms)",
+                   "fwd+bwd ellipse / box (ms)", "box / ellipse, fwd+bwd"],
+                  [[f"{e['width']}x{e['height']}", e["gaussians"], e["pairs"], b["pairs"],
+                    f"{e['fwd_ms']:.1f} / {b['fwd_ms']:.1f}", f"{e['fwdbwd_ms']:.1f} / {b['fwdbwd_ms']:.1f}",
+                    f"{b['fwdbwd_ms'] / e['fwdbwd_ms']:.2f}"] for e, b in zip(c[0::2], c[1::2])])
+    return prose("raster", archs=archs, schedules=schedules, culls=culls)
 
 
 MAPPING_SPEED = ["--set", "mapping.render_scale=0.5"]  # the issue's speed setting; the rest is the paper's
@@ -1564,7 +1549,7 @@ SECTIONS = {
     "speed": lambda a: speed_section(Path(a.work), a.dim, a.fresh),
     "reference": Section(reference_run, reference_render),
     "real": Section(real_run, real_render),
-    "raster": lambda a: raster_section(Path(a.work)),
+    "raster": Section(raster_run, raster_render),
     "mapping": lambda a: mapping_section(Path(a.work), a.dim, a.fresh),
     "gap": lambda a: gap_section(Path(a.work), a.dim, a.fresh),
     "keyframe": lambda a: keyframe_section(Path(a.work), a.dim, a.fresh),
