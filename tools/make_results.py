@@ -1428,14 +1428,13 @@ def pose_motion(poses: list, keyframe_every: int = 20) -> dict:
             "deg_per_keyframe_interval": float(np.mean(per_kf))}
 
 
-def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
+def gap_run(opts) -> dict:
     """Issue 4's frames between keyframes: the paper's keyframes-only insertion against ``mapping.insert.every``
     and ``mapping.gap_history`` (``GAP_SETTINGS``) on the room, Redwood and the 1000-frame apartment, in one run,
     with each stream's camera motion."""
+    work, dim, fresh = Path(opts.work), opts.dim, opts.fresh
     sources = room_and_redwood(work, dim, fresh) + [("apartment", ensure_apartment(work, dim, fresh)),
                                                     ("room1500", ensure_slow_room(work, dim, fresh))]
-    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)",
-                 room1500="room, its path in 1500 frames (synthetic, realistic priors, seed 0)")
     settings = {key: GAP_SETTINGS[:1] if key == "room1500" else GAP_SETTINGS for key, _ in sources}
     rows = {}
     for key, src in sources:
@@ -1446,33 +1445,16 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
                                                   f"mapping.gap_history={str(history).lower()}")
             if key.startswith("room"):
                 r["clean"] = clean_depth_check(src, run, r["quality"], ("surface",))
-    lines = ["## Frames between keyframes: insertion from the frames the paper skips (issue 4)", "",
-             "`onlinepg-ti run` as in the mapping section (render_scale 0.5, the paper's optimisation schedule), with "
-             "`--set mapping.insert.every=k`: between two keyframes every k-th frame also inserts Gaussians where the "
-             "map does not explain its depth (the keyframes' rule), is not optimised on, and keeps no view (not the "
-             "paper's schedule; 0 = keyframes only, the paper and the default). k = 4 reads frames 4, 8, 12 and 16 "
-             "of each 20, so the quality views half-way between keyframes (frame 10) stay frames the mapper never "
-             "read, the same views as the default's. *4 + history* adds `--set mapping.gap_history=true`: those "
-             "frames are kept as views, and each keyframe's 5 history views are drawn from the earlier keyframes "
-             "and these frames together (still 6 views per iteration). All runs of a scene in this one section, so their speeds "
-             "compare. Quality at the full 640x480 on 10 keyframes and 10 frames half-way between keyframes; depth "
-             "L1 = the depth the map outputs (`mapping.depth.eval=surface`), against the observed depth; *seen by "
-             "a keyframe* = share of valid-depth pixels whose surface point some keyframe observed (the mapping "
-             "section's bound), *seen by a frame read* = the same over every frame the mapper read, keyframes "
-             "and the frames between them that inserted (`read_seen`; the keyframes' figure where k = 0). "
-             "*renders* and *M pairs* = the renders of the whole run's iterations and the million tile-Gaussian "
-             "pairs they composited (from `timings.json`'s per-keyframe counts): the work, which a drift of this "
-             "VM's speed does not change; *ns per pair* = #2 optimise time / pairs, where such a drift shows. "
-             "*motion* = the stream's mean rotation per frame and per keyframe "
-             "interval (20 frames), and its camera travel per frame. *room, its path in 1500 frames* = the same "
-             "scene and camera path sampled five times as densely (`onlinepg-ti synth --scene room --frames 1500`): "
-             "its camera turns about as far per frame as Redwood's; the paper's setting only (75 keyframes).", "",
-             "| scene | motion: deg / frame, deg / 20 frames, cm / frame | insert.every | frames read between keyframes "
-             "| Gaussians | keyframes PSNR (dB) | keyframes depth L1 (cm) | non-keyframes PSNR (dB) | non-keyframes "
-             "depth L1 (cm) | non-keyframes coverage | non-keyframes seen by a keyframe | non-keyframes seen by a "
-             "frame read | FPS | #1 preprocess + insert (s) | #2 optimise (s) | renders | M pairs | ns per pair | "
-             "peak RSS (MB) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for key, _ in sources:
+    return rows
+
+
+def gap_render(rows: dict, opts) -> str:
+    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)",
+                 room1500="room, its path in 1500 frames (synthetic, realistic priors, seed 0)")
+    keys = [name.split("/")[0] for name in rows if name.endswith("/motion")]
+    settings = {key: [g for g in GAP_SETTINGS if f"{key}/{g[0]}" in rows] for key in keys}
+    cells = []
+    for key in keys:
         m = rows[f"{key}/motion"]
         motion = f"{m['deg_per_frame']:.2f}, {m['deg_per_keyframe_interval']:.1f}, {m['cm_per_frame']:.2f}"
         for k, every, history in settings[key]:
@@ -1481,30 +1463,35 @@ def gap_section(work: Path, dim: int, fresh: bool) -> tuple:
             kf, nk = q["keyframes"], q["non_keyframes"]
             renders = sum(p["renders"] for p in t["per_keyframe"])
             pairs = sum(p["renders"] * p["pairs_per_render"] for p in t["per_keyframe"])
-            lines.append(f"| {names[key]} | {motion} | {gap_setting(every, history, mark_default=True)} | "
-                         f"{t.get('gap_frames', 0)} | {t['gaussians']} | {kf['psnr']:.2f} | {kf['depth_l1_cm']:.2f} | "
-                         f"{nk['psnr']:.2f} | {nk['depth_l1_cm']:.2f} | {100 * nk['coverage']:.1f}% | "
-                         f"{100 * nk['kf_seen']:.1f}% | {100 * nk.get('read_seen', nk['kf_seen']):.1f}% | "
-                         f"{t['fps']:.2f} | {t['stages_s']['preprocess']:.1f} | {t['stages_s']['optimize']:.1f} | "
-                         f"{renders} | {pairs / 1e6:.0f} | {1e9 * t['stages_s']['optimize'] / max(pairs, 1):.0f} | "
-                         f"{t['peak_rss_mb']:.0f} |")
+            cells.append([names[key], motion, gap_setting(every, history, mark_default=True), t.get("gap_frames", 0),
+                          t["gaussians"], f"{kf['psnr']:.2f}", f"{kf['depth_l1_cm']:.2f}", f"{nk['psnr']:.2f}",
+                          f"{nk['depth_l1_cm']:.2f}", f"{100 * nk['coverage']:.1f}%", f"{100 * nk['kf_seen']:.1f}%",
+                          f"{100 * nk.get('read_seen', nk['kf_seen']):.1f}%", f"{t['fps']:.2f}",
+                          f"{t['stages_s']['preprocess']:.1f}", f"{t['stages_s']['optimize']:.1f}", renders,
+                          f"{pairs / 1e6:.0f}", f"{1e9 * t['stages_s']['optimize'] / max(pairs, 1):.0f}",
+                          f"{t['peak_rss_mb']:.0f}"])
+    runs = table(["scene", "motion: deg / frame, deg / 20 frames, cm / frame", "insert.every",
+                  "frames read between keyframes", "Gaussians", "keyframes PSNR (dB)", "keyframes depth L1 (cm)",
+                  "non-keyframes PSNR (dB)", "non-keyframes depth L1 (cm)", "non-keyframes coverage",
+                  "non-keyframes seen by a keyframe", "non-keyframes seen by a frame read", "FPS",
+                  "#1 preprocess + insert (s)", "#2 optimise (s)", "renders", "M pairs", "ns per pair",
+                  "peak RSS (MB)"], cells)
+    clean = ""
     if "room/0" in rows:
-        lines += ["", "The room's depth against the noise-free depth (ray cast again from the scene generator, "
-                  "`clean_depth_check`, as in the mapping section), on the same views and pixels; *near a depth "
-                  "edge* = within 2 px of a jump in the noise-free depth larger than max(5 cm, 3 %):", "",
-                  "| stream | views | insert.every | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth "
-                  "L1 vs observed (cm) | map depth L1 vs noise-free (cm) | vs noise-free near edges (cm) | vs "
-                  "noise-free elsewhere (cm) | elsewhere, signed (cm) |", "|---|---|---|---|---|---|---|---|---|"]
+        cells = []
         for view in ("keyframes", "non_keyframes"):
             for key, k, every, history in [(key, *g) for key in ("room", "room1500") for g in settings.get(key, ())]:
                 c = rows[f"{key}/{k}"]["clean"][view]
                 s_ = c["readings"]["surface"]
-                lines.append(f"| {'room, 1500 frames' if key == 'room1500' else 'room'} | {view.replace('_', '-')} | "
-                             f"{gap_setting(every, history)} | {c['noise_floor_cm']:.2f} | {s_['depth_l1_cm']:.2f} | "
-                             f"{s_['depth_l1_clean_cm']:.2f} | {s_['depth_l1_clean_edge_cm']:.2f} | "
-                             f"{s_['depth_l1_clean_off_edge_cm']:.2f} | {s_['signed_clean_off_edge_cm']:.2f} |")
-    lines.append("")
-    return "\n".join(lines), rows
+                cells.append(["room, 1500 frames" if key == "room1500" else "room", view.replace("_", "-"),
+                              gap_setting(every, history), f"{c['noise_floor_cm']:.2f}", f"{s_['depth_l1_cm']:.2f}",
+                              f"{s_['depth_l1_clean_cm']:.2f}", f"{s_['depth_l1_clean_edge_cm']:.2f}",
+                              f"{s_['depth_l1_clean_off_edge_cm']:.2f}", f"{s_['signed_clean_off_edge_cm']:.2f}"])
+        clean = prose("gap_clean", table=table(
+            ["stream", "views", "insert.every", "sensor noise floor: mean abs(observed - noise-free) (cm)",
+             "map depth L1 vs observed (cm)", "map depth L1 vs noise-free (cm)", "vs noise-free near edges (cm)",
+             "vs noise-free elsewhere (cm)", "elsewhere, signed (cm)"], cells))
+    return prose("gap", runs=runs, clean=clean)
 
 
 FUZZ_FAULTS = ("truncation", "random bytes", "wrong dtype", "wrong shape", "NaN/Inf", "empty file",
@@ -1551,7 +1538,7 @@ SECTIONS = {
     "real": Section(real_run, real_render),
     "raster": Section(raster_run, raster_render),
     "mapping": lambda a: mapping_section(Path(a.work), a.dim, a.fresh),
-    "gap": lambda a: gap_section(Path(a.work), a.dim, a.fresh),
+    "gap": Section(gap_run, gap_render),
     "keyframe": lambda a: keyframe_section(Path(a.work), a.dim, a.fresh),
     "stride": Section(stride_run, stride_render),
     "stretch": Section(stretch_run, stretch_render),
