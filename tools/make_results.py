@@ -576,51 +576,39 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-def keyframe_section(work: Path, dim: int, fresh: bool) -> tuple:
+KEYFRAME_PROBES, KEYFRAME_ROUNDS = 5, 5
+
+
+def keyframe_run(opts) -> list:
     """Issue 4's flat cost per keyframe, as a benchmark: ``onlinepg-ti bench keyframe`` on the apartment."""
-    apt = ensure_apartment(work, dim, fresh)
+    work = Path(opts.work)
+    apt = ensure_apartment(work, opts.dim, opts.fresh)
     out = work / "runs" / "bench_keyframe.json"
-    probes, rounds = 5, 5
-    cli("bench", "keyframe", "--scene", apt, *MAPPING_SPEED, "--probes", probes, "--repeat", rounds, "--json", out)
-    rows = json.loads(out.read_text())
+    cli("bench", "keyframe", "--scene", apt, *MAPPING_SPEED, "--probes", KEYFRAME_PROBES, "--repeat",
+        KEYFRAME_ROUNDS, "--json", out)
+    return json.loads(out.read_text())
+
+
+def keyframe_render(rows: list, opts) -> str:
     first, last = rows[0], rows[-1]
-    lines = ["## Cost per keyframe as the map grows (issue 4)", "",
-             f"`onlinepg-ti bench keyframe --scene <apartment, 1000 frames> --set mapping.render_scale=0.5 --probes "
-             f"{probes} --repeat {rounds}` (CPU arch): the mapper maps the stream once, keeping its state just "
-             f"before {probes} probe keyframes; then each probe's insertion and 20 iterations are replayed from "
-             f"that state, in {rounds} rounds in rotating order, so a "
-             "drift of this VM's speed hits all probes alike (medians over the rounds; min - max in brackets). "
-             "*full* = on the map as it stood; *cut* = the same keyframe on the map cut to the Gaussians touching "
-             "one of its 6 views, which optimises the same Gaussians the same way (*same loss*: the last loss is "
-             "bit-identical), so *full - cut* is what the rest of the map costs the keyframe. Replays of the same "
-             f"work vary by {replay_spread(rows)} in this run (max / min - 1 over the rounds of each probe and "
-             "variant), more than that difference; *map-wide steps* is therefore also timed "
-             "directly, by the mapper (`MapperStats.map_wide_s`: selecting the Gaussians that touch the views, "
-             "writing them back, pruning; on the full map / on the cut one). *stepped* = Gaussians its iterations "
-             "stepped after the first; *ns per pair* = cut time / (renders x pairs per render).", "",
-             "| keyframe | map Gaussians | touching | stepped | pairs per render | insert (s) | optimise, full (s) | "
-             "optimise, cut (s) | full - cut (s) | map-wide steps, full / cut (s) | ns per pair | full / first probe "
-             "| same loss |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     rng = lambda v: f"{min(v):.2f} - {max(v):.2f}"
-    for r in rows:
-        lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {r['touching']} | {r['optimised']} | "
-                     f"{r['pairs_per_render']:.0f} | {r['insert_s']:.3f} | {r['optimize_full_s']:.2f} "
-                     f"({rng(r['optimize_full_all_s'])}) | {r['optimize_cut_s']:.2f} ({rng(r['optimize_cut_all_s'])}) | "
-                     f"{r['map_overhead_s']:.2f} | {r['map_wide_full_s']:.3f} / {r['map_wide_cut_s']:.3f} | "
-                     f"{r['ns_per_pair']:.0f} | {r['full_vs_first']:.2f} | {'yes' if r['same_loss'] else 'no'} |")
+    cells = [[r["keyframe"], r["map_gaussians"], r["touching"], r["optimised"], f"{r['pairs_per_render']:.0f}",
+              f"{r['insert_s']:.3f}", f"{r['optimize_full_s']:.2f} ({rng(r['optimize_full_all_s'])})",
+              f"{r['optimize_cut_s']:.2f} ({rng(r['optimize_cut_all_s'])})", f"{r['map_overhead_s']:.2f}",
+              f"{r['map_wide_full_s']:.3f} / {r['map_wide_cut_s']:.3f}", f"{r['ns_per_pair']:.0f}",
+              f"{r['full_vs_first']:.2f}", "yes" if r["same_loss"] else "no"] for r in rows]
     grow = lambda k: last[k] / first[k]
-    wide = last["map_wide_full_s"] - last["map_wide_cut_s"]
-    lines += ["", f"From keyframe {first['keyframe']} to {last['keyframe']} the map grows x{grow('map_gaussians'):.2f}; "
-              f"the optimise time x{grow('optimize_full_s'):.2f} on the full map and x{grow('optimize_cut_s'):.2f} on "
-              f"the cut one, the pairs per render x{grow('pairs_per_render'):.2f}, the stepped Gaussians "
-              f"x{grow('optimised'):.2f}. At the last probe the map-wide steps take {last['map_wide_full_s']:.2f} s of "
-              f"{last['optimize_full_s']:.2f} ({100 * last['map_wide_full_s'] / last['optimize_full_s']:.0f} %); the "
-              f"Gaussians its views do not touch add {wide:.2f} s of that (timed directly), "
-              f"{last['map_overhead_s']:.2f} s end to end (full - cut), where replays of that same work spread over "
-              f"{max(last['optimize_full_all_s']) - min(last['optimize_full_all_s']):.2f} s.", ""]
-    lines += view_load_lines(rows)
-    return "\n".join(lines), rows
+    return prose("keyframe", probes=len(rows), rounds=len(first["optimize_full_all_s"]), spread=replay_spread(rows),
+                 table=table(["keyframe", "map Gaussians", "touching", "stepped", "pairs per render", "insert (s)",
+                              "optimise, full (s)", "optimise, cut (s)", "full - cut (s)",
+                              "map-wide steps, full / cut (s)", "ns per pair", "full / first probe", "same loss"],
+                             cells),
+                 first=first, last=last, g_map=grow("map_gaussians"), g_full=grow("optimize_full_s"),
+                 g_cut=grow("optimize_cut_s"), g_pairs=grow("pairs_per_render"), g_stepped=grow("optimised"),
+                 wide_pct=100 * last["map_wide_full_s"] / last["optimize_full_s"],
+                 wide=last["map_wide_full_s"] - last["map_wide_cut_s"],
+                 last_spread=max(last["optimize_full_all_s"]) - min(last["optimize_full_all_s"]),
+                 views=view_load_text(rows))
 
 
 def replay_spread(rows: list) -> str:
@@ -629,73 +617,51 @@ def replay_spread(rows: list) -> str:
     return f"{min(spread):.0f}-{max(spread):.0f} %"
 
 
-def view_load_lines(rows: list) -> list:
-    """The keyframe section's table of each probe view's load after it and after each later probe
-    (``bench.keyframe.view_load``), and what grew."""
+def view_load_text(rows: list) -> str:
+    """The keyframe section's tables of what a probe's views composite at its first render against the draw's
+    expectation, and of each probe view's load after it and after each later probe
+    (``bench.keyframe.view_load``), and what grew; "" where the record has no view loads."""
     loads = [(r["keyframe"], v) for r in rows for v in r.get("view_loads", [])]
     if not loads:
-        return []
-    lines = []
+        return ""
+    text = ""
+    mean = lambda v: sum(v) / len(v)
     if all(r.get("views_first_pairs") and r.get("pool_first_pairs") for r in rows):
-        lines += ["What a probe keyframe's 6 views composite in their first render, before its iterations (the "
-                  "keyframe's own view, then its 5 history views, drawn from the whole past: the paper's rule), "
-                  "against the mean over all its renders (the occlusion cull shortens the renders after the "
-                  "first). *pool* = every view the draw could have picked (each earlier keyframe's), rendered the "
-                  "same way on the same map; *expected* = the 6 views' mean load in expectation over the draw, "
-                  "(own + 5 x the pool's mean) / 6 (`expected_pairs_per_view`), beside the *drawn* views' mean:", "",
-                  "| keyframe | map Gaussians | own view, first render (pairs) | history views, first render (pairs: "
-                  "mean; min - max) | pool (views; pairs: mean; min - max) | per view: drawn / expected (pairs) | "
-                  "all renders (pairs per render) | optimise, full (s) |",
-                  "|---|---|---|---|---|---|---|---|"]
-        mean = lambda v: sum(v) / len(v)
         spread = lambda v: f"{mean(v):.0f}; {min(v)} - {max(v)}" if v else "-"
+        cells = []
         for r in rows:
             own, hist, pool = r["views_first_pairs"][0], r["views_first_pairs"][1:], r.get("pool_first_pairs", [])
-            lines.append(f"| {r['keyframe']} | {r['map_gaussians']} | {own} | {spread(hist)} | "
-                         f"{len(pool)}; {spread(pool)} | {r['drawn_pairs_per_view']:.0f} / "
-                         f"{r['expected_pairs_per_view']:.0f} | {r['pairs_per_render']:.0f} | "
-                         f"{r['optimize_full_s']:.2f} |")
+            cells.append([r["keyframe"], r["map_gaussians"], own, spread(hist), f"{len(pool)}; {spread(pool)}",
+                          f"{r['drawn_pairs_per_view']:.0f} / {r['expected_pairs_per_view']:.0f}",
+                          f"{r['pairs_per_render']:.0f}", f"{r['optimize_full_s']:.2f}"])
         a, b = rows[0], rows[-1]
-        lines += ["", f"From keyframe {a['keyframe']} to {b['keyframe']}, the load the draw gives in expectation "
-                  f"grows x{b['expected_pairs_per_view'] / a['expected_pairs_per_view']:.2f} and the pool's mean "
-                  f"x{mean(b['pool_first_pairs']) / mean(a['pool_first_pairs']):.2f}, while the views "
-                  f"actually drawn grow x{b['drawn_pairs_per_view'] / a['drawn_pairs_per_view']:.2f} (their loads "
-                  f"range over x{min(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} - "
-                  f"x{max(r['drawn_pairs_per_view'] / r['expected_pairs_per_view'] for r in rows):.2f} of the "
-                  "expectation).", ""]
-    lines += ["What a fixed view composites as the map grows (`bench.keyframe.view_load`): each probe keyframe's "
-             "own view, rendered as its first iteration renders it (the Gaussians touching it, after "
-             "`mapping.cull.depth`) right after it "
-             "and after each later probe keyframe was optimised, in the same mapping pass. The view's images do "
-             "not change: its load grows by what later keyframes insert within its view and by how their "
-             "iterations reshape what is there. *hidden* = kept "
-             "Gaussians lying behind the observed depth at their centre's pixel by more than max(10 cm, 5 %) "
-             "(`behind_centre_depth`; the depth cull tests the farthest depth of a box around the whole "
-             "footprint, so it keeps those beside a depth edge; neither claims anything for a Gaussian whose centre "
-             "falls outside the image); "
-             "*reached* = of those, the ones some pixel's compositing still reached through a surface that is "
-             "not opaque yet, which the occlusion cull therefore keeps in the view's other 19 renders; *hidden "
-             "pairs* = the pairs the view composites less without them; *centre off the image* = kept Gaussians "
-             "whose centre projects outside the image while their footprint reaches into it, for which neither "
-             "test makes a claim, and the pairs they add.", "",
-             "| view (keyframe) | after keyframe | map Gaussians | touching, kept after the depth cull | pairs | hidden | "
-             "reached | hidden pairs | centre off the image (Gaussians; pairs) |", "|---|---|---|---|---|---|---|---|---|"]
+        ratio = [r["drawn_pairs_per_view"] / r["expected_pairs_per_view"] for r in rows]
+        text += prose("keyframe_draw", a=a, b=b, table=table(
+            ["keyframe", "map Gaussians", "own view, first render (pairs)",
+             "history views, first render (pairs: mean; min - max)", "pool (views; pairs: mean; min - max)",
+             "per view: drawn / expected (pairs)", "all renders (pairs per render)", "optimise, full (s)"], cells),
+            x_expected=b["expected_pairs_per_view"] / a["expected_pairs_per_view"],
+            x_pool=mean(b["pool_first_pairs"]) / mean(a["pool_first_pairs"]),
+            x_drawn=b["drawn_pairs_per_view"] / a["drawn_pairs_per_view"], x_min=min(ratio), x_max=max(ratio))
     pct = lambda a, b: f"{100 * a / max(b, 1):.0f} %"
+    cells = []
     for kf, v in loads:
         off = f"{v['off_image']}; {v['off_image_pairs']} ({pct(v['off_image_pairs'], v['pairs'])})" if "off_image" in v else "-"
-        lines.append(f"| {kf} | {v['after']} | {v['map']} | {v['kept']} | {v['pairs']} | {v['hidden']} | "
-                     f"{v['hidden_walked']} | {v['hidden_pairs']} ({pct(v['hidden_pairs'], v['pairs'])}) | {off} |")
-    grown = [(kf, r["view_loads"][0], r["view_loads"][-1]) for r in rows for kf in [r["keyframe"]]
-             if len(r.get("view_loads", [])) > 1]
+        cells.append([kf, v["after"], v["map"], v["kept"], v["pairs"], v["hidden"], v["hidden_walked"],
+                      f"{v['hidden_pairs']} ({pct(v['hidden_pairs'], v['pairs'])})", off])
+    text += prose("keyframe_views", table=table(
+        ["view (keyframe)", "after keyframe", "map Gaussians", "touching, kept after the depth cull", "pairs",
+         "hidden", "reached", "hidden pairs", "centre off the image (Gaussians; pairs)"], cells))
+    grown = [(r["keyframe"], r["view_loads"][0], r["view_loads"][-1]) for r in rows if len(r.get("view_loads", [])) > 1]
     if grown:
-        parts = [f"view {kf}: x{b['pairs'] / max(a['pairs'], 1):.2f} (hidden {100 * a['hidden_pairs'] / max(a['pairs'], 1):.0f} "
-                 f"-> {100 * b['hidden_pairs'] / max(b['pairs'], 1):.0f} % of its pairs; without the hidden ones "
-                 f"x{(b['pairs'] - b['hidden_pairs']) / max(a['pairs'] - a['hidden_pairs'], 1):.2f}"
-                 + (f"; centre off the image {pct(a['off_image_pairs'], a['pairs'])} -> {pct(b['off_image_pairs'], b['pairs'])}"
-                    if "off_image" in a else "") + ")" for kf, a, b in grown]
-        lines += ["", f"From right after each view's keyframe to after keyframe {grown[0][2]['after']}, its pairs grow "
-                  + "; ".join(parts) + ".", ""]
-    return lines
+        parts = [prose("keyframe_grown_view", kf=kf, x=b["pairs"] / max(a["pairs"], 1),
+                       h0=100 * a["hidden_pairs"] / max(a["pairs"], 1), h1=100 * b["hidden_pairs"] / max(b["pairs"], 1),
+                       x_shown=(b["pairs"] - b["hidden_pairs"]) / max(a["pairs"] - a["hidden_pairs"], 1),
+                       off=prose("keyframe_grown_off", o0=pct(a["off_image_pairs"], a["pairs"]),
+                                 o1=pct(b["off_image_pairs"], b["pairs"])) if "off_image" in a else "")
+                 for kf, a, b in grown]
+        text += prose("keyframe_grown", after=grown[0][2]["after"], parts="; ".join(parts))
+    return text
 
 
 STRIDES = (4, 3, 2)  # mapping.insert.stride: the default, then denser
@@ -1539,7 +1505,7 @@ SECTIONS = {
     "raster": Section(raster_run, raster_render),
     "mapping": lambda a: mapping_section(Path(a.work), a.dim, a.fresh),
     "gap": Section(gap_run, gap_render),
-    "keyframe": lambda a: keyframe_section(Path(a.work), a.dim, a.fresh),
+    "keyframe": Section(keyframe_run, keyframe_render),
     "stride": Section(stride_run, stride_render),
     "stretch": Section(stretch_run, stretch_render),
     "freespace": Section(freespace_run, freespace_render),
