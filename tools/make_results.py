@@ -739,78 +739,60 @@ MEMORY_TARGETS_MB = {"room": 2048, "apartment": 3072}  # issue 31: peak RSS on t
 CLUSTER_FUSE_SHARE_BAR = 15.0  # issue 29: clustering + fusion under this % of a default run's wall time
 
 
-def speed_section(work: Path, dim: int, fresh: bool) -> tuple:
+def speed_run(opts) -> dict:
     """Issue 31: the default run of the room against the previous default (`bench run`, sides in turn), and the
     default run of the 1000-frame apartment once, for its memory; issue 29's bar on the share of clustering +
     fusion, on the room and on the hard preset's scene."""
-    room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    apt = ensure_apartment(work, dim, fresh)
-    hard = ensure_camera_scene(work, *PANOPTIC_PRESETS["hard"][:2], PANOPTIC_HELD_OUT[0], dim,
-                               PANOPTIC_PRESETS["hard"][2], fresh)
-    from onlinepg_ti.bench.run import bench_run, format_bench_run
+    from onlinepg_ti.bench.run import bench_run
 
-    sides = bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT], rounds=SPEED_ROUNDS)
-    apt_side = bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1, evaluate=False)["defaults"]
-    hard_side = bench_run(str(hard), str(work / "runs" / "speed_hard"), rounds=SPEED_ROUNDS)["defaults"]
-    d, prev = sides["defaults"], sides[" ".join(PREVIOUS_DEFAULT)]
-    rows = {"room": sides, "apartment": apt_side, "hard": hard_side}
-    lines = ["## Speed and memory of the default run (issue 31)", "",
-             f"`onlinepg-ti bench run --scene <room, 300 frames> --against {' '.join(PREVIOUS_DEFAULT)} --repeat "
-             f"{SPEED_ROUNDS}`: the default `onlinepg-ti run` (the paper's schedule, 20 iterations x 6 views per "
-             "keyframe; CPU arch, whose `mapping.render_scale: auto` is 0.5) and the previous default (the full "
-             "640x480) in turn, each in a fresh process, so a drift of this VM hits both sides alike. FPS = frames "
-             "/ wall time of the run (the quality renders and the evaluation are outside it); stages are medians "
-             "over the rounds; *ns per pair* = optimise time / the tile-Gaussian pairs its renders composited; "
-             "quality on 10 keyframes and 10 frames half-way between them, at the full resolution; the metrics "
-             "are the room's GT.", "", format_bench_run(sides), ""]
-    speedup = d["fps_median"] / prev["fps_median"]
+    work = Path(opts.work)
+    room, _ = ensure_scene(work, "room", "realistic", 0, opts.dim, opts.fresh)
+    apt = ensure_apartment(work, opts.dim, opts.fresh)
+    hard = ensure_camera_scene(work, *PANOPTIC_PRESETS["hard"][:2], PANOPTIC_HELD_OUT[0], opts.dim,
+                               PANOPTIC_PRESETS["hard"][2], opts.fresh)
+    return {"room": bench_run(str(room), str(work / "runs" / "speed_room"), against=[PREVIOUS_DEFAULT],
+                              rounds=SPEED_ROUNDS),
+            "apartment": bench_run(str(apt), str(work / "runs" / "speed_apartment"), rounds=1,
+                                   evaluate=False)["defaults"],
+            "hard": bench_run(str(hard), str(work / "runs" / "speed_hard"), rounds=SPEED_ROUNDS)["defaults"]}
+
+
+def speed_render(rows: dict, opts) -> str:
+    from onlinepg_ti.bench.run import format_bench_run
+
+    sides = rows["room"]
+    against = next(k for k in sides if k != "defaults")
+    d, prev, apt, hard = sides["defaults"], sides[against], rows["apartment"], rows["hard"]
     reach = sum(f >= FPS_TARGET for f in d["fps"])
-    short = (f" (not reached: the optimise stage takes {d['stages_s_median']['optimize']:.0f} s of "
-             f"{d['wall_s_median']:.0f}, most of it in the compositing kernels)" if reach < d["rounds"] else "")
-    same = d["metrics"] == prev["metrics"]
-    lines.append(f"The default runs at {d['fps_median']:.2f} FPS median ({d['fps_min']:.2f} - {d['fps_max']:.2f}), "
-                 f"x{speedup:.2f} the previous default's {prev['fps_median']:.2f}; >= {FPS_TARGET:g} FPS in "
-                 f"{reach} of {d['rounds']} runs{short}. Half the resolution costs "
-                 f"{prev['quality']['keyframes']['psnr'] - d['quality']['keyframes']['psnr']:.2f} dB keyframe PSNR "
-                 f"and {prev['quality']['non_keyframes']['psnr'] - d['quality']['non_keyframes']['psnr']:.2f} dB "
-                 "between keyframes against the full one; the panoptic metrics "
-                 + ("are identical (the grids are fused from the depth and the priors, not from the Gaussians)."
-                    if same else "differ as the table shows."))
-    lines.append("")
 
     def mem_row(name, s, target):
         m = s["memory_mb"]
-        return (f"| {name} | {s['frames']} | {s['keyframes']} | {s['fps_median']:.2f} | {s['peak_rss_mb_max']:.0f} "
-                f"| {target} | {m.get('global_map', 0):.0f} | {m.get('gaussians', 0):.0f} | "
-                f"{m.get('keyframe_views', 0):.0f} | {m.get('window_observations', 0):.0f} | "
-                f"{m.get('window_local_grid', 0):.0f} |")
-
-    lines += ["Peak memory of the default run and what holds it (`timings.json`'s `memory_mb`: MB of the arrays "
-              "at the end of the run; the window's observations and local grids at the largest window; the rest "
-              "of the peak is Taichi, Python and the transients of the outputs), D = 512 features:", "",
-              "| scene | frames | keyframes | FPS | peak RSS (MB) | target (MB) | global map | Gaussians | "
-              "keyframe views | window observations | window local grids |", "|---|---|---|---|---|---|---|---|---|---|---|",
-              mem_row("room (max over the rounds)", d, MEMORY_TARGETS_MB["room"]),
-              mem_row("apartment (one run)", apt_side, MEMORY_TARGETS_MB["apartment"]), ""]
+        return [name, s["frames"], s["keyframes"], f"{s['fps_median']:.2f}", f"{s['peak_rss_mb_max']:.0f}", target] + [
+            f"{m.get(k, 0):.0f}" for k in ("global_map", "gaussians", "keyframe_views", "window_observations",
+                                            "window_local_grid")]
 
     def stage_row(name, s):
         st, w = s["stages_s_median"], s.get("per_window_s_median", {})
         share = 100 * (st["cluster"] + st["fuse"]) / s["wall_s_median"]
-        return (f"| {name} | {s['rounds']} | {s['wall_s_median']:.1f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | "
-                f"{st['cluster']:.1f} | {st['fuse']:.1f} | {share:.1f} % | "
-                + " | ".join(f"{w[k]:.2f}" if k in w else "-" for k in
-                             ("cluster_s_per_window", "local_grid_s_per_window", "fuse_s_per_window")) + " |")
+        return ([name, s["rounds"], f"{s['wall_s_median']:.1f}"] + [f"{st[k]:.1f}" for k in
+                                                                   ("preprocess", "optimize", "cluster", "fuse")]
+                + [f"{share:.1f} %"] + [f"{w[k]:.2f}" if k in w else "-" for k in
+                                        ("cluster_s_per_window", "local_grid_s_per_window", "fuse_s_per_window")])
 
-    lines += [f"Where a default run's time goes (medians over the rounds; bar: clustering + fusion under "
-              f"{CLUSTER_FUSE_SHARE_BAR:g} % of the wall time, issue 29). *cluster* = stage #3 (the window "
-              "clustering and its local grids, eq. 8-9), *fuse* = stage #4 (matching and the eq. 12-15 update per "
-              "window) and the output layer at the end of the run, with the writing of the grids; the hard "
-              f"preset's scene is docs/benchmark.md's `cluttered` at seed {PANOPTIC_HELD_OUT[0]}:", "",
-              "| scene | rounds | wall (s) | preprocess (s) | optimise (s) | cluster (s) | fuse (s) | cluster + fuse "
-              "share | clustering per window (s) | local grids per window (s) | fuse per window (s) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|",
-              stage_row("room (realistic)", d), stage_row("cluttered (hard)", hard_side), ""]
-    return "\n".join(lines), rows
+    return prose(
+        "speed", against=against, d=d, prev=prev, bench=format_bench_run(sides), speedup=d["fps_median"] / prev["fps_median"],
+        target=FPS_TARGET, reach=reach, short=prose("speed_short", d=d) if reach < d["rounds"] else "",
+        dpsnr_kf=prev["quality"]["keyframes"]["psnr"] - d["quality"]["keyframes"]["psnr"],
+        dpsnr_nk=prev["quality"]["non_keyframes"]["psnr"] - d["quality"]["non_keyframes"]["psnr"],
+        metrics=prose("speed_same" if d["metrics"] == prev["metrics"] else "speed_differ"),
+        memory=table(["scene", "frames", "keyframes", "FPS", "peak RSS (MB)", "target (MB)", "global map", "Gaussians",
+                      "keyframe views", "window observations", "window local grids"],
+                     [mem_row("room (max over the rounds)", d, MEMORY_TARGETS_MB["room"]),
+                      mem_row("apartment (one run)", apt, MEMORY_TARGETS_MB["apartment"])]),
+        bar=CLUSTER_FUSE_SHARE_BAR, hard_seed=PANOPTIC_HELD_OUT[0],
+        stages=table(["scene", "rounds", "wall (s)", "preprocess (s)", "optimise (s)", "cluster (s)", "fuse (s)",
+                      "cluster + fuse share", "clustering per window (s)", "local grids per window (s)",
+                      "fuse per window (s)"], [stage_row("room (realistic)", d), stage_row("cluttered (hard)", hard)]))
 
 
 ARCHS = ("cpu", "vulkan", "cuda")
@@ -1499,7 +1481,7 @@ def fuzz_render(record: dict, opts) -> str:
 # Every section in the order RESULTS.md shows them: name -> the function that runs its experiments and returns
 # (markdown, rows), called with the command line's options. A new section is one entry here.
 SECTIONS = {
-    "speed": lambda a: speed_section(Path(a.work), a.dim, a.fresh),
+    "speed": Section(speed_run, speed_render),
     "reference": Section(reference_run, reference_render),
     "real": Section(real_run, real_render),
     "raster": Section(raster_run, raster_render),
