@@ -1060,19 +1060,21 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
     return "\n".join(lines), rows
 
 
-def ecosystem_section(work: Path, dim: int, fresh: bool) -> tuple:
+ECOSYSTEM_FRAME = 150  # the frame of the README's panoptic render
+
+
+def ecosystem_run(opts) -> list:
     """Issue 30: `onlinepg-ti export --mesh --boxes` on the mapping section's saved room run, timed, and the
     mesh against the scene's GT points (accuracy: vertex -> nearest GT point; completeness: share of the GT
     points with a vertex within 3 cm); a panoptic render for the README; the cost of `--viewer` (runs with
     and without it in turn); `batch` against the same scenes run one after another."""
-    import statistics
-
     import numpy as np
     import open3d as o3d
     from scipy.spatial import cKDTree
 
     from onlinepg_ti.io.groundtruth import read_ground_truth
 
+    work, dim, fresh = Path(opts.work), opts.dim, opts.fresh
     run = work / "runs" / "mapping_room"
     if not (run / "map.ply").exists():
         raise SystemExit(f"{run} has no map.ply: run `--sections mapping` first")
@@ -1100,7 +1102,7 @@ def ecosystem_section(work: Path, dim: int, fresh: bool) -> tuple:
 
     import cv2
 
-    frame, rdir = 150, work / "export" / "renders"
+    frame, rdir = ECOSYSTEM_FRAME, work / "export" / "renders"
     shutil.rmtree(rdir, ignore_errors=True)
     cli("render", run, "--frame", frame, "--panoptic", "--out", rdir)
     stem = next(rdir.glob("*_semantic.png")).name[:-len("_semantic.png")]
@@ -1109,39 +1111,26 @@ def ecosystem_section(work: Path, dim: int, fresh: bool) -> tuple:
     img.parent.mkdir(parents=True, exist_ok=True)
     small = [cv2.resize(m, (m.shape[1] // 2, m.shape[0] // 2), interpolation=cv2.INTER_AREA) for m in imgs]
     cv2.imwrite(str(img), cv2.hconcat(small))
-    a = rows[0]
     boxes = json.loads((work / "export" / "boxes.json").read_text())["instances"]
-    lines = ["## Mesh export, panoptic renders, the viewer's cost and batch throughput (issue 30)", "",
-             "`onlinepg-ti export runs/results/runs/mapping_room --mesh --boxes` (the realistic room, seed 0, mapped by "
-             "the whole system in the mapping section): Open3D's TSDF fusion (1.5 cm voxels) of the Gaussian map's "
-             "renders at its 15 keyframes, cropped to the voxel grid.", "",
-             "| colour | file | seconds (with --boxes) | size (MB) |", "|---|---|---|---|"]
-    lines += [f"| {r['color']} | {r['file']} | {r['seconds']:.1f} | {r['bytes'] / 1e6:.1f} |" for r in rows]
-    lines += ["", f"The mesh has {a['vertices']:,} vertices. Against the scene's {len(gt.points):,} GT points: vertex "
-              f"to nearest GT point median {a['accuracy_median_cm']:.1f} cm, 90th percentile {a['accuracy_p90_cm']:.1f} "
-              f"cm; {100 * a['completeness_3cm']:.1f} % of the GT points have a vertex within 3 cm. `--boxes` wrote "
-              f"{len(boxes)} instance boxes.", "",
-              f"`onlinepg-ti render runs/results/runs/mapping_room --frame {frame} --panoptic`: RGB, semantic (class "
-              "colours, legend) and instance images of the Gaussian map, through the rasterizer's feature path:", "",
-              "![panoptic render](images/panoptic_render.png)", ""]
     view = _viewer_cost(work, dim, fresh)
-    lines += [f"`onlinepg-ti run` of the realistic room (seed 0, 300 frames, `--set mapping.render_scale=0.5`) with and "
-              f"without `--viewer rerun:FILE.rrd`, in turn ({len(view['with'])} each): wall "
-              f"{statistics.median(view['without']):.1f} s without, {statistics.median(view['with']):.1f} s with "
-              f"(median), ratio {view['ratio']:.3f} (median of the pairs' ratios); the run's own count of its "
-              f"logging: {view['viewer_s']:.1f} s; recording {view['rrd_mb']:.0f} MB.", ""]
     shot = _viewer_screenshot(work / "runs" / "viewer_cost.rrd", ROOT / "docs" / "images" / "rerun_view.png")
-    if shot:
-        lines += ["The recording opened in the Rerun viewer (`rerun FILE.rrd --screenshot-to PNG` under Xvfb, Mesa's "
-                  "software Vulkan), the run's default layout:", "", "![Rerun view](images/rerun_view.png)", ""]
-    b = _batch_throughput(work, dim, fresh)
-    lines += [f"`onlinepg-ti batch` of {b['scenes']} scenes (the `small` scene, {b['frames']} frames, seeds "
-              f"{', '.join(map(str, b['seeds']))}, mapping on) on a local Ray with `--cpus-per-scene 1`: "
-              f"{b['batch_s']:.0f} s, {60 * b['scenes'] / b['batch_s']:.2f} scenes per minute (Ray's start "
-              f"included), against {b['sequential_s']:.0f} s, {60 * b['scenes'] / b['sequential_s']:.2f} scenes per "
-              f"minute for `onlinepg-ti run` one after another; {b['cores']} cores.", ""]
-    rows.append({"viewer": view, "batch": b})
-    return "\n".join(lines), rows
+    rows.append({"viewer": view, "batch": _batch_throughput(work, dim, fresh), "gt_points": len(gt.points),
+                 "boxes": len(boxes), "frame": frame, "screenshot": bool(shot)})
+    return rows
+
+
+def ecosystem_render(rows: list, opts) -> str:
+    import statistics
+
+    extra = rows[-1]
+    view, b = extra["viewer"], extra["batch"]
+    exports = table(["colour", "file", "seconds (with --boxes)", "size (MB)"],
+                    [[r["color"], r["file"], f"{r['seconds']:.1f}", f"{r['bytes'] / 1e6:.1f}"] for r in rows[:-1]])
+    return prose("ecosystem", exports=exports, a=rows[0], extra=extra, completeness=100 * rows[0]["completeness_3cm"],
+                 view=view, view_n=len(view["with"]), without=statistics.median(view["without"]),
+                 with_=statistics.median(view["with"]), shot=prose("ecosystem_shot") if extra["screenshot"] else "",
+                 b=b, seeds=", ".join(map(str, b["seeds"])), batch_rate=60 * b["scenes"] / b["batch_s"],
+                 sequential_rate=60 * b["scenes"] / b["sequential_s"])
 
 
 def _viewer_cost(work: Path, dim: int, fresh: bool, pairs: int = 2) -> dict:
@@ -1497,7 +1486,7 @@ SECTIONS = {
     "panoptic": lambda a: panoptic_section(Path(a.work), a.dim, a.fresh),
     "fusion": Section(fusion_run, fusion_render),
     "query": Section(query_run, query_render),
-    "ecosystem": lambda a: ecosystem_section(Path(a.work), a.dim, a.fresh),
+    "ecosystem": Section(ecosystem_run, ecosystem_render),
     "fuzz": Section(fuzz_run, fuzz_render),
 }
 
