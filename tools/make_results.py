@@ -966,12 +966,11 @@ def _parallel(jobs, fn):
         return list(pool.map(lambda j: fn(*j), jobs))
 
 
-def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
+def panoptic_run(opts) -> list:
     """Issue 29: the default instance layer against the paper-exact mode, the reference fusion and the paper's
     ablations, on the realistic and hard presets, dev and held-out seeds; per-instance diagnostics; clean
     priors (the stage shares of a default run with mapping are the speed section's)."""
-    import statistics
-
+    work, dim, fresh = Path(opts.work), opts.dim, opts.fresh
     seeds = PANOPTIC_DEV_SEEDS + PANOPTIC_HELD_OUT
     scenes = {(p, sd): (p, *PANOPTIC_PRESETS[p], sd) for p in PANOPTIC_PRESETS for sd in seeds}
     clean = [("clean", "room", "clean", "scannet", sd) for sd in PANOPTIC_HELD_OUT[:2]]
@@ -991,7 +990,11 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
         run = work / "runs" / f"panoptic_{name}_{scene.name}"
         return dict(variant=name, preset=preset, seed=sd, **_panoptic_run(scene, run, opts, mapping))
 
-    rows = _parallel(jobs, one)
+    return _parallel(jobs, one)
+
+
+def panoptic_render(rows: list, opts) -> str:
+    import statistics
 
     def pick(variant, preset, seed_set):
         return [r for r in rows if r["variant"] == variant and r["preset"] == preset and r["seed"] in seed_set]
@@ -1002,62 +1005,35 @@ def panoptic_section(work: Path, dim: int, fresh: bool) -> tuple:
             return "-"
         return f"{statistics.mean(v):.1f} ± {statistics.pstdev(v):.1f}" if len(v) > 1 else f"{v[0]:.1f}"
 
-    presets = list(PANOPTIC_PRESETS)
-    lines = ["## Panoptic mapping: the instance layer, the paper-exact mode, the baseline and the ablations (issue 29)", "",
-             "`onlinepg-ti run` with `mapping.enabled=false` (the grids do not use the Gaussians) on two presets "
-             "(docs/benchmark.md): *realistic* (the `room` scene, ScanNet camera) and *hard* (the `cluttered` scene: "
-             "rows of touching objects, objects on objects; Replica's camera; CropFormer/LSeg-like noise), 300 "
-             f"frames, 15 keyframes, D = {dim}. Metrics in percent on the GT points (docs/data.md, Evaluation), mean ± spread "
-             "(population std) over the held-out seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT)) +
-             "; *dev* = mean over seeds " + ", ".join(map(str, PANOPTIC_DEV_SEEDS)) +
-             ", on which the instance layer was developed. Ablations are the defaults with one option changed.", "",
-             "| variant | " + " | ".join(f"{p} mIoU | {p} PRQ(T) | {p} PRQ(S) | {p} dev PRQ(T)" for p in presets) + " |",
-             "|---|" + "---|---|---|---|" * len(presets)]
-    for name, desc, _, _ in PANOPTIC_VARIANTS:
-        cells = []
-        for p in presets:
-            cells += [ms(name, p, "mIoU"), ms(name, p, "PRQ_T"), ms(name, p, "PRQ_S"),
-                      ms(name, p, "PRQ_T", PANOPTIC_DEV_SEEDS)]
-        lines.append(f"| {desc} | " + " | ".join(cells) + " |")
-
     def diag(variant, preset):
         rs = pick(variant, preset, PANOPTIC_HELD_OUT)
         tot = {k: sum(r["instances"][k] for r in rs) for k in DIAG_KEYS if k != "labelled_share"}
         lab = statistics.mean(r["instances"]["labelled_share"] for r in rs)
-        return (f"{100 * lab:.0f} % | {tot['split']} | {tot['merged']} ({tot['merges']}) | {tot['unlabelled']} | "
-                f"{tot['matched']} / {tot['gt_instances']}")
+        return [f"{100 * lab:.0f} %", tot["split"], f"{tot['merged']} ({tot['merges']})", tot["unlabelled"],
+                f"{tot['matched']} / {tot['gt_instances']}"]
 
-    lines += ["", "Per-instance diagnostics (`onlinepg-ti eval --instances`), summed over the held-out seeds: GT object "
-              "points (with a voxel within 5 cm) that carry an instance; GT objects split (two or more predicted "
-              "instances holding >= 10 % each); GT objects merged (a predicted instance holds >= 10 % of two or more "
-              "of them; in brackets, such predicted instances); GT objects no instance holds 10 % of; GT objects "
-              "PRQ matched (IoU > 0.25, class and instance).", "",
-              "| variant | preset | labelled | split | merged (merging instances) | unlabelled | matched |",
-              "|---|---|---|---|---|---|---|"]
-    for name in ("default", "paper", "reference", "no_consensus", "no_split", "no_new_floor"):
-        for p in presets:
-            if pick(name, p, PANOPTIC_HELD_OUT):
-                lines.append(f"| {name} | {p} | {diag(name, p)} |")
     def qpr(variant, preset):
         rs = [r["queries"] for r in pick(variant, preset, PANOPTIC_HELD_OUT) if (r.get("queries") or {}).get("recall")
               is not None]
-        if not rs:
-            return "- | -"
-        return " | ".join(f"{statistics.mean(q[k] for q in rs):.0f}" for k in ("precision", "recall"))
+        return [f"{statistics.mean(q[k] for q in rs):.0f}" if rs else "-" for k in ("precision", "recall")]
 
-    lines += ["", "Class queries (eval/queries.py): every GT thing class asked by name as `onlinepg-ti query RUN "
-              "\"<class>\" --top 5` answers it; precision = share of the GT points under the highlighted instances "
-              "that are of the class, recall = share of the class's GT objects they hold at least half of; mean over "
-              "classes and held-out seeds, percent.", "",
-              "| variant | " + " | ".join(f"{p} precision | {p} recall" for p in presets) + " |",
-              "|---|" + "---|---|" * len(presets)]
-    for name in ("default", "paper", "reference"):
-        lines.append(f"| {name} | " + " | ".join(qpr(name, p) for p in presets) + " |")
+    presets = list(PANOPTIC_PRESETS)
+    metrics = table(["variant"] + [f"{p} {m}" for p in presets for m in ("mIoU", "PRQ(T)", "PRQ(S)", "dev PRQ(T)")],
+                    [[desc] + [c for p in presets for c in (ms(name, p, "mIoU"), ms(name, p, "PRQ_T"),
+                                                             ms(name, p, "PRQ_S"), ms(name, p, "PRQ_T", PANOPTIC_DEV_SEEDS))]
+                     for name, desc, _, _ in PANOPTIC_VARIANTS])
+    diags = table(["variant", "preset", "labelled", "split", "merged (merging instances)", "unlabelled", "matched"],
+                  [[name, p] + diag(name, p) for name in ("default", "paper", "reference", "no_consensus", "no_split",
+                                                          "no_new_floor")
+                   for p in presets if pick(name, p, PANOPTIC_HELD_OUT)])
+    queries = table(["variant"] + [f"{p} {m}" for p in presets for m in ("precision", "recall")],
+                    [[name] + [c for p in presets for c in qpr(name, p)] for name in ("default", "paper", "reference")])
     cl = lambda v, k: ms(v, "clean", k, PANOPTIC_HELD_OUT)
-    lines += ["", "Clean priors (the oracle: the `room` scene, seeds " + ", ".join(map(str, PANOPTIC_HELD_OUT[:2])) +
-              "; targets mIoU >= 95, PRQ(T) >= 90, PRQ(S) >= 90): "
-              + "; ".join(f"{v} {cl(v, 'mIoU')} / {cl(v, 'PRQ_T')} / {cl(v, 'PRQ_S')}" for v in ("default", "paper", "reference")) + ".", ""]
-    return "\n".join(lines), rows
+    return prose("panoptic", dim=opts.dim, held_out=", ".join(map(str, PANOPTIC_HELD_OUT)),
+                 dev=", ".join(map(str, PANOPTIC_DEV_SEEDS)), metrics=metrics, diags=diags, queries=queries,
+                 clean_seeds=", ".join(map(str, PANOPTIC_HELD_OUT[:2])),
+                 clean="; ".join(f"{v} {cl(v, 'mIoU')} / {cl(v, 'PRQ_T')} / {cl(v, 'PRQ_S')}"
+                                 for v in ("default", "paper", "reference")))
 
 
 ECOSYSTEM_FRAME = 150  # the frame of the README's panoptic render
@@ -1483,7 +1459,7 @@ SECTIONS = {
     "splatdepth": Section(splatdepth_run, splatdepth_render),
     "archs": Section(archs_run, archs_render),
     "clustering": Section(clustering_run, clustering_render),
-    "panoptic": lambda a: panoptic_section(Path(a.work), a.dim, a.fresh),
+    "panoptic": Section(panoptic_run, panoptic_render),
     "fusion": Section(fusion_run, fusion_render),
     "query": Section(query_run, query_render),
     "ecosystem": Section(ecosystem_run, ecosystem_render),
