@@ -179,7 +179,9 @@ def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatc
     monkeypatch.setattr(mr, "ensure_apartment", lambda *a: tmp_path / "apartment")
     monkeypatch.setattr(mr, "ensure_camera_scene", lambda work, scene, noise, seed, dim, cam, fresh:
                         tmp_path / f"{scene}_{noise}_{cam}_s{seed}")
-    md, rows = mr.speed_section(tmp_path, 512, False)
+    opts = mr.parser().parse_args(["--work", str(tmp_path)])
+    rows = mr.speed_run(opts)
+    md = mr.speed_render(rows, opts)
     assert calls == [("room", [["mapping.render_scale=1.0"]], 3, True), ("apartment", [], 1, False),
                      ("cluttered_hard_replica_s5", [], 3, True)]
     assert set(rows) == {"room", "apartment", "hard"}
@@ -194,17 +196,14 @@ def test_speed_section_runs_the_sides_in_turn_and_reports_the_targets(monkeypatc
 
 
 def test_stored_sections_render_back_to_themselves():
-    """Each RESULTS.md section that keeps its record (docs/results/NAME.json) is written from that record and
-    its prose template alone: rendering it again gives the stored markdown, so the text cannot drift from the
-    figures, and a change of wording re-renders (``--render``) without rerunning the experiments."""
+    """Each RESULTS.md section is written from its record (docs/results/NAME.json) and its prose template
+    alone: rendering every stored section again gives its stored markdown, and assembling them gives
+    RESULTS.md, so the text cannot drift from the figures, and a change of wording re-renders (``--render``)
+    without rerunning the experiments."""
     import make_results as mr
 
     parts = Path(mr.ROOT) / "docs" / "results"
     opts = mr.parser().parse_args([])
-    checked = []
-    for name, section in mr.SECTIONS.items():
-        if not isinstance(section, mr.Section) or not (parts / f"{name}.json").exists():
-            continue
+    for name in mr.SECTIONS:
         assert mr.rendered(name, parts, opts) == (parts / f"{name}.md").read_text(), name
-        checked.append(name)
-    assert "reference" in checked
+    assert mr.assembled(parts) == (parts.parent / "RESULTS.md").read_text()

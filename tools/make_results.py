@@ -13,6 +13,10 @@ section (128 runs: the defaults, the paper-exact mode, the reference and the abl
 presets, with the scenes' synthesis about 70 more) about 36; the speed section (the default room against the previous default, 3 rounds, and the apartment) about 25; the archs section
 35-50, its Vulkan runs going through Mesa's software driver where no GPU is present; the fuzzed reader suite's
 long run (``--sections fuzz``) about 15-25; the rest about 15 together.
+
+Each section is a ``Section``: ``NAME_run`` does its experiments and returns a record (docs/results/NAME.json),
+``NAME_render`` writes its markdown from that record alone, the prose from tools/results_prose/NAME.md (a
+``str.format`` template). ``--render`` rewrites sections' text from their records without running anything.
 """
 from __future__ import annotations
 
@@ -211,6 +215,17 @@ SETTINGS_DEPTH = "depth_l1_cm_median"  # the reading the settings sections compa
 #                                       the surface depth became it; the mapping section has every reading)
 
 
+QUALITY_HEADER = ["keyframes PSNR (dB)", "keyframes depth L1 (cm)", "non-keyframes PSNR (dB)",
+                  "non-keyframes depth L1 (cm)", "FPS"]  # quality_cells' columns
+
+
+def setting_rows(rows: dict, setting: Callable[[str], str], before=lambda r: [], after=lambda r: []) -> list:
+    """A settings table's rows from a record of runs keyed "scene/value": the scene's name, ``setting(value)``,
+    ``before(run)``, its Gaussians, its ``quality_cells``, ``after(run)``."""
+    return [[LONG_SCENE_NAMES[name.split("/")[0]], setting(name.split("/")[1])] + before(r)
+            + [r["timings"]["gaussians"], quality_cells(r)] + after(r) for name, r in rows.items()]
+
+
 def quality_cells(run: dict) -> str:
     """A run's keyframes PSNR | depth L1 | non-keyframes PSNR | depth L1 | FPS, as the settings tables print them
     (depth L1: the median reading, ``SETTINGS_DEPTH``)."""
@@ -318,6 +333,7 @@ def clean_depth_check(scene: Path, run: Path, quality: dict, readings=("median",
 
 # the two scenes issue 4's quality targets name, as the mapping and archs tables label them
 SCENE_NAMES = {"room": "room (synthetic, realistic priors, seed 0)", "redwood": "redwood-livingroom1-micro (real)"}
+LONG_SCENE_NAMES = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
 
 
 def ensure_apartment(work: Path, dim: int, fresh: bool) -> Path:
@@ -347,11 +363,83 @@ def room_and_redwood(work: Path, dim: int, fresh: bool) -> list:
     return [("room", room)] + ([("redwood", REDWOOD)] if REDWOOD.is_dir() else [])
 
 
-def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
+# The mapping section's runs, in order, the default room first: (record key, scene, run folder, --set
+# settings, its row in the quality table (None: none), its row in the speed table)
+MAPPING_EXPERIMENTS = (
+    ("room", "room", "mapping_room", (),
+     SCENE_NAMES["room"],
+     "room, batch all (paper)"),
+    ("room_batch_one", "room", "mapping_room_one", ("mapping.batch=one",),
+     None,
+     "room, batch one (1 view per iteration)"),
+    # every bin of a Gaussian's box listed (the earlier default): the same images, longer lists
+    ("room_box_cull", "room", "mapping_room_box_cull", ("raster.bin_cull=box",),
+     "room, every bin of a Gaussian's box listed (`raster.bin_cull=box`)",
+     "room, `raster.bin_cull=box`"),
+    # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
+    ("room_expected", "room", "mapping_room_expected", ("mapping.depth.render=expected",),
+     "room, trained on the expected depth (`mapping.depth.render=expected`)",
+     "room, `mapping.depth.render=expected`"),
+    # and the median depth the map outputs, as the loss's depth too
+    ("room_median_loss", "room", "mapping_room_median_loss", ("mapping.depth.render=median",),
+     "room, trained on the median depth (`mapping.depth.render=median`)",
+     "room, `mapping.depth.render=median`"),
+    ("room_edge_aware", "room", "mapping_room_edge_aware", ("mapping.insert.edge_aware=true",),
+     "room, `mapping.insert.edge_aware=true`",
+     "room, `mapping.insert.edge_aware=true`"),
+    # the issue's (and SplaTAM's) isotropic new Gaussians, against the default's surface-aligned ones
+    ("room_isotropic", "room", "mapping_room_isotropic", ("mapping.insert.shape=isotropic",),
+     "room, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
+     "room, `mapping.insert.shape=isotropic`"),
+    # new Gaussians where their ray meets the plane fitted around their pixel, not at its own noisy depth
+    ("room_plane_depth", "room", "mapping_room_plane_depth", ("mapping.insert.depth=plane",),
+     "room, new Gaussians on their fitted plane (`mapping.insert.depth=plane`)",
+     "room, `mapping.insert.depth=plane`"),
+    # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
+    ("room_full_res", "room", "mapping_room_full_res", ("mapping.render_scale=1.0",),
+     "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
+     "room, optimised at 640x480 (`mapping.render_scale=1.0`)"),
+    ("redwood", "redwood", "mapping_redwood", (),
+     SCENE_NAMES["redwood"],
+     "redwood-livingroom1-micro"),
+    ("redwood_box_cull", "redwood", "mapping_redwood_box_cull", ("raster.bin_cull=box",),
+     "redwood-livingroom1-micro, every bin of a Gaussian's box listed (`raster.bin_cull=box`)",
+     "redwood-livingroom1-micro, `raster.bin_cull=box`"),
+    ("redwood_no_fill", "redwood", "mapping_redwood_no_fill", ("mapping.insert.fill_holes=false",),
+     "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`",
+     "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`"),
+    ("redwood_isotropic", "redwood", "mapping_redwood_isotropic", ("mapping.insert.shape=isotropic",),
+     "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
+     "redwood-livingroom1-micro, `mapping.insert.shape=isotropic`"),
+    ("redwood_plane_depth", "redwood", "mapping_redwood_plane_depth", ("mapping.insert.depth=plane",),
+     "redwood-livingroom1-micro, new Gaussians on their fitted plane (`mapping.insert.depth=plane`)",
+     "redwood-livingroom1-micro, `mapping.insert.depth=plane`"),
+    ("redwood_full_res", "redwood", "mapping_redwood_full_res", ("mapping.render_scale=1.0",),
+     "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
+     "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)"),
+    ("apartment", "apartment", "mapping_apartment", (),
+     "apartment (synthetic, 1000 frames)",
+     "apartment (1000 frames)"),
+    # the depth cull with one fixed 9-px box (the default before the growing boxes): what they change
+    ("apartment_fixed_box", "apartment", "mapping_apartment_fixed_box", ("mapping.cull.depth_max_window=9",),
+     "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)",
+     "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)"),
+    ("apartment_no_depth_cull", "apartment", "mapping_apartment_no_depth_cull", ("mapping.cull.depth=false",),
+     "apartment, `mapping.cull.depth=false`",
+     "apartment, `mapping.cull.depth=false`"),
+)
+MAPPING_COST_RUNS = (("apartment", "depth cull (default)"), ("apartment_fixed_box", "depth cull, one 9-px box"),
+                     ("apartment_no_depth_cull", "no depth cull"))
+COMPOSITING_KERNELS = ("raster_forward_kernel", "raster_forward_rows_kernel", "backward_rows_kernel",
+                       "backward_tiles_kernel", "backward_pixels_kernel")
+
+
+def mapping_run(opts) -> dict:
     """Issue 4: map quality at 640x480 on the room and the real Redwood frames, FPS, and per-keyframe cost."""
+    work, dim, fresh = Path(opts.work), opts.dim, opts.fresh
     rows = {}
     room, _ = ensure_scene(work, "room", "realistic", 0, dim, fresh)
-    rows["room"] = _mapping_run(room, work / "runs" / "mapping_room")
+    rows["room"] = _mapping_run(room, work / "runs" / MAPPING_EXPERIMENTS[0][2])
     rows["room"]["clean"] = clean_depth_check(room, work / "runs" / "mapping_room", rows["room"]["quality"],
                                               ("surface", "median", "normalized"))
     prof_json = work / "runs" / "profile_room.json"
@@ -361,219 +449,84 @@ def mapping_section(work: Path, dim: int, fresh: bool) -> tuple:
                     *MAPPING_SPEED, "--set",
                     "mapping.quality_views=0"], check=True, stdout=subprocess.DEVNULL)
     rows["profile"] = json.loads(prof_json.read_text())
-    rows["room_batch_one"] = _mapping_run(room, work / "runs" / "mapping_room_one", "--set", "mapping.batch=one")
-    # every bin of a Gaussian's box listed (the default until 2026-12-18): the same images, longer lists
-    rows["room_box_cull"] = _mapping_run(room, work / "runs" / "mapping_room_box_cull", "--set", "raster.bin_cull=box")
-    # the depth the loss reads, the other way (SplaTAM's): what the default's choice changes
-    rows["room_expected"] = _mapping_run(room, work / "runs" / "mapping_room_expected", "--set",
-                                         "mapping.depth.render=expected")
-    # and the median depth the map outputs, as the loss's depth too
-    rows["room_median_loss"] = _mapping_run(room, work / "runs" / "mapping_room_median_loss", "--set",
-                                            "mapping.depth.render=median")
-    rows["room_edge_aware"] = _mapping_run(room, work / "runs" / "mapping_room_edge_aware", "--set",
-                                           "mapping.insert.edge_aware=true")
-    # the issue's (and SplaTAM's) isotropic new Gaussians, against the default's surface-aligned ones
-    rows["room_isotropic"] = _mapping_run(room, work / "runs" / "mapping_room_isotropic", "--set",
-                                          "mapping.insert.shape=isotropic")
-    # new Gaussians where their ray meets the plane fitted around their pixel, not at its own noisy depth
-    rows["room_plane_depth"] = _mapping_run(room, work / "runs" / "mapping_room_plane_depth", "--set",
-                                            "mapping.insert.depth=plane")
-    # optimised at the full 640x480 (the later --set wins): what the half-resolution speed setting costs
-    rows["room_full_res"] = _mapping_run(room, work / "runs" / "mapping_room_full_res", "--set",
-                                         "mapping.render_scale=1.0")
-    red = REDWOOD
-    if red.is_dir():
-        rows["redwood"] = _mapping_run(red, work / "runs" / "mapping_redwood")
-        rows["redwood_box_cull"] = _mapping_run(red, work / "runs" / "mapping_redwood_box_cull", "--set",
-                                                "raster.bin_cull=box")
-        rows["redwood_no_fill"] = _mapping_run(red, work / "runs" / "mapping_redwood_no_fill", "--set",
-                                               "mapping.insert.fill_holes=false")
-        rows["redwood_isotropic"] = _mapping_run(red, work / "runs" / "mapping_redwood_isotropic", "--set",
-                                                 "mapping.insert.shape=isotropic")
-        rows["redwood_plane_depth"] = _mapping_run(red, work / "runs" / "mapping_redwood_plane_depth", "--set",
-                                                   "mapping.insert.depth=plane")
-        rows["redwood_full_res"] = _mapping_run(red, work / "runs" / "mapping_redwood_full_res", "--set",
-                                                "mapping.render_scale=1.0")
-    apt = ensure_apartment(work, dim, fresh)
-    rows["apartment"] = _mapping_run(apt, work / "runs" / "mapping_apartment")
-    # the depth cull with one fixed 9-px box (the default before the growing boxes): what they change
-    rows["apartment_fixed_box"] = _mapping_run(apt, work / "runs" / "mapping_apartment_fixed_box", "--set",
-                                               "mapping.cull.depth_max_window=9")
-    rows["apartment_no_depth_cull"] = _mapping_run(apt, work / "runs" / "mapping_apartment_no_depth_cull", "--set",
-                                                   "mapping.cull.depth=false")
+    sources = {"room": room, "redwood": REDWOOD, "apartment": None}
+    for key, scene, folder, settings, _, _ in MAPPING_EXPERIMENTS[1:]:
+        if scene == "apartment" and sources["apartment"] is None:
+            sources["apartment"] = ensure_apartment(work, dim, fresh)
+        if sources[scene].is_dir():
+            rows[key] = _mapping_run(sources[scene], work / "runs" / folder,
+                                     *[x for kv in settings for x in ("--set", kv)])
+    for key in ("apartment", "apartment_fixed_box", "apartment_no_depth_cull"):
+        rows[key]["cost_fit"] = keyframe_cost_fit(rows[key]["timings"]["per_keyframe"])
+    return rows
 
-    lines = ["## 3DGS mapping (issue 4)", "",
-             "`onlinepg-ti run` with the paper's schedule (a keyframe every 20 frames; per keyframe 20 iterations, "
-             "each over the new keyframe and 5 history keyframes drawn once, one Adam step on their mean loss; "
-             "eq. 2 with alpha = 0.9; the paper's learning rates), optimised at `mapping.render_scale=0.5` "
-             "(320x240), insertion at every 4th depth pixel the map does not explain, each new Gaussian laid flat "
-             "on the plane fitted to the depth around its pixel (`mapping.insert.shape=surface`; stretched along the "
-             "view's tilt while 2 of its sigmas stay clear of depth edges, `mapping.insert.stretch_clearance`; "
-             "and, where the sensor "
-             "returned no depth, at the farthest depth around the hole: `mapping.insert.fill_holes`), each "
-             "keyframe's iterations "
-             "on the Gaussians its views touch and, after the first step, reach (`mapping.cull.visible_only`, "
-             "`mapping.cull.occlusion`), each Gaussian listed only in the 8x8-pixel bins its alpha >= 1/255 "
-             "ellipse reaches (`raster.bin_cull=ellipse`; `box`, every bin of the box around it, gives the same "
-             "images with longer lists). The runs are the whole "
-             "system: window clustering (#3) and the local-to-global fusion (#4) run too. Quality is measured "
-             "afterwards at the full 640x480 on 10 evenly spaced keyframes and on 10 frames half-way between two "
-             "keyframes (never optimised on). *coverage* = share of valid-depth pixels the map covers "
-             "(silhouette >= 0.5); *PSNR covered* = PSNR over those pixels only (a diagnostic: the headline PSNR "
-             "is over all pixels); *seen by a keyframe* = share of valid-depth pixels whose surface point some "
-             "keyframe observed (its depth agrees within max(5 cm, 3 %)): Gaussians are inserted only at "
-             "keyframes, so this bounds the coverage a keyframe-only mapper can reach on the other frames. "
-             "*PSNR, SplaTAM protocol* = both images zeroed where the observed depth is invalid, MSE over all "
-             "pixels (`quality.psnr_depth_masked`), as SplaTAM's evaluation and the 3DGS SLAM papers that "
-             "follow it report PSNR; it differs from the headline only where depth is missing. *PSNR if seen "
-             "exact* = the PSNR of the rendering with every pixel some keyframe saw replaced by the truth "
-             "(`psnr_seen_exact`; pixels without valid depth count as unseen): about the best a mapper that "
-             "inserts only at keyframes, from their depth, can reach. *depth L1* reads the depth the map "
-             "outputs (`mapping.depth.eval`, default `surface`: the weighted mean depth of the Gaussians a pixel "
-             "composites within max(10 cm, 5 %) of its median depth; where the silhouette stays below 0.5, the "
-             "normalized reading); *median read* is the median depth itself, the depth of the Gaussian that takes "
-             "a pixel's transmittance across 0.5 (the default output before the surface depth, and the reading "
-             "the settings sections below compare); "
-             "*normalized read* is the same map read as its loss reads it by default (`mapping.depth.render`: "
-             "the depth sum w_i z_i over max(silhouette, 0.5)), *expected read* as SplaTAM and MonoGS render "
-             "depth, the sum w_i z_i itself, which falls short wherever a pixel is not saturated.", "",
-             "| scene | views | PSNR (dB) | depth L1 (cm) | depth L1, median read (cm) | depth L1, normalized read "
-             "(cm) | depth L1, expected read (cm) | coverage | seen by a keyframe | PSNR covered (dB) | PSNR, "
-             "SplaTAM protocol (dB) | PSNR if seen exact (dB) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    names = {"room": SCENE_NAMES["room"],
-             "room_box_cull": "room, every bin of a Gaussian's box listed (`raster.bin_cull=box`)",
-             "room_expected": "room, trained on the expected depth (`mapping.depth.render=expected`)",
-             "room_median_loss": "room, trained on the median depth (`mapping.depth.render=median`)",
-             "room_edge_aware": "room, `mapping.insert.edge_aware=true`",
-             "room_isotropic": "room, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
-             "room_plane_depth": "room, new Gaussians on their fitted plane (`mapping.insert.depth=plane`)",
-             "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
-             "redwood": SCENE_NAMES["redwood"],
-             "redwood_box_cull": "redwood-livingroom1-micro, every bin of a Gaussian's box listed "
-                                 "(`raster.bin_cull=box`)",
-             "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`",
-             "redwood_isotropic": "redwood-livingroom1-micro, isotropic new Gaussians (`mapping.insert.shape=isotropic`)",
-             "redwood_plane_depth": "redwood-livingroom1-micro, new Gaussians on their fitted plane "
-                                    "(`mapping.insert.depth=plane`)",
-             "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
-             "apartment": "apartment (synthetic, 1000 frames)",
-             "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)",
-             "apartment_no_depth_cull": "apartment, `mapping.cull.depth=false`"}
-    for key in names:
-        if key not in rows:
-            continue
-        for view in ("keyframes", "non_keyframes"):
+
+def mapping_render(rows: dict, opts) -> str:
+    quality = []
+    for key, _, _, _, name, _ in MAPPING_EXPERIMENTS:
+        for view in ("keyframes", "non_keyframes") if key in rows and name else ():
             q = rows[key]["quality"][view]
-            lines.append(f"| {names[key]} | {q['views']} {view.replace('_', '-')} | {q['psnr']:.2f} | "
-                         f"{q['depth_l1_cm']:.2f} | {q['depth_l1_cm_median']:.2f} | {q['depth_l1_cm_normalized']:.2f} | "
-                         f"{q['depth_l1_cm_expected']:.2f} | "
-                         f"{100 * q['coverage']:.1f}% | {100 * q['kf_seen']:.1f}% | "
-                         f"{q['psnr_covered']:.2f} | {q['psnr_depth_masked']:.2f} | "
-                         f"{q['psnr_seen_exact']:.2f} |")
+            quality.append([name, f"{q['views']} {view.replace('_', '-')}", f"{q['psnr']:.2f}"]
+                           + [f"{q[k]:.2f}" for k in ("depth_l1_cm", "depth_l1_cm_median", "depth_l1_cm_normalized",
+                                                      "depth_l1_cm_expected")]
+                           + [f"{100 * q['coverage']:.1f}%", f"{100 * q['kf_seen']:.1f}%"]
+                           + [f"{q[k]:.2f}" for k in ("psnr_covered", "psnr_depth_masked", "psnr_seen_exact")])
     c = rows["room"]["clean"]
-    lines += ["", "The headline depth L1 is against the observed depth, which on the synthetic room carries the "
-              "simulated Kinect noise (sigma = 1.2 mm + 1.9 mm (z - 0.4 m)^2). Against "
-              "the noise-free depth (ray cast again from the scene generator, `clean_depth_check` in "
-              "tools/make_results.py), on the same views and pixels, and split at the depth edges of the "
-              "noise-free depth (pixels within 2 px of a jump larger than max(5 cm, 3 %), `depth_edges`), where "
-              "a splat blends the near and the far surface; the default room map read three ways. *signed* = mean "
-              "(rendered - noise-free); *T x depth* = mean of the transmittance left after compositing times the "
-              "depth: how far the expected depth sum w_i z_i would fall short of the surface (the bias the "
-              "normalized reading removes):", "",
-              "| room views | depth read | sensor noise floor: mean abs(observed - noise-free) (cm) | map depth L1 "
-              "vs observed (cm) | map depth L1 vs noise-free (cm) | pixels near a depth edge | vs noise-free near "
-              "edges (cm) | vs noise-free elsewhere (cm) | elsewhere, signed (cm) | elsewhere, T x depth (cm) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for view in ("keyframes", "non_keyframes"):
-        for mode, r in c[view]["readings"].items():
-            lines.append(f"| {view.replace('_', '-')} | {mode} | {c[view]['noise_floor_cm']:.2f} | "
-                         f"{r['depth_l1_cm']:.2f} | {r['depth_l1_clean_cm']:.2f} | "
-                         f"{100 * c[view]['edge_share']:.1f}% | {r['depth_l1_clean_edge_cm']:.2f} | "
-                         f"{r['depth_l1_clean_off_edge_cm']:.2f} | {r['signed_clean_off_edge_cm']:.2f} | "
-                         f"{r['residual_Tz_off_edge_cm']:.2f} |")
-    lines += ["", "Speed over the whole stream (FPS = frames / wall time; VLM time excluded, as in the paper), with "
-              "the paper's per-stage split:", "",
-              "| run | frames | keyframes | Gaussians | wall (s) | FPS | #1 preprocess + insert (s) | "
-              "#2 optimise (s) | #3 cluster (s) | #4 fuse (s) | s per keyframe (optimise) | peak RSS (MB) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    labels = {"room": "room, batch all (paper)", "room_batch_one": "room, batch one (1 view per iteration)",
-              "room_box_cull": "room, `raster.bin_cull=box`",
-              "room_expected": "room, `mapping.depth.render=expected`",
-              "room_median_loss": "room, `mapping.depth.render=median`",
-              "room_edge_aware": "room, `mapping.insert.edge_aware=true`",
-              "room_isotropic": "room, `mapping.insert.shape=isotropic`",
-              "room_plane_depth": "room, `mapping.insert.depth=plane`",
-              "room_full_res": "room, optimised at 640x480 (`mapping.render_scale=1.0`)",
-              "redwood": "redwood-livingroom1-micro",
-              "redwood_box_cull": "redwood-livingroom1-micro, `raster.bin_cull=box`",
-              "redwood_no_fill": "redwood-livingroom1-micro, `mapping.insert.fill_holes=false`",
-              "redwood_isotropic": "redwood-livingroom1-micro, `mapping.insert.shape=isotropic`",
-              "redwood_plane_depth": "redwood-livingroom1-micro, `mapping.insert.depth=plane`",
-              "redwood_full_res": "redwood-livingroom1-micro, optimised at 640x480 (`mapping.render_scale=1.0`)",
-              "apartment": "apartment (1000 frames)",
-              "apartment_fixed_box": "apartment, one fixed 9-px depth-cull box (`mapping.cull.depth_max_window=9`)",
-              "apartment_no_depth_cull": "apartment, `mapping.cull.depth=false`"}
-    for key, label in labels.items():
-        if key not in rows:
-            continue
-        t = rows[key]["timings"]
-        st = t["stages_s"]
-        lines.append(f"| {label} | {t['frames']} | {t['keyframes']} | {t['gaussians']} | {t['wall_s']:.1f} | "
-                     f"{t['fps']:.2f} | {st['preprocess']:.1f} | {st['optimize']:.1f} | {st['cluster']:.1f} | "
-                     f"{st['fuse']:.1f} | {st['optimize'] / max(t['keyframes'], 1):.2f} | {t['peak_rss_mb']:.0f} |")
+    clean = [[view.replace("_", "-"), mode, f"{c[view]['noise_floor_cm']:.2f}", f"{r['depth_l1_cm']:.2f}",
+              f"{r['depth_l1_clean_cm']:.2f}", f"{100 * c[view]['edge_share']:.1f}%", f"{r['depth_l1_clean_edge_cm']:.2f}",
+              f"{r['depth_l1_clean_off_edge_cm']:.2f}", f"{r['signed_clean_off_edge_cm']:.2f}",
+              f"{r['residual_Tz_off_edge_cm']:.2f}"]
+             for view in ("keyframes", "non_keyframes") for mode, r in c[view]["readings"].items()]
+    speed = []
+    for key, _, _, _, _, label in MAPPING_EXPERIMENTS:
+        if key in rows:
+            t = rows[key]["timings"]
+            st = t["stages_s"]
+            speed.append([label, t["frames"], t["keyframes"], t["gaussians"], f"{t['wall_s']:.1f}", f"{t['fps']:.2f}"]
+                         + [f"{st[k]:.1f}" for k in ("preprocess", "optimize", "cluster", "fuse")]
+                         + [f"{st['optimize'] / max(t['keyframes'], 1):.2f}", f"{t['peak_rss_mb']:.0f}"])
     prof = rows["profile"]
     kern = {r["kernel"]: r for r in prof["kernels"]}
-    frames = rows["room"]["timings"]["frames"]
-    compositing = ("raster_forward_kernel", "raster_forward_rows_kernel", "backward_rows_kernel",
-                   "backward_tiles_kernel", "backward_pixels_kernel")
-    raster_s = sum(kern[k]["seconds"] for k in compositing if k in kern)
-    lines += ["", "Where the time goes (room, batch all, the same command with every kernel synchronised and timed: "
-              f"`tools/profile_kernels.py`; wall {prof['wall_s']:.1f} s, {prof['kernels_s']:.1f} s in kernels):", "",
-              "| kernel | calls | first call (ms; compiles) | ms per later call | total (s) |", "|---|---|---|---|---|"]
-    for r in prof["kernels"][:8]:
-        lines.append(f"| `{r['kernel']}` | {r['calls']} | {r['first_ms']:.0f} | {r['ms_per_call']:.2f} | "
-                     f"{r['seconds']:.1f} |")
-    lines += ["", f"The compositing forward and backward alone take {raster_s:.1f} s: even with every other stage "
-              f"free the stream could not run faster than {frames / raster_s:.2f} FPS with these kernels on this "
-              "machine."]
-    lines += ["", "Cost per keyframe as the map grows (apartment, 1000 frames, 50 keyframes; mean over blocks of "
-              "10 keyframes), with the default `mapping.cull.depth`, with its previous single 9-px box "
-              "(`mapping.cull.depth_max_window=9`) and without it. *touching* = Gaussians "
-              "touching one of the keyframe's views; *behind / view* = those a view leaves out as lying wholly "
-              "behind its observed depth (`mapping.cull.depth`, mean over the 6 views); *optimised* = those its "
-              "iterations stepped after the first (reached by a pixel of some view, `mapping.cull.occlusion`); "
-              "*pairs per render* = tile-Gaussian pairs of one of its renders, the compositing load; *ns per "
-              "pair* = optimise time / (renders x pairs per render):", "",
-              "| run | keyframes | Gaussians at the end of the block | touching / keyframe | behind / view | "
-              "optimised / keyframe | pairs per render | optimise s / keyframe | ns per pair | insert s / keyframe |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    fits = []
-    for key, label in (("apartment", "depth cull (default)"), ("apartment_fixed_box", "depth cull, one 9-px box"),
-                       ("apartment_no_depth_cull", "no depth cull")):
+    raster_s = sum(kern[k]["seconds"] for k in COMPOSITING_KERNELS if k in kern)
+    profile = [[f"`{r['kernel']}`", r["calls"], f"{r['first_ms']:.0f}", f"{r['ms_per_call']:.2f}", f"{r['seconds']:.1f}"]
+               for r in prof["kernels"][:8]]
+    cost, fits = [], []
+    for key, label in MAPPING_COST_RUNS:
         per = rows[key]["timings"]["per_keyframe"]
         for a in range(0, len(per), 10):
             blk = per[a:a + 10]
             m = lambda k: sum(r[k] for r in blk) / len(blk)
             ns = sum(r["optimize_s"] for r in blk) / sum(r["renders"] * r["pairs_per_render"] for r in blk) * 1e9
-            lines.append(f"| {label} | {a + 1}-{a + len(blk)} | {blk[-1]['gaussians']} | {m('touching'):.0f} | "
-                         f"{m('behind'):.0f} | {m('optimised'):.0f} | {m('pairs_per_render'):.0f} | "
-                         f"{m('optimize_s'):.2f} | {ns:.0f} | {m('insert_s'):.3f} |")
-        fits.append((label, rows[key].setdefault("cost_fit", keyframe_cost_fit(per))))
-    f0 = fits[0][1]
-    lines += ["", f"What the time follows (`keyframe_cost_fit`: least squares over the {f0['keyframes']} keyframes "
-              f"with a full history, {f0['renders']} renders each: ms per render = a + b x (pairs per render / "
-              "100k) + c x (map Gaussians / 100k); and straight-line slopes against the map size):", "",
-              "| run | map (Gaussians) | a (ms) | b: ms per 100k pairs | c: ms per 100k Gaussians | residual std (ms) "
-              "| ms per render (min - max) | pairs per render per 100k Gaussians (correlation) | optimise s per "
-              "keyframe per 100k Gaussians |", "|---|---|---|---|---|---|---|---|---|"]
-    for label, f in fits:
-        lines.append(f"| {label} | {f['gaussians_min']:.0f} - {f['gaussians_max']:.0f} | {f['a_ms']:.1f} | "
-                     f"{f['ms_per_1e5_pairs']:.1f} | {f['ms_per_1e5_gaussians']:.1f} | {f['residual_ms']:.1f} | "
-                     f"{f['ms_min']:.0f} - {f['ms_max']:.0f} | {f['pairs_per_1e5_gaussians']:.0f} "
-                     f"({f['pairs_corr']:.2f}) | {f['opt_s_per_1e5_gaussians']:.2f} |")
-    lines.append("")
-    return "\n".join(lines), rows
+            cost.append([label, f"{a + 1}-{a + len(blk)}", blk[-1]["gaussians"], f"{m('touching'):.0f}",
+                         f"{m('behind'):.0f}", f"{m('optimised'):.0f}", f"{m('pairs_per_render'):.0f}",
+                         f"{m('optimize_s'):.2f}", f"{ns:.0f}", f"{m('insert_s'):.3f}"])
+        f = rows[key]["cost_fit"]
+        fits.append([label, f"{f['gaussians_min']:.0f} - {f['gaussians_max']:.0f}", f"{f['a_ms']:.1f}",
+                     f"{f['ms_per_1e5_pairs']:.1f}", f"{f['ms_per_1e5_gaussians']:.1f}", f"{f['residual_ms']:.1f}",
+                     f"{f['ms_min']:.0f} - {f['ms_max']:.0f}", f"{f['pairs_per_1e5_gaussians']:.0f} ({f['pairs_corr']:.2f})",
+                     f"{f['opt_s_per_1e5_gaussians']:.2f}"])
+    return prose(
+        "mapping", prof=prof, raster_s=raster_s, fps_bound=rows["room"]["timings"]["frames"] / raster_s,
+        f0=rows[MAPPING_COST_RUNS[0][0]]["cost_fit"],
+        quality=table(["scene", "views", "PSNR (dB)", "depth L1 (cm)", "depth L1, median read (cm)",
+                       "depth L1, normalized read (cm)", "depth L1, expected read (cm)", "coverage",
+                       "seen by a keyframe", "PSNR covered (dB)", "PSNR, SplaTAM protocol (dB)",
+                       "PSNR if seen exact (dB)"], quality),
+        clean=table(["room views", "depth read", "sensor noise floor: mean abs(observed - noise-free) (cm)",
+                     "map depth L1 vs observed (cm)", "map depth L1 vs noise-free (cm)", "pixels near a depth edge",
+                     "vs noise-free near edges (cm)", "vs noise-free elsewhere (cm)", "elsewhere, signed (cm)",
+                     "elsewhere, T x depth (cm)"], clean),
+        speed=table(["run", "frames", "keyframes", "Gaussians", "wall (s)", "FPS", "#1 preprocess + insert (s)",
+                     "#2 optimise (s)", "#3 cluster (s)", "#4 fuse (s)", "s per keyframe (optimise)",
+                     "peak RSS (MB)"], speed),
+        profile=table(["kernel", "calls", "first call (ms; compiles)", "ms per later call", "total (s)"], profile),
+        cost=table(["run", "keyframes", "Gaussians at the end of the block", "touching / keyframe", "behind / view",
+                    "optimised / keyframe", "pairs per render", "optimise s / keyframe", "ns per pair",
+                    "insert s / keyframe"], cost),
+        fits=table(["run", "map (Gaussians)", "a (ms)", "b: ms per 100k pairs", "c: ms per 100k Gaussians",
+                    "residual std (ms)", "ms per render (min - max)",
+                    "pairs per render per 100k Gaussians (correlation)",
+                    "optimise s per keyframe per 100k Gaussians"], fits))
 
 
 KEYFRAME_PROBES, KEYFRAME_ROUNDS = 5, 5
@@ -679,15 +632,10 @@ def stride_run(opts) -> dict:
 
 
 def stride_render(rows: dict, opts) -> str:
-    cells = []
-    for name, r in rows.items():
-        key, k = name.split("/")
-        t = r["timings"]
-        cells.append([SCENE_NAMES[key], k + (" (default)" if int(k) == STRIDES[0] else ""), t["gaussians"],
-                      quality_cells(r), f"{t['stages_s']['optimize'] / max(t['keyframes'], 1):.2f}"])
+    cells = setting_rows(rows, lambda k: k + (" (default)" if int(k) == STRIDES[0] else ""), after=lambda r: [
+        f"{r['timings']['stages_s']['optimize'] / max(r['timings']['keyframes'], 1):.2f}"])
     return prose("stride", default=STRIDES[0], table=table(
-        ["scene", "insert.stride", "Gaussians", "keyframes PSNR (dB)", "keyframes depth L1 (cm)",
-         "non-keyframes PSNR (dB)", "non-keyframes depth L1 (cm)", "FPS", "optimise s per keyframe"], cells))
+        ["scene", "insert.stride", "Gaussians"] + QUALITY_HEADER + ["optimise s per keyframe"], cells))
 
 
 ARCH_SCENES = tuple(SCENE_NAMES.items())
@@ -719,17 +667,13 @@ def stretch_run(opts) -> dict:
 
 
 def stretch_render(rows: dict, opts) -> str:
-    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
-    cells = []
-    for name, r in rows.items():
-        key, value = name.split("/")
-        setting = ("depth.render=expected" if value == "expected" else
-                   f"clearance {value}" + (" (default)" if float(value) == CLEARANCES[0] else
-                                           " (unbounded)" if float(value) == 0 else ""))
-        cells.append([names[key], setting, r["timings"]["gaussians"], quality_cells(r)])
-    return prose("stretch", table=table(["scene", "setting", "Gaussians", "keyframes PSNR (dB)",
-                                         "keyframes depth L1 (cm)", "non-keyframes PSNR (dB)",
-                                         "non-keyframes depth L1 (cm)", "FPS"], cells))
+    def setting(value):
+        if value == "expected":
+            return "depth.render=expected"
+        return f"clearance {value}" + (" (default)" if float(value) == CLEARANCES[0] else
+                                       " (unbounded)" if float(value) == 0 else "")
+    return prose("stretch", table=table(["scene", "setting", "Gaussians"] + QUALITY_HEADER,
+                                        setting_rows(rows, setting)))
 
 
 SPEED_ROUNDS = 3  # rounds per side; one slow stretch of this VM then cannot decide the speed figure alone
@@ -1260,11 +1204,7 @@ def splatdepth_run(opts) -> dict:
 
 
 def splatdepth_render(rows: dict, opts) -> str:
-    runs = []
-    for name, r in rows.items():
-        key, mode = name.split("/")
-        runs.append([SCENE_NAMES[key], mode + (" (default)" if mode == SPLAT_DEPTHS[0] else ""),
-                     r["timings"]["gaussians"], quality_cells(r)])
+    runs = setting_rows(rows, lambda mode: mode + (" (default)" if mode == SPLAT_DEPTHS[0] else ""))
     clean = []
     for label, read, c in (("centre-trained", "centre", rows["room/centre"]["clean"]),
                            ("affine-trained", "affine", rows["room/affine"]["clean"]),
@@ -1274,8 +1214,7 @@ def splatdepth_render(rows: dict, opts) -> str:
                       f"{m['depth_l1_clean_edge_cm']:.2f}", f"{m['depth_l1_clean_off_edge_cm']:.2f}",
                       f"{m['signed_clean_off_edge_cm']:+.2f}"])
     return prose("splatdepth", noise_floor=rows["room/centre"]["clean"]["keyframes"]["noise_floor_cm"],
-                 runs=table(["scene", "splat depth", "Gaussians", "keyframes PSNR (dB)", "keyframes depth L1 (cm)",
-                             "non-keyframes PSNR (dB)", "non-keyframes depth L1 (cm)", "FPS"], runs),
+                 runs=table(["scene", "splat depth", "Gaussians"] + QUALITY_HEADER, runs),
                  clean=table(["map", "read as", "vs observed (cm)", "vs noise-free (cm)", "near edges (cm)",
                               "off edges (cm)", "signed off edges (cm)"], clean))
 
@@ -1295,16 +1234,9 @@ def freespace_run(opts) -> dict:
 
 
 def freespace_render(rows: dict, opts) -> str:
-    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)")
-    cells = []
-    for name, r in rows.items():
-        key, mode = name.split("/")
-        t = r["timings"]
-        cells.append([names[key], mode + (" (default)" if mode == FREE_SPACE_MODES[0] else ""),
-                      t.get("free_space_pruned", 0), t["gaussians"], quality_cells(r)])
-    return prose("freespace", table=table(["scene", "mode", "pruned", "Gaussians", "keyframes PSNR (dB)",
-                                           "keyframes depth L1 (cm)", "non-keyframes PSNR (dB)",
-                                           "non-keyframes depth L1 (cm)", "FPS"], cells))
+    cells = setting_rows(rows, lambda mode: mode + (" (default)" if mode == FREE_SPACE_MODES[0] else ""),
+                         before=lambda r: [r["timings"].get("free_space_pruned", 0)])
+    return prose("freespace", table=table(["scene", "mode", "pruned", "Gaussians"] + QUALITY_HEADER, cells))
 
 
 # (key, mapping.insert.every, mapping.gap_history): the paper's keyframes-only first; 4 keeps the half-way
@@ -1362,8 +1294,7 @@ def gap_run(opts) -> dict:
 
 
 def gap_render(rows: dict, opts) -> str:
-    names = dict(SCENE_NAMES, apartment="apartment (synthetic, realistic priors, seed 0, 1000 frames)",
-                 room1500="room, its path in 1500 frames (synthetic, realistic priors, seed 0)")
+    names = dict(LONG_SCENE_NAMES, room1500="room, its path in 1500 frames (synthetic, realistic priors, seed 0)")
     keys = [name.split("/")[0] for name in rows if name.endswith("/motion")]
     settings = {key: [g for g in GAP_SETTINGS if f"{key}/{g[0]}" in rows] for key in keys}
     cells = []
@@ -1443,14 +1374,14 @@ def fuzz_render(record: dict, opts) -> str:
                                                        "no effect", "valid file, other values"], cells))
 
 
-# Every section in the order RESULTS.md shows them: name -> the function that runs its experiments and returns
-# (markdown, rows), called with the command line's options. A new section is one entry here.
+# Every section in the order RESULTS.md shows them. A new section is a NAME_run (its experiments -> a record),
+# a NAME_render (record -> markdown, through its template tools/results_prose/NAME.md) and one entry here.
 SECTIONS = {
     "speed": Section(speed_run, speed_render),
     "reference": Section(reference_run, reference_render),
     "real": Section(real_run, real_render),
     "raster": Section(raster_run, raster_render),
-    "mapping": lambda a: mapping_section(Path(a.work), a.dim, a.fresh),
+    "mapping": Section(mapping_run, mapping_render),
     "gap": Section(gap_run, gap_render),
     "keyframe": Section(keyframe_run, keyframe_render),
     "stride": Section(stride_run, stride_render),
@@ -1476,18 +1407,15 @@ def headline(parts: Path) -> list:
     if not path.exists():
         return []
     rows = [r for r in json.loads(path.read_text()) if r["seed"] in PANOPTIC_HELD_OUT]
-    out = ["Headline: panoptic metrics (%) of `onlinepg-ti run` on the synthetic benchmark's held-out seeds "
-           + ", ".join(map(str, PANOPTIC_HELD_OUT)) + " (mean; the panoptic section below has the spread, the "
-           "ablations and the dev seeds).", "",
-           "| method | " + " | ".join(f"{p} mIoU | {p} PRQ(T) | {p} PRQ(S)" for p in PANOPTIC_PRESETS) + " |",
-           "|---|" + "---|---|---|" * len(PANOPTIC_PRESETS)]
+    cells = []
     for name, desc, _, _ in PANOPTIC_VARIANTS[:3]:
-        cells = []
+        out = [desc]
         for p in PANOPTIC_PRESETS:
             rs = [r for r in rows if r["variant"] == name and r["preset"] == p]
-            cells += [f"{statistics.mean(r[k] for r in rs):.1f}" if rs else "-" for k in ("mIoU", "PRQ_T", "PRQ_S")]
-        out.append(f"| {desc} | " + " | ".join(cells) + " |")
-    return out + [""]
+            out += [f"{statistics.mean(r[k] for r in rs):.1f}" if rs else "-" for k in ("mIoU", "PRQ_T", "PRQ_S")]
+        cells.append(out)
+    return [prose("_headline", held_out=", ".join(map(str, PANOPTIC_HELD_OUT)), table=table(
+        ["method"] + [f"{p} {m}" for p in PANOPTIC_PRESETS for m in ("mIoU", "PRQ(T)", "PRQ(S)")], cells))]
 
 
 STAMP = re.compile(r"_Generated by `[^`]*`[^\n]*_\n\n")  # the line a section's run puts under its title
@@ -1517,6 +1445,12 @@ def rendered(name: str, parts: Path, opts) -> str:
     return md.replace("\n\n", "\n\n" + (stamp.group(0) if stamp else ""), 1)
 
 
+def assembled(parts: Path) -> str:
+    """RESULTS.md: the head, the headline table, then every section's stored markdown in ``SECTIONS`` order."""
+    body = [(parts / f"{name}.md").read_text() for name in SECTIONS if (parts / f"{name}.md").exists()]
+    return prose("_head") + "".join(headline(parts)) + "\n" + "\n".join(body)
+
+
 def main() -> int:
     args = parser().parse_args()
     parts = Path(args.out).parent / "results"
@@ -1526,24 +1460,13 @@ def main() -> int:
             (parts / f"{name}.md").write_text(rendered(name, parts, args))
             continue
         t0 = time.time()
-        section = SECTIONS[name]
-        if isinstance(section, Section):
-            rows = section.run(args)
-            md = section.render(rows, args)
-        else:
-            md, rows = section(args)
+        rows = SECTIONS[name].run(args)
+        md = SECTIONS[name].render(rows, args)
         stamp = (f"_Generated by `python tools/make_results.py --sections {name}` on {dt.date.today().isoformat()} "
                  f"({(time.time() - t0) / 60:.1f} min). Machine: {machine()}._\n\n")
         (parts / f"{name}.json").write_text(json.dumps(rows, indent=1))
         (parts / f"{name}.md").write_text(md.replace("\n\n", "\n\n" + stamp, 1))
-    head = ["# Results", "", "Every figure below is produced by `python tools/make_results.py` (see each section's "
-            "stamp for the command, date and machine). Timings are wall-clock on that machine; the metrics are "
-            "deterministic for a seed on one machine and package set; across machines they can move in the last "
-            "digits (a map's size by a few Gaussians in 90,000), and the same VM's speed drifts between sessions by "
-            "tens of percent, so compare times only within one section.", ""]
-    head += headline(parts)
-    body = [(parts / f"{name}.md").read_text() for name in SECTIONS if (parts / f"{name}.md").exists()]
-    Path(args.out).write_text("\n".join(head) + "\n" + "\n".join(body))
+    Path(args.out).write_text(assembled(parts))
     print(f"wrote {args.out} ({', '.join(args.sections) or 'none'} {'re-rendered' if args.render else 'regenerated'})")
     return 0
 
