@@ -10,7 +10,7 @@ optimiser's loop: the quality views and ``onlinepg-ti render`` call it, so it ha
 """
 import taichi as ti
 
-from .constants import T_MIN
+from .constants import BIN, T_MIN
 
 from .raster_forward import TILE_PIXELS, Row, slot_at, slot_depth, tile_pixel
 
@@ -19,7 +19,6 @@ from .raster_forward import TILE_PIXELS, Row, slot_at, slot_depth, tile_pixel
 def surface_depth_kernel(
     packed: ti.types.ndarray(dtype=Row, ndim=1),
     tile_start: ti.types.ndarray(dtype=ti.i32, ndim=1),
-    tiles_x: ti.i32, tiles_y: ti.i32,
     last: ti.types.ndarray(dtype=ti.i32, ndim=2),  # (H, W) the forward's list entries up to the last contributor
     median: ti.types.ndarray(dtype=ti.f32, ndim=2),  # (H, W) the forward's median depth; 0 = none
     band: ti.f32, band_rel: ti.f32,
@@ -27,6 +26,7 @@ def surface_depth_kernel(
     affine: ti.template(),  # splat_depth = "affine" (raster_forward)
 ):
     H, W = out.shape[0], out.shape[1]
+    tiles_x, tiles_y = (W + BIN - 1) // BIN, (H + BIN - 1) // BIN
     for k in range(tiles_x * tiles_y * TILE_PIXELS):
         t, u, v = tile_pixel(k, tiles_x)
         if u < W and v < H:

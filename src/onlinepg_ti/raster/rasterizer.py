@@ -406,7 +406,7 @@ class Rasterizer:
         c = out.ctx
         surface = np.zeros(out.median.shape, np.float32)
         if c.pairs:
-            surface_depth_kernel(c.packed, c.bins.tile_start, c.tiles_x, c.tiles_y, c.last,
+            surface_depth_kernel(c.packed, c.bins.tile_start, c.last,
                                  np.ascontiguousarray(out.median, np.float32), float(band), float(band_rel), surface,
                                  self.config.affine)
         out.surface = surface
