@@ -248,13 +248,13 @@ class GlobalMap:
     # -- outputs ----------------------------------------------------------------------------------------
     def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
              fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0,
-             release: bool = False, split_consensus: float = 0.0) -> Grid:
+             release: bool = False, split_consensus: float = 0.0, visibility=None) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
 
         ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
         replaces the split and the size floor by the completion of the instances over the class map
         (``min_new_voxels`` its step 4 uses; ``consensus``, ``fragment_ratio``, ``split_consensus`` and the
-        keyframe ``views`` its steps 5-7).
+        keyframe ``views`` its steps 5-7, which see a voxel as ``visibility`` says: clustering.visibility).
 
         The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
           - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
@@ -290,7 +290,7 @@ class GlobalMap:
                                       min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
                                       consensus=consensus, voxel_size=self.voxel_size,
                                       min_new_voxels=min_new_voxels, split_consensus=split_consensus,
-                                      inplace=True)  # F is this call's copy
+                                      inplace=True, visibility=visibility)  # F is this call's copy
             self.last_output = done
             T = done.T
             if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature: they are read again

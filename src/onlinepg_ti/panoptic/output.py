@@ -33,6 +33,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from ..config import VisibilitySettings
 from .voxels import pack_keys, same_class_components, same_label_edges, unpack_keys
 from .clustering import mask_histograms
 from .matching import instance_feature_sums, instance_features, unit_rows
@@ -141,10 +142,11 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
                        fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
                        consensus: float = 0.0, voxel_size: float = 0.03,
                        min_new_voxels: int = 0, split_consensus: float = 0.0,
-                       inplace: bool = False) -> CompletedInstances:
+                       inplace: bool = False, visibility: Optional[VisibilitySettings] = None) -> CompletedInstances:
     """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
     ``min_new_voxels``: step 4's floor). ``inplace``: step 2 writes the absorbed voxels' features into ``F``
-    itself (a caller that owns F saves a copy of the whole grid's features) instead of into a copy."""
+    itself (a caller that owns F saves a copy of the whole grid's features) instead of into a copy.
+    ``visibility``: when a keyframe sees a voxel, for steps 5 and 7 (the clustering's, clustering.visibility)."""
     n = len(keys)
     T = T.astype(np.int64).copy()
     F_out = F
@@ -203,12 +205,12 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
             new = int((cnt >= min_new_voxels).sum())
     merged = 0
     if consensus > 0 and len(views) and np.any(T >= 0):
-        T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus)
+        T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus, visibility)
     if fragment_ratio > 0 and np.any(T >= 0):
         T, m2 = absorb_fragments(keys, np.where(thing, comp, -1), T, fragment_ratio)
         merged += m2
     if split_consensus > 0 and len(views) and np.any(T >= 0):
-        T, _ = consensus_split(keys, T, thing, views, voxel_size, split_consensus)
+        T, _ = consensus_split(keys, T, thing, views, voxel_size, split_consensus, visibility=visibility)
     if np.any(T >= 0):
         _, inv, counts = np.unique(T[T >= 0], return_inverse=True, return_counts=True)
         small = np.nonzero(T >= 0)[0][counts[inv] < min_voxels]
@@ -219,7 +221,7 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
 
 
 def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.ndarray, b: np.ndarray,
-                   visible_ratio: float = 0.3) -> np.ndarray:
+                   visible_ratio: float = VisibilitySettings.ratio) -> np.ndarray:
     """Over the views that see both units of a pair (``visible_ratio`` of each), the mean share of their visible
     voxels that one mask holds for both: sum_m min(p_a(m), p_b(m)), p = a unit's mask distribution. Two parts
     of one object that some views' masks cut apart score the views that keep it whole; two touching objects
@@ -235,9 +237,11 @@ def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.n
 
 
 def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Sequence, voxel_size: float,
-                    threshold: float, occlusion_abs: float = 0.06, occlusion_rel: float = 0.02):
+                    threshold: float, visibility: Optional[VisibilitySettings] = None):
     """Step 5: touching same-class instances whose keyframe masks hold them together (``pair_consensus`` above
-    ``threshold``) become one. Returns (T, instances merged)."""
+    ``threshold``) become one; a view sees a voxel as the clustering does (``visibility``, clustering.visibility).
+    Returns (T, instances merged)."""
+    vs = visibility or VisibilitySettings()
     r, c = same_label_edges(keys, comp)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
@@ -249,9 +253,9 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     st = np.searchsorted(T[order], ids)
     en = np.searchsorted(T[order], ids, side="right")
     units = [np.sort(keys[order[x:y]]) for x, y in zip(st, en)]
-    vis, hist = mask_histograms(units, views, voxel_size, occlusion_abs, occlusion_rel)
+    vis, hist = mask_histograms(units, views, voxel_size, vs.occlusion_abs, vs.occlusion_rel)
     pa, pb = np.searchsorted(ids, pairs[:, 0]), np.searchsorted(ids, pairs[:, 1])
-    score = pair_consensus(vis, hist, (en - st).astype(np.float64), pa, pb)
+    score = pair_consensus(vis, hist, (en - st).astype(np.float64), pa, pb, vs.ratio)
     join = np.nan_to_num(score, nan=0.0) > threshold
     if not join.any():
         return T, 0
@@ -332,7 +336,7 @@ def consensus_linkage(tog: np.ndarray, both: np.ndarray, weight: np.ndarray, thr
 
 def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: Sequence, voxel_size: float,
                     threshold: float, min_part: int = 300, max_blocks: int = 200, min_views: int = 3,
-                    occlusion_abs: float = 0.06, occlusion_rel: float = 0.02):
+                    visibility: Optional[VisibilitySettings] = None):
     """Split an instance where the keyframe masks consistently part it: its voxels, in cubic blocks (as small
     as keeps ``max_blocks``; what each view's masks hold of a block is ``mask_histograms``'), are clustered by
     how often the views put them in one mask (``consensus_linkage``); the parts' blocks keep their part and
@@ -364,7 +368,9 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
         nb = int(block.max()) + 1
         by_block = np.argsort(block, kind="stable")  # each block's voxels in key order
         cuts = np.cumsum(np.bincount(block, minlength=nb))[:-1]
-        _, hist = mask_histograms(np.split(ukeys[by_block], cuts), views, voxel_size, occlusion_abs, occlusion_rel)
+        vs = visibility or VisibilitySettings()
+        _, hist = mask_histograms(np.split(ukeys[by_block], cuts), views, voxel_size, vs.occlusion_abs,
+                                  vs.occlusion_rel)
         tog, both = block_consensus(hist)
         cl = consensus_linkage(tog, both, np.bincount(block, minlength=nb), threshold, min_views)
         if cl.max() < 1:
