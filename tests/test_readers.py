@@ -230,3 +230,39 @@ def test_real_other_formats_depth_scales():
         pytest.skip("other_formats/TUM_depth.png absent")
     d = read_depth(root / "TUM_depth.png", 5000.0)
     assert 0.3 < np.median(d[d > 0]) < 8
+
+
+def test_prefetched_frames_and_priors_are_the_ones_read_in_place(clean_small, tmp_path):
+    """``Readers.prefetch`` reads a keyframe and its priors on a thread while the caller works: the frame and
+    priors it hands over are the files' own, and a bad prior file it met raises its DataError (naming the
+    file) only when the caller asks for those priors, as a read in place would."""
+    import shutil
+
+    from onlinepg_ti.config import load_config
+    from onlinepg_ti.pipeline.records import RunLog
+    from onlinepg_ti.pipeline.stages import Readers
+
+    scene = tmp_path / "scene"
+    shutil.copytree(clean_small, scene)
+    rd = Readers(str(scene), load_config(), tmp_path)
+    i, j = 5, 10  # frames with priors
+    log = RunLog()
+    want = rd.frame(i, "keyframe", log)
+    want_pri = rd.read_priors(want, log)
+    bad = scene / "priors" / "features" / f"{rd.seq.refs[j].stem}.npy"
+    bad.write_bytes(b"not a numpy file")
+    rd.prefetch(i)
+    rd.prefetch(j)
+    for ahead in rd._ahead.values():
+        ahead.result()  # both read: frame i's files can go, its frame was read ahead
+    rd.seq.refs[i].depth.rename(tmp_path / "gone.png")
+    got = rd.frame(i, "keyframe", log)
+    got_pri = rd.read_priors(got, log)
+    assert got is not want and np.array_equal(got.rgb, want.rgb) and np.array_equal(got.depth, want.depth)
+    assert np.array_equal(got_pri.masks, want_pri.masks) and np.array_equal(got_pri.features, want_pri.features)
+    frame_j = rd.frame(j, "keyframe", log)  # the frame itself is fine
+    assert frame_j is not None and frame_j.index == j
+    with pytest.raises(DataError, match=bad.name):
+        rd.read_priors(frame_j, log)
+    assert not log.degraded and not rd._ahead
+    rd.close()

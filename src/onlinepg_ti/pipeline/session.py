@@ -115,6 +115,8 @@ class Session:
                 pri = rd.read_priors(frame, lg)
             except DataError as exc:
                 raise StoppedAtPrior(exc) from None
+            if step + 1 < len(rd.keyframes) and self.cfg.mapping.insert.every == 0:
+                rd.prefetch(rd.keyframes[step + 1])  # read while this keyframe is optimised
             t_ins = time.perf_counter()
             if mp is not None:
                 mp.insert(frame, pri)
@@ -239,6 +241,21 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
         log.info("resuming after keyframe %d of %d from %s", s.log.next_step, n, ck_path)
     elif resume:
         log.warning("--resume: no %s in %s, starting from the beginning", CHECKPOINT, out_dir)
+    try:
+        error, step = _keyframes(s, n, ck_path, checkpoint_every, progress, viewer)
+    finally:
+        s.readers.close()
+    if error is None:
+        s.finish()
+    result = write_outputs(s, error, step)
+    if error is not None:
+        raise error
+    ck_path.unlink(missing_ok=True)  # the outputs are complete; the checkpoint is large and now stale
+    return evaluate_outputs(s, result, evaluate)
+
+
+def _keyframes(s: "Session", n: int, ck_path: Path, checkpoint_every: int, progress, viewer):
+    """The keyframe loop from ``s.log.next_step``: (the DataError that stopped it or None, the last step)."""
     error: Optional[DataError] = None
     step = s.log.next_step
     for step in range(s.log.next_step, n):
@@ -261,10 +278,4 @@ def _run(dataset: str, out_dir: Path, cfg: Config, gt: Optional[str], evaluate: 
             if s.mapper is not None:
                 info["Gaussians"] = len(s.mapper.mapper)
             progress(step + 1, n, info)
-    if error is None:
-        s.finish()
-    result = write_outputs(s, error, step)
-    if error is not None:
-        raise error
-    ck_path.unlink(missing_ok=True)  # the outputs are complete; the checkpoint is large and now stale
-    return evaluate_outputs(s, result, evaluate)
+    return error, step

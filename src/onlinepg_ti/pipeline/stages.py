@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import logging
 import shutil
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -26,7 +27,11 @@ log = logging.getLogger("onlinepg_ti")
 
 class Readers:
     """The stream (``input.*``), its priors and text embeddings, and the keyframes: every
-    ``mapping.keyframe_every``-th frame. It has no state to checkpoint: a resumed run re-reads its frames."""
+    ``mapping.keyframe_every``-th frame. It has no state to checkpoint: a resumed run re-reads its frames.
+
+    ``prefetch(i)`` reads and decodes frame i and its priors on a background thread while the caller works
+    (the optimiser, on the keyframe before); ``frame`` and ``read_priors`` then take that read and raise what
+    it raised, in the caller's thread, as if they had read the files themselves."""
 
     def __init__(self, dataset: str, cfg: Config, out_dir: Path):
         self.cfg = cfg
@@ -42,12 +47,51 @@ class Readers:
         elif self.priors.exists:
             log.warning("%s not found: voxels get features but no class", tpath)
         self.keyframes = list(range(0, len(self.seq), cfg.mapping.keyframe_every))
+        self._pool: Optional[ThreadPoolExecutor] = None
+        self._ahead: Dict[int, Future] = {}
+        self._priors_read: Dict[int, tuple] = {}  # frame index -> (priors, DataError or None), from a prefetch
+
+    def _read(self, i: int) -> tuple:
+        """What ``prefetch`` does on its thread: (frame, priors, the priors' DataError or None)."""
+        frame = self.seq.load(i)
+        pri, err = None, None
+        if self.priors.exists:
+            try:
+                pri = self.priors.read(frame.stem, *frame.depth.shape)
+            except DataError as exc:
+                err = exc
+        return frame, pri, err
+
+    def prefetch(self, i: int) -> None:
+        """Start reading frame ``i`` (and its priors) in the background, for a later ``frame(i)``."""
+        if i in self._ahead or not 0 <= i < len(self.seq):
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="onlinepg-prefetch")
+        self._ahead[i] = self._pool.submit(self._read, i)
+
+    def close(self) -> None:
+        """Stop the prefetch thread (what it was reading is dropped)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._ahead.clear()
+        self._priors_read.clear()
+
+    def _load(self, i: int):
+        ahead = self._ahead.pop(i, None)
+        if ahead is None:
+            return self.seq.load(i)
+        frame, pri, err = ahead.result()  # a DataError of the frame's own files is raised here
+        if self.priors.exists:
+            self._priors_read[i] = (pri, err)
+        return frame
 
     def frame(self, i: int, kind: str, runlog: RunLog):
         """Frame ``i``, or None (named in ``runlog.degraded``) if it cannot be read or has no valid depth."""
         seq = self.seq
         try:
-            frame = seq.load(i)
+            frame = self._load(i)
         except DataError as exc:
             runlog.warnings.append(str(exc))
             runlog.degrade(i, exc.path or seq.refs[i].depth, f"{kind} skipped: {exc.problem}")
@@ -65,7 +109,12 @@ class Readers:
             return None
         H, W = frame.depth.shape
         try:
-            pri = self.priors.read(frame.stem, H, W)
+            if frame.index in self._priors_read:
+                pri, err = self._priors_read.pop(frame.index)
+                if err is not None:
+                    raise err
+            else:
+                pri = self.priors.read(frame.stem, H, W)
         except DataError as exc:
             if self.cfg.input.bad_priors != "skip":
                 raise
