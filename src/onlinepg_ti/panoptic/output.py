@@ -344,6 +344,7 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
     touching objects are together only in the views that merge them. Parts of at least ``min_part`` voxels
     become instances (the largest keeps the id). Only ``active`` voxels take part. Returns (T, instances
     added)."""
+    vs = visibility or VisibilitySettings()
     lab = np.nonzero((T >= 0) & active)[0]
     if not len(lab) or not len(views):
         return T, 0
@@ -368,7 +369,6 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
         nb = int(block.max()) + 1
         by_block = np.argsort(block, kind="stable")  # each block's voxels in key order
         cuts = np.cumsum(np.bincount(block, minlength=nb))[:-1]
-        vs = visibility or VisibilitySettings()
         _, hist = mask_histograms(np.split(ukeys[by_block], cuts), views, voxel_size, vs.occlusion_abs,
                                   vs.occlusion_rel)
         tog, both = block_consensus(hist)

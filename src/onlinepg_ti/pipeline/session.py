@@ -115,7 +115,7 @@ class Session:
                 pri = rd.read_priors(frame, lg)
             except DataError as exc:
                 raise StoppedAtPrior(exc) from None
-            if step + 1 < len(rd.keyframes) and self.cfg.mapping.insert.every == 0:
+            if step + 1 < len(rd.keyframes):
                 rd.prefetch(rd.keyframes[step + 1])  # read while this keyframe is optimised
             t_ins = time.perf_counter()
             if mp is not None:
