@@ -7,6 +7,11 @@ Taichi's fast math stays on (its default): turning it off doubled the CPU raster
 `bench raster` (docs/rasterizer.md). The price is that two kernels computing the same expression may round
 it differently, so a pixel within an ulp of a compositing threshold can differ between schedules. Set
 ``ONLINEPG_TI_FAST_MATH=0`` to turn it off, e.g. to time that choice or to get schedules that agree bit for bit.
+
+Taichi's front end formats a source excerpt for every AST node it compiles (``get_pos_info``, for error
+messages and debug info), again at every inlined call and unrolled ``ti.static`` iteration of the same
+function; ``memoise_source_positions`` caches that pure function, which took about 3 s of every process's
+kernel compilation (the offline cache skips the back end, not this).
 """
 from __future__ import annotations
 
@@ -39,8 +44,52 @@ def fast_math() -> bool:
     return value not in ("0", "false", "off")
 
 
+_POS_INFO_VERSIONS = ("1.7.",)  # Taichi releases whose get_pos_info reads only what the memo key holds
+
+
+def memoise_source_positions() -> bool:
+    """Cache Taichi's per-node source excerpt (``ASTTransformerContext.get_pos_info``) on everything it reads:
+    the file, the function's first line and indent, the node's type and span (and its body's first line, where
+    the excerpt stops there) and the source lines of the span, so a function re-transformed at another call site
+    gets the same text without formatting it again. Returns whether it is installed: only on the Taichi
+    versions it was checked against (``_POS_INFO_VERSIONS``), once per process."""
+    import importlib.metadata
+
+    try:
+        from taichi.lang.ast import ast_transformer_utils as atu
+    except ImportError:
+        return False
+    ctx_cls = getattr(atu, "ASTTransformerContext", None)
+    original = getattr(ctx_cls, "get_pos_info", None)
+    if original is None or not importlib.metadata.version("taichi").startswith(_POS_INFO_VERSIONS):
+        return False
+    if getattr(original, "memoised", False):
+        return True
+    memo = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        try:
+            key = (self.file, self.lineno_offset, self.indent, self.func.func.__name__, type(node).__name__,
+                   node.lineno, node.col_offset, node.end_lineno, node.end_col_offset,
+                   body[0].lineno if isinstance(body, list) and body else None,
+                   tuple(self.src[node.lineno - 1:node.end_lineno]))
+        except (AttributeError, IndexError, TypeError):  # not a node the excerpt was written for: no cache
+            return original(self, node)
+        text = memo.get(key)
+        if text is None:
+            text = memo[key] = original(self, node)
+        return text
+
+    get_pos_info.memoised = True
+    get_pos_info.original = original
+    ctx_cls.get_pos_info = get_pos_info
+    return True
+
+
 def _try_init(name: str) -> bool:
     ti = _ti()
+    memoise_source_positions()
     target = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[name]
     ti.reset()
     kw = {}
