@@ -9,7 +9,7 @@ import pytest
 
 from fixtures import run_cli
 from onlinepg_ti.io.priors import read_text_embeddings
-from onlinepg_ti.query.relevance import rank_instances, voxel_relevance
+from onlinepg_ti.query.relevance import instance_relevance, rank_instances, voxel_relevance
 
 FAST = ["--set", "mapping.keyframe_every=5", "--set", "mapping.render_scale=0.25", "--set", "mapping.iterations=6",
         "--set", "mapping.history_keyframes=2", "--set", "mapping.quality_views=0"]
@@ -37,6 +37,8 @@ def test_full_run_outputs_and_fusion_stage(full_run):
     assert all(0 < w["global_instances"]["labelled_share"] <= 1 for w in windows)
     scene = next(iter(json.loads((full_run / "metrics.json").read_text())["scenes"].values()))
     assert scene["instances"]["totals"]["gt_instances"] > 0 and "rows" not in scene["instances"]
+    q = scene["queries"]  # exact priors: the GT objects' own features name them
+    assert q["ceiling"]["precision"] >= 95 and q["ceiling"]["recall"] >= 95 and q["precision"] is not None, q
     m = json.loads((full_run / "metrics.json").read_text())["mean"]
     assert m["mIoU"] >= 90 and m["PRQ_S"] >= 85 and m["PRQ_T"] >= 60, m  # exact priors
     inst = json.loads((full_run / "instances.json").read_text())["instances"]
@@ -105,8 +107,21 @@ def test_relevance_and_ranking_by_hand():
     assert np.allclose(cos, [1, 0, np.sqrt(0.5), 0], atol=1e-6)
     assert rel[0] > 0.99 and rel[1] < 0.01 and rel[3] == 0
     assert np.isclose(rel[2], 1 / (2 + np.exp(-np.sqrt(0.5) / 0.1)), atol=1e-6)  # ties with one negative
-    ranked = rank_instances(np.array([5, 6, 5, -1]), cos, rel)
+    T = np.array([5, 6, 5, -1])
+    ids, icos, irel = instance_relevance(F, C, T, np.vstack([q, neg]), tau=0.1)
+    z = np.array([3.0, 1.0, 0.0]) / np.sqrt(10)  # instance 5: the confidence-weighted mean of voxels 0 and 2
+    assert list(ids) == [5, 6] and np.allclose(icos[0], z, atol=1e-6) and np.allclose(icos[1], [0, 1, 0])
+    assert np.isclose(irel[0, 0], np.exp(z[0] / 0.1) / np.exp(z / 0.1).sum(), atol=1e-6)
+    ranked = rank_instances(T, ids, icos[:, 0], irel[:, 0], rel)
     assert [r["id"] for r in ranked] == [5, 6] and ranked[0]["voxels"] == 2
+    assert ranked[0]["relevant_fraction"] == 0.5 and ranked[1]["relevant_fraction"] == 0.0  # voxel 2: rel < 0.5
+    # the mean feature, not the mean of the voxels' relevances: a voxel of another class in instance 5 that
+    # is weak (low confidence) moves its score less than it would move a mean of relevances
+    C2 = np.array([1, 1, 0.1, 0], np.float32)
+    F2 = np.array([[2, 0, 0], [0, 1, 0], [0, 2, 0], [0, 0, 0]], np.float32)
+    _, _, r2 = instance_relevance(F2, C2, T, np.vstack([q, neg]), tau=0.1)
+    _, vr2 = voxel_relevance(F2, C2, q, neg, tau=0.1)
+    assert r2[0, 0] > 0.99 and vr2[[0, 2]].mean() < 0.51
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -147,3 +162,15 @@ def test_class_queries_scored_on_the_gt_by_hand():
     assert table["recall"] == 100.0 and q["precision"] == pytest.approx((100 + 100 * 10 / 15) / 2, abs=0.01)
     q1 = class_query_scores(F, C, pred, ["floor", "chair", "table"], E, gt, pred, top=1)
     assert q1["classes"]["chair"]["recall"] == 50.0  # one answer finds one of the two chairs
+    # the ceiling: the GT objects as the instances, on the same voxels (one per point here); chair 2's points
+    # in the table's instance carry its feature at half the confidence, so chair 2 reads two thirds chair
+    assert "ceiling" not in q
+    C[15:20] = 0.5
+    args = (F, C, pred, ["floor", "chair", "table"], E, gt, pred)
+    qc = class_query_scores(*args, top=5, point_voxel=np.arange(35))
+    assert qc["precision"] == q["precision"] and qc["ceiling"] == {"precision": 100.0, "recall": 100.0}
+    assert class_query_scores(*args, top=1, point_voxel=np.arange(35))["ceiling"]["recall"] == 75.0  # chair 1 of 2
+    far = np.arange(35)
+    far[:10] = -1  # chair 1's points without a voxel: not found, and nothing of it highlighted
+    qf = class_query_scores(*args, top=5, point_voxel=far)["ceiling"]
+    assert qf == {"precision": 100.0, "recall": 75.0}

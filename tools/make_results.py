@@ -895,7 +895,8 @@ def _panoptic_run(scene: Path, run: Path, opts, mapping: bool = False) -> dict:
     t = json.loads((run / "timings.json").read_text())
     row = {k: m[k] for k in ("mIoU", "mAcc", "PRQ_T", "PRQ_S")}
     row["instances"] = {k: m["instances"]["totals"].get(k) for k in DIAG_KEYS}
-    row["queries"] = {k: (m.get("queries") or {}).get(k) for k in ("precision", "recall")}
+    q = m.get("queries") or {}
+    row["queries"] = {**{k: q.get(k) for k in ("precision", "recall")}, "ceiling": q.get("ceiling")}
     row.update(wall_s=t["wall_s"], stages=t["stages_s"], windows=t.get("windows"),
                cluster_s_per_window=t.get("cluster_s_per_window"), fuse_s_per_window=t.get("fuse_s_per_window"))
     (run / "grid.npz").unlink(missing_ok=True)  # hundreds of MB per run; the metrics are kept
@@ -956,9 +957,11 @@ def panoptic_render(rows: list, opts) -> str:
         return [f"{100 * lab:.0f} %", tot["split"], f"{tot['merged']} ({tot['merges']})", tot["unlabelled"],
                 f"{tot['matched']} / {tot['gt_instances']}"]
 
-    def qpr(variant, preset):
+    def qpr(variant, preset, ceiling=False):
         rs = [r["queries"] for r in pick(variant, preset, PANOPTIC_HELD_OUT) if (r.get("queries") or {}).get("recall")
               is not None]
+        if ceiling:
+            rs = [q["ceiling"] for q in rs if q.get("ceiling")]
         return [f"{statistics.mean(q[k] for q in rs):.0f}" if rs else "-" for k in ("precision", "recall")]
 
     presets = list(PANOPTIC_PRESETS)
@@ -971,7 +974,9 @@ def panoptic_render(rows: list, opts) -> str:
                                                           "no_new_floor")
                    for p in presets if pick(name, p, PANOPTIC_HELD_OUT)])
     queries = table(["variant"] + [f"{p} {m}" for p in presets for m in ("precision", "recall")],
-                    [[name] + [c for p in presets for c in qpr(name, p)] for name in ("default", "paper", "reference")])
+                    [[name] + [c for p in presets for c in qpr(name, p)] for name in ("default", "paper", "reference")]
+                    + [["GT instances (ceiling), the default's features"]
+                       + [c for p in presets for c in qpr("default", p, ceiling=True)]])
     cl = lambda v, k: ms(v, "clean", k, PANOPTIC_HELD_OUT)
     return prose("panoptic", dim=opts.dim, held_out=", ".join(map(str, PANOPTIC_HELD_OUT)),
                  dev=", ".join(map(str, PANOPTIC_DEV_SEEDS)), metrics=metrics, diags=diags, queries=queries,

@@ -75,8 +75,9 @@ def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radiu
         has = (grid["C"] > 0) & (np.abs(F).sum(1) > 0)
         pred_sem_vox[has] = np.argmax(F[has] @ E.T, axis=1)
     centers = (grid["coords"].astype(np.float64) + 0.5) * grid["voxel_size"]
-    (pred_sem, pred_inst), hit = project_to_points(centers, [pred_sem_vox, grid["T"].astype(np.int64)],
-                                                   gt.points.astype(np.float64), radius, with_hit=True)
+    (pred_sem, pred_inst, point_voxel), hit = project_to_points(
+        centers, [pred_sem_vox, grid["T"].astype(np.int64), np.arange(len(F))], gt.points.astype(np.float64),
+        radius, with_hit=True)
     sem = semantic_scores(gt.semantic, pred_sem, len(gt.labels))
     pano = panoptic_scores(gt.semantic, gt.instance, pred_sem, pred_inst, gt.stuff)
     res = summarize(sem, pano, gt.names, exclude)
@@ -88,7 +89,7 @@ def evaluate_run(run_dir: os.PathLike | str, scene_dir: os.PathLike | str, radiu
         from .queries import class_query_scores
 
         res["queries"] = class_query_scores(F, grid["C"], grid["T"].astype(np.int64), text.names, text.embeddings,
-                                            gt, pred_inst)
+                                            gt, pred_inst, point_voxel=point_voxel)
     return res
 
 
@@ -98,10 +99,12 @@ def mean_over_scenes(scenes: dict) -> dict:
     for k in keys:
         vals = [s[k] for s in scenes.values() if s.get(k) is not None]
         out[k] = round(float(np.mean(vals)), 2) if vals else None
-    for k in ("precision", "recall"):  # class queries (eval/queries.py)
-        vals = [s["queries"][k] for s in scenes.values() if (s.get("queries") or {}).get(k) is not None]
-        if vals:
-            out[f"query_{k}"] = round(float(np.mean(vals)), 2)
+    for k in ("precision", "recall"):  # class queries (eval/queries.py), and with the GT as the instances
+        for name, get in ((f"query_{k}", lambda q: q.get(k)),
+                          (f"query_ceiling_{k}", lambda q: (q.get("ceiling") or {}).get(k))):
+            vals = [get(s["queries"]) for s in scenes.values() if get(s.get("queries") or {}) is not None]
+            if vals:
+                out[name] = round(float(np.mean(vals)), 2)
     return out
 
 

@@ -13,7 +13,7 @@ from ..errors import DataError
 from ..io.outputs import read_grid, write_json
 from ..io.ply import write_vertex_ply
 from ..io.priors import read_text_embeddings
-from .relevance import highlighted, rank_instances, voxel_relevance
+from .relevance import highlighted, instance_relevance, rank_instances, voxel_relevance
 from .text import TextEncoder, query_embedding
 
 HIGHLIGHT = np.array([255, 225, 0], np.uint8)  # yellow: the synthetic rooms have red and blue furniture
@@ -130,7 +130,8 @@ def run_query(run_dir: str, text: str, top: int = 3, frame: Optional[int] = None
     table = []
     if (run / "instances.json").exists():
         table = json.loads((run / "instances.json").read_text()).get("instances", [])
-    ranked = rank_instances(grid["T"], cos, rel, table)
+    ids, icos, irel = instance_relevance(grid["F"], grid["C"], grid["T"], np.vstack([q[None, :], neg]), tau)
+    ranked = rank_instances(grid["T"], ids, icos[:, 0], irel[:, 0], rel, table)
     chosen_ids = highlighted(ranked, top)
     chosen = np.isin(grid["T"], chosen_ids) & (grid["T"] >= 0)
     centers = (grid["coords"].astype(np.float64) + 0.5) * grid["voxel_size"]
