@@ -1138,9 +1138,10 @@ def query_run(opts) -> list:
     it; the picture goes to docs/images/ for the README. A row per text: query.json, and what the CLI printed."""
     import shutil
 
-    run = Path(opts.work) / "runs" / "mapping_room"
-    if not (run / "map.ply").exists():
-        raise SystemExit(f"{run} has no map.ply: run `--sections mapping` first")
+    run = Path(opts.work) / "runs" / MAPPING_EXPERIMENTS[0][2]
+    if not (run / "map.ply").exists():  # the mapping section's first run, made as that section makes it
+        room, _ = ensure_scene(Path(opts.work), "room", "realistic", 0, opts.dim, opts.fresh)
+        _mapping_run(room, run)
     rows = []
     for text in QUERY_TEXTS:
         cmd = [sys.executable, "-m", "onlinepg_ti.cli", "query", str(run), text, "--top", "3"]
