@@ -174,3 +174,16 @@ def test_class_queries_scored_on_the_gt_by_hand():
     far[:10] = -1  # chair 1's points without a voxel: not found, and nothing of it highlighted
     qf = class_query_scores(*args, top=5, point_voxel=far)["ceiling"]
     assert qf == {"precision": 100.0, "recall": 75.0}
+
+
+def test_query_scores_tool_agrees_with_eval(full_run, clean_small):
+    """tools/query_scores.py (how the instance score was chosen) reads the default score and the ceiling as
+    eval does, and gives the earlier voxel-mean score beside them."""
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "tools"))
+    import query_scores
+
+    got = query_scores.scores(full_run, clean_small)
+    q = next(iter(json.loads((full_run / "metrics.json").read_text())["scenes"].values()))["queries"]
+    assert got["instance_feature"] == {"precision": q["precision"], "recall": q["recall"]}
+    assert got["ceiling"] == q["ceiling"]
+    assert 0 <= got["voxel_mean"]["precision"] <= 100 and 0 <= got["voxel_mean"]["recall"] <= 100

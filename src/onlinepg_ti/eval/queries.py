@@ -24,7 +24,7 @@ def _thing_points(gt) -> np.ndarray:
     return (gt.semantic >= 0) & (gt.instance >= 0) & ~gt.stuff[np.maximum(gt.semantic, 0)]
 
 
-def _scores(gt, classes, cols, rank, region: np.ndarray, top: int) -> dict:
+def score_ranking(gt, classes, cols, rank, region: np.ndarray, top: int) -> dict:
     """Per class: highlight ``rank(col)``'s answers, read them on the GT points through ``region`` (the
     instance each point carries, -1 none)."""
     thing = _thing_points(gt)
@@ -83,12 +83,13 @@ def class_query_scores(F: np.ndarray, C: np.ndarray, T: np.ndarray, vocab_names:
     per, out = {}, {}
     if classes and len(F) and np.any(T >= 0):
         ids, cos, rel = instance_relevance(F, C, T, vocab_E, tau)
-        per = _scores(gt, classes, cols, lambda col: rank_instances(T, ids, cos[:, col], rel[:, col]), pred_inst, top)
+        per = score_ranking(gt, classes, cols, lambda col: rank_instances(T, ids, cos[:, col], rel[:, col]),
+                            pred_inst, top)
     if point_voxel is not None and classes and len(F):
         region = gt_regions(gt, point_voxel)
         if np.any(region >= 0):
             ids_g, cos_g, rel_g = _region_relevance(F, C, region, point_voxel, vocab_E, tau)
             rank = lambda col: [{"id": int(ids_g[k]), "relevance": float(rel_g[k, col])}
                                 for k in np.lexsort((-cos_g[:, col], -rel_g[:, col]))]
-            out["ceiling"] = _means(_scores(gt, classes, cols, rank, region, top))
+            out["ceiling"] = _means(score_ranking(gt, classes, cols, rank, region, top))
     return {**_means(per), "top": top, "classes": per, **out}
