@@ -61,10 +61,10 @@ def memoise_source_positions() -> bool:
         return False
     ctx_cls = getattr(atu, "ASTTransformerContext", None)
     original = getattr(ctx_cls, "get_pos_info", None)
-    if original is None or not importlib.metadata.version("taichi").startswith(_POS_INFO_VERSIONS):
-        return False
     if getattr(original, "memoised", False):
         return True
+    if original is None or not importlib.metadata.version("taichi").startswith(_POS_INFO_VERSIONS):
+        return False
     memo = {}
 
     def get_pos_info(self, node):

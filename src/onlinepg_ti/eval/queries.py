@@ -60,12 +60,10 @@ def _region_relevance(F: np.ndarray, C: np.ndarray, region: np.ndarray, point_vo
                       E: np.ndarray, tau: float):
     """``instance_relevance`` of the GT regions: (ids, cosine (k, V), relevance (k, V)), a region's feature the
     confidence-weighted mean of the features of the voxels its points fall in, one term per point."""
-    from ..panoptic.matching import unit_rows
-
     ok = region >= 0
     ids, inv = np.unique(region[ok], return_inverse=True)
     z = weighted_row_sums(F, C, point_voxel[ok], inv.ravel(), len(ids))  # one term per point
-    return (ids, *feature_relevance(unit_rows(z), E, tau))
+    return (ids, *feature_relevance(z, E, tau))
 
 
 def class_query_scores(F: np.ndarray, C: np.ndarray, T: np.ndarray, vocab_names: Sequence[str],

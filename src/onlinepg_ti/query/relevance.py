@@ -53,12 +53,13 @@ def vocabulary_relevance(F: np.ndarray, C: np.ndarray, E: np.ndarray, tau: float
     return cos, rel
 
 
-def feature_relevance(z: np.ndarray, E: np.ndarray, tau: float = 0.01):
-    """(cosine (k, V), relevance (k, V)) of the unit (or zero) rows ``z`` against the rows of ``E`` (made unit):
-    the relevance a softmax over those rows at ``tau`` (column c: word c against all the others); a zero row
-    has cosine 0 and relevance 0."""
+def feature_relevance(Z: np.ndarray, E: np.ndarray, tau: float = 0.01):
+    """(cosine (k, V), relevance (k, V)) of the rows of ``Z`` (feature sums or means, made unit) against the
+    rows of ``E`` (made unit): the relevance a softmax over those rows at ``tau`` (column c: word c against all
+    the others); a zero row has cosine 0 and relevance 0."""
     from ..panoptic.matching import unit_rows
 
+    z = unit_rows(np.asarray(Z, np.float64))
     s = z @ unit_rows(np.asarray(E, np.float64)).T
     rel = np.zeros_like(s)
     ok = np.linalg.norm(z, axis=1) > 0
@@ -69,12 +70,10 @@ def feature_relevance(z: np.ndarray, E: np.ndarray, tau: float = 0.01):
 
 def instance_relevance(F: np.ndarray, C: np.ndarray, T: np.ndarray, E: np.ndarray, tau: float = 0.01):
     """(ids, cosine (k, V), relevance (k, V)) of the instances of ``T``: ``feature_relevance`` of each one's
-    fused feature, the confidence-weighted mean of its voxels' features (unit)."""
-    from ..panoptic.matching import unit_rows
-
+    fused feature, the confidence-weighted mean of its voxels' features."""
     rows = np.nonzero(T >= 0)[0]
     ids, inv = np.unique(T[rows], return_inverse=True)
-    return (ids, *feature_relevance(unit_rows(weighted_row_sums(F, C, rows, inv.ravel(), len(ids))), E, tau))
+    return (ids, *feature_relevance(weighted_row_sums(F, C, rows, inv.ravel(), len(ids)), E, tau))
 
 
 def weighted_row_sums(F: np.ndarray, w: np.ndarray, rows: np.ndarray, group: np.ndarray, k: int) -> np.ndarray:
