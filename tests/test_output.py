@@ -337,3 +337,42 @@ def test_consensus_linkage_matches_its_definition():
             pairs = {(a, b) for a, b in zip(got[got >= 0], want[want >= 0])}
             assert np.array_equal(got < 0, want < 0), (seed, trial, threshold)
             assert len(pairs) == len({a for a, _ in pairs}) == len({b for _, b in pairs}), (seed, trial, threshold)
+
+
+@pytest.mark.parametrize("cross, same, parts", [(0.0, 0.3, 2), (0.3, 0.0, 1), (0.4, 0.3, 2)])
+def test_cross_class_merge_joins_touching_instances_of_two_classes_the_masks_hold_together(cross, same, parts):
+    """Two touching instances whose voxels read as two classes meet in no same-class component, so step 5
+    alone never joins them; ``cross`` joins them when the views' consensus (here 1/3) exceeds it."""
+    from onlinepg_ti.panoptic.output import consensus_merge
+
+    ijk = np.stack([np.arange(20), np.zeros(20, int), np.full(20, 33)], 1)
+    keys = pack_keys(ijk)
+    T = np.array([1] * 10 + [2] * 10)
+    comp = np.array([0] * 10 + [1] * 10)  # a chair part and a sofa part: two same-class components
+    T2, merged = consensus_merge(keys, comp, T, _views(["whole", "split", "split"]), 0.03, same, cross=cross,
+                                 active=np.ones(20, bool))
+    assert len(np.unique(T2)) == parts and merged == 2 - parts
+
+
+def test_one_class_gives_each_instance_its_own_class():
+    from onlinepg_ti.panoptic.output import one_class
+
+    # instance 0: 10 chair + 3 sofa; instance 1: 6 table + 5 chair; instance 2 reads floor (stuff) with 3 chair
+    sem = np.array([CHAIR] * 10 + [SOFA] * 3 + [TABLE] * 6 + [CHAIR] * 5 + [FLOOR] * 6 + [CHAIR] * 3 + [FLOOR] * 2)
+    T = np.array([0] * 13 + [1] * 11 + [2] * 9 + [-1] * 2)
+    F = E[sem].astype(np.float16)
+    C = np.ones(len(sem), np.float32)
+    T2, k, z = one_class(T, sem, F, C, E, np.array(STUFF))
+    # the sofa voxels and the chair voxels in the table take their instance's feature and stay
+    assert k.tolist() == list(range(10, 13)) + list(range(19, 24))
+    assert np.argmax(z.astype(np.float32), axis=1).tolist() == [CHAIR] * 3 + [TABLE] * 5
+    assert np.array_equal(T2[:24], T[:24]) and (T2[-2:] == -1).all() and (T2[24:30] == 2).all()
+    # the chair in the floor instance is not made floor: it becomes an instance of its own
+    assert len(np.unique(T2[30:33])) == 1 and T2[30] not in (0, 1, 2, -1)
+    # the layer's result has one class per instance
+    keys = pack_keys(np.stack([np.arange(len(sem)) + 5, np.full(len(sem), 5), np.full(len(sem), 5)], 1))
+    out = complete_instances(keys, sem, T, F, C, E, STUFF, min_voxels=1, single_class=True)
+    cls = np.argmax(out.F.astype(np.float32), axis=1)
+    for i in np.unique(out.T[out.T >= 0]):
+        assert len(np.unique(cls[out.T == i])) == 1, i
+

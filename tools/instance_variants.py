@@ -56,7 +56,7 @@ def parse_variant(text: str):
     kv = {}
     for item in filter(None, opts.split(",")):
         k, _, v = item.partition("=")
-        kv[k] = v if k in ("instances", "split_instances") else float(v)
+        kv[k] = v if k in ("instances", "split_instances") else (v == "true" if k == "single_class" else float(v))
     return name, kv
 
 
@@ -98,7 +98,8 @@ def evaluate(scene: Path, work: Path, variants, sets=()) -> dict:
         gmap = pickle.loads(got["gmap"])
         grid = gmap.grid(got["text"], fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
                          fc.consensus, got["views"] if fc.reads_views else [],
-                         min_new_voxels=fc.min_new_instance_voxels, split_consensus=fc.split_consensus)
+                         min_new_voxels=fc.min_new_instance_voxels, split_consensus=fc.split_consensus,
+                         cross_consensus=fc.cross_consensus, single_class=fc.single_class)
         d = work / name
         d.mkdir(parents=True, exist_ok=True)
         write_grid(d / "grid.npz", grid)

@@ -261,13 +261,17 @@ class FusionConfig:
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
     split_consensus: float = 0.25  # completed: an instance whose keyframe masks hold its parts together below this splits
     min_new_instance_voxels: int = 150  # completed: a same-class component no instance reaches needs this many voxels
+    # experimental (completed; dev seeds: docs/results/instances_class_dev.json): touching instances of two classes
+    # the masks hold together above this join, and every voxel of an instance takes its class (output.py steps 5, 8)
+    cross_consensus: float = 0.0
+    single_class: bool = False
     fragment_ratio: float = 0.0  # experimental (completed): an instance under this share of its touching same-class
     # neighbour joins it; measured below the consensus merge (docs/results/instances_dev.json)
 
     @property
     def reads_views(self) -> bool:
         """The output layer reads the keyframe views (its consensus merge or split is on): a run keeps them."""
-        return self.instances == "completed" and max(self.consensus, self.split_consensus) > 0
+        return self.instances == "completed" and max(self.consensus, self.split_consensus, self.cross_consensus) > 0
 
 
 @dataclass
@@ -642,6 +646,7 @@ def validate(cfg: Config) -> None:
         (0 <= cfg.fusion.fragment_ratio <= 1, "fusion.fragment_ratio must be in [0, 1]"),
         (0 <= cfg.fusion.consensus <= 1, "fusion.consensus must be in [0, 1] (0 = off)"),
         (0 <= cfg.fusion.split_consensus <= 1, "fusion.split_consensus must be in [0, 1] (0 = off)"),
+        (0 <= cfg.fusion.cross_consensus <= 1, "fusion.cross_consensus must be in [0, 1] (0 = off)"),
         (cfg.fusion.min_new_instance_voxels >= 0, "fusion.min_new_instance_voxels must be >= 0"),
     ]
     if cfg.input.intrinsics is not None:

@@ -248,7 +248,8 @@ class GlobalMap:
     # -- outputs ----------------------------------------------------------------------------------------
     def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
              fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0,
-             release: bool = False, split_consensus: float = 0.0, visibility=None) -> Grid:
+             release: bool = False, split_consensus: float = 0.0, visibility=None, cross_consensus: float = 0.0,
+             single_class: bool = False) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
 
         ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
@@ -290,7 +291,8 @@ class GlobalMap:
                                       min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
                                       consensus=consensus, voxel_size=self.voxel_size,
                                       min_new_voxels=min_new_voxels, split_consensus=split_consensus,
-                                      inplace=True, visibility=visibility)  # F is this call's copy
+                                      inplace=True, visibility=visibility,  # F is this call's copy
+                                      cross_consensus=cross_consensus, single_class=single_class)
             self.last_output = done
             T = done.T
             if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature: they are read again

@@ -18,13 +18,16 @@ Two ways, ``fusion.instances``:
       4. a same-class component that no instance reaches becomes an instance of its own, as the reference
          fusion would make it, if it has at least ``fusion.min_new_instance_voxels`` voxels: the small ones are
          mostly islands of a class flip on a floor or a wall, the false positives PRQ counts in full;
-      5. (``consensus`` > 0) touching same-class instances whose keyframe masks hold them together join;
+      5. (``consensus`` > 0) touching same-class instances whose keyframe masks hold them together join; with
+         ``cross_consensus`` > 0, so do touching instances of two classes above that (stricter) consensus: the
+         parts of one object whose features read as confusable classes (a chair's "sofa" side);
       6. (``fragment_ratio`` > 0) an instance smaller than that share of the same-class instance it touches
          most joins it: the pieces one window's masks cut off an object (eq. 14 keeps them apart for good);
       7. (``split_consensus`` > 0) an instance whose parts the keyframe masks hold together in fewer than that
          share of the views that see them splits there (``consensus_split``): touching objects the windows'
          clustering or matching fused, or that step 5 joined because some views' masks merged them;
-      8. instances under ``fusion.min_instance_voxels`` are left out.
+      8. (``single_class``) one class per instance: its voxels of another class take its feature (``one_class``);
+      9. instances under ``fusion.min_instance_voxels`` are left out.
 """
 from __future__ import annotations
 
@@ -142,11 +145,13 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
                        fragment_ratio: float = 0.0, absorb_max: float = 0.5, views: Sequence = (),
                        consensus: float = 0.0, voxel_size: float = 0.03,
                        min_new_voxels: int = 0, split_consensus: float = 0.0,
-                       inplace: bool = False, visibility: Optional[VisibilitySettings] = None) -> CompletedInstances:
-    """Steps 1-7 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
+                       inplace: bool = False, visibility: Optional[VisibilitySettings] = None,
+                       cross_consensus: float = 0.0, single_class: bool = False) -> CompletedInstances:
+    """Steps 1-9 above on the grid in key order (``sem``: class per voxel, -1 none; ``stuff`` per class;
     ``min_new_voxels``: step 4's floor). ``inplace``: step 2 writes the absorbed voxels' features into ``F``
     itself (a caller that owns F saves a copy of the whole grid's features) instead of into a copy.
-    ``visibility``: when a keyframe sees a voxel, for steps 5 and 7 (the clustering's, clustering.visibility)."""
+    ``visibility``: when a keyframe sees a voxel, for steps 5 and 7 (the clustering's, clustering.visibility);
+    ``cross_consensus`` and ``single_class``: steps 5 (across classes) and 8."""
     n = len(keys)
     T = T.astype(np.int64).copy()
     F_out = F
@@ -204,13 +209,25 @@ def complete_instances(keys: np.ndarray, sem: np.ndarray, T: np.ndarray, F: np.n
             T[np.nonzero(rest)[0][ok]] = base + inv[ok]
             new = int((cnt >= min_new_voxels).sum())
     merged = 0
-    if consensus > 0 and len(views) and np.any(T >= 0):
-        T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus, visibility)
+    if max(consensus, cross_consensus) > 0 and len(views) and np.any(T >= 0):
+        T, merged = consensus_merge(keys, np.where(thing, comp, -1), T, views, voxel_size, consensus, visibility,
+                                    cross_consensus, thing)
     if fragment_ratio > 0 and np.any(T >= 0):
         T, m2 = absorb_fragments(keys, np.where(thing, comp, -1), T, fragment_ratio)
         merged += m2
     if split_consensus > 0 and len(views) and np.any(T >= 0):
         T, _ = consensus_split(keys, T, thing, views, voxel_size, split_consensus, visibility=visibility)
+    if single_class and np.any(T >= 0):
+        cur = sem.copy()
+        if len(k):
+            cur[k] = own[k]
+        T, k2, z2 = one_class(T, cur, F_out, C, E, stuff)
+        if len(k2):
+            if F_out is F and not inplace:
+                F_out = F.copy()
+            F_out[k2] = z2
+            k = np.union1d(k, k2)
+            absorbed += len(k2)
     if np.any(T >= 0):
         _, inv, counts = np.unique(T[T >= 0], return_inverse=True, return_counts=True)
         small = np.nonzero(T >= 0)[0][counts[inv] < min_voxels]
@@ -236,18 +253,38 @@ def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.n
     return out
 
 
-def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Sequence, voxel_size: float,
-                    threshold: float, visibility: Optional[VisibilitySettings] = None):
-    """Step 5: touching same-class instances whose keyframe masks hold them together (``pair_consensus`` above
-    ``threshold``) become one; a view sees a voxel as the clustering does (``visibility``, clustering.visibility).
-    Returns (T, instances merged)."""
-    vs = visibility or VisibilitySettings()
-    r, c = same_label_edges(keys, comp)
+def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Distinct (a, b), a < b, of instances with 26-neighbour voxels of one ``label`` >= 0, sorted."""
+    r, c = same_label_edges(keys, label)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
-    if not ok.any() or not len(views):
+    return np.unique(np.stack([np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])], 1), axis=0)
+
+
+def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Sequence, voxel_size: float,
+                    threshold: float, visibility: Optional[VisibilitySettings] = None, cross: float = 0.0,
+                    active: Optional[np.ndarray] = None):
+    """Step 5: touching same-class instances whose keyframe masks hold them together (``pair_consensus`` above
+    ``threshold``) become one; a view sees a voxel as the clustering does (``visibility``, clustering.visibility).
+    With ``cross`` > 0, instances that touch only across classes (26-neighbours among the ``active`` voxels)
+    join above ``cross``: the parts of one object whose features read as two confusable classes. Returns
+    (T, instances merged)."""
+    vs = visibility or VisibilitySettings()
+    if not len(views):
         return T, 0
-    pairs = np.unique(np.stack([np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])], 1), axis=0)
+    pairs = _touching_pairs(keys, comp, T)
+    limit = np.full(len(pairs), threshold if threshold > 0 else np.inf)
+    if cross > 0 and active is not None:
+        every = _touching_pairs(keys, np.where(active & (T >= 0), 0, -1), T)
+        if len(pairs):
+            code = lambda q: q[:, 0] * (int(T.max()) + 1) + q[:, 1]  # noqa: E731
+            every = every[~np.isin(code(every), code(pairs))]
+        pairs = np.concatenate([pairs.reshape(-1, 2), every])
+        limit = np.concatenate([limit, np.full(len(every), cross)])
+        order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+        pairs, limit = pairs[order], limit[order]
+    if not len(pairs):
+        return T, 0
     ids = np.unique(pairs)
     order = np.argsort(T, kind="stable")
     st = np.searchsorted(T[order], ids)
@@ -256,7 +293,7 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     vis, hist = mask_histograms(units, views, voxel_size, vs.occlusion_abs, vs.occlusion_rel)
     pa, pb = np.searchsorted(ids, pairs[:, 0]), np.searchsorted(ids, pairs[:, 1])
     score = pair_consensus(vis, hist, (en - st).astype(np.float64), pa, pb, vs.ratio)
-    join = np.nan_to_num(score, nan=0.0) > threshold
+    join = np.nan_to_num(score, nan=0.0) > limit
     if not join.any():
         return T, 0
     from scipy.sparse import coo_matrix
@@ -272,6 +309,30 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     lut[ids] = first[lab]
     T = np.where(T >= 0, lut[np.maximum(T, 0)], -1)
     return T, len(ids) - n
+
+
+def one_class(T: np.ndarray, sem: np.ndarray, F: np.ndarray, C: np.ndarray, E: np.ndarray, stuff: np.ndarray):
+    """Step 8: one class per instance, its own (the argmax of its mean feature): its voxels of another class take
+    the instance's feature; in an instance of a stuff class they become an instance per class instead (a thing
+    is not made wall). Returns (T, rows that took the feature, their features)."""
+    none = np.zeros(0, np.int64), np.zeros((0, F.shape[1]), F.dtype)
+    has = T >= 0
+    if not has.any():
+        return (T,) + none
+    ids, z, cls = instance_classes(F, C, T, E)
+    own = np.full(len(T), -1, np.int64)
+    own[has] = cls[np.searchsorted(ids, T[has])]
+    other = np.nonzero(has & (sem != own))[0]
+    if not len(other):
+        return (T,) + none
+    into = ~stuff[own[other]]
+    k = other[into]
+    rest = other[~into]
+    T = T.copy()
+    if len(rest):
+        _, part = np.unique(T[rest] * (int(sem.max()) + 2) + (sem[rest] + 1), return_inverse=True)
+        T[rest] = int(T.max()) + 1 + part.ravel()
+    return T, k, z[np.searchsorted(ids, T[k])].astype(F.dtype)
 
 
 def block_consensus(hist: np.ndarray):

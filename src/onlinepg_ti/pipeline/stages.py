@@ -261,7 +261,8 @@ class GlobalMapStage:
             return self.fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances,
                                     fc.fragment_ratio, fc.consensus, self.views.values(),
                                     min_new_voxels=fc.min_new_instance_voxels, release=True,
-                                    split_consensus=fc.split_consensus, visibility=self.cfg.clustering.visibility)
+                                    split_consensus=fc.split_consensus, visibility=self.cfg.clustering.visibility,
+                                    cross_consensus=fc.cross_consensus, single_class=fc.single_class)
         return self.fusion.grid(text, fc.min_instance_voxels)
 
     def state_dict(self) -> Dict[str, np.ndarray]:
