@@ -376,3 +376,25 @@ def test_one_class_gives_each_instance_its_own_class():
     for i in np.unique(out.T[out.T >= 0]):
         assert len(np.unique(cls[out.T == i])) == 1, i
 
+
+def test_instance_box_leaves_out_small_far_islands_and_keeps_every_large_piece():
+    from onlinepg_ti.panoptic.output import BOX_PIECE_SHARE, instance_boxes
+
+    vs = 0.05
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    cube = np.stack(np.meshgrid(*[np.arange(10)] * 3, indexing="ij"), -1).reshape(-1, 3)  # 1000 voxels
+    island = np.array([[60, 0, 0], [61, 0, 0]])  # 2 voxels, 3 m away: under a tenth of the cube
+    half = cube[cube[:, 0] < 5] + [0, 40, 0]  # instance 1: two 500-voxel pieces 2 m apart, both kept
+    ijk = np.concatenate([cube, island, cube[cube[:, 0] < 5], half, [[90, 90, 90]]])
+    T = np.array([0] * 1002 + [1] * 1000 + [-1])
+    p = rng.permutation(len(T))
+    centers = (ijk[p] + 0.5) * vs
+    ids, lo, hi = instance_boxes(centers, vs, T[p])
+    assert ids.tolist() == [0, 1], seed
+    assert np.allclose(lo[0], 0) and np.allclose(hi[0], 10 * vs), seed
+    assert np.allclose(lo[1], 0) and np.allclose(hi[1], [5 * vs, 50 * vs, 10 * vs]), seed
+    # an island of at least the share counts
+    big = np.concatenate([cube, cube[:int(BOX_PIECE_SHARE * 1000)] + [60, 0, 0]])
+    ids, lo, hi = instance_boxes((big + 0.5) * vs, vs, np.zeros(len(big), np.int64))
+    assert np.isclose(hi[0, 0], 61 * vs), seed  # cube[:100] is its x = 0 face, moved to x = 60

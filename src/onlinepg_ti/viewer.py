@@ -202,24 +202,27 @@ def open_viewer(spec: Optional[str]) -> Optional[RerunViewer]:
     return RerunViewer(spec) if spec else None
 
 
-def instance_boxes(centers: np.ndarray, T: np.ndarray, classes: Optional[np.ndarray], names) -> list:
+def instance_boxes(centers: np.ndarray, voxel_size: float, T: np.ndarray, classes: Optional[np.ndarray],
+                   names) -> list:
     """Per instance of T: id, class name (``classes`` per voxel: the argmax class of the instance's voxels,
-    by count) and axis-aligned box of its voxel centres."""
-    ok = T >= 0
-    if not ok.any():
+    by count) and axis-aligned box (``panoptic.output.instance_boxes``: the one instances.json has)."""
+    from .panoptic.output import instance_boxes as boxes
+
+    ids, lo, hi = boxes(centers, voxel_size, T)
+    if not len(ids):
         return []
+    ok = T >= 0
     order = np.argsort(T[ok], kind="stable")
-    t, c = T[ok][order], centers[ok][order]
-    ids, start = np.unique(t, return_index=True)
-    end = np.append(start[1:], len(t))
+    start = np.searchsorted(T[ok][order], ids)
+    end = np.append(start[1:], len(order))
     cl = classes[ok][order] if classes is not None else None
     out = []
-    for i, a, b in zip(ids.tolist(), start.tolist(), end.tolist()):
+    for k, (i, a, b) in enumerate(zip(ids.tolist(), start.tolist(), end.tolist())):
         name = None
         if cl is not None and names:
             v = cl[a:b]
             v = v[v >= 0]
             if len(v):
                 name = names[int(np.bincount(v).argmax())]
-        out.append({"id": i, "class_name": name, "box": [c[a:b].min(0).tolist(), c[a:b].max(0).tolist()]})
+        out.append({"id": i, "class_name": name, "box": [lo[k].tolist(), hi[k].tolist()]})
     return out

@@ -453,10 +453,38 @@ def consensus_split(keys: np.ndarray, T: np.ndarray, active: np.ndarray, views: 
     return out, added
 
 
+BOX_PIECE_SHARE = 0.1  # an instance's box holds its pieces of at least this share of its largest piece
+
+
+def instance_boxes(centers: np.ndarray, voxel_size: float, T: np.ndarray):
+    """Per instance of T (sorted ids): the axis-aligned box [lo, hi] in metres of its pieces (26-connected)
+    holding at least BOX_PIECE_SHARE of its largest piece's voxels, so that a few islands the fusion gave
+    the id far away (a chair's 12 voxels on another chair) do not stretch it. Returns (ids, lo, hi)."""
+    rows = np.nonzero(T >= 0)[0]
+    if not len(rows):
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    keys = pack_keys(np.floor(centers[rows] / voxel_size).astype(np.int64))
+    o = np.argsort(keys, kind="stable")
+    rows, keys = rows[o], keys[o]
+    piece = same_class_components(keys, T[rows])
+    _, piece, size = np.unique(piece, return_inverse=True, return_counts=True)
+    piece = piece.ravel()
+    ids, inst = np.unique(T[rows], return_inverse=True)
+    inst = inst.ravel()
+    largest = np.zeros(len(ids), np.int64)
+    np.maximum.at(largest, inst, size[piece])
+    keep = size[piece] >= BOX_PIECE_SHARE * largest[inst]
+    lo = np.full((len(ids), 3), np.inf)
+    hi = np.full((len(ids), 3), -np.inf)
+    np.minimum.at(lo, inst[keep], centers[rows[keep]])
+    np.maximum.at(hi, inst[keep], centers[rows[keep]])
+    return ids, lo - voxel_size / 2, hi + voxel_size / 2
+
+
 def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.ndarray, T: np.ndarray,
                    names: Optional[List[str]], embeddings: Optional[np.ndarray]):
     """Per instance: id, class (argmax cosine of its feature with the text embeddings), score (that cosine),
-    voxel count and axis-aligned box [min xyz, max xyz] in metres. Also returns (ids, features): each
+    voxel count and axis-aligned box [min xyz, max xyz] in metres (``instance_boxes``). Also returns (ids, features): each
     instance's feature, the confidence-weighted mean of F over its voxels, L2-normalised."""
     ids = np.unique(T[T >= 0]) if len(T) else np.zeros(0, np.int64)
     Z = instance_features(F, C, T, ids) if len(ids) and F.ndim == 2 and F.shape[1] else np.zeros((len(ids), 0))
@@ -464,18 +492,17 @@ def instance_table(centers: np.ndarray, voxel_size: float, F: np.ndarray, C: np.
     if not len(ids):
         return out, ids, Z.astype(np.float32)
     E = embeddings.astype(np.float64) if embeddings is not None else None
+    _, box_lo, box_hi = instance_boxes(centers, voxel_size, T)
     order = np.argsort(T, kind="stable")
     Ts = T[order]
     starts = np.searchsorted(Ts, ids)
     ends = np.searchsorted(Ts, ids, side="right")
     for k, (tid, a, b) in enumerate(zip(ids.tolist(), starts, ends)):
-        rows = order[a:b]
         cls, score = -1, None
         if E is not None and Z.shape[1] and np.any(Z[k]):
             cos = E @ Z[k]
             cls, score = int(np.argmax(cos)), float(np.max(cos))
-        lo = centers[rows].min(0) - voxel_size / 2
-        hi = centers[rows].max(0) + voxel_size / 2
+        lo, hi = box_lo[k], box_hi[k]
         out.append(dict(id=int(tid), class_id=cls, class_name=names[cls] if (names and cls >= 0) else None,
                         score=None if score is None else round(score, 4), voxels=int(b - a),
                         box=[[round(float(x), 4) for x in lo], [round(float(x), 4) for x in hi]]))

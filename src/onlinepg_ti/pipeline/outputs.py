@@ -37,7 +37,7 @@ def view_window(viewer, fusion, text, win) -> None:
     centers = (unpack_keys(fusion.sorted_keys[:fusion.n]).astype(np.float64) + 0.5) * fusion.voxel_size
     T = fusion.T[r]
     cls = classify_voxels(fusion._features_at(r), fusion.C[r], text) if text is not None and fusion.D else None
-    boxes = instance_boxes(centers, T, cls, text.names if text is not None else None)
+    boxes = instance_boxes(centers, fusion.voxel_size, T, cls, text.names if text is not None else None)
     cams = np.array([o.pose[:3, 3] for o in win])
     viewer.panoptic(win[-1].frame_index, centers, T, boxes, cams, [o.frame_index for o in win])
 
