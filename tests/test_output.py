@@ -398,3 +398,14 @@ def test_instance_box_leaves_out_small_far_islands_and_keeps_every_large_piece()
     big = np.concatenate([cube, cube[:int(BOX_PIECE_SHARE * 1000)] + [60, 0, 0]])
     ids, lo, hi = instance_boxes((big + 0.5) * vs, vs, np.zeros(len(big), np.int64))
     assert np.isclose(hi[0, 0], 61 * vs), seed  # cube[:100] is its x = 0 face, moved to x = 60
+
+
+def test_one_class_leaves_voxels_without_a_feature_alone():
+    from onlinepg_ti.panoptic.output import one_class
+
+    sem = np.array([CHAIR] * 5 + [-1] * 2)
+    T = np.zeros(7, np.int64)
+    F = E[np.maximum(sem, 0)].astype(np.float16)
+    F[sem < 0] = 0
+    T2, k, _ = one_class(T, sem, F, np.ones(7, np.float32), E, np.array(STUFF))
+    assert len(k) == 0 and np.array_equal(T2, T)

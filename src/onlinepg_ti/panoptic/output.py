@@ -322,7 +322,7 @@ def one_class(T: np.ndarray, sem: np.ndarray, F: np.ndarray, C: np.ndarray, E: n
     ids, z, cls = instance_classes(F, C, T, E)
     own = np.full(len(T), -1, np.int64)
     own[has] = cls[np.searchsorted(ids, T[has])]
-    other = np.nonzero(has & (sem != own))[0]
+    other = np.nonzero(has & (sem >= 0) & (sem != own))[0]  # a voxel without a feature has no class to change
     if not len(other):
         return (T,) + none
     into = ~stuff[own[other]]
