@@ -260,7 +260,7 @@ def test_experimental_settings_are_named_when_used():
     for (path, value), what in EXPERIMENTAL.items():
         assert path in base and what
         if value is None:
-            v = base[path] + 2 if isinstance(base[path], int) else None
+            v = base[path] + 2 if isinstance(base[path], int) else base[path] + 0.5  # another valid value
         else:
             assert value != base[path] and (value in (choices(path) or (True, False)))
             v = value

@@ -374,6 +374,11 @@ EXPERIMENTAL = {
                               "the paper's schedule, 6x fewer renders (docs/mapping.md)",
     ("clustering.overlap_visible_only", True): "eq. 4 terms only where the Cont. segment is visible: helped some "
                                                "scenes and hurt others (docs/panoptic.md)",
+    ("fusion.fragment_ratio", None): "small same-class neighbours joined without the masks: measured below the "
+                                     "consensus merge (docs/panoptic.md)",
+    ("fusion.cross_consensus", None): "step 5 across classes; with single_class PRQ(T) +4.6 / +4.2 on the dev seeds, "
+                                      "not yet measured on the held-out ones (docs/panoptic.md)",
+    ("fusion.single_class", True): "one class per instance; see fusion.cross_consensus (docs/panoptic.md)",
 }
 
 
