@@ -6,8 +6,8 @@ outputs from the same fused map, so a variant costs seconds instead of a run.
 
 Use it on development seeds only; the figures reported for held-out seeds come from full runs
 (``tools/make_results.py --sections panoptic``). A variant is ``name:key=value,key=value`` over the
-``fusion.*`` settings read at output time (instances, fragment_ratio, consensus, min_instance_voxels,
-min_new_instance_voxels, split_instances). ``--set`` changes the captured run's settings (a capture is cached
+``fusion.*`` settings read at output time (instances, fragment_ratio, consensus, cross_consensus, single_class
+= true / false, split_consensus, min_instance_voxels, min_new_instance_voxels, split_instances). ``--set`` changes the captured run's settings (a capture is cached
 per scene under ``--work``: give each ``--set`` its own folder).
 """
 from __future__ import annotations
