@@ -253,12 +253,21 @@ def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.n
     return out
 
 
-def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Distinct (a, b), a < b, of instances with 26-neighbour voxels of one ``label`` >= 0, sorted."""
+def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray, comp: Optional[np.ndarray] = None):
+    """Distinct (a, b), a < b, sorted, of instances with 26-neighbour voxels of one ``label`` >= 0; with ``comp``,
+    also whether each pair touches inside one ``comp`` >= 0 (a same-class component)."""
     r, c = same_label_edges(keys, label)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
-    return np.unique(np.stack([np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])], 1), axis=0)
+    lo, hi = np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])
+    code = lo * (int(T.max()) + 1) + hi
+    u, inv = np.unique(code, return_inverse=True)
+    pairs = np.stack([u // (int(T.max()) + 1), u % (int(T.max()) + 1)], 1)
+    if comp is None:
+        return pairs
+    inside = np.zeros(len(u), bool)
+    np.logical_or.at(inside, inv.ravel(), (comp[r[ok]] >= 0) & (comp[r[ok]] == comp[c[ok]]))
+    return pairs, inside
 
 
 def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Sequence, voxel_size: float,
@@ -272,17 +281,13 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
     vs = visibility or VisibilitySettings()
     if not len(views):
         return T, 0
-    pairs = _touching_pairs(keys, comp, T)
-    limit = np.full(len(pairs), threshold if threshold > 0 else np.inf)
-    if cross > 0 and active is not None:
-        every = _touching_pairs(keys, np.where(active & (T >= 0), 0, -1), T)
-        if len(pairs):
-            code = lambda q: q[:, 0] * (int(T.max()) + 1) + q[:, 1]  # noqa: E731
-            every = every[~np.isin(code(every), code(pairs))]
-        pairs = np.concatenate([pairs.reshape(-1, 2), every])
-        limit = np.concatenate([limit, np.full(len(every), cross)])
-        order = np.lexsort((pairs[:, 1], pairs[:, 0]))
-        pairs, limit = pairs[order], limit[order]
+    same = threshold if threshold > 0 else np.inf
+    if cross > 0 and active is not None:  # one pass over the touching object voxels: pairs of either kind
+        pairs, inside = _touching_pairs(keys, np.where(active & (T >= 0), 0, -1), T, comp)
+        limit = np.where(inside, same, cross)
+    else:
+        pairs = _touching_pairs(keys, comp, T)
+        limit = np.full(len(pairs), same)
     if not len(pairs):
         return T, 0
     ids = np.unique(pairs)
