@@ -103,8 +103,8 @@ fusion:
   consensus: 0.3            # completed: touching same-class instances whose keyframe masks join them above this merge (0 = off)
   split_consensus: 0.25      # completed: an instance the keyframe masks hold together below this is split (0 = off)
   min_new_instance_voxels: 150  # completed: a same-class component no fused instance reaches becomes one from this size
-  cross_consensus: 0.0      # experimental: touching instances of two classes whose keyframe masks join them above this merge (0 = off)
-  single_class: false       # experimental: every voxel of an instance takes the instance's class
+  cross_consensus: 0.6      # touching instances of two classes whose keyframe masks join them above this merge (0 = off)
+  single_class: true        # every voxel of an instance takes the instance's class (a stuff instance's others split off)
   fragment_ratio: 0.0       # experimental: an instance < this x its touching same-class neighbour joins it (0 = off)
 eval:
   radius: 0.05          # GT point -> nearest voxel centre within this radius (m)

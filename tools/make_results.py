@@ -866,6 +866,10 @@ PANOPTIC_VARIANTS = [  # (name, what it is, run options, on the dev seeds too)
      False),
     ("no_new_floor", "defaults w/o step 4's floor (`fusion.min_new_instance_voxels=0`)",
      ["--set", "fusion.min_new_instance_voxels=0"], False),
+    ("no_cross", "defaults w/o the cross-class merge (`fusion.cross_consensus=0`)",
+     ["--set", "fusion.cross_consensus=0"], False),
+    ("no_single_class", "defaults w/o one class per instance (`fusion.single_class=false`)",
+     ["--set", "fusion.single_class=false"], False),
     ("window_features", "defaults with eq. 12's per-window features (`fusion.feature_keyframes=window`)",
      ["--set", "fusion.feature_keyframes=window"], False),
 ]
@@ -971,7 +975,7 @@ def panoptic_render(rows: list, opts) -> str:
                      for name, desc, _, _ in PANOPTIC_VARIANTS])
     diags = table(["variant", "preset", "labelled", "split", "merged (merging instances)", "unlabelled", "matched"],
                   [[name, p] + diag(name, p) for name in ("default", "paper", "reference", "no_consensus", "no_split",
-                                                          "no_new_floor")
+                                                          "no_new_floor", "no_cross", "no_single_class")
                    for p in presets if pick(name, p, PANOPTIC_HELD_OUT)])
     queries = table(["variant"] + [f"{p} {m}" for p in presets for m in ("precision", "recall")],
                     [[name] + [c for p in presets for c in qpr(name, p)] for name in ("default", "paper", "reference")]

@@ -261,10 +261,9 @@ class FusionConfig:
     consensus: float = 0.3  # completed: touching same-class instances the keyframe masks hold together above this join
     split_consensus: float = 0.25  # completed: an instance whose keyframe masks hold its parts together below this splits
     min_new_instance_voxels: int = 150  # completed: a same-class component no instance reaches needs this many voxels
-    # experimental (completed; dev seeds: docs/results/instances_class_dev.json): touching instances of two classes
-    # the masks hold together above this join, and every voxel of an instance takes its class (output.py steps 5, 8)
-    cross_consensus: float = 0.0
-    single_class: bool = False
+    # completed: touching instances of two classes the keyframe masks hold together above this join (step 5; 0 = off)
+    cross_consensus: float = 0.6
+    single_class: bool = True  # completed: every voxel of an instance takes the instance's class (step 8)
     fragment_ratio: float = 0.0  # experimental (completed): an instance under this share of its touching same-class
     # neighbour joins it; measured below the consensus merge (docs/results/instances_dev.json)
 
@@ -376,9 +375,6 @@ EXPERIMENTAL = {
                                                "scenes and hurt others (docs/panoptic.md)",
     ("fusion.fragment_ratio", None): "small same-class neighbours joined without the masks: measured below the "
                                      "consensus merge (docs/panoptic.md)",
-    ("fusion.cross_consensus", None): "step 5 across classes; with single_class PRQ(T) +4.6 / +4.2 on the dev seeds, "
-                                      "not yet measured on the held-out ones (docs/panoptic.md)",
-    ("fusion.single_class", True): "one class per instance; see fusion.cross_consensus (docs/panoptic.md)",
 }
 
 
