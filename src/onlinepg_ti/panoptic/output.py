@@ -254,8 +254,8 @@ def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.n
 
 
 def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray, comp: Optional[np.ndarray] = None):
-    """Distinct (a, b), a < b, sorted, of instances with 26-neighbour voxels of one ``label`` >= 0; with ``comp``,
-    also whether each pair touches inside one ``comp`` >= 0 (a same-class component)."""
+    """(pairs, inside): the distinct (a, b), a < b, sorted, of instances with 26-neighbour voxels of one ``label``
+    >= 0, and whether each pair touches inside one ``comp`` >= 0 (a same-class component; all True without it)."""
     r, c = same_label_edges(keys, label)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
@@ -264,7 +264,7 @@ def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray, comp: Op
     u, inv = np.unique(code, return_inverse=True)
     pairs = np.stack([u // (int(T.max()) + 1), u % (int(T.max()) + 1)], 1)
     if comp is None:
-        return pairs
+        return pairs, np.ones(len(u), bool)
     inside = np.zeros(len(u), bool)
     np.logical_or.at(inside, inv.ravel(), (comp[r[ok]] >= 0) & (comp[r[ok]] == comp[c[ok]]))
     return pairs, inside
@@ -286,7 +286,7 @@ def consensus_merge(keys: np.ndarray, comp: np.ndarray, T: np.ndarray, views: Se
         pairs, inside = _touching_pairs(keys, np.where(active & (T >= 0), 0, -1), T, comp)
         limit = np.where(inside, same, cross)
     else:
-        pairs = _touching_pairs(keys, comp, T)
+        pairs, _ = _touching_pairs(keys, comp, T)
         limit = np.full(len(pairs), same)
     if not len(pairs):
         return T, 0
