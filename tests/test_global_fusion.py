@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fixtures import constructed_grid as grid
+from onlinepg_ti.config import FusionConfig
 from onlinepg_ti.panoptic.global_map import GlobalMap
 from onlinepg_ti.panoptic.matching import instance_feature_sums, match_instances
 from onlinepg_ti.reference.global_fusion import (fuse_features_numpy, fuse_features_reference, update_labels_numpy,
@@ -178,7 +179,7 @@ def test_instance_feature_ablation_keeps_one_feature_per_instance():
     g = GlobalMap(0.03, feature_grid=False)
     loc = grid([(range(0, 20), 0, 0), (range(20, 30), 0, 1), (range(30, 40), -1, 2)])
     g.fuse(loc)
-    out = g.grid(None, min_instance_voxels=1, split="none")
+    out = g.grid(None, FusionConfig(min_instance_voxels=1, split_instances="none", instances="paper"))
     F = out.F.astype(np.float32)
     inst = out.T >= 0
     assert np.allclose(F[inst], F[inst][0]) and np.isclose(F[inst][0, 0], 2 / 3, atol=1e-3)
@@ -191,29 +192,34 @@ class _Text:
         self.names = [f"c{i}" for i in range(len(E))]
 
 
+PAPER4 = FusionConfig(min_instance_voxels=4, instances="paper")
+# the completed layer's steps without views and without step 4's floor: what this small grid can show
+COMPLETED4 = FusionConfig(min_instance_voxels=4, instances="completed", min_new_instance_voxels=0)
+
+
 def test_output_grid_one_class_per_instance_and_small_ones_dropped():
     g = GlobalMap(0.03)
     # one instance over 30 voxels of class 0 and 5 of class 1 (their features say so); a 3-voxel instance
     g.fuse(grid([(range(0, 30), 0, 0), (range(30, 35), 0, 1), (range(50, 53), 1, 0)]))
     text = _Text(np.eye(16)[:3])
-    out = g.grid(text, min_instance_voxels=4, split="class")
+    out = g.grid(text, PAPER4)
     by_key = dict(zip(np.arange(len(out.T)), out.T))
     assert len(by_key) == 38
     t = out.T[out.semantic == 0]
     assert len(set(t[:30])) == 1 and t[0] >= 0  # the class-0 part is the instance
     assert np.all(out.T[out.semantic == 1] == -1)  # the class-1 voxels left it
     assert np.all(out.T[-3:] == -1)  # the 3-voxel instance is too small
-    none = g.grid(text, min_instance_voxels=4, split="none")
+    none = g.grid(text, FusionConfig(min_instance_voxels=4, split_instances="none", instances="paper"))
     assert np.all(none.T[out.semantic == 1] >= 0)
     # the default output layer (panoptic/output.py): the 5 class-1 voxels lie inside the instance and are
     # small beside it, a class flip: they stay, and read as the instance's class
-    done = g.grid(text, min_instance_voxels=4, split="class", instances="completed")
+    done = g.grid(text, COMPLETED4)
     assert len(set(done.T[:35].tolist())) == 1 and done.T[0] >= 0 and np.all(done.semantic[:35] == 0)
     assert np.all(done.T[-3:] == -1) and g.last_output.absorbed == 5
     # the end of a run: the same grid, bit for bit, and the map's feature rows freed; it takes no more windows
-    again = g.grid(text, min_instance_voxels=4, split="class", instances="completed")  # completion is inplace
+    again = g.grid(text, COMPLETED4)  # completion is inplace
     assert np.array_equal(again.F, done.F) and np.array_equal(again.T, done.T)
-    last = g.grid(text, min_instance_voxels=4, split="class", instances="completed", release=True)
+    last = g.grid(text, COMPLETED4, release=True)
     assert all(np.array_equal(getattr(last, k), getattr(done, k)) for k in ("F", "C", "T", "K", "semantic"))
     assert g.released and g.F.size == 0
     with pytest.raises(RuntimeError, match="release"):
@@ -231,7 +237,8 @@ def assert_continue_alike(a, b, windows):
     for w in windows:
         a.fuse(w)
         b.fuse(w)
-    ga, gb = a.grid(None, 1), b.grid(None, 1)
+    out = FusionConfig(min_instance_voxels=1, instances="paper")
+    ga, gb = a.grid(None, out), b.grid(None, out)
     for k in ("coords", "F", "C", "T", "K"):
         assert np.array_equal(getattr(ga, k), getattr(gb, k)), k
 

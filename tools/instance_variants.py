@@ -96,10 +96,7 @@ def evaluate(scene: Path, work: Path, variants, sets=()) -> dict:
     for name, kv in variants:
         fc = FusionConfig(**{k: (int(v) if k.startswith("min_") else v) for k, v in kv.items()})
         gmap = pickle.loads(got["gmap"])
-        grid = gmap.grid(got["text"], fc.min_instance_voxels, fc.split_instances, fc.instances, fc.fragment_ratio,
-                         fc.consensus, got["views"] if fc.reads_views else [],
-                         min_new_voxels=fc.min_new_instance_voxels, split_consensus=fc.split_consensus,
-                         cross_consensus=fc.cross_consensus, single_class=fc.single_class)
+        grid = gmap.grid(got["text"], fc, got["views"] if fc.reads_views else [])
         d = work / name
         d.mkdir(parents=True, exist_ok=True)
         write_grid(d / "grid.npz", grid)

@@ -25,6 +25,7 @@ from typing import Callable, Dict, Optional
 
 import numpy as np
 
+from ..config import FusionConfig
 from .voxels import Grid, classify_voxels, unpack_keys
 from .grids import LocalGrid
 from .output import INSTANCE_MODES, complete_instances
@@ -246,18 +247,16 @@ class GlobalMap:
                 "match_s": round(t1 - t0, 4), "update_s": round(t2 - t1, 4), "fuse_s": round(t2 - t0, 4)}
 
     # -- outputs ----------------------------------------------------------------------------------------
-    def grid(self, text, min_instance_voxels: int = 20, split: str = "class", instances: str = "paper",
-             fragment_ratio: float = 0.0, consensus: float = 0.3, views=(), min_new_voxels: int = 0,
-             release: bool = False, split_consensus: float = 0.0, visibility=None, cross_consensus: float = 0.0,
-             single_class: bool = False) -> Grid:
+    def grid(self, text, out: Optional[FusionConfig] = None, views=(), visibility=None,
+             release: bool = False) -> Grid:
         """The fused grid in key order, with each voxel's class (argmax cosine of F with the vocabulary).
 
-        ``instances`` (``fusion.instances``): ``paper`` as below, or ``completed`` (``output.py``), which
-        replaces the split and the size floor by the completion of the instances over the class map
-        (``min_new_voxels`` its step 4 uses; ``consensus``, ``fragment_ratio``, ``split_consensus`` and the
-        keyframe ``views`` its steps 5-7, which see a voxel as ``visibility`` says: clustering.visibility).
+        ``out``: the ``fusion.*`` output settings (None: the paper's layer, ``instances=paper``).
+        ``out.instances``: ``paper`` as below, or ``completed`` (``output.py``), which replaces the split and the
+        size floor by the completion of the instances over the class map (its steps 5 and 7 read the keyframe
+        ``views``, which see a voxel as ``visibility`` says: clustering.visibility).
 
-        The panoptic segments the grid's (T, class) pairs spell out (``split``, ``fusion.split_instances``):
+        The panoptic segments the grid's (T, class) pairs spell out (``out.split_instances``):
           - ``none``: T as fused; an instance whose voxels read as several classes is several segments.
           - ``class``: one class per instance. Its class is the argmax cosine of its mean feature; its voxels
             of another class keep their class but leave the instance (a wall voxel read as "picture" is part
@@ -265,11 +264,13 @@ class GlobalMap:
           (Measured and not kept: splitting each (instance, class) part into connected pieces, or giving
           the voxels that leave an instance same-class components of their own; both add more fragments
           than they recover on the realistic rooms, docs/panoptic.md.)
-        Then segments with fewer than ``min_instance_voxels`` voxels get no instance.
+        Then segments with fewer than ``out.min_instance_voxels`` voxels get no instance.
 
         ``release``: the map's own feature rows are freed once the grid has its copy in key order (the end of a
         run: the map then holds only one copy of the features at a time, and takes no more windows).
         """
+        out = out if out is not None else FusionConfig(instances="paper")
+        split, instances, min_instance_voxels = out.split_instances, out.instances, out.min_instance_voxels
         if split not in ("none", "class"):
             raise ValueError(f"fusion.split_instances {split!r}: choose none or class")
         if instances not in INSTANCE_MODES:
@@ -288,11 +289,12 @@ class GlobalMap:
         if instances == "completed" and text is not None and self.D:
             from ..labels import is_stuff
             done = complete_instances(keys, sem, T, F, C, text.embeddings, [is_stuff(nm) for nm in text.names],
-                                      min_instance_voxels, fragment_ratio=fragment_ratio, views=views,
-                                      consensus=consensus, voxel_size=self.voxel_size,
-                                      min_new_voxels=min_new_voxels, split_consensus=split_consensus,
+                                      min_instance_voxels, fragment_ratio=out.fragment_ratio, views=views,
+                                      consensus=out.consensus, voxel_size=self.voxel_size,
+                                      min_new_voxels=out.min_new_instance_voxels,
+                                      split_consensus=out.split_consensus,
                                       inplace=True, visibility=visibility,  # F is this call's copy
-                                      cross_consensus=cross_consensus, single_class=single_class)
+                                      cross_consensus=out.cross_consensus, single_class=out.single_class)
             self.last_output = done
             T = done.T
             if done.absorbed:  # step 2 gave the absorbed voxels their instance's feature: they are read again

@@ -258,11 +258,7 @@ class GlobalMapStage:
         features (a run's end)."""
         fc = self.cfg.fusion
         if self.method == "onlinepg":
-            return self.fusion.grid(text, fc.min_instance_voxels, fc.split_instances, fc.instances,
-                                    fc.fragment_ratio, fc.consensus, self.views.values(),
-                                    min_new_voxels=fc.min_new_instance_voxels, release=True,
-                                    split_consensus=fc.split_consensus, visibility=self.cfg.clustering.visibility,
-                                    cross_consensus=fc.cross_consensus, single_class=fc.single_class)
+            return self.fusion.grid(text, fc, self.views.values(), self.cfg.clustering.visibility, release=True)
         return self.fusion.grid(text, fc.min_instance_voxels)
 
     def state_dict(self) -> Dict[str, np.ndarray]:
