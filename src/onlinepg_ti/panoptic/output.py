@@ -259,10 +259,9 @@ def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray, comp: Op
     r, c = same_label_edges(keys, label)
     a, b = T[r], T[c]
     ok = (a >= 0) & (b >= 0) & (a != b)
-    lo, hi = np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])
-    code = lo * (int(T.max()) + 1) + hi
-    u, inv = np.unique(code, return_inverse=True)
-    pairs = np.stack([u // (int(T.max()) + 1), u % (int(T.max()) + 1)], 1)
+    m = int(T.max()) + 1
+    u, inv = np.unique(np.minimum(a[ok], b[ok]) * m + np.maximum(a[ok], b[ok]), return_inverse=True)
+    pairs = np.stack([u // m, u % m], 1)
     if comp is None:
         return pairs, np.ones(len(u), bool)
     inside = np.zeros(len(u), bool)
