@@ -11,7 +11,8 @@ it differently, so a pixel within an ulp of a compositing threshold can differ b
 Taichi's front end formats a source excerpt for every AST node it compiles (``get_pos_info``, for error
 messages and debug info), again at every inlined call and unrolled ``ti.static`` iteration of the same
 function; ``memoise_source_positions`` caches that pure function, which took about 3 s of every process's
-kernel compilation (the offline cache skips the back end, not this).
+kernel compilation (the offline cache skips the back end, not this). ``launch.install`` likewise skips
+Taichi's per-call argument processing for a kernel called again with arguments of the same kinds.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import contextlib
 import os
 from typing import Optional
 
+from . import launch
 from .errors import BackendError
 
 ARCHS = ("cpu", "cuda", "vulkan")
@@ -90,6 +92,7 @@ def memoise_source_positions() -> bool:
 def _try_init(name: str) -> bool:
     ti = _ti()
     memoise_source_positions()
+    launch.install()
     target = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[name]
     ti.reset()
     kw = {}
