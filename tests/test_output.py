@@ -409,3 +409,36 @@ def test_one_class_leaves_voxels_without_a_feature_alone():
     F[sem < 0] = 0
     T2, k, _ = one_class(T, sem, F, np.ones(7, np.float32), E, np.array(STUFF))
     assert len(k) == 0 and np.array_equal(T2, T)
+
+
+def test_touching_pairs_match_brute_force():
+    """_touching_pairs (which keeps, direction by direction, only the edges between instances) against every
+    pair of voxels checked by hand, on fresh random grids."""
+    import itertools
+
+    from onlinepg_ti.panoptic.output import _touching_pairs
+
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        cells = np.array(list(itertools.product(range(6), repeat=3)))
+        coords = cells[rng.random(len(cells)) < 0.6]
+        keys = pack_keys(coords)
+        order = np.argsort(keys)
+        keys, coords = keys[order], coords[order]
+        n = len(keys)
+        label = rng.integers(-1, 2, n)
+        T = rng.integers(-1, 5, n)
+        comp = rng.integers(-1, 3, n)
+        want = {}
+        for i in range(n):
+            for j in range(i + 1, n):
+                if (np.abs(coords[i] - coords[j]).max() == 1 and label[i] >= 0 and label[i] == label[j]
+                        and T[i] >= 0 and T[j] >= 0 and T[i] != T[j]):
+                    key = (min(T[i], T[j]), max(T[i], T[j]))
+                    want[key] = want.get(key, False) or bool(comp[i] >= 0 and comp[i] == comp[j])
+        pairs, inside = _touching_pairs(keys, label, T, comp)
+        got = {tuple(p): bool(x) for p, x in zip(pairs.tolist(), inside)}
+        assert got == want, f"seed {seed}"
+        assert [tuple(p) for p in pairs.tolist()] == sorted(want), f"seed {seed}: pairs not sorted"
+        assert _touching_pairs(keys, label, T)[1].all()

@@ -37,7 +37,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from ..config import VisibilitySettings
-from .voxels import pack_keys, same_class_components, same_label_edges, unpack_keys
+from .voxels import pack_keys, same_class_components, same_label_edge_chunks, same_label_edges, unpack_keys
 from .clustering import mask_histograms
 from .matching import instance_feature_sums, instance_features, unit_rows
 
@@ -256,16 +256,22 @@ def pair_consensus(vis: np.ndarray, hist: np.ndarray, sizes: np.ndarray, a: np.n
 def _touching_pairs(keys: np.ndarray, label: np.ndarray, T: np.ndarray, comp: Optional[np.ndarray] = None):
     """(pairs, inside): the distinct (a, b), a < b, sorted, of instances with 26-neighbour voxels of one ``label``
     >= 0, and whether each pair touches inside one ``comp`` >= 0 (a same-class component; all True without it)."""
-    r, c = same_label_edges(keys, label)
-    a, b = T[r], T[c]
-    ok = (a >= 0) & (b >= 0) & (a != b)
     m = int(T.max()) + 1
-    u, inv = np.unique(np.minimum(a[ok], b[ok]) * m + np.maximum(a[ok], b[ok]), return_inverse=True)
+    codes, within = [], []
+    for r, c in same_label_edge_chunks(keys, label):  # only the edges between two instances are kept
+        a, b = T[r], T[c]
+        ok = (a >= 0) & (b >= 0) & (a != b)
+        a, b = a[ok], b[ok]
+        codes.append(np.minimum(a, b) * m + np.maximum(a, b))
+        if comp is not None:
+            r, c = r[ok], c[ok]
+            within.append((comp[r] >= 0) & (comp[r] == comp[c]))
+    u, inv = np.unique(np.concatenate(codes), return_inverse=True)
     pairs = np.stack([u // m, u % m], 1)
     if comp is None:
         return pairs, np.ones(len(u), bool)
     inside = np.zeros(len(u), bool)
-    np.logical_or.at(inside, inv.ravel(), (comp[r[ok]] >= 0) & (comp[r[ok]] == comp[c[ok]]))
+    np.logical_or.at(inside, inv.ravel(), np.concatenate(within))
     return pairs, inside
 
 

@@ -90,16 +90,21 @@ HALF_NEIGHBOURS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz
                    if (dx, dy, dz) > (0, 0, 0)]
 
 
-def same_label_edges(keys: np.ndarray, label: np.ndarray):
-    """Undirected 26-neighbour edges (i, j), each once, between voxels (sorted ``keys``) of one ``label`` >= 0."""
+def same_label_edge_chunks(keys: np.ndarray, label: np.ndarray):
+    """``same_label_edges`` one neighbour direction at a time: (i, j) per direction of HALF_NEIGHBOURS, so a
+    caller that keeps only some edges (or a narrower index type) never holds all of them at full width: on a
+    million-voxel grid that is ten million edges, 160 MB as int64 pairs."""
     n = len(keys)
-    rows, cols = [], []
     for dx, dy, dz in HALF_NEIGHBOURS:
         nb = keys + (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) + dz
         pos = np.minimum(np.searchsorted(keys, nb), n - 1)
         ok = (keys[pos] == nb) & (label[pos] == label) & (label >= 0)
-        rows.append(np.nonzero(ok)[0])
-        cols.append(pos[ok])
+        yield np.nonzero(ok)[0], pos[ok]
+
+
+def same_label_edges(keys: np.ndarray, label: np.ndarray):
+    """Undirected 26-neighbour edges (i, j), each once, between voxels (sorted ``keys``) of one ``label`` >= 0."""
+    rows, cols = zip(*same_label_edge_chunks(keys, label))
     return np.concatenate(rows), np.concatenate(cols)
 
 
@@ -109,7 +114,10 @@ def same_class_components(keys: np.ndarray, label: np.ndarray) -> np.ndarray:
     from scipy.sparse.csgraph import connected_components
 
     n = len(keys)
-    r, c = same_label_edges(keys, label)
+    idx = np.int32 if n < 2 ** 31 else np.int64  # the graph's indices: half the memory of int64 edges
+    rows, cols = zip(*((r.astype(idx), c.astype(idx)) for r, c in same_label_edge_chunks(keys, label)))
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    del rows, cols
     graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
     _, comp = connected_components(graph, directed=False)
     return comp
