@@ -346,3 +346,43 @@ def test_a_grown_map_pickles_and_continues_identically():
     b = pickle.loads(pickle.dumps(a))
     assert b._F_map is None and np.array_equal(b.F, a.F)
     assert_continue_alike(a, b, windows[1:])
+
+
+def test_permute_rows_inplace_is_a_gather():
+    from onlinepg_ti.panoptic.global_map import permute_rows_inplace
+
+    seed = int(np.random.SeedSequence().entropy % 2**31)
+    rng = np.random.default_rng(seed)
+    for n, w in ((1, 3), (2, 1), (57, 5), (3000, 8)):
+        for _ in range(4):
+            A = rng.standard_normal((n, w)).astype(np.float16)
+            perm = rng.permutation(n) if rng.random() < 0.75 else np.arange(n)
+            want = A[perm]
+            permute_rows_inplace(A, perm, chunk=int(rng.integers(1, 2 * n + 2)))
+            assert np.array_equal(A, want), f"seed {seed}, n {n}"
+    with pytest.raises(ValueError, match="permutation"):
+        permute_rows_inplace(np.zeros((3, 2)), np.array([0, 0, 2]))
+
+
+@pytest.mark.parametrize("D", [16, 24])
+def test_the_released_grid_is_the_grid(D):
+    """grid(release=True) moves the map's rows into key order in its own buffer (dropping the padding where
+    D is not a multiple of 16): the same grid, bit for bit, as a gather, after windows that interleave keys."""
+    import pickle
+
+    rng = np.random.default_rng(7)
+    g = GlobalMap(0.03)
+    for w in range(4):
+        keys = np.sort(rng.choice(3000, 400, replace=False))
+        parts = [(keys[i:i + 100], int(rng.integers(-1, 3)), int(rng.integers(0, D))) for i in range(0, 400, 100)]
+        g.fuse(grid(parts, D=D))
+    text = _Text(np.eye(D)[:3])
+    kept = pickle.loads(pickle.dumps(g))
+    for out in (PAPER4, COMPLETED4):
+        a = pickle.loads(pickle.dumps(kept)).grid(text, out)
+        b = pickle.loads(pickle.dumps(kept))
+        rel = b.grid(text, out, release=True)
+        assert b.released and b.F.size == 0
+        assert rel.F.shape == (len(kept), D) and rel.F.flags.c_contiguous
+        for k in ("coords", "F", "C", "T", "K", "semantic"):
+            assert np.array_equal(getattr(a, k), getattr(rel, k)), (out.instances, k)

@@ -33,6 +33,34 @@ from .matching import (MODES, block_rows, instance_feature_sums, instance_sums, 
                        padded_rows, unit_rows)
 
 
+def permute_rows_inplace(A: np.ndarray, perm: np.ndarray, chunk: int = 1 << 14) -> None:
+    """A[:] = A[perm] in place, for ``perm`` a permutation of range(len(A)), with a chunk of rows of extra
+    memory (twice, at most) instead of a copy of A. Destination chunks are filled front to back; the rows a
+    chunk displaces, which later chunks still need, move into the places its rows came from, and ``loc``
+    keeps where each original row now is (every place before the chunk is already final)."""
+    n = len(A)
+    if perm.shape != (n,) or not np.array_equal(np.bincount(perm, minlength=n), np.ones(n, np.int64)):
+        raise ValueError(f"permute_rows_inplace: perm is not a permutation of range({n})")
+    owner = np.arange(n)  # the original row now at each place
+    loc = np.arange(n)  # the place of each original row
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        want = perm[s:e]
+        at = loc[want]  # all >= s
+        rows = A[at]
+        outside = at[at >= e]
+        if len(outside):
+            displaced = np.ones(e - s, bool)
+            displaced[at[at < e] - s] = False
+            held = s + np.nonzero(displaced)[0]  # as many as ``outside``
+            A[outside] = A[held]
+            owner[outside] = owner[held]
+            loc[owner[outside]] = outside
+        A[s:e] = rows
+        owner[s:e] = want
+        loc[want] = np.arange(s, e)
+
+
 class GlobalMap:
     def __init__(self, voxel_size: float, mode: str = "bidirectional", feature_grid: bool = True,
                  feature_voxels: str = "all", feature_samples: int = 512):
@@ -148,6 +176,24 @@ class GlobalMap:
         if not self.feature_grid:
             return self._instance_feature_at(self.T[rows]).astype(np.float16)
         return self.F.reshape(-1, self.Dp)[rows, :self.D]
+
+    def _release_features_in_order(self, rows: np.ndarray) -> np.ndarray:
+        """The map's n feature rows in the order of ``rows`` (a permutation of them), as (n, D), moved within the
+        map's own buffer (``permute_rows_inplace``), which the map then gives up: the end of a run holds one copy
+        of the features, where a gather into key order held two (on the 1000-frame apartment, 1 GB more at the
+        run's peak)."""
+        n, D, Dp = self.n, self.D, self.Dp
+        flat = self.F
+        A = flat[:n * Dp].reshape(n, Dp)
+        permute_rows_inplace(A, rows)
+        if Dp != D:  # drop the padding in place: row i's D numbers go to i * D <= i * Dp, front to back
+            step = max(1, (1 << 24) // (2 * Dp))
+            for s in range(0, n, step):
+                e = min(n, s + step)
+                flat[s * D:e * D] = A[s:e, :D].ravel()  # a copy of the chunk first: ravel of a strided view
+            A = flat[:n * D].reshape(n, D)
+        self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
+        return A
 
     def _instance_feature_at(self, T: np.ndarray) -> np.ndarray:
         Z = np.zeros((len(T), self.D or 0), np.float32)
@@ -266,8 +312,9 @@ class GlobalMap:
           than they recover on the realistic rooms, docs/panoptic.md.)
         Then segments with fewer than ``out.min_instance_voxels`` voxels get no instance.
 
-        ``release``: the map's own feature rows are freed once the grid has its copy in key order (the end of a
-        run: the map then holds only one copy of the features at a time, and takes no more windows).
+        ``release``: the grid's features are the map's own rows, moved into key order within the map's buffer,
+        which the map gives up (the end of a run: one copy of the features, not two; the map takes no more
+        windows).
         """
         out = out if out is not None else FusionConfig(instances="paper")
         split, instances, min_instance_voxels = out.split_instances, out.instances, out.min_instance_voxels
@@ -278,9 +325,12 @@ class GlobalMap:
         r = self.sorted_rows[:self.n]
         keys = self.sorted_keys[:self.n]
         T = self.T[r].astype(np.int64)
-        F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
-        if release:
-            self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
+        if release and self.D and self.feature_grid:
+            F = self._release_features_in_order(r)
+        else:
+            F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
+            if release:
+                self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
         C = self.C[r]
         if self.D and not self.feature_grid:
             C = np.where(T >= 0, C, 0).astype(np.float32)
