@@ -4,10 +4,10 @@ Taichi 1.7's ``Kernel.__call__`` re-derives, on every launch, which compiled ins
 (a key built argument by argument) and sets each argument through a chain of isinstance tests; with numpy
 arrays that is about 35 us an argument, 0.7-1.1 ms for the projection's 18 (0.1 ms here; ad hoc, AMD EPYC
 VM), most of the cost of the smaller kernels and, at 13-14 launches per rendered view, about 5 % of a view's
-time (docs/rasterizer.md). The fast path here keeps Taichi's own compilation and launch: the first call of each argument signature
-goes through ``Kernel.__call__`` unchanged (it checks the arguments, compiles or loads the kernel, launches
-it), and records which compiled kernel that signature selected; a later call with the same signature sets
-the arguments directly on a launch context and launches that kernel.
+time (docs/rasterizer.md). The fast path here keeps Taichi's own compilation and launch: the first call of
+each argument signature goes through ``Kernel.__call__`` unchanged (it checks the arguments, compiles or
+loads the kernel, launches it), and records which compiled kernel that signature selected; a later call with
+the same signature sets the arguments directly on a launch context and launches that kernel.
 
 A signature is what Taichi keys its instances on, made cheap to compute: per numpy argument its dtype, ndim
 and element shape (which select the instance, as Taichi's mapper does), per template argument its value.

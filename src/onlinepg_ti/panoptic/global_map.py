@@ -177,11 +177,11 @@ class GlobalMap:
             return self._instance_feature_at(self.T[rows]).astype(np.float16)
         return self.F.reshape(-1, self.Dp)[rows, :self.D]
 
-    def _release_features_in_order(self, rows: np.ndarray) -> np.ndarray:
+    def _features_in_order_in_place(self, rows: np.ndarray) -> np.ndarray:
         """The map's n feature rows in the order of ``rows`` (a permutation of them), as (n, D), moved within the
-        map's own buffer (``permute_rows_inplace``), which the map then gives up: the end of a run holds one copy
-        of the features, where a gather into key order held two (on the 1000-frame apartment, 1 GB more at the
-        run's peak)."""
+        map's own buffer (``permute_rows_inplace``), which the caller then takes over: the end of a run holds
+        one copy of the features, where a gather into key order held two (on the 1000-frame apartment, 1 GB
+        more at the run's peak)."""
         n, D, Dp = self.n, self.D, self.Dp
         flat = self.F
         A = flat[:n * Dp].reshape(n, Dp)
@@ -192,7 +192,6 @@ class GlobalMap:
                 e = min(n, s + step)
                 flat[s * D:e * D] = A[s:e, :D].ravel()  # a copy of the chunk first: ravel of a strided view
             A = flat[:n * D].reshape(n, D)
-        self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
         return A
 
     def _instance_feature_at(self, T: np.ndarray) -> np.ndarray:
@@ -326,11 +325,11 @@ class GlobalMap:
         keys = self.sorted_keys[:self.n]
         T = self.T[r].astype(np.int64)
         if release and self.D and self.feature_grid:
-            F = self._release_features_in_order(r)
+            F = self._features_in_order_in_place(r)
         else:
             F = self._features_at(r) if self.D else np.zeros((len(r), 0), np.float16)
-            if release:
-                self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
+        if release:
+            self.F, self._F_map, self.released = np.zeros(0, np.float16), None, True
         C = self.C[r]
         if self.D and not self.feature_grid:
             C = np.where(T >= 0, C, 0).astype(np.float32)
